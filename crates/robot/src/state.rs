@@ -1,0 +1,126 @@
+//! The state vector: the latest of every reading.
+
+use crate::profile::RobotProfile;
+use crate::readings::{Battery, BumperReading, CameraFrame, HeadState, Odometry, RangeReading};
+use crate::time::Stamp;
+use serde::{Deserialize, Serialize};
+
+/// The health of a driver's link, with the counters a user wants to see when a serial
+/// line misbehaves. A stale link makes the reactive layer stop the motors.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct LinkHealth {
+    /// False while the driver has no working link (the port vanished, nothing answers).
+    pub connected: bool,
+    /// True when readings can no longer be trusted to be current.
+    pub stale: bool,
+    pub frames_ok: u64,
+    pub frames_bad_checksum: u64,
+    pub frames_truncated: u64,
+    pub garbage_bytes: u64,
+    pub implausible_jumps: u64,
+    pub reconnects: u64,
+}
+
+/// The latest of every reading (paper section 3.2: "new readings simply overwrote old
+/// information so that the state vector always contained the closest approximation
+/// possible to the current state of the robot").
+///
+/// Ring sensors are indexed by transducer, in the order of the robot profile. A slot is
+/// `None` until its sensor first reports. Every reading carries its own stamp, so a reader
+/// that polls the state can tell which readings are new since it last looked.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct RobotState {
+    pub sonar: Vec<Option<RangeReading>>,
+    pub ir: Vec<Option<RangeReading>>,
+    pub bumpers: Vec<Option<BumperReading>>,
+    pub odometry: Option<Odometry>,
+    pub battery: Option<Battery>,
+    pub head: Option<HeadState>,
+    pub camera: Option<CameraFrame>,
+    /// The base driver's link.
+    pub base_link: LinkHealth,
+    /// The camera head's link (stays default where there is no head).
+    pub head_link: LinkHealth,
+    /// When any driver last published.
+    pub updated_at: Stamp,
+}
+
+impl RobotState {
+    /// An empty state with one slot per transducer of the profile.
+    #[must_use]
+    pub fn for_profile(profile: &RobotProfile) -> Self {
+        Self {
+            sonar: vec![None; profile.sonar.len()],
+            ir: vec![None; profile.ir.len()],
+            bumpers: vec![None; profile.bumpers.len()],
+            ..Self::default()
+        }
+    }
+
+    /// True if any bumper is pressed.
+    #[must_use]
+    pub fn any_bumper_pressed(&self) -> bool {
+        self.bumpers.iter().flatten().any(|bumper| bumper.pressed)
+    }
+
+    /// Stores a sonar reading in its slot, growing the ring if a driver reports an index
+    /// the profile did not announce (never panics on a surprising index).
+    pub fn set_sonar(&mut self, reading: RangeReading) {
+        put(&mut self.sonar, reading.index, reading);
+        self.updated_at = self.updated_at.max(reading.stamp);
+    }
+
+    pub fn set_ir(&mut self, reading: RangeReading) {
+        put(&mut self.ir, reading.index, reading);
+        self.updated_at = self.updated_at.max(reading.stamp);
+    }
+
+    pub fn set_bumper(&mut self, reading: BumperReading) {
+        put(&mut self.bumpers, reading.index, reading);
+        self.updated_at = self.updated_at.max(reading.stamp);
+    }
+}
+
+fn put<T: Copy>(slots: &mut Vec<Option<T>>, index: usize, value: T) {
+    if index >= slots.len() {
+        slots.resize(index + 1, None);
+    }
+    slots[index] = Some(value);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    #[test]
+    fn new_readings_overwrite_old_ones() {
+        let mut state = RobotState::for_profile(&RobotProfile::magellan_pro());
+        state.set_sonar(RangeReading {
+            index: 3,
+            range_m: Some(2.0),
+            stamp: Duration::from_millis(10),
+        });
+        state.set_sonar(RangeReading {
+            index: 3,
+            range_m: None,
+            stamp: Duration::from_millis(40),
+        });
+        let slot = state.sonar[3].expect("slot 3 was written");
+        assert_eq!(slot.range_m, None);
+        assert_eq!(slot.stamp, Duration::from_millis(40));
+        assert_eq!(state.updated_at, Duration::from_millis(40));
+    }
+
+    #[test]
+    fn an_unannounced_index_grows_the_ring_instead_of_panicking() {
+        let mut state = RobotState::for_profile(&RobotProfile::magellan_pro());
+        state.set_bumper(BumperReading {
+            index: 40,
+            pressed: true,
+            stamp: Duration::ZERO,
+        });
+        assert_eq!(state.bumpers.len(), 41);
+        assert!(state.any_bumper_pressed());
+    }
+}
