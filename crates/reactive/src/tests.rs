@@ -1,0 +1,201 @@
+//! The reactive formula on hand-made states.
+
+use super::*;
+use mage_robot::BumperReading;
+
+fn profile() -> RobotProfile {
+    RobotProfile::magellan_pro()
+}
+
+fn layer() -> ReactiveLayer {
+    ReactiveLayer::new(&profile(), ReactiveParameters::default())
+}
+
+/// A state where every sonar heard nothing at `now`.
+fn open_state(now: Stamp) -> RobotState {
+    let mut state = RobotState::for_profile(&profile());
+    for index in 0..16 {
+        state.set_sonar(RangeReading {
+            index,
+            range_m: None,
+            stamp: now,
+        });
+    }
+    state
+}
+
+fn bias(translate: f64, rotate: f64, produced_at: Stamp) -> MotorBias {
+    MotorBias {
+        translate_m_per_s: translate,
+        rotate_rad_per_s: rotate,
+        produced_at,
+    }
+}
+
+const NOW: Duration = Duration::from_secs(100);
+
+#[test]
+fn every_meta_sensor_of_the_magellan_sees_five_sonars() {
+    let layout = MetaSensorLayout::for_profile(&profile());
+    for direction in 0..4 {
+        assert_eq!(layout.sonar_group(direction).len(), 5, "direction {direction}");
+    }
+    // Sonar 11 faces forward (rflex.md §5.2) and feeds the front only.
+    assert!(layout.sonar_group(0).contains(&11));
+    assert!(!layout.sonar_group(1).contains(&11));
+}
+
+#[test]
+fn a_free_front_passes_the_bias_through() {
+    let state = open_state(NOW);
+    let (command, decision) = layer().decide(&state, Some(&bias(0.25, 0.1, NOW)), NOW);
+    assert_eq!(decision, Decision::Avoid);
+    assert!((command.translate_m_per_s - 0.25).abs() < 1e-12);
+    assert!((command.rotate_rad_per_s - 0.1).abs() < 1e-12);
+    assert_eq!(command.issued_at, NOW);
+}
+
+#[test]
+fn an_obstacle_ahead_slows_and_turns() {
+    let mut state = open_state(NOW);
+    // A wall 0.5 m ahead of the forward transducer, seen a little nearer on the left.
+    state.set_sonar(RangeReading {
+        index: 11,
+        range_m: Some(0.5),
+        stamp: NOW,
+    });
+    state.set_sonar(RangeReading {
+        index: 10,
+        range_m: Some(0.55),
+        stamp: NOW,
+    });
+    let (command, _) = layer().decide(&state, Some(&bias(0.25, 0.0, NOW)), NOW);
+    assert!(command.translate_m_per_s < 0.25, "{command:?}");
+    assert!(command.rotate_rad_per_s.abs() > 0.05, "{command:?}");
+    // Nearer on the front-left (sonar 10 at 22.5° feeds only the front; sonar 9 at 45°
+    // feeds front and left): put an echo on the left diagonal and the robot turns right.
+    state.set_sonar(RangeReading {
+        index: 9,
+        range_m: Some(0.4),
+        stamp: NOW,
+    });
+    let (command, _) = layer().decide(&state, Some(&bias(0.25, 0.0, NOW)), NOW);
+    assert!(command.rotate_rad_per_s < 0.0, "turns away, to the right: {command:?}");
+}
+
+#[test]
+fn a_very_close_obstacle_ahead_reverses() {
+    let mut state = open_state(NOW);
+    state.set_ir(RangeReading {
+        index: 15,
+        range_m: Some(0.08),
+        stamp: NOW,
+    });
+    let (command, _) = layer().decide(&state, Some(&bias(0.25, 0.0, NOW)), NOW);
+    assert!(command.translate_m_per_s < 0.0, "the IR fills the sonar's blind zone: {command:?}");
+}
+
+#[test]
+fn a_bumper_stops_or_backs_off_whatever_the_bias() {
+    let mut state = open_state(NOW);
+    // Bumper 11 is the panel facing forward.
+    state.set_bumper(BumperReading {
+        index: 11,
+        pressed: true,
+        stamp: NOW,
+    });
+    let (command, decision) = layer().decide(&state, Some(&bias(0.8, 0.0, NOW)), NOW);
+    assert_eq!(decision, Decision::BumperOverride);
+    assert!(command.translate_m_per_s <= 0.0, "{command:?}");
+}
+
+#[test]
+fn stale_biases_count_as_zero() {
+    let state = open_state(NOW);
+    let old = NOW - Duration::from_millis(1001);
+    let (command, _) = layer().decide(&state, Some(&bias(0.25, 0.3, old)), NOW);
+    assert!(command.is_stop(), "{command:?}");
+    let just_fresh = NOW - Duration::from_millis(1000);
+    let (command, _) = layer().decide(&state, Some(&bias(0.25, 0.3, just_fresh)), NOW);
+    assert!(!command.is_stop());
+}
+
+#[test]
+fn old_readings_are_ignored() {
+    let mut state = open_state(NOW);
+    state.set_sonar(RangeReading {
+        index: 11,
+        range_m: Some(0.4),
+        stamp: NOW - Duration::from_secs(2),
+    });
+    let (command, _) = layer().decide(&state, Some(&bias(0.25, 0.0, NOW)), NOW);
+    assert!((command.translate_m_per_s - 0.25).abs() < 1e-12);
+}
+
+#[test]
+fn a_stale_link_or_no_readings_stops() {
+    let mut state = open_state(NOW);
+    state.base_link.stale = true;
+    let (command, decision) = layer().decide(&state, Some(&bias(0.25, 0.0, NOW)), NOW);
+    assert!(command.is_stop());
+    assert_eq!(decision, Decision::Blind);
+    let empty = RobotState::for_profile(&profile());
+    let (command, decision) = layer().decide(&empty, Some(&bias(0.25, 0.0, NOW)), NOW);
+    assert!(command.is_stop());
+    assert_eq!(decision, Decision::Blind);
+}
+
+#[test]
+fn outputs_are_clamped_to_the_limits() {
+    let state = open_state(NOW);
+    let (command, _) = layer().decide(&state, Some(&bias(9.0, -9.0, NOW)), NOW);
+    let limits = profile().limits;
+    assert!((command.translate_m_per_s - limits.max_translate_m_per_s).abs() < 1e-12);
+    assert!((command.rotate_rad_per_s + limits.max_rotate_rad_per_s).abs() < 1e-12);
+    let (command, _) = layer().decide(&state, Some(&bias(f64::NAN, 0.0, NOW)), NOW);
+    assert!(command.is_stop());
+}
+
+#[test]
+fn repulsion_grows_as_an_obstacle_nears() {
+    let layer = layer();
+    assert_eq!(layer.repulsion(f64::INFINITY), 0.0);
+    assert_eq!(layer.repulsion(2.0), 0.0);
+    assert!(layer.repulsion(0.6) < layer.repulsion(0.3));
+    assert_eq!(layer.repulsion(0.0), 1.0);
+}
+
+#[tokio::test(start_paused = true)]
+async fn the_task_decides_at_every_reading_and_stops_on_shutdown() {
+    let profile = profile();
+    let clock = RunClock::start();
+    let (state_tx, state_rx) = watch::channel(RobotState::for_profile(&profile));
+    let (bias_tx, bias_rx) = watch::channel(None);
+    let (command_tx, mut command_rx) = watch::channel(None);
+    let shutdown = CancellationToken::new();
+    let task = tokio::spawn(run(
+        state_rx,
+        bias_rx,
+        command_tx,
+        clock,
+        ReactiveLayer::new(&profile, ReactiveParameters::default()),
+        shutdown.clone(),
+    ));
+    bias_tx.send_replace(Some(bias(0.2, 0.0, clock.now())));
+    for step in 0..3 {
+        state_tx.send_modify(|state| {
+            state.set_sonar(RangeReading {
+                index: step,
+                range_m: None,
+                stamp: clock.now(),
+            });
+        });
+        command_rx.changed().await.unwrap();
+        let command = command_rx.borrow_and_update().unwrap();
+        assert!((command.translate_m_per_s - 0.2).abs() < 1e-12);
+    }
+    shutdown.cancel();
+    let report = task.await.unwrap();
+    assert_eq!(report.decisions, 3);
+    assert!(command_rx.borrow().unwrap().is_stop());
+}
