@@ -1,0 +1,70 @@
+//! # mage-sim: the raycast simulator behind the `BaseDriver` seam
+//!
+//! A simulated RWI base in a 2-D world, standing in for the rFlex driver: the layers
+//! above cannot tell it from the robot except that it also reports the truth.
+//!
+//! - [`World`]: an occupancy raster, loaded from any ROS map_server map
+//!   ([`World::load`]), or one of the built-in worlds drawn in code
+//!   ([`World::builtin`]: `hicks`, the paper's Hicks Hall; `lab`, a cluttered lab), and
+//!   written back with [`World::write_map_server`]. [`World::cast_ray`] gives the
+//!   distance to the first wall and the angle at which the ray meets it.
+//! - [`Simulation`]: the robot, stepped one sonar firing at a time: differential drive
+//!   with acceleration limits and wall contact, the sonar (a 55° cone of rays, nearest
+//!   echo, noise, specular loss past 22.5°, false echoes), IR, bumpers, odometry with a
+//!   per-run systematic error plus per-step noise, the battery.
+//! - [`SimBase`]: the simulation as a [`mage_robot::BaseDriver`] on a tokio interval, and
+//!   its [`GroundTruth`] channel for scoring the layers above.
+//! - [`SimConfig`]: the seed, the start pose, the robot profile and every model's
+//!   parameters, with documented defaults.
+//!
+//! ## The key decision: a distance field, computed once
+//!
+//! At load the world gets an exact Euclidean distance transform. A ray then jumps
+//! through open space by the distance to the nearest wall (sphere tracing) and walks
+//! cell by cell only near walls, so its hit is the exact entry into the first wall cell;
+//! a round body's collision check is one interpolated lookup; and a surface's normal is
+//! the field's gradient on the ray's side of the wall, which is what the specular rule
+//! needs, even for walls one cell thick and for chair legs.
+//!
+//! ## Where it sits
+//!
+//! ```text
+//!   reactive ──MotionCommand (watch)──▶ SimBase ──RobotState (send_modify)──▶ layers
+//!                                          └──── GroundTruth (watch) ──▶ metrics only
+//! ```
+//!
+//! Everything is deterministic: time comes from `tokio::time` through the run's clock,
+//! and every random number from one `ChaCha8Rng` seeded by [`SimConfig::seed`].
+//!
+//! ```
+//! use mage_robot::{MotionCommand, RobotState};
+//! use mage_sim::{SimConfig, Simulation, World};
+//! use std::{sync::Arc, time::Duration};
+//!
+//! let world = Arc::new(World::builtin("hicks").unwrap());
+//! let config = SimConfig::new(7, world.default_start());
+//! let mut simulation = Simulation::new(world, config.clone()).unwrap();
+//! let mut state = RobotState::for_profile(&config.profile);
+//! let forward = MotionCommand { translate_m_per_s: 0.3, rotate_rad_per_s: 0.0, issued_at: Duration::ZERO };
+//! for tick in 0..32u32 {
+//!     simulation.step(Some(&forward), config.tick_period() * tick);
+//!     simulation.publish(&mut state);
+//! }
+//! assert!(state.sonar.iter().all(Option::is_some));
+//! assert!(simulation.ground_truth().distance_m > 0.05);
+//! ```
+
+mod builtin;
+mod driver;
+mod error;
+mod map_file;
+mod simulation;
+mod world;
+
+pub use driver::SimBase;
+pub use error::WorldError;
+pub use simulation::{
+    BatteryModel, ContactModel, GroundTruth, InfraredModel, OdometryBias, OdometryErrorModel,
+    SimConfig, SimError, Simulation, SonarModel,
+};
+pub use world::{Cell, RayHit, World};
