@@ -71,7 +71,7 @@ impl Default for InfraredModel {
 pub struct OdometryErrorModel {
     /// Typical E_d − 1: how much farther the odometry believes the right wheel travels
     /// than the left for the same true travel. Positive makes the heading drift
-    /// counter-clockwise. Default 0.0012.
+    /// counter-clockwise. Default 0.0007.
     pub wheel_diameter_error: f64,
     /// This run's E_d − 1 is drawn uniformly from `wheel_diameter_error` · (1 ± spread),
     /// so the drift keeps its sign. Default 0.5.
@@ -88,7 +88,7 @@ pub struct OdometryErrorModel {
 impl Default for OdometryErrorModel {
     fn default() -> Self {
         Self {
-            wheel_diameter_error: 0.0012,
+            wheel_diameter_error: 0.0007,
             wheel_diameter_spread: 0.5,
             wheelbase_error_max: 0.005,
             alpha: [0.01, 0.002, 0.01, 0.001],
