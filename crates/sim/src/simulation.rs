@@ -242,8 +242,9 @@ pub struct Simulation {
     config: SimConfig,
     rng: ChaCha8Rng,
     tick_period: Duration,
-    sonar_offsets_rad: Vec<f64>,
-    infrared_offsets_rad: Vec<f64>,
+    /// Per transducer, the unit directions of its rays in the robot frame.
+    sonar_rays: Vec<Vec<(f64, f64)>>,
+    infrared_rays: Vec<Vec<(f64, f64)>>,
     bias: OdometryBias,
 
     ticks: u64,
@@ -291,8 +292,16 @@ impl Simulation {
         let profile = &config.profile;
         Ok(Self {
             tick_period: config.tick_period(),
-            sonar_offsets_rad: spread(profile.sonar_spec.cone_rad, config.sonar.rays_per_cone),
-            infrared_offsets_rad: spread(profile.ir_spec.cone_rad, config.infrared.rays_per_beam),
+            sonar_rays: beam_directions(
+                &profile.sonar,
+                profile.sonar_spec.cone_rad,
+                config.sonar.rays_per_cone,
+            ),
+            infrared_rays: beam_directions(
+                &profile.ir,
+                profile.ir_spec.cone_rad,
+                config.infrared.rays_per_beam,
+            ),
             bias,
             ticks: 0,
             last_stamp: None,
@@ -619,21 +628,14 @@ impl Simulation {
         let transducer = self.config.profile.sonar[index];
         let spec = self.config.profile.sonar_spec;
         let model = self.config.sonar;
-        let sensor = self.pose.compose(&transducer.as_pose());
-        let nearest = self
-            .sonar_offsets_rad
-            .iter()
-            .filter_map(|offset| {
-                self.world.cast_ray(
-                    sensor.x_m,
-                    sensor.y_m,
-                    sensor.theta_rad + offset,
-                    spec.max_range_m,
-                )
-            })
-            .filter(|hit| hit.incidence_rad <= model.specular_limit_rad)
-            .map(|hit| hit.distance_m)
-            .reduce(f64::min);
+        let nearest = nearest_echo(
+            &self.world,
+            &self.pose,
+            (transducer.x_m, transducer.y_m),
+            &self.sonar_rays[index],
+            spec.max_range_m,
+            model.specular_limit_rad.cos(),
+        );
         let false_echo = self.rng.random::<f64>() < model.false_echo_probability;
         let range_m = if false_echo {
             Some(
@@ -651,20 +653,14 @@ impl Simulation {
         let transducer = self.config.profile.ir[index];
         let spec = self.config.profile.ir_spec;
         let model = self.config.infrared;
-        let sensor = self.pose.compose(&transducer.as_pose());
-        let nearest = self
-            .infrared_offsets_rad
-            .iter()
-            .filter_map(|offset| {
-                self.world.cast_ray(
-                    sensor.x_m,
-                    sensor.y_m,
-                    sensor.theta_rad + offset,
-                    spec.max_range_m,
-                )
-            })
-            .map(|hit| hit.distance_m)
-            .reduce(f64::min)?;
+        let nearest = nearest_echo(
+            &self.world,
+            &self.pose,
+            (transducer.x_m, transducer.y_m),
+            &self.infrared_rays[index],
+            spec.max_range_m,
+            -1.0,
+        )?;
         let range_m =
             nearest + (model.noise_base_m + model.noise_fraction * nearest) * self.gaussian();
         (spec.min_range_m..=spec.max_range_m)
@@ -702,14 +698,64 @@ impl Simulation {
     }
 }
 
-/// `count` angles spread over `cone_rad`, the outer two on its edges.
-fn spread(cone_rad: f64, count: usize) -> Vec<f64> {
-    if count <= 1 {
-        return vec![0.0; count];
+/// The nearest surface over a beam's rays that sends the echo back (met with the cosine
+/// of its incidence at least `min_cosine`). Each ray is cast only as far as the nearest
+/// echo so far: nothing beyond it can change the answer.
+fn nearest_echo(
+    world: &World,
+    robot: &Pose2D,
+    transducer_in_robot: (f64, f64),
+    rays_in_robot: &[(f64, f64)],
+    max_range_m: f64,
+    min_cosine: f64,
+) -> Option<f64> {
+    let (sin, cos) = robot.theta_rad.sin_cos();
+    let (along_m, left_m) = transducer_in_robot;
+    let sensor_x = robot.x_m + cos * along_m - sin * left_m;
+    let sensor_y = robot.y_m + sin * along_m + cos * left_m;
+    let mut nearest: Option<f64> = None;
+    for &(ray_x, ray_y) in rays_in_robot {
+        let reach_m = nearest.unwrap_or(max_range_m);
+        let direction = (cos * ray_x - sin * ray_y, sin * ray_x + cos * ray_y);
+        if let Some((distance_m, cosine)) =
+            world.cast_ray_along(sensor_x, sensor_y, direction.0, direction.1, reach_m)
+            && cosine >= min_cosine
+            && distance_m < reach_m
+        {
+            nearest = Some(distance_m);
+        }
     }
-    let last = (count - 1) as f64;
-    (0..count)
-        .map(|k| -cone_rad / 2.0 + cone_rad * k as f64 / last)
+    nearest
+}
+
+/// Each transducer's ray directions in the robot frame: `count` rays over `cone_rad`,
+/// the outer two on its edges, listed from the axis outwards (the axis ray usually
+/// finds the nearest echo, which shortens the rest).
+fn beam_directions(
+    transducers: &[mage_robot::TransducerPose],
+    cone_rad: f64,
+    count: usize,
+) -> Vec<Vec<(f64, f64)>> {
+    let mut offsets: Vec<f64> = if count <= 1 {
+        vec![0.0; count]
+    } else {
+        let last = (count - 1) as f64;
+        (0..count)
+            .map(|k| -cone_rad / 2.0 + cone_rad * k as f64 / last)
+            .collect()
+    };
+    offsets.sort_by(|a, b| a.abs().total_cmp(&b.abs()));
+    transducers
+        .iter()
+        .map(|transducer| {
+            offsets
+                .iter()
+                .map(|offset| {
+                    let (sin, cos) = (transducer.heading_rad + offset).sin_cos();
+                    (cos, sin)
+                })
+                .collect()
+        })
         .collect()
 }
 

@@ -231,47 +231,72 @@ impl World {
     /// near them, so the hit distance is the exact entry into the first wall cell.
     #[must_use]
     pub fn cast_ray(&self, x_m: f64, y_m: f64, angle_rad: f64, max_range_m: f64) -> Option<RayHit> {
-        if !(x_m.is_finite() && y_m.is_finite() && angle_rad.is_finite()) || max_range_m.is_nan() {
+        if !angle_rad.is_finite() {
+            return None;
+        }
+        let (sin, cos) = angle_rad.sin_cos();
+        self.cast_ray_along(x_m, y_m, cos, sin, max_range_m)
+            .map(|(distance_m, cosine)| RayHit {
+                distance_m,
+                incidence_rad: cosine.clamp(-1.0, 1.0).acos(),
+            })
+    }
+
+    /// [`World::cast_ray`] along a unit direction given in the map frame, returning the
+    /// distance and the cosine of the incidence angle (1 head-on): the simulator's sensors
+    /// rotate precomputed beam directions instead of taking a sine per ray.
+    pub(crate) fn cast_ray_along(
+        &self,
+        x_m: f64,
+        y_m: f64,
+        direction_x: f64,
+        direction_y: f64,
+        max_range_m: f64,
+    ) -> Option<(f64, f64)> {
+        if !(x_m.is_finite()
+            && y_m.is_finite()
+            && direction_x.is_finite()
+            && direction_y.is_finite())
+            || max_range_m.is_nan()
+        {
             return None;
         }
         let (start_x, start_y) = self.to_grid(x_m, y_m);
-        let (direction_y, direction_x) = (angle_rad - self.origin.theta_rad).sin_cos();
+        let step_x = self.origin_cos * direction_x + self.origin_sin * direction_y;
+        let step_y = -self.origin_sin * direction_x + self.origin_cos * direction_y;
         let max_cells = max_range_m / self.resolution_m;
-        let width = self.width_cells as isize;
-        let height = self.height_cells as isize;
         let mut travelled = 0.0_f64;
-        let mut previous: Option<(isize, isize)> = None;
+        let mut previous: Option<(usize, usize)> = None;
         loop {
-            let x = start_x + direction_x * travelled;
-            let y = start_y + direction_y * travelled;
-            let column = x.floor() as isize;
-            let row = y.floor() as isize;
-            let inside = column >= 0 && row >= 0 && column < width && row < height;
-            let index = (row * width + column) as usize;
-            if !inside || self.cells[index].blocks() {
-                return Some(RayHit {
-                    distance_m: travelled * self.resolution_m,
-                    incidence_rad: previous.map_or(0.0, |(free_column, free_row)| {
-                        self.incidence(free_column, free_row, direction_x, direction_y)
-                    }),
-                });
+            let x = start_x + step_x * travelled;
+            let y = start_y + step_y * travelled;
+            // Truncation is the floor for the non-negative coordinates that get past the
+            // first test (and avoids a libm call per step).
+            let inside = x >= 0.0 && y >= 0.0;
+            let (column, row) = (x as usize, y as usize);
+            if !inside || column >= self.width_cells || row >= self.height_cells {
+                return Some(self.hit(travelled, previous, step_x, step_y));
+            }
+            let index = row * self.width_cells + column;
+            if self.cells[index].blocks() {
+                return Some(self.hit(travelled, previous, step_x, step_y));
             }
             let safe_step = f64::from(self.safe_step_cells[index]);
             if safe_step >= 1.0 {
                 travelled += safe_step;
             } else {
                 // Near a wall: step exactly to the next cell boundary.
-                let to_x = if direction_x > 0.0 {
-                    (column as f64 + 1.0 - x) / direction_x
-                } else if direction_x < 0.0 {
-                    (column as f64 - x) / direction_x
+                let to_x = if step_x > 0.0 {
+                    (column as f64 + 1.0 - x) / step_x
+                } else if step_x < 0.0 {
+                    (column as f64 - x) / step_x
                 } else {
                     f64::INFINITY
                 };
-                let to_y = if direction_y > 0.0 {
-                    (row as f64 + 1.0 - y) / direction_y
-                } else if direction_y < 0.0 {
-                    (row as f64 - y) / direction_y
+                let to_y = if step_y > 0.0 {
+                    (row as f64 + 1.0 - y) / step_y
+                } else if step_y < 0.0 {
+                    (row as f64 - y) / step_y
                 } else {
                     f64::INFINITY
                 };
@@ -282,6 +307,19 @@ impl World {
                 return None;
             }
         }
+    }
+
+    fn hit(
+        &self,
+        travelled_cells: f64,
+        last_free: Option<(usize, usize)>,
+        step_x: f64,
+        step_y: f64,
+    ) -> (f64, f64) {
+        let cosine = last_free.map_or(1.0, |(column, row)| {
+            self.incidence_cosine(column as isize, row as isize, step_x, step_y)
+        });
+        (travelled_cells * self.resolution_m, cosine)
     }
 
     /// Writes the world as a map_server map: `yaml_path` and a binary PGM beside it with
@@ -355,10 +393,10 @@ impl World {
         lower * (1.0 - fraction_y) + upper * fraction_y
     }
 
-    /// The angle between the reversed ray and the wall normal, the normal taken as the
-    /// clearance gradient (Sobel) at the last free cell the ray crossed: it points away
-    /// from the wall on the ray's side even for walls one cell thick.
-    fn incidence(&self, column: isize, row: isize, direction_x: f64, direction_y: f64) -> f64 {
+    /// The cosine of the angle between the reversed ray and the wall normal, the normal
+    /// taken as the clearance gradient (Sobel) at the last free cell the ray crossed: it
+    /// points away from the wall on the ray's side even for walls one cell thick.
+    fn incidence_cosine(&self, column: isize, row: isize, step_x: f64, step_y: f64) -> f64 {
         let c = |dc: isize, dr: isize| self.clearance_of_cell(column + dc, row + dr);
         let gradient_x =
             (c(1, -1) + 2.0 * c(1, 0) + c(1, 1)) - (c(-1, -1) + 2.0 * c(-1, 0) + c(-1, 1));
@@ -366,10 +404,9 @@ impl World {
             (c(-1, 1) + 2.0 * c(0, 1) + c(1, 1)) - (c(-1, -1) + 2.0 * c(0, -1) + c(1, -1));
         let length = gradient_x.hypot(gradient_y);
         if length < 1e-12 {
-            return 0.0;
+            return 1.0;
         }
-        let cosine = -(direction_x * gradient_x + direction_y * gradient_y) / length;
-        cosine.clamp(-1.0, 1.0).acos()
+        -(step_x * gradient_x + step_y * gradient_y) / length
     }
 
     /// The free cell centre farthest from any wall (the first one in row order on ties).
