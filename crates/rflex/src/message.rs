@@ -1,0 +1,921 @@
+//! Typed messages: host→controller [`Command`]s and controller→host [`Report`]s, each
+//! converted to and from a [`Frame`] (rflex.md §3.2–§3.3). All integers are big-endian.
+
+use crate::frame::{Frame, port};
+
+/// Opcodes, named as in rflex.md §3.2.
+pub mod opcode {
+    pub const SYS_LCD_DUMP: u8 = 0x00;
+    pub const SYS_STATUS: u8 = 0x01;
+    pub const MOT_AXIS_SET_DIR: u8 = 0x07;
+    pub const MOT_AXIS_SET_POS: u8 = 0x08;
+    pub const MOT_SET_DEFAULTS: u8 = 0x0A;
+    pub const MOT_BRAKE_SET: u8 = 0x0B;
+    pub const MOT_BRAKE_RELEASE: u8 = 0x0C;
+    pub const MOT_SYSTEM_REPORT: u8 = 0x21;
+    pub const MOT_SYSTEM_REPORT_REQ: u8 = 0x22;
+    pub const JSTK_GET_STATE: u8 = 0x00;
+    pub const SONAR_RUN: u8 = 0x00;
+    pub const SONAR_REPORT: u8 = 0x02;
+    pub const DIO_REPORTS_REQ: u8 = 0x00;
+    pub const DIO_REPORT: u8 = 0x01;
+    pub const DIO_UPDATE: u8 = 0x03;
+    pub const IR_RUN: u8 = 0x00;
+    pub const IR_REPORT: u8 = 0x01;
+}
+
+/// Every driver sends id 0, except sonar commands, which carry id 4 (rflex.md §2.1).
+const HOST_ID: u8 = 0x00;
+const SONAR_HOST_ID: u8 = 0x04;
+
+/// Sonar and IR run modes (rflex.md §3.3).
+pub const RUN_MODE_ON: u8 = 2;
+pub const RUN_MODE_OFF: u8 = 0;
+
+/// The two motion axes of the controller.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Axis {
+    Translation,
+    Rotation,
+}
+
+impl Axis {
+    #[must_use]
+    pub fn number(self) -> u8 {
+        match self {
+            Self::Translation => 0,
+            Self::Rotation => 1,
+        }
+    }
+
+    fn from_number(number: u8) -> Result<Self, MessageError> {
+        match number {
+            0 => Ok(Self::Translation),
+            1 => Ok(Self::Rotation),
+            other => Err(MessageError::UnknownAxis(other)),
+        }
+    }
+}
+
+/// A frame that does not hold the message its port and opcode promise.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum MessageError {
+    #[error("no known message on port {port} with opcode {opcode:#04x}")]
+    Unknown { port: u8, opcode: u8 },
+    #[error("port {port} opcode {opcode:#04x}: payload of {got} bytes, expected {expected}")]
+    WrongLength {
+        port: u8,
+        opcode: u8,
+        expected: &'static str,
+        got: usize,
+    },
+    #[error("unknown motion axis {0}")]
+    UnknownAxis(u8),
+}
+
+/// One axis of a velocity command (`MOT_AXIS_SET_DIR`), in the controller's raw units.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct AxisVelocity {
+    pub axis: Axis,
+    /// Magnitude; the sign travels in `forward`.
+    pub speed_raw: u32,
+    pub acceleration_raw: u32,
+    pub torque: u32,
+    /// True for a non-negative commanded value (translation forward, rotation CCW).
+    pub forward: bool,
+}
+
+/// Host → controller.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Command {
+    SystemStatusRequest,
+    SetVelocity(AxisVelocity),
+    SetPosition {
+        axis: Axis,
+        velocity_raw: u32,
+        acceleration_raw: u32,
+        torque: u32,
+        position_raw: u32,
+    },
+    SetDefaults,
+    /// Brake on: the controller will not drive the wheels.
+    BrakeSet,
+    BrakeRelease,
+    /// Starts (period > 0, axis mask bit n for axis n) or stops the odometry stream.
+    SystemReportRequest {
+        period_us: u32,
+        axis_mask: u32,
+    },
+    JoystickStateRequest,
+    SonarRun {
+        echo_delay_us: u32,
+        ping_delay_us: u32,
+        set_delay_us: u32,
+        mode: u8,
+    },
+    /// Starts (period > 0) or stops bumper and switch reports.
+    DioReportsRequest {
+        period_us: u32,
+    },
+    /// IR on or off; the five numbers are undocumented (rflex.md §3.3).
+    IrRun {
+        parameters: [u32; 5],
+        mode: u8,
+    },
+}
+
+/// A payload under construction.
+struct Payload(Vec<u8>);
+
+impl Payload {
+    fn new() -> Self {
+        Self(Vec::with_capacity(32))
+    }
+    fn u8(mut self, value: u8) -> Self {
+        self.0.push(value);
+        self
+    }
+    fn u16(mut self, value: u16) -> Self {
+        self.0.extend_from_slice(&value.to_be_bytes());
+        self
+    }
+    fn u32(mut self, value: u32) -> Self {
+        self.0.extend_from_slice(&value.to_be_bytes());
+        self
+    }
+    fn i32(mut self, value: i32) -> Self {
+        self.0.extend_from_slice(&value.to_be_bytes());
+        self
+    }
+    fn bytes(mut self, values: &[u8]) -> Self {
+        self.0.extend_from_slice(values);
+        self
+    }
+}
+
+/// Reads big-endian fields from a payload whose length was checked beforehand.
+struct Reader<'a>(&'a [u8]);
+
+impl Reader<'_> {
+    fn u8(&self, offset: usize) -> u8 {
+        self.0.get(offset).copied().unwrap_or(0)
+    }
+    fn u16(&self, offset: usize) -> u16 {
+        u16::from_be_bytes(self.array(offset))
+    }
+    fn u32(&self, offset: usize) -> u32 {
+        u32::from_be_bytes(self.array(offset))
+    }
+    fn i32(&self, offset: usize) -> i32 {
+        i32::from_be_bytes(self.array(offset))
+    }
+    fn array<const N: usize>(&self, offset: usize) -> [u8; N] {
+        self.0
+            .get(offset..)
+            .and_then(|rest| rest.first_chunk::<N>())
+            .copied()
+            .unwrap_or([0; N])
+    }
+}
+
+fn expect_length<'frame>(
+    frame: &'frame Frame,
+    matches: bool,
+    expected: &'static str,
+) -> Result<Reader<'frame>, MessageError> {
+    if matches {
+        Ok(Reader(frame.payload()))
+    } else {
+        Err(MessageError::WrongLength {
+            port: frame.port,
+            opcode: frame.opcode,
+            expected,
+            got: frame.payload().len(),
+        })
+    }
+}
+
+impl Command {
+    /// The frame to send.
+    #[must_use]
+    pub fn to_frame(&self) -> Frame {
+        use opcode::*;
+        let (port, id, opcode, payload) = match *self {
+            Self::SystemStatusRequest => (port::SYSTEM, HOST_ID, SYS_STATUS, Payload::new()),
+            Self::SetVelocity(velocity) => (
+                port::MOTION,
+                HOST_ID,
+                MOT_AXIS_SET_DIR,
+                Payload::new()
+                    .u8(velocity.axis.number())
+                    .u32(velocity.speed_raw)
+                    .u32(velocity.acceleration_raw)
+                    .u32(velocity.torque)
+                    .u8(u8::from(velocity.forward)),
+            ),
+            Self::SetPosition {
+                axis,
+                velocity_raw,
+                acceleration_raw,
+                torque,
+                position_raw,
+            } => (
+                port::MOTION,
+                HOST_ID,
+                MOT_AXIS_SET_POS,
+                Payload::new()
+                    .u8(axis.number())
+                    .u32(velocity_raw)
+                    .u32(acceleration_raw)
+                    .u32(torque)
+                    .u32(position_raw),
+            ),
+            Self::SetDefaults => (port::MOTION, HOST_ID, MOT_SET_DEFAULTS, Payload::new()),
+            Self::BrakeSet => (port::MOTION, HOST_ID, MOT_BRAKE_SET, Payload::new()),
+            Self::BrakeRelease => (port::MOTION, HOST_ID, MOT_BRAKE_RELEASE, Payload::new()),
+            Self::SystemReportRequest {
+                period_us,
+                axis_mask,
+            } => (
+                port::MOTION,
+                HOST_ID,
+                MOT_SYSTEM_REPORT_REQ,
+                Payload::new().u32(period_us).u32(axis_mask),
+            ),
+            Self::JoystickStateRequest => (port::JOYSTICK, HOST_ID, JSTK_GET_STATE, Payload::new()),
+            Self::SonarRun {
+                echo_delay_us,
+                ping_delay_us,
+                set_delay_us,
+                mode,
+            } => (
+                port::SONAR,
+                SONAR_HOST_ID,
+                SONAR_RUN,
+                Payload::new()
+                    .u32(echo_delay_us)
+                    .u32(ping_delay_us)
+                    .u32(set_delay_us)
+                    .u8(mode),
+            ),
+            Self::DioReportsRequest { period_us } => (
+                port::DIO,
+                HOST_ID,
+                DIO_REPORTS_REQ,
+                Payload::new().u32(period_us),
+            ),
+            Self::IrRun { parameters, mode } => {
+                let payload = parameters
+                    .iter()
+                    .fold(Payload::new(), |payload, &value| payload.u32(value))
+                    .u8(mode);
+                (port::IR, HOST_ID, IR_RUN, payload)
+            }
+        };
+        Frame::from_parts(port, id, opcode, &payload.0)
+    }
+
+    /// The command a frame from a host carries (for controller emulators and tests).
+    ///
+    /// # Errors
+    /// If the port and opcode name no command, or the payload has the wrong length.
+    pub fn from_frame(frame: &Frame) -> Result<Self, MessageError> {
+        use opcode::*;
+        let length = frame.payload().len();
+        match (frame.port, frame.opcode) {
+            (port::SYSTEM, SYS_STATUS) => {
+                expect_length(frame, length == 0, "0")?;
+                Ok(Self::SystemStatusRequest)
+            }
+            (port::MOTION, MOT_AXIS_SET_DIR) => {
+                let read = expect_length(frame, length == 14, "14")?;
+                Ok(Self::SetVelocity(AxisVelocity {
+                    axis: Axis::from_number(read.u8(0))?,
+                    speed_raw: read.u32(1),
+                    acceleration_raw: read.u32(5),
+                    torque: read.u32(9),
+                    forward: read.u8(13) != 0,
+                }))
+            }
+            (port::MOTION, MOT_AXIS_SET_POS) => {
+                let read = expect_length(frame, length == 17, "17")?;
+                Ok(Self::SetPosition {
+                    axis: Axis::from_number(read.u8(0))?,
+                    velocity_raw: read.u32(1),
+                    acceleration_raw: read.u32(5),
+                    torque: read.u32(9),
+                    position_raw: read.u32(13),
+                })
+            }
+            (port::MOTION, MOT_SET_DEFAULTS) => {
+                expect_length(frame, length == 0, "0")?;
+                Ok(Self::SetDefaults)
+            }
+            (port::MOTION, MOT_BRAKE_SET) => {
+                expect_length(frame, length == 0, "0")?;
+                Ok(Self::BrakeSet)
+            }
+            (port::MOTION, MOT_BRAKE_RELEASE) => {
+                expect_length(frame, length == 0, "0")?;
+                Ok(Self::BrakeRelease)
+            }
+            (port::MOTION, MOT_SYSTEM_REPORT_REQ) => {
+                let read = expect_length(frame, length == 8, "8")?;
+                Ok(Self::SystemReportRequest {
+                    period_us: read.u32(0),
+                    axis_mask: read.u32(4),
+                })
+            }
+            (port::JOYSTICK, JSTK_GET_STATE) => {
+                expect_length(frame, length == 0, "0")?;
+                Ok(Self::JoystickStateRequest)
+            }
+            (port::SONAR, SONAR_RUN) => {
+                let read = expect_length(frame, length == 13, "13")?;
+                Ok(Self::SonarRun {
+                    echo_delay_us: read.u32(0),
+                    ping_delay_us: read.u32(4),
+                    set_delay_us: read.u32(8),
+                    mode: read.u8(12),
+                })
+            }
+            (port::DIO, DIO_REPORTS_REQ) => {
+                let read = expect_length(frame, length == 4, "4")?;
+                Ok(Self::DioReportsRequest {
+                    period_us: read.u32(0),
+                })
+            }
+            (port::IR, IR_RUN) => {
+                let read = expect_length(frame, length == 21, "21")?;
+                Ok(Self::IrRun {
+                    parameters: [0, 4, 8, 12, 16].map(|offset| read.u32(offset)),
+                    mode: read.u8(20),
+                })
+            }
+            (port, opcode) => Err(MessageError::Unknown { port, opcode }),
+        }
+    }
+}
+
+/// One odometry axis report (`MOT_SYSTEM_REPORT`), raw units.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct MotorReport {
+    /// Meaning unknown (rflex.md §3.3).
+    pub rv: u32,
+    pub timestamp: u32,
+    pub axis: Axis,
+    /// Accumulated travel (axis 0) or heading (axis 1); wraps at 32 bits.
+    pub position_raw: i32,
+    pub velocity_raw: i32,
+    pub acceleration_raw: u32,
+    pub torque: u32,
+}
+
+/// One transducer's echo in a sonar report.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SonarEcho {
+    /// 16 ids per sonar board: id = 16·bank + transducer (rflex.md §5.2).
+    pub id: u8,
+    pub range_raw: u16,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SonarReport {
+    pub retval: u32,
+    pub timestamp: u32,
+    pub echoes: Vec<SonarEcho>,
+}
+
+/// Which DIO opcode carried a report; both have the same layout.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DioKind {
+    Report,
+    Update,
+}
+
+/// A bump panel or switch event.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DioReport {
+    pub kind: DioKind,
+    pub timestamp: u32,
+    pub address: u8,
+    pub data: u16,
+}
+
+/// One IR bank: eight sensor values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct IrBank {
+    pub timestamp: u32,
+    pub values: [u8; 8],
+    /// Seen as 0x80.
+    pub reserved: u8,
+}
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct IrReport {
+    /// The bank count byte as sent; readers use the banks actually present.
+    pub declared_banks: u8,
+    pub banks: Vec<IrBank>,
+}
+
+const IR_BANK_BYTES: usize = 13;
+const SONAR_RECORD_BYTES: usize = 3;
+
+/// Controller → host.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Report {
+    SystemStatus {
+        timestamp: u32,
+        /// Hundredths of a volt before the robot's offset (rflex.md §5.5).
+        battery_raw: i32,
+        brake_engaged: bool,
+    },
+    LcdDump {
+        timestamp: u32,
+        row: u8,
+        pixels: Vec<u8>,
+    },
+    Motor(MotorReport),
+    Joystick {
+        timestamp: u32,
+        x: i32,
+        y: i32,
+        buttons: u8,
+    },
+    Sonar(SonarReport),
+    /// The controller's answer to a DIO report request; its first field is undocumented.
+    DioReportsAck {
+        value: u32,
+        timestamp: u32,
+    },
+    Dio(DioReport),
+    Ir(IrReport),
+}
+
+impl Report {
+    /// The frame a controller would send, with the given frame id.
+    #[must_use]
+    pub fn to_frame(&self, id: u8) -> Frame {
+        use opcode::*;
+        let (port, opcode, payload) = match self {
+            Self::SystemStatus {
+                timestamp,
+                battery_raw,
+                brake_engaged,
+            } => (
+                port::SYSTEM,
+                SYS_STATUS,
+                Payload::new()
+                    .u32(*timestamp)
+                    .i32(*battery_raw)
+                    .u8(u8::from(*brake_engaged)),
+            ),
+            Self::LcdDump {
+                timestamp,
+                row,
+                pixels,
+            } => {
+                let count = u8::try_from(pixels.len()).unwrap_or(u8::MAX);
+                let kept = &pixels[..usize::from(count)];
+                (
+                    port::SYSTEM,
+                    SYS_LCD_DUMP,
+                    Payload::new()
+                        .u32(*timestamp)
+                        .u8(*row)
+                        .u8(count)
+                        .bytes(kept),
+                )
+            }
+            Self::Motor(report) => (
+                port::MOTION,
+                MOT_SYSTEM_REPORT,
+                Payload::new()
+                    .u32(report.rv)
+                    .u32(report.timestamp)
+                    .u8(report.axis.number())
+                    .i32(report.position_raw)
+                    .i32(report.velocity_raw)
+                    .u32(report.acceleration_raw)
+                    .u32(report.torque),
+            ),
+            Self::Joystick {
+                timestamp,
+                x,
+                y,
+                buttons,
+            } => (
+                port::JOYSTICK,
+                JSTK_GET_STATE,
+                Payload::new().u32(*timestamp).i32(*x).i32(*y).u8(*buttons),
+            ),
+            Self::Sonar(report) => (
+                port::SONAR,
+                SONAR_REPORT,
+                report.echoes.iter().fold(
+                    Payload::new().u32(report.retval).u32(report.timestamp),
+                    |payload, echo| payload.u8(echo.id).u16(echo.range_raw),
+                ),
+            ),
+            Self::DioReportsAck { value, timestamp } => (
+                port::DIO,
+                DIO_REPORTS_REQ,
+                Payload::new().u32(*value).u32(*timestamp),
+            ),
+            Self::Dio(report) => (
+                port::DIO,
+                match report.kind {
+                    DioKind::Report => DIO_REPORT,
+                    DioKind::Update => DIO_UPDATE,
+                },
+                Payload::new()
+                    .u32(report.timestamp)
+                    .u8(report.address)
+                    .u16(report.data),
+            ),
+            Self::Ir(report) => (
+                port::IR,
+                IR_REPORT,
+                report.banks.iter().fold(
+                    Payload::new().u8(report.declared_banks),
+                    |payload, bank| {
+                        payload
+                            .u32(bank.timestamp)
+                            .bytes(&bank.values)
+                            .u8(bank.reserved)
+                    },
+                ),
+            ),
+        };
+        Frame::from_parts(port, id, opcode, &payload.0)
+    }
+
+    /// The report a frame from the controller carries.
+    ///
+    /// # Errors
+    /// If the port and opcode name no report, or the payload cannot hold it.
+    pub fn from_frame(frame: &Frame) -> Result<Self, MessageError> {
+        use opcode::*;
+        let length = frame.payload().len();
+        match (frame.port, frame.opcode) {
+            (port::SYSTEM, SYS_STATUS) => {
+                let read = expect_length(frame, length == 9, "9")?;
+                Ok(Self::SystemStatus {
+                    timestamp: read.u32(0),
+                    battery_raw: read.i32(4),
+                    brake_engaged: read.u8(8) != 0,
+                })
+            }
+            (port::SYSTEM, SYS_LCD_DUMP) => {
+                let read = expect_length(frame, length >= 6, "at least 6")?;
+                let count = usize::from(read.u8(5));
+                let read = expect_length(frame, length == 6 + count, "6 + its byte count")?;
+                Ok(Self::LcdDump {
+                    timestamp: read.u32(0),
+                    row: read.u8(4),
+                    pixels: read.0[6..].to_vec(),
+                })
+            }
+            (port::MOTION, MOT_SYSTEM_REPORT) => {
+                let read = expect_length(frame, length == 25, "25")?;
+                Ok(Self::Motor(MotorReport {
+                    rv: read.u32(0),
+                    timestamp: read.u32(4),
+                    axis: Axis::from_number(read.u8(8))?,
+                    position_raw: read.i32(9),
+                    velocity_raw: read.i32(13),
+                    acceleration_raw: read.u32(17),
+                    torque: read.u32(21),
+                }))
+            }
+            (port::JOYSTICK, JSTK_GET_STATE) => {
+                let read = expect_length(frame, length == 13, "13")?;
+                Ok(Self::Joystick {
+                    timestamp: read.u32(0),
+                    x: read.i32(4),
+                    y: read.i32(8),
+                    buttons: read.u8(12),
+                })
+            }
+            (port::SONAR, SONAR_REPORT) => {
+                let read = expect_length(
+                    frame,
+                    length >= 8 && (length - 8).is_multiple_of(SONAR_RECORD_BYTES),
+                    "8 + 3 per echo",
+                )?;
+                let echoes = read.0[8..]
+                    .chunks_exact(SONAR_RECORD_BYTES)
+                    .map(|record| SonarEcho {
+                        id: record[0],
+                        range_raw: u16::from_be_bytes([record[1], record[2]]),
+                    })
+                    .collect();
+                Ok(Self::Sonar(SonarReport {
+                    retval: read.u32(0),
+                    timestamp: read.u32(4),
+                    echoes,
+                }))
+            }
+            (port::DIO, DIO_REPORTS_REQ) => {
+                let read = expect_length(frame, length == 8, "8")?;
+                Ok(Self::DioReportsAck {
+                    value: read.u32(0),
+                    timestamp: read.u32(4),
+                })
+            }
+            (port::DIO, DIO_REPORT | DIO_UPDATE) => {
+                let read = expect_length(frame, length == 7, "7")?;
+                Ok(Self::Dio(DioReport {
+                    kind: if frame.opcode == DIO_REPORT {
+                        DioKind::Report
+                    } else {
+                        DioKind::Update
+                    },
+                    timestamp: read.u32(0),
+                    address: read.u8(4),
+                    data: read.u16(5),
+                }))
+            }
+            (port::IR, IR_REPORT) => {
+                let read = expect_length(
+                    frame,
+                    length >= 1 && (length - 1).is_multiple_of(IR_BANK_BYTES),
+                    "1 + 13 per bank",
+                )?;
+                let banks = read.0[1..]
+                    .chunks_exact(IR_BANK_BYTES)
+                    .map(|bank| {
+                        let bank = Reader(bank);
+                        IrBank {
+                            timestamp: bank.u32(0),
+                            values: bank.array(4),
+                            reserved: bank.u8(12),
+                        }
+                    })
+                    .collect();
+                Ok(Self::Ir(IrReport {
+                    declared_banks: read.u8(0),
+                    banks,
+                }))
+            }
+            (port, opcode) => Err(MessageError::Unknown { port, opcode }),
+        }
+    }
+}
+
+/// The rFlex misbehaves when a rotation speed has 0x1B in the upper byte of either 16-bit
+/// half (rflex.md §4.3); every driver nudges such a speed to the nearest value without
+/// it. Translation speeds are not patched by any source, so only rotation goes through
+/// here.
+#[must_use]
+pub fn avoid_escape_in_rotation_speed(speed_raw: u32) -> u32 {
+    let nudge_half = |half: u32| -> u32 {
+        if (half >> 8) & 0xFF != 0x1B {
+            half
+        } else if half & 0xFF > 127 {
+            0x1C00
+        } else {
+            0x1AFF
+        }
+    };
+    let upper = nudge_half(speed_raw >> 16);
+    let lower = nudge_half(speed_raw & 0xFFFF);
+    (upper << 16) | lower
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn hex(text: &str) -> Vec<u8> {
+        text.split_whitespace()
+            .filter(|token| *token != "|")
+            .map(|token| u8::from_str_radix(token, 16).unwrap())
+            .collect()
+    }
+
+    fn decode_one(bytes: &[u8]) -> Frame {
+        let mut decoder = crate::Decoder::default();
+        decoder.push(bytes);
+        let frame = decoder.next_frame().unwrap().unwrap();
+        assert!(decoder.next_frame().is_none());
+        frame
+    }
+
+    #[test]
+    fn velocity_pair_of_section_6_1() {
+        let translation = Command::SetVelocity(AxisVelocity {
+            axis: Axis::Translation,
+            speed_raw: 6254,
+            acceleration_raw: 3127,
+            torque: 30000,
+            forward: true,
+        });
+        assert_eq!(
+            translation.to_frame().to_bytes(),
+            hex(
+                "1B 02 | 02 00 07 0E | 00 | 00 00 18 6E | 00 00 0C 37 | 00 00 75 30 | 01 | 02 | 1B 03"
+            )
+        );
+        let mut rotation = AxisVelocity {
+            axis: Axis::Rotation,
+            speed_raw: 1425,
+            acceleration_raw: 100_000,
+            torque: 35000,
+            forward: true,
+        };
+        assert_eq!(
+            Command::SetVelocity(rotation).to_frame().to_bytes(),
+            hex("1B 02 02 00 07 0E 01 00 00 05 91 00 01 86 A0 00 00 88 B8 01 88 1B 03")
+        );
+        rotation.forward = false;
+        let reverse = Command::SetVelocity(rotation).to_frame().to_bytes();
+        assert_eq!((reverse[19], reverse[20]), (0x00, 0x89));
+    }
+
+    #[test]
+    fn sonar_commands_of_section_6_2() {
+        let on = Command::SonarRun {
+            echo_delay_us: 30000,
+            ping_delay_us: 1250,
+            set_delay_us: 0,
+            mode: RUN_MODE_ON,
+        };
+        assert_eq!(
+            on.to_frame().to_bytes(),
+            hex("1B 02 04 04 00 0D 00 00 75 30 00 00 04 E2 00 00 00 00 02 AC 1B 03")
+        );
+        let off = Command::SonarRun {
+            echo_delay_us: 0,
+            ping_delay_us: 0,
+            set_delay_us: 0,
+            mode: RUN_MODE_OFF,
+        };
+        let mut expected = hex("1B 02 04 04 00 0D");
+        expected.extend([0; 13]);
+        expected.extend(hex("0D 1B 03"));
+        assert_eq!(off.to_frame().to_bytes(), expected);
+    }
+
+    #[test]
+    fn stream_and_zero_length_commands_of_sections_6_3_and_6_4() {
+        let cases = [
+            (
+                Command::SystemReportRequest {
+                    period_us: 100_000,
+                    axis_mask: 3,
+                },
+                "1B 02 02 00 22 08 00 01 86 A0 00 00 00 03 0C 1B 03",
+            ),
+            (
+                Command::SystemReportRequest {
+                    period_us: 0,
+                    axis_mask: 0,
+                },
+                "1B 02 02 00 22 08 00 00 00 00 00 00 00 00 28 1B 03",
+            ),
+            (Command::BrakeSet, "1B 02 02 00 0B 00 09 1B 03"),
+            (Command::BrakeRelease, "1B 02 02 00 0C 00 0E 1B 03"),
+            (Command::SetDefaults, "1B 02 02 00 0A 00 08 1B 03"),
+            (Command::SystemStatusRequest, "1B 02 01 00 01 00 00 1B 03"),
+            (Command::JoystickStateRequest, "1B 02 03 00 00 00 03 1B 03"),
+            (
+                Command::DioReportsRequest { period_us: 100_000 },
+                "1B 02 05 00 00 04 00 01 86 A0 26 1B 03",
+            ),
+            (
+                Command::IrRun {
+                    parameters: [0, 70, 10, 20, 150],
+                    mode: RUN_MODE_ON,
+                },
+                "1B 02 06 00 00 15 00 00 00 00 00 00 00 46 00 00 00 0A 00 00 00 14 00 00 00 96 02 DF 1B 03",
+            ),
+        ];
+        for (command, bytes) in cases {
+            let expected = hex(bytes);
+            assert_eq!(command.to_frame().to_bytes(), expected, "{command:?}");
+            assert_eq!(Command::from_frame(&decode_one(&expected)), Ok(command));
+        }
+    }
+
+    #[test]
+    fn sonar_report_of_section_6_5() {
+        let frame = decode_one(&hex(
+            "1B 02 04 37 02 0E 00 00 00 00 00 01 23 45 03 05 C2 13 02 E2 6F 1B 03",
+        ));
+        assert_eq!(frame.id, 0x37);
+        let expected = Report::Sonar(SonarReport {
+            retval: 0,
+            timestamp: 0x12345,
+            echoes: vec![
+                SonarEcho {
+                    id: 0x03,
+                    range_raw: 1474,
+                },
+                SonarEcho {
+                    id: 0x13,
+                    range_raw: 738,
+                },
+            ],
+        });
+        assert_eq!(Report::from_frame(&frame), Ok(expected.clone()));
+        assert_eq!(expected.to_frame(0x37), frame);
+    }
+
+    #[test]
+    fn odometry_pair_of_section_6_6() {
+        let axis0 = decode_one(&hex(
+            "1B 02 02 38 21 19 00 00 00 00 00 01 23 45 00 00 02 62 C7 00 00 18 6E 00 00 0C 37 00 00 75 30 CA 1B 03",
+        ));
+        let axis1 = decode_one(&hex(
+            "1B 02 02 39 21 19 00 00 00 00 00 01 23 45 01 FF FF E2 D6 FF FF FA 6F 00 01 86 A0 00 00 88 B8 D3 1B 03",
+        ));
+        let Ok(Report::Motor(translation)) = Report::from_frame(&axis0) else {
+            panic!("axis 0 is a motor report");
+        };
+        assert_eq!(translation.axis, Axis::Translation);
+        assert_eq!(translation.position_raw, 156_359);
+        assert_eq!(translation.velocity_raw, 6254);
+        let Ok(Report::Motor(rotation)) = Report::from_frame(&axis1) else {
+            panic!("axis 1 is a motor report");
+        };
+        assert_eq!(rotation.axis, Axis::Rotation);
+        assert_eq!(rotation.position_raw, -7466);
+        assert_eq!(rotation.velocity_raw, -1425);
+        assert_eq!(rotation.torque, 35000);
+    }
+
+    #[test]
+    fn small_reports_of_section_6_7() {
+        let status = decode_one(&hex(
+            "1B 02 01 3A 01 09 00 01 23 45 00 00 09 2E 00 73 1B 03",
+        ));
+        assert_eq!(
+            Report::from_frame(&status),
+            Ok(Report::SystemStatus {
+                timestamp: 0x12345,
+                battery_raw: 2350,
+                brake_engaged: false
+            })
+        );
+        let bumper = decode_one(&hex("1B 02 05 3B 01 07 00 01 23 45 40 00 05 1A 1B 03"));
+        assert_eq!(
+            Report::from_frame(&bumper),
+            Ok(Report::Dio(DioReport {
+                kind: DioKind::Report,
+                timestamp: 0x12345,
+                address: 0x40,
+                data: 0x0005
+            }))
+        );
+        let ir = decode_one(&hex(
+            "1B 02 06 3C 01 1B 00 02 00 01 23 45 64 65 66 67 68 69 6A 6B 80 00 01 23 45 6C 6D 6E 6F 70 71 72 73 80 22 1B 03",
+        ));
+        let Ok(Report::Ir(report)) = Report::from_frame(&ir) else {
+            panic!("an IR report");
+        };
+        assert_eq!(report.declared_banks, 2);
+        assert_eq!(
+            report.banks[0].values,
+            [0x64, 0x65, 0x66, 0x67, 0x68, 0x69, 0x6A, 0x6B]
+        );
+        assert_eq!(report.banks[1].values[7], 0x73);
+        assert_eq!(report.banks[1].reserved, 0x80);
+    }
+
+    #[test]
+    fn rotation_speeds_never_carry_an_escape_in_a_high_byte() {
+        assert_eq!(avoid_escape_in_rotation_speed(7000), 0x1AFF);
+        assert_eq!(avoid_escape_in_rotation_speed(0x1B80), 0x1C00);
+        assert_eq!(avoid_escape_in_rotation_speed(1425), 1425);
+        assert_eq!(avoid_escape_in_rotation_speed(0x1B05_0000), 0x1AFF_0000);
+        assert_eq!(avoid_escape_in_rotation_speed(0x1B90_1B01), 0x1C00_1AFF);
+    }
+
+    #[test]
+    fn wrong_lengths_and_unknown_opcodes_are_errors() {
+        let short = Frame::new(port::MOTION, 0, opcode::MOT_SYSTEM_REPORT, &[0; 24]).unwrap();
+        assert!(matches!(
+            Report::from_frame(&short),
+            Err(MessageError::WrongLength { got: 24, .. })
+        ));
+        let unknown = Frame::new(port::MOTION, 0, 0x41, &[]).unwrap();
+        assert_eq!(
+            Report::from_frame(&unknown),
+            Err(MessageError::Unknown {
+                port: 2,
+                opcode: 0x41
+            })
+        );
+        let bad_axis = Frame::new(port::MOTION, 0, opcode::MOT_SYSTEM_REPORT, &{
+            let mut payload = [0; 25];
+            payload[8] = 2;
+            payload
+        })
+        .unwrap();
+        assert_eq!(
+            Report::from_frame(&bad_axis),
+            Err(MessageError::UnknownAxis(2))
+        );
+    }
+}

@@ -1,0 +1,529 @@
+//! The driver against a scripted controller on the other end of an in-memory pipe, under
+//! paused time: the bytes it sends and what it publishes from the bytes it receives.
+
+// The helpers below are test code too: a failed expectation should fail the test loudly.
+#![allow(clippy::unwrap_used)]
+
+use mage_rflex::{
+    Axis, Command, Decoder, DioKind, DioReport, IrBank, IrReport, MotorReport, Report, RflexBase,
+    RflexProfile, SonarEcho, SonarReport, Stuffing,
+};
+use mage_robot::{BaseDriver, BaseLink, DriverError, MotionCommand, RobotState, RunClock};
+use std::time::Duration;
+use tokio::io::{AsyncReadExt, AsyncWriteExt, DuplexStream};
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+use tokio::time::timeout;
+use tokio_util::sync::CancellationToken;
+
+/// Longer than anything the driver should take to answer, in virtual time.
+const PATIENCE: Duration = Duration::from_secs(5);
+
+fn hex(text: &str) -> Vec<u8> {
+    text.split_whitespace()
+        .map(|token| u8::from_str_radix(token, 16).unwrap())
+        .collect()
+}
+
+/// The driver under test and the controller's end of its line.
+struct Rig {
+    controller: DuplexStream,
+    /// Parses what the driver sends.
+    host_frames: Decoder,
+    state: watch::Receiver<RobotState>,
+    commands: watch::Sender<Option<MotionCommand>>,
+    clock: RunClock,
+    shutdown: CancellationToken,
+    driver: JoinHandle<Result<(), DriverError>>,
+    next_id: u8,
+}
+
+impl Rig {
+    fn start(profile: &str) -> Self {
+        let profile = RflexProfile::load(profile).unwrap();
+        let (driver_end, controller) = tokio::io::duplex(1 << 16);
+        let (state_sender, state) = watch::channel(RobotState::for_profile(&profile.robot));
+        let (commands, command_receiver) = watch::channel(None);
+        let clock = RunClock::start();
+        let shutdown = CancellationToken::new();
+        let link = BaseLink {
+            state: state_sender,
+            commands: command_receiver,
+            clock,
+            shutdown: shutdown.clone(),
+        };
+        let driver = tokio::spawn(RflexBase::over_stream(profile, driver_end).run(link));
+        Self {
+            controller,
+            host_frames: Decoder::new(Stuffing::Verbatim),
+            state,
+            commands,
+            clock,
+            shutdown,
+            driver,
+            next_id: 0,
+        }
+    }
+
+    /// Reads until `count` whole frames have arrived; returns their exact bytes.
+    async fn read_frame_bytes(&mut self, count: usize) -> Vec<u8> {
+        let mut bytes = Vec::new();
+        let mut frames = 0;
+        let mut buffer = [0_u8; 256];
+        while frames < count {
+            // Frames are read one byte at a time so that the bytes of exactly `count`
+            // frames are returned, and no more.
+            let read = timeout(PATIENCE, self.controller.read(&mut buffer[..1]))
+                .await
+                .expect("the driver keeps sending")
+                .unwrap();
+            assert_eq!(read, 1, "the driver closed its end");
+            bytes.push(buffer[0]);
+            self.host_frames.push(&buffer[..1]);
+            while let Some(frame) = self.host_frames.next_frame() {
+                frame.expect("the driver sends only well-formed frames");
+                frames += 1;
+            }
+        }
+        bytes
+    }
+
+    async fn next_command(&mut self) -> Command {
+        let bytes = self.read_frame_bytes(1).await;
+        let mut decoder = Decoder::new(Stuffing::Verbatim);
+        decoder.push(&bytes);
+        Command::from_frame(&decoder.next_frame().unwrap().unwrap()).unwrap()
+    }
+
+    /// Reads commands until one matches, returning it and everything before it.
+    async fn command_matching(
+        &mut self,
+        wanted: impl Fn(&Command) -> bool,
+    ) -> (Command, Vec<Command>) {
+        let mut before = Vec::new();
+        loop {
+            let command = self.next_command().await;
+            if wanted(&command) {
+                return (command, before);
+            }
+            before.push(command);
+        }
+    }
+
+    async fn skip_init(&mut self) {
+        // Six init frames, a stop pair and a status request.
+        self.read_frame_bytes(9).await;
+    }
+
+    async fn send(&mut self, report: &Report) {
+        self.next_id = self.next_id.wrapping_add(1);
+        let mut bytes = Vec::new();
+        report.to_frame(self.next_id).write_to(&mut bytes, true);
+        self.controller.write_all(&bytes).await.unwrap();
+    }
+
+    async fn send_raw(&mut self, bytes: &[u8]) {
+        self.controller.write_all(bytes).await.unwrap();
+    }
+
+    async fn wait_for(&mut self, condition: impl FnMut(&RobotState) -> bool) -> RobotState {
+        timeout(PATIENCE, self.state.wait_for(condition))
+            .await
+            .expect("the state gets there")
+            .unwrap()
+            .clone()
+    }
+
+    fn command(&self, translate_m_per_s: f64, rotate_rad_per_s: f64) {
+        self.commands.send_replace(Some(MotionCommand {
+            translate_m_per_s,
+            rotate_rad_per_s,
+            issued_at: self.clock.now(),
+        }));
+    }
+}
+
+fn motor(axis: Axis, position_raw: i32) -> Report {
+    Report::Motor(MotorReport {
+        rv: 0,
+        timestamp: 0,
+        axis,
+        position_raw,
+        velocity_raw: 0,
+        acceleration_raw: 0,
+        torque: 0,
+    })
+}
+
+fn velocity_pair(commands: &[Command]) -> Option<(u32, u32)> {
+    match commands {
+        [
+            Command::SetVelocity(translation),
+            Command::SetVelocity(rotation),
+        ] if translation.axis == Axis::Translation && rotation.axis == Axis::Rotation => {
+            Some((translation.speed_raw, rotation.speed_raw))
+        }
+        _ => None,
+    }
+}
+
+#[tokio::test(start_paused = true)]
+async fn the_init_sequence_is_sent_byte_for_byte() {
+    let mut rig = Rig::start("magellan-pro");
+    let expected = [
+        // Odometry stream on, 100000 µs, both axes (rflex.md §6.3).
+        "1B 02 02 00 22 08 00 01 86 A0 00 00 00 03 0C 1B 03",
+        // Bumper reports on (§6.4).
+        "1B 02 05 00 00 04 00 01 86 A0 26 1B 03",
+        // Motion defaults, brake release (§6.4).
+        "1B 02 02 00 0A 00 08 1B 03",
+        "1B 02 02 00 0C 00 0E 1B 03",
+        // Sonar on with the Magellan timing (§6.2).
+        "1B 02 04 04 00 0D 00 00 75 30 00 00 04 E2 00 00 00 00 02 AC 1B 03",
+        // IR on (§6.4).
+        "1B 02 06 00 00 15 00 00 00 00 00 00 00 46 00 00 00 0A 00 00 00 14 00 00 00 96 02 DF 1B 03",
+    ]
+    .join(" ");
+    assert_eq!(rig.read_frame_bytes(6).await, hex(&expected));
+    // No command yet: the first velocity pair is a stop, then the first status request.
+    let stop_then_status = [
+        "1B 02 02 00 07 0E 00 00 00 00 00 00 00 3D 13 00 00 75 30 01 61 1B 03",
+        "1B 02 02 00 07 0E 01 00 00 00 00 00 01 86 A0 00 00 88 B8 01 1C 1B 03",
+        "1B 02 01 00 01 00 00 1B 03",
+    ]
+    .join(" ");
+    assert_eq!(rig.read_frame_bytes(3).await, hex(&stop_then_status));
+    let state = rig.state.borrow().clone();
+    assert!(!state.base_link.connected && state.base_link.stale);
+}
+
+#[tokio::test(start_paused = true)]
+async fn odometry_integrates_across_the_encoder_wrap() {
+    let mut rig = Rig::start("magellan-pro");
+    rig.skip_init().await;
+    rig.send(&motor(Axis::Translation, i32::MAX - 1000)).await;
+    rig.send(&motor(Axis::Rotation, 0)).await;
+    let first = rig.wait_for(|state| state.odometry.is_some()).await;
+    assert_eq!(first.odometry.unwrap().pose_in_odom.x_m, 0.0);
+    assert!(first.base_link.connected && !first.base_link.stale);
+
+    // 3128 raw forward across the wrap: 0.1 m on a Magellan Pro (31271.8 raw/m).
+    rig.send(&motor(Axis::Translation, i32::MIN + 2127)).await;
+    rig.send(&motor(Axis::Rotation, 0)).await;
+    let moved = rig
+        .wait_for(|state| {
+            state
+                .odometry
+                .is_some_and(|odometry| odometry.pose_in_odom.x_m > 0.0)
+        })
+        .await;
+    let odometry = moved.odometry.unwrap();
+    assert!((odometry.pose_in_odom.x_m - 3128.0 / 31271.8).abs() < 1e-9);
+    assert!(odometry.pose_in_odom.y_m.abs() < 1e-12);
+
+    // A 100 m jump is a glitch: counted, not integrated.
+    rig.send(&motor(Axis::Translation, i32::MIN + 2127 + 3_127_180))
+        .await;
+    rig.send(&motor(Axis::Rotation, 0)).await;
+    let glitched = rig
+        .wait_for(|state| state.base_link.implausible_jumps == 1)
+        .await;
+    assert_eq!(
+        glitched.odometry.unwrap().pose_in_odom,
+        odometry.pose_in_odom
+    );
+    rig.shutdown.cancel();
+    assert_eq!(rig.driver.await.unwrap(), Ok(()));
+}
+
+#[tokio::test(start_paused = true)]
+async fn rotation_speeds_with_an_escape_byte_are_nudged() {
+    let mut rig = Rig::start("magellan-pro");
+    rig.skip_init().await;
+    // 1.47 rad/s · 4752.6 = 6986 = 0x1B4A: its high byte is the escape.
+    rig.command(0.0, 1.47);
+    let (_, _) = rig
+        .command_matching(|command| {
+            matches!(command, Command::SetVelocity(axis) if axis.axis == Axis::Translation)
+        })
+        .await;
+    let Command::SetVelocity(rotation) = rig.next_command().await else {
+        panic!("the rotation half of the pair");
+    };
+    assert_eq!(rotation.axis, Axis::Rotation);
+    assert_eq!(rotation.speed_raw, 0x1AFF);
+    assert!(rotation.forward);
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_stale_command_stream_turns_into_stop_frames() {
+    let mut rig = Rig::start("magellan-pro");
+    rig.skip_init().await;
+    rig.command(0.2, -0.3);
+    let issued_at = rig.clock.now();
+    let mut pairs = Vec::new();
+    // 0.2 m/s is 6254 raw, 0.3 rad/s is 1425 raw (rflex.md §6.1).
+    while pairs.len() < 12 {
+        let (first, _) = rig
+            .command_matching(|command| matches!(command, Command::SetVelocity(_)))
+            .await;
+        let second = rig.next_command().await;
+        let at = rig.clock.now() - issued_at;
+        pairs.push((at, velocity_pair(&[first, second]).unwrap()));
+    }
+    let moving: Vec<_> = pairs
+        .iter()
+        .filter(|(_, speeds)| *speeds == (6254, 1425))
+        .collect();
+    let stopped: Vec<_> = pairs
+        .iter()
+        .filter(|(_, speeds)| *speeds == (0, 0))
+        .collect();
+    assert_eq!(moving.len() + stopped.len(), pairs.len());
+    assert!(!moving.is_empty() && !stopped.is_empty());
+    // Every pair while the command was fresh moves; every later pair stops.
+    assert!(
+        moving
+            .iter()
+            .all(|(at, _)| *at <= mage_robot::COMMAND_TIMEOUT)
+    );
+    assert!(
+        stopped
+            .iter()
+            .all(|(at, _)| *at > mage_robot::COMMAND_TIMEOUT)
+    );
+    // Resent at the profile's steady 100 ms, until the silent controller makes the
+    // driver resend its init sequence after a second (which delays one pair by 12 ms).
+    let gaps: Vec<_> = pairs.windows(2).map(|pair| pair[1].0 - pair[0].0).collect();
+    assert!(
+        gaps[..8]
+            .iter()
+            .all(|gap| *gap == Duration::from_millis(100)),
+        "{gaps:?}"
+    );
+}
+
+#[tokio::test(start_paused = true)]
+async fn sonar_ids_land_in_their_ring_slots_on_every_profile() {
+    let cases: [(&str, &[(u8, usize)]); 3] = [
+        ("magellan-pro", &[(0x03, 3), (0x13, 11), (0x17, 15)]),
+        ("magellan", &[(0x00, 0), (0x10, 8)]),
+        ("b21r", &[(0x03, 3), (0x62, 26), (0xD2, 47)]),
+    ];
+    for (profile, ids) in cases {
+        let mut rig = Rig::start(profile);
+        rig.skip_init().await;
+        let echoes = ids
+            .iter()
+            .enumerate()
+            .map(|(k, &(id, _))| SonarEcho {
+                id,
+                range_raw: 700 + 100 * k as u16,
+            })
+            .chain(std::iter::once(SonarEcho {
+                // No transducer carries this id on any of the profiles.
+                id: 0xEF,
+                range_raw: 1000,
+            }))
+            .collect();
+        rig.send(&Report::Sonar(SonarReport {
+            retval: 0,
+            timestamp: 0,
+            echoes,
+        }))
+        .await;
+        let last_index = ids.last().unwrap().1;
+        let state = rig
+            .wait_for(|state| state.sonar[last_index].is_some())
+            .await;
+        let raw_per_m = if profile == "b21r" { 1476.0 } else { 1474.0 };
+        for (k, &(_, index)) in ids.iter().enumerate() {
+            let range_m = state.sonar[index].unwrap().range_m.unwrap();
+            let expected = f64::from(700 + 100 * k as u16) / raw_per_m;
+            assert!((range_m - expected).abs() < 1e-12, "{profile} slot {index}");
+        }
+        let filled = state.sonar.iter().flatten().count();
+        assert_eq!(
+            filled,
+            ids.len(),
+            "{profile}: only the reported slots are filled"
+        );
+        assert_eq!(state.sonar.len(), rig_ring_size(profile));
+    }
+}
+
+fn rig_ring_size(profile: &str) -> usize {
+    RflexProfile::load(profile).unwrap().robot.sonar.len()
+}
+
+#[tokio::test(start_paused = true)]
+async fn bumpers_decode_in_the_bit_and_the_address_style() {
+    let mut magellan = Rig::start("magellan-pro");
+    magellan.skip_init().await;
+    // rflex.md §6.7: address 0x40, bits 0 and 2.
+    magellan
+        .send_raw(&hex("1B 02 05 3B 01 07 00 01 23 45 40 00 05 1A 1B 03"))
+        .await;
+    let state = magellan.wait_for(|state| state.bumpers[0].is_some()).await;
+    let pressed: Vec<usize> = state
+        .bumpers
+        .iter()
+        .flatten()
+        .filter(|bumper| bumper.pressed)
+        .map(|bumper| bumper.index)
+        .collect();
+    assert_eq!(pressed, [0, 2]);
+    assert_eq!(state.bumpers.iter().flatten().count(), 8);
+
+    let mut b21r = Rig::start("b21r");
+    b21r.skip_init().await;
+    for (address, data) in [(0x45, 0x0002), (0x31, 0x0001), (0x46, 0x0000)] {
+        b21r.send(&Report::Dio(DioReport {
+            kind: DioKind::Report,
+            timestamp: 0,
+            address,
+            data,
+        }))
+        .await;
+    }
+    let state = b21r.wait_for(|state| state.bumpers[6].is_some()).await;
+    assert!(state.bumpers[5].unwrap().pressed);
+    assert!(!state.bumpers[6].unwrap().pressed);
+    // The heading-home switch (0x31) is not a bumper.
+    assert_eq!(state.bumpers.iter().flatten().count(), 2);
+    assert_eq!(state.bumpers.len(), 14);
+}
+
+#[tokio::test(start_paused = true)]
+async fn ir_and_battery_are_published() {
+    let mut rig = Rig::start("magellan-pro");
+    rig.skip_init().await;
+    let bank = |first: u8| IrBank {
+        timestamp: 0,
+        values: std::array::from_fn(|j| first + j as u8),
+        reserved: 0x80,
+    };
+    rig.send(&Report::Ir(IrReport {
+        declared_banks: 2,
+        banks: vec![bank(100), bank(108)],
+    }))
+    .await;
+    rig.send(&Report::SystemStatus {
+        timestamp: 0,
+        battery_raw: 2350,
+        brake_engaged: false,
+    })
+    .await;
+    let state = rig.wait_for(|state| state.battery.is_some()).await;
+    assert!((state.battery.unwrap().voltage_v - 23.5).abs() < 1e-9);
+    let ir_m = |index: usize| state.ir[index].unwrap().range_m.unwrap();
+    assert!((ir_m(0) - 4000.0 / 100.0_f64.powi(2)).abs() < 1e-12);
+    assert!((ir_m(8) - 4000.0 / 108.0_f64.powi(2)).abs() < 1e-12);
+    assert_eq!(state.ir.iter().flatten().count(), 16);
+}
+
+#[tokio::test(start_paused = true)]
+async fn the_shutdown_sequence_is_sent_byte_for_byte() {
+    let mut rig = Rig::start("magellan-pro");
+    rig.skip_init().await;
+    rig.shutdown.cancel();
+    // Stop pair, sonar off, IR off, odometry off, bumper reports off, brake on.
+    let mut sonar_off = hex("1B 02 04 04 00 0D");
+    sonar_off.extend([0; 13]);
+    sonar_off.extend(hex("0D 1B 03"));
+    let mut ir_off = hex("1B 02 06 00 00 15");
+    ir_off.extend([0; 21]);
+    ir_off.extend(hex("13 1B 03"));
+    let expected = [
+        hex("1B 02 02 00 07 0E 00 00 00 00 00 00 00 3D 13 00 00 75 30 01 61 1B 03"),
+        hex("1B 02 02 00 07 0E 01 00 00 00 00 00 01 86 A0 00 00 88 B8 01 1C 1B 03"),
+        sonar_off,
+        ir_off,
+        hex("1B 02 02 00 22 08 00 00 00 00 00 00 00 00 28 1B 03"),
+        hex("1B 02 05 00 00 04 00 00 00 00 01 1B 03"),
+        hex("1B 02 02 00 0B 00 09 1B 03"),
+    ]
+    .concat();
+    let mut sent = Vec::new();
+    timeout(PATIENCE, rig.controller.read_to_end(&mut sent))
+        .await
+        .expect("the driver ends")
+        .unwrap();
+    assert!(sent.ends_with(&expected), "{sent:02X?}");
+    assert_eq!(rig.driver.await.unwrap(), Ok(()));
+    assert!(rig.state.borrow().base_link.stale);
+}
+
+#[tokio::test(start_paused = true)]
+async fn silence_marks_the_link_stale_and_init_is_resent_until_it_answers() {
+    let mut rig = Rig::start("magellan-pro");
+    rig.skip_init().await;
+    rig.send(&motor(Axis::Translation, 0)).await;
+    rig.wait_for(|state| state.base_link.connected).await;
+    let silent_from = rig.clock.now();
+    let stale = rig.wait_for(|state| state.base_link.stale).await;
+    assert!(!stale.base_link.connected);
+    assert!(rig.clock.now() - silent_from >= Duration::from_secs(1));
+    // The driver asks for the streams again.
+    let (init, _) = rig
+        .command_matching(|command| matches!(command, Command::SystemReportRequest { .. }))
+        .await;
+    assert_eq!(
+        init,
+        Command::SystemReportRequest {
+            period_us: 100_000,
+            axis_mask: 3
+        }
+    );
+    rig.send(&motor(Axis::Translation, 0)).await;
+    let back = rig.wait_for(|state| state.base_link.connected).await;
+    assert!(!back.base_link.stale);
+    assert_eq!(back.base_link.reconnects, 1);
+}
+
+#[tokio::test(start_paused = true)]
+async fn bad_frames_are_counted_and_good_ones_still_arrive() {
+    let mut rig = Rig::start("magellan-pro");
+    rig.skip_init().await;
+    // Three bytes of noise, a status reply with a broken checksum, a cut-off frame, then
+    // the §6.7 bumper event.
+    rig.send_raw(&hex("00 FF 42")).await;
+    rig.send_raw(&hex(
+        "1B 02 01 3A 01 09 00 01 23 45 00 00 09 2E 00 74 1B 03",
+    ))
+    .await;
+    rig.send_raw(&hex("1B 02 02 38 21 19 00 00")).await;
+    rig.send_raw(&hex("1B 02 05 3B 01 07 00 01 23 45 40 00 05 1A 1B 03"))
+        .await;
+    let state = rig.wait_for(|state| state.bumpers[0].is_some()).await;
+    let health = state.base_link;
+    assert_eq!(health.frames_ok, 1);
+    assert_eq!(health.frames_bad_checksum, 1);
+    assert_eq!(health.frames_truncated, 1);
+    assert_eq!(health.garbage_bytes, 3);
+    assert!(state.battery.is_none());
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_closed_stream_marks_the_link_lost_and_shutdown_still_returns() {
+    let mut rig = Rig::start("magellan-pro");
+    rig.skip_init().await;
+    rig.send(&motor(Axis::Translation, 0)).await;
+    rig.wait_for(|state| state.base_link.connected).await;
+    let Rig {
+        controller,
+        mut state,
+        shutdown,
+        driver,
+        ..
+    } = rig;
+    drop(controller);
+    let lost = timeout(PATIENCE, state.wait_for(|state| !state.base_link.connected))
+        .await
+        .unwrap()
+        .unwrap()
+        .clone();
+    assert!(lost.base_link.stale);
+    shutdown.cancel();
+    assert_eq!(driver.await.unwrap(), Ok(()));
+}
