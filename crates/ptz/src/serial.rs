@@ -1,0 +1,130 @@
+//! A real serial port as an async byte stream, so the driver core stays generic.
+//!
+//! `serialport` is blocking, so two named threads pump bytes between the port and one
+//! end of an in-memory `tokio` pipe; the driver owns the other end. When the driver
+//! drops its end, both threads end.
+
+use crate::driver::{Vcc4Config, Vcc4Head};
+use mage_robot::DriverError;
+use serialport::{ClearBuffer, DataBits, FlowControl, Parity, SerialPort, StopBits};
+use std::io::{Read, Write};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+use tokio::io::{AsyncReadExt, AsyncWriteExt, DuplexStream};
+use tokio::runtime::Handle;
+use tracing::warn;
+
+/// The factory-default link speed (PM §3.1, §13.26).
+pub const SERIAL_BAUD_RATE: u32 = 9600;
+
+/// How long the reading thread blocks before checking whether the driver is gone.
+const READ_POLL: Duration = Duration::from_millis(50);
+const PIPE_CAPACITY: usize = 256;
+
+/// Opens `path` at `baud_rate`, 8N1, no hardware flow control, **RTS asserted** (the
+/// camera holds every answer while the host's RTS is off), and returns the driver's end
+/// of the pipe. Must be called inside a tokio runtime.
+pub fn open_serial_stream(path: &str, baud_rate: u32) -> Result<DuplexStream, DriverError> {
+    let open_error = |reason: String| DriverError::Open {
+        device: path.to_owned(),
+        reason,
+    };
+    let runtime = Handle::try_current().map_err(|error| open_error(error.to_string()))?;
+    let mut port = serialport::new(path, baud_rate)
+        .data_bits(DataBits::Eight)
+        .parity(Parity::None)
+        .stop_bits(StopBits::One)
+        .flow_control(FlowControl::None)
+        .timeout(READ_POLL)
+        .open()
+        .map_err(|error| open_error(error.to_string()))?;
+    port.write_request_to_send(true)
+        .map_err(|error| open_error(error.to_string()))?;
+    if let Err(error) = port.clear(ClearBuffer::Input) {
+        warn!(%error, "could not flush the serial input");
+    }
+    let reader = port
+        .try_clone()
+        .map_err(|error| open_error(error.to_string()))?;
+    let (driver_end, adapter_end) = tokio::io::duplex(PIPE_CAPACITY);
+    let (from_driver, to_driver) = tokio::io::split(adapter_end);
+    let driver_gone = Arc::new(AtomicBool::new(false));
+
+    let spawn = |name: &str, body: Box<dyn FnOnce() + Send>| {
+        std::thread::Builder::new()
+            .name(name.to_owned())
+            .spawn(body)
+            .map(drop)
+            .map_err(|error| open_error(error.to_string()))
+    };
+    let gone = Arc::clone(&driver_gone);
+    let handle = runtime.clone();
+    spawn(
+        "vcc4-serial-rx",
+        Box::new(move || pump_port_to_driver(reader, to_driver, &handle, &gone)),
+    )?;
+    spawn(
+        "vcc4-serial-tx",
+        Box::new(move || pump_driver_to_port(from_driver, port, &runtime, &driver_gone)),
+    )?;
+    Ok(driver_end)
+}
+
+fn pump_port_to_driver(
+    mut port: Box<dyn SerialPort>,
+    mut to_driver: tokio::io::WriteHalf<DuplexStream>,
+    runtime: &Handle,
+    driver_gone: &AtomicBool,
+) {
+    let mut buffer = [0_u8; 64];
+    while !driver_gone.load(Ordering::Relaxed) {
+        match port.read(&mut buffer) {
+            Ok(0) => {}
+            Ok(len) => {
+                if runtime
+                    .block_on(to_driver.write_all(&buffer[..len]))
+                    .is_err()
+                {
+                    return;
+                }
+            }
+            Err(error) if error.kind() == std::io::ErrorKind::TimedOut => {}
+            Err(error) => {
+                warn!(%error, "serial read failed; closing the link");
+                return;
+            }
+        }
+    }
+}
+
+fn pump_driver_to_port(
+    mut from_driver: tokio::io::ReadHalf<DuplexStream>,
+    mut port: Box<dyn SerialPort>,
+    runtime: &Handle,
+    driver_gone: &AtomicBool,
+) {
+    let mut buffer = [0_u8; 64];
+    loop {
+        match runtime.block_on(from_driver.read(&mut buffer)) {
+            Ok(0) | Err(_) => break,
+            Ok(len) => {
+                if let Err(error) = port.write_all(&buffer[..len]).and_then(|()| port.flush()) {
+                    warn!(%error, "serial write failed; closing the link");
+                    break;
+                }
+            }
+        }
+    }
+    driver_gone.store(true, Ordering::Relaxed);
+}
+
+impl Vcc4Head<DuplexStream> {
+    /// The head on a real serial port (e.g. `/dev/ttyS1`) at [`SERIAL_BAUD_RATE`].
+    pub fn open_serial(path: &str, config: Vcc4Config) -> Result<Self, DriverError> {
+        Ok(Self::new(
+            open_serial_stream(path, SERIAL_BAUD_RATE)?,
+            config,
+        ))
+    }
+}
