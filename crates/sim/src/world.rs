@@ -47,7 +47,8 @@ pub struct World {
     /// Approximate distance from a cell's centre to the nearest wall surface, negative
     /// inside walls (−resolution/2), for interpolated collision checks and normals.
     clearance_m: Vec<f32>,
-    /// A step, in cells, that provably stays in free space from anywhere inside the cell.
+    /// A step, in cells, that provably stays in free space from anywhere inside the cell;
+    /// negative for cells that block, so the ray loop needs one load per step.
     safe_step_cells: Vec<f32>,
     default_start: Pose2D,
 }
@@ -100,7 +101,14 @@ impl World {
         // centre distance less half a diagonal at each end.
         let safe_step_cells = distance_cells
             .iter()
-            .map(|&distance| (distance - SQRT_2).max(0.0) as f32)
+            .zip(&cells)
+            .map(|(&distance, cell)| {
+                if cell.blocks() {
+                    -1.0
+                } else {
+                    (distance - SQRT_2).max(0.0) as f32
+                }
+            })
             .collect();
         let mut world = World {
             name,
@@ -265,43 +273,57 @@ impl World {
         let step_x = self.origin_cos * direction_x + self.origin_sin * direction_y;
         let step_y = -self.origin_sin * direction_x + self.origin_cos * direction_y;
         let max_cells = max_range_m / self.resolution_m;
+        // Near walls the ray walks from cell boundary to cell boundary: which boundary it
+        // meets next along each axis, and the ray length per cell along that axis.
+        let (next_x, per_cell_x) = boundary_walk(step_x);
+        let (next_y, per_cell_y) = boundary_walk(step_y);
         let mut travelled = 0.0_f64;
         let mut previous: Option<(usize, usize)> = None;
+        // While walking, the cell is tracked exactly rather than recomputed from the
+        // position, so a ray running along a boundary cannot stall on rounding.
+        let mut walking: Option<(isize, isize)> = None;
         loop {
             let x = start_x + step_x * travelled;
             let y = start_y + step_y * travelled;
-            // Truncation is the floor for the non-negative coordinates that get past the
-            // first test (and avoids a libm call per step).
-            let inside = x >= 0.0 && y >= 0.0;
-            let (column, row) = (x as usize, y as usize);
-            if !inside || column >= self.width_cells || row >= self.height_cells {
+            let (column, row) = match walking {
+                Some(cell) => cell,
+                // Truncation is the floor for non-negative coordinates (without a libm
+                // call per step); negative ones are outside either way.
+                None if x >= 0.0 && y >= 0.0 => (x as isize, y as isize),
+                None => (-1, -1),
+            };
+            let inside = column >= 0
+                && row >= 0
+                && (column as usize) < self.width_cells
+                && (row as usize) < self.height_cells;
+            if !inside {
                 return Some(self.hit(travelled, previous, step_x, step_y));
             }
-            let index = row * self.width_cells + column;
-            if self.cells[index].blocks() {
+            let (column, row) = (column as usize, row as usize);
+            let safe_step = f64::from(self.safe_step_cells[row * self.width_cells + column]);
+            if safe_step < 0.0 {
                 return Some(self.hit(travelled, previous, step_x, step_y));
             }
-            let safe_step = f64::from(self.safe_step_cells[index]);
             if safe_step >= 1.0 {
                 travelled += safe_step;
+                walking = None;
             } else {
-                // Near a wall: step exactly to the next cell boundary.
-                let to_x = if step_x > 0.0 {
-                    (column as f64 + 1.0 - x) / step_x
-                } else if step_x < 0.0 {
-                    (column as f64 - x) / step_x
+                // Near a wall: on to the next cell boundary, into the neighbouring cell.
+                let to_x = per_cell_x.map_or(f64::INFINITY, |per_cell| {
+                    (column as f64 + next_x - x) * per_cell
+                });
+                let to_y = per_cell_y.map_or(f64::INFINITY, |per_cell| {
+                    (row as f64 + next_y - y) * per_cell
+                });
+                let (column, row) = (column as isize, row as isize);
+                walking = Some(if to_x <= to_y {
+                    travelled += to_x.max(0.0);
+                    (column + if step_x > 0.0 { 1 } else { -1 }, row)
                 } else {
-                    f64::INFINITY
-                };
-                let to_y = if step_y > 0.0 {
-                    (row as f64 + 1.0 - y) / step_y
-                } else if step_y < 0.0 {
-                    (row as f64 - y) / step_y
-                } else {
-                    f64::INFINITY
-                };
-                travelled += to_x.min(to_y).max(0.0) + 1e-9;
-                previous = Some((column, row));
+                    travelled += to_y.max(0.0);
+                    (column, row + if step_y > 0.0 { 1 } else { -1 })
+                });
+                previous = Some((column as usize, row as usize));
             }
             if travelled > max_cells {
                 return None;
@@ -423,6 +445,19 @@ impl World {
         );
         let (x_m, y_m) = self.cell_centre(best.0 % self.width_cells, best.0 / self.width_cells);
         Pose2D::new(x_m, y_m, self.origin.theta_rad)
+    }
+}
+
+/// For a ray's step along one axis: the offset, from a cell's lower corner, of the cell
+/// boundary it meets next, and the ray length per cell moved along that axis (none for a
+/// ray parallel to the axis's boundaries).
+fn boundary_walk(step: f64) -> (f64, Option<f64>) {
+    if step > 0.0 {
+        (1.0, Some(1.0 / step))
+    } else if step < 0.0 {
+        (0.0, Some(1.0 / step))
+    } else {
+        (0.0, None)
     }
 }
 
@@ -594,6 +629,23 @@ mod tests {
             "{oblique:?}"
         );
         assert!(world.cast_ray(1.0, 1.5, 0.0, 3.0).is_none());
+    }
+
+    #[test]
+    fn a_ray_along_a_cell_boundary_reaches_the_wall() {
+        let world = boxed(100, 60, 0.05);
+        // x = 1.0 m is a boundary between columns; cos(π/2) is not quite zero.
+        let north = world
+            .cast_ray(1.0, 0.06, FRAC_PI_2, 10.0)
+            .expect("north wall");
+        assert!((north.distance_m - 2.89).abs() < 1e-6, "{north:?}");
+        let west = world.cast_ray(4.0, 1.0, PI, 10.0).expect("west wall");
+        assert!((west.distance_m - 3.95).abs() < 1e-6, "{west:?}");
+        let along_wall = world.cast_ray(0.06, 0.05, 0.0, 10.0).expect("east wall");
+        assert!(
+            (along_wall.distance_m - 4.89).abs() < 1e-6,
+            "{along_wall:?}"
+        );
     }
 
     #[test]
