@@ -240,6 +240,36 @@ mod tests {
     }
 
     #[test]
+    fn the_lab_aisles_are_a_metre_wide_and_all_reachable() {
+        let world = World::builtin("lab").unwrap();
+        let start = world.default_start();
+        let seen = reachable(&world, (start.x_m, start.y_m), |c, r| {
+            let (x, y) = world.cell_centre(c, r);
+            world.clearance_at(x, y) >= 0.26
+        });
+        // Centres of the south, between-row and north aisles and the three columns.
+        let aisles = [
+            (2.5, 0.62),
+            (2.5, 2.91),
+            (7.3, 5.21),
+            (2.5, 7.57),
+            (0.66, 4.0),
+            (5.0, 4.0),
+            (9.46, 4.0),
+        ];
+        for (x, y) in aisles {
+            // Half a metre each side, less a cell of raster error.
+            assert!(
+                world.clearance_at(x, y) >= 0.48,
+                "({x}, {y}): {}",
+                world.clearance_at(x, y)
+            );
+            let index = (y / 0.02) as usize * world.width_cells() + (x / 0.02) as usize;
+            assert!(seen[index], "({x}, {y}) is out of a robot's reach");
+        }
+    }
+
+    #[test]
     fn lab_chair_legs_are_thinner_than_five_centimetres_and_desks_are_solid() {
         let world = World::builtin("lab").unwrap();
         // A leg of the first chair: at most 3 cells (6 cm) across in any row or column.
