@@ -377,10 +377,19 @@ impl Simulation {
         let target = command
             .filter(|command| command_is_fresh(command, now))
             .map_or(Velocity2D::zero(), |command| self.clamp_command(command));
-        // A late tick (a starved runtime) is integrated in steps no longer than a tick.
-        let nominal = self.tick_period.as_secs_f64();
-        let elapsed_s = elapsed.as_secs_f64();
-        let substeps = (elapsed_s / nominal).ceil().max(1.0);
+        // A late tick (a starved runtime) is integrated in steps no longer than a tick,
+        // and over at most the last second: a base left that long without its driver
+        // would have tripped its own watchdog.
+        let nominal_s = self.tick_period.as_secs_f64();
+        let mut elapsed_s = elapsed.as_secs_f64();
+        if elapsed_s > 1.0 {
+            tracing::warn!(
+                elapsed_s,
+                "simulated base ticked late; integrating the last second"
+            );
+            elapsed_s = 1.0;
+        }
+        let substeps = (elapsed_s / nominal_s).ceil().max(1.0);
         let dt = elapsed_s / substeps;
         for _ in 0..substeps as u64 {
             self.integrate(target, dt);
