@@ -215,23 +215,18 @@ impl Decoder {
         if let Some(frame @ Attempt::Frame { .. }) = verbatim {
             return frame;
         }
-        // The stuffed reading met a new start marker while the verbatim reading waits
-        // for more bytes: if a whole frame already sits at that marker, this one was cut
-        // short, and waiting would only delay the good frame.
-        if let (
-            Some(Attempt::Dead {
-                error: FrameError::Truncated { .. },
-                wire_bytes,
-            }),
-            Some(Attempt::Pending),
-        ) = (&stuffed, &verbatim)
+        // The stuffed reading has failed while the verbatim one waits for more bytes (a
+        // cut-off frame, or a damaged length byte that announces more than was sent): if a
+        // whole frame already sits at the next start marker, waiting would only delay it.
+        if let (Some(Attempt::Dead { error, .. }), Some(Attempt::Pending)) = (&stuffed, &verbatim)
+            && let Some(inner) = self.next_start_after(start)
+            && (matches!(self.attempt_stuffed(inner), Attempt::Frame { .. })
+                || matches!(self.attempt_verbatim(inner), Attempt::Frame { .. }))
         {
-            let inner = start + wire_bytes;
-            let inner_is_whole = matches!(self.attempt_stuffed(inner), Attempt::Frame { .. })
-                || matches!(self.attempt_verbatim(inner), Attempt::Frame { .. });
-            if inner_is_whole {
-                return stuffed.unwrap_or(Attempt::Pending);
-            }
+            return Attempt::Dead {
+                error: *error,
+                wire_bytes: inner - start,
+            };
         }
         match (stuffed, verbatim) {
             (Some(Attempt::Pending), _) | (_, Some(Attempt::Pending)) => Attempt::Pending,
@@ -239,6 +234,16 @@ impl Decoder {
             (Some(first), Some(second)) => worse_of(first, second),
             (None, None) => Attempt::Pending,
         }
+    }
+
+    /// The next `1B 02` after the one at `start`.
+    fn next_start_after(&self, start: usize) -> Option<usize> {
+        let from = start + 2;
+        self.buffer
+            .get(from..)?
+            .windows(2)
+            .position(|pair| pair == [ESCAPE, START])
+            .map(|offset| from + offset)
     }
 
     fn attempt_stuffed(&self, start: usize) -> Attempt {

@@ -54,6 +54,8 @@ mod frame;
 mod message;
 mod odometry;
 mod profile;
+#[cfg(test)]
+mod properties;
 mod serial;
 
 pub use decoder::{Decoder, DecoderStats, FrameError, Stuffing};
