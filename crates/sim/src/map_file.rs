@@ -453,6 +453,53 @@ mod tests {
         }
     }
 
+    proptest::proptest! {
+        #[test]
+        fn any_world_survives_the_map_server_round_trip(
+            width in 1..40usize,
+            height in 1..30usize,
+            seed in proptest::collection::vec(0..3u8, 1200),
+            resolution_m in 0.001..1.0f64,
+            x_m in -100.0..100.0f64,
+            y_m in -100.0..100.0f64,
+            yaw_rad in -3.0..3.0f64,
+        ) {
+            let cells: Vec<Cell> = seed[..width * height]
+                .iter()
+                .map(|value| [Cell::Free, Cell::Occupied, Cell::Unknown][usize::from(*value)])
+                .collect();
+            let origin = Pose2D::new(x_m, y_m, yaw_rad);
+            let world = World::from_cells("p", resolution_m, origin, width, height, cells, None).unwrap();
+            let dir = TempDir::new().unwrap();
+            let path = dir.path().join("p.yaml");
+            world.write_map_server(&path).unwrap();
+            let loaded = World::load(&path).unwrap();
+            proptest::prop_assert_eq!(loaded.resolution_m(), resolution_m);
+            proptest::prop_assert_eq!(loaded.origin(), origin);
+            proptest::prop_assert!(loaded.occupancy_rows().eq(world.occupancy_rows()));
+        }
+    }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+        #[test]
+        fn garbage_files_give_errors_not_panics(
+            yaml_bytes in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..200),
+            image in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..200),
+            header in 0..3usize,
+        ) {
+            let dir = TempDir::new().unwrap();
+            // Garbage behind a real PGM or PNG signature reaches the decoders themselves.
+            let mut bytes = [&b""[..], b"P5\n4 3\n255\n", b"\x89PNG\r\n\x1a\n"][header].to_vec();
+            bytes.extend(&image);
+            std::fs::write(dir.path().join("g.pgm"), bytes).unwrap();
+            let garbage = write_yaml(&dir, "garbage.yaml", &String::from_utf8_lossy(&yaml_bytes));
+            let _ = World::load(&garbage);
+            let valid = write_yaml(&dir, "valid.yaml", &yaml("g.pgm", ""));
+            let _ = World::load(&valid);
+        }
+    }
+
     #[test]
     fn each_bad_input_names_the_file_and_the_problem() {
         let dir = TempDir::new().unwrap();
