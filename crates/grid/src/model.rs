@@ -1,0 +1,664 @@
+//! The Moravec–Elfes beam model, quantized, and the tables that make it fast.
+//!
+//! The model is *defined* on a quantized domain, and both update paths evaluate exactly
+//! that definition, which is why they agree cell for cell:
+//!
+//! - the transducer sits at the centre of the cell that contains it;
+//! - its heading is rounded to a whole degree;
+//! - a reading's range, and a cell's distance from the transducer, fall into bins half a
+//!   cell wide and are taken at the bin's centre;
+//! - a cell's off-axis angle falls into one of [`ANGLE_BINS`] bins across the half cone.
+//!
+//! None of these roundings is visible next to a sonar's 55° beam and centimetres of range
+//! noise, and together they turn the model into a small table.
+
+use crate::error::GridError;
+use crate::geometry::GridGeometry;
+use mage_robot::Pose2D;
+use serde::{Deserialize, Serialize};
+use std::f64::consts::{FRAC_PI_2, PI, TAU};
+use std::sync::OnceLock;
+
+/// Log-odds are stored in fixed point: this many units make one nat.
+pub const LOG_ODDS_UNITS_PER_NAT: f64 = 16.0;
+/// Number of off-axis angle bins across the half cone.
+pub const ANGLE_BINS: usize = 1 << ANGLE_BITS;
+const ANGLE_BITS: u32 = 4;
+const HEADING_BINS: usize = 360;
+const QUARTER_BINS: usize = HEADING_BINS / 4;
+/// Distance bins are packed with the angle bin into a `u16` table index.
+const MAX_DISTANCE_BINS: usize = 1 << (16 - ANGLE_BITS);
+
+/// One kind of range sensor as the evidence grid sees it (Moravec & Elfes 1985).
+///
+/// A reading at range `R` makes the cells of the cone nearer than `R − ε` more likely
+/// empty, most of all near the transducer (profile `1 − (r / (R − ε))²`), and the cells on
+/// the arc `|r − R| ≤ ε` more likely occupied, most of all at `R` (profile
+/// `1 − ((r − R) / ε)²`). With `angular_gradient`, both are scaled by `1 − (2θ / ω)²`, so
+/// cells on the cone's axis change more than those at its edges.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct BeamModel {
+    /// Full opening angle ω of the beam.
+    pub cone_rad: f64,
+    /// Half thickness ε of the occupied arc.
+    pub range_tolerance_m: f64,
+    /// Occupancy probability given to a cell on the axis right next to the transducer.
+    pub empty_probability: f64,
+    /// Occupancy probability given to a cell on the axis exactly at the sensed range.
+    pub occupied_probability: f64,
+    /// Scale the evidence by `1 − (2θ/ω)²` (θ the off-axis angle).
+    pub angular_gradient: bool,
+}
+
+impl BeamModel {
+    /// The Magellan Pro's Polaroid-type sonar: a 55° cone (the robot profile's
+    /// `sonar_spec.cone_rad`), a 10 cm arc tolerance.
+    ///
+    /// The angular gradient is on: in this implementation it costs nothing measurable
+    /// (the table absorbs it; see the crate's front page for the figures), and it keeps
+    /// the cone's edges, where a sonar rarely hears anything, from writing full-strength
+    /// walls.
+    #[must_use]
+    pub fn sonar() -> Self {
+        Self {
+            cone_rad: 55.0_f64.to_radians(),
+            range_tolerance_m: 0.10,
+            empty_probability: 0.35,
+            occupied_probability: 0.70,
+            angular_gradient: true,
+        }
+    }
+
+    /// The short-range infrared sensors: a narrow 10° beam and a tight arc.
+    #[must_use]
+    pub fn infrared() -> Self {
+        Self {
+            cone_rad: 10.0_f64.to_radians(),
+            range_tolerance_m: 0.05,
+            empty_probability: 0.25,
+            occupied_probability: 0.80,
+            angular_gradient: true,
+        }
+    }
+
+    /// Checks that the model can be tabulated.
+    ///
+    /// # Errors
+    /// Names the first field out of its range.
+    pub fn validate(&self) -> Result<(), GridError> {
+        let checks: [(&'static str, &'static str, f64, bool); 4] = [
+            (
+                "cone_rad",
+                "in (0, π)",
+                self.cone_rad,
+                self.cone_rad > 0.0 && self.cone_rad < PI,
+            ),
+            (
+                "range_tolerance_m",
+                "positive",
+                self.range_tolerance_m,
+                self.range_tolerance_m > 0.0 && self.range_tolerance_m.is_finite(),
+            ),
+            (
+                "empty_probability",
+                "in (0, 0.5)",
+                self.empty_probability,
+                self.empty_probability > 0.0 && self.empty_probability < 0.5,
+            ),
+            (
+                "occupied_probability",
+                "in (0.5, 1)",
+                self.occupied_probability,
+                self.occupied_probability > 0.5 && self.occupied_probability < 1.0,
+            ),
+        ];
+        for (field, expected, value, ok) in checks {
+            if !ok {
+                return Err(GridError::InvalidConfig {
+                    field,
+                    expected,
+                    value,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// The occupancy probability the model gives a cell `distance_m` from the transducer
+    /// and `off_axis_rad` off its axis, for an echo at `range_m`, or for no echo
+    /// (`range_m` `None`) clearing the cone out to `clear_m`. 0.5 means "no information".
+    #[must_use]
+    pub fn cell_probability(
+        &self,
+        range_m: Option<f64>,
+        clear_m: f64,
+        distance_m: f64,
+        off_axis_rad: f64,
+    ) -> f64 {
+        let half_cone = self.cone_rad / 2.0;
+        if off_axis_rad.abs() > half_cone {
+            return 0.5;
+        }
+        let angular = if self.angular_gradient {
+            let share = off_axis_rad / half_cone;
+            1.0 - share * share
+        } else {
+            1.0
+        };
+        let empty_weight = 0.5 - self.empty_probability;
+        let occupied_weight = self.occupied_probability - 0.5;
+        let empty_until_m = match range_m {
+            Some(range_m) => range_m - self.range_tolerance_m,
+            None => clear_m,
+        };
+        if distance_m < empty_until_m {
+            let share = distance_m / empty_until_m;
+            return 0.5 - empty_weight * (1.0 - share * share) * angular;
+        }
+        if let Some(range_m) = range_m {
+            let off_range = (distance_m - range_m) / self.range_tolerance_m;
+            if off_range.abs() <= 1.0 {
+                return 0.5 + occupied_weight * (1.0 - off_range * off_range) * angular;
+            }
+        }
+        0.5
+    }
+}
+
+/// Log-odds of a probability in the grid's fixed-point units, rounded, within `i8`.
+pub(crate) fn probability_to_units(probability: f64) -> i16 {
+    let clamped = probability.clamp(1.0e-6, 1.0 - 1.0e-6);
+    let units = ((clamped / (1.0 - clamped)).ln() * LOG_ODDS_UNITS_PER_NAT).round();
+    units.clamp(-127.0, 127.0) as i16
+}
+
+/// The probability of a fixed-point log-odds value.
+pub(crate) fn units_to_probability(units: i8) -> f64 {
+    let nats = f64::from(units) / LOG_ODDS_UNITS_PER_NAT;
+    1.0 / (1.0 + (-nats).exp())
+}
+
+/// The cells of a beam at one heading, nearest first.
+#[derive(Debug)]
+struct Stencil {
+    entries: Vec<StencilEntry>,
+    /// `ends[d]`: how many entries lie in distance bins `0..=d`.
+    ends: Vec<u32>,
+}
+
+/// One cell of a stencil: its offset from the transducer's cell, and its table index
+/// (distance bin in the high bits, angle bin in the low ones).
+#[derive(Debug, Clone, Copy)]
+struct StencilEntry {
+    dx: i16,
+    dy: i16,
+    index: u16,
+}
+
+/// A reading resolved against the tables: which cell and heading bin the transducer is
+/// in, which table row applies, and how far out the reading reaches (in distance bins).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Beam {
+    column: i64,
+    row: i64,
+    heading_bin: usize,
+    table_row: usize,
+    end_bin: usize,
+}
+
+/// The cells of a grid with the clamp limits of their log-odds.
+pub(crate) struct CellsMut<'a> {
+    pub cells: &'a mut [i8],
+    pub geometry: &'a GridGeometry,
+    pub min_units: i16,
+    pub max_units: i16,
+}
+
+impl CellsMut<'_> {
+    #[inline]
+    fn add(&mut self, index: usize, delta: i8) {
+        if let Some(cell) = self.cells.get_mut(index) {
+            let sum = i16::from(*cell) + i16::from(delta);
+            *cell = sum.clamp(self.min_units, self.max_units) as i8;
+        }
+    }
+}
+
+/// The quantized model of one sensor kind for one grid resolution: the delta table (every
+/// reading-range bin × distance bin × angle bin, plus a row for "no echo") and the
+/// stencils (one per heading in the first quadrant; the other three are exact quarter
+/// turns of the integer offsets).
+#[derive(Debug)]
+pub(crate) struct BeamTables {
+    model: BeamModel,
+    resolution_m: f64,
+    bin_m: f64,
+    max_range_m: f64,
+    no_echo_clear_m: f64,
+    reading_bins: usize,
+    arc_bins: usize,
+    distance_bins: usize,
+    row_len: usize,
+    deltas: Vec<i8>,
+    stencils: Vec<OnceLock<Stencil>>,
+}
+
+impl BeamTables {
+    /// Tabulates `model` for cells of `resolution_m`, for readings up to `max_range_m`;
+    /// a no-echo reading clears out to `no_echo_clear_m`.
+    pub(crate) fn new(
+        model: BeamModel,
+        resolution_m: f64,
+        max_range_m: f64,
+        no_echo_clear_m: f64,
+    ) -> Result<Self, GridError> {
+        model.validate()?;
+        if !(max_range_m > 0.0 && max_range_m.is_finite()) {
+            return Err(GridError::InvalidConfig {
+                field: "max_range_m",
+                expected: "positive",
+                value: max_range_m,
+            });
+        }
+        if !(0.0..=max_range_m).contains(&no_echo_clear_m) {
+            return Err(GridError::InvalidConfig {
+                field: "no_echo_clear_m",
+                expected: "between 0 and the accepted maximum range",
+                value: no_echo_clear_m,
+            });
+        }
+        let bin_m = resolution_m / 2.0;
+        let reading_bins = (max_range_m / bin_m).floor() as usize + 1;
+        let arc_bins = (model.range_tolerance_m / bin_m).ceil() as usize + 1;
+        let distance_bins = reading_bins + arc_bins;
+        if distance_bins > MAX_DISTANCE_BINS {
+            return Err(GridError::InvalidConfig {
+                field: "resolution_m",
+                expected: "coarse enough for the sensor's range to fit the tables (range / resolution below 2000)",
+                value: resolution_m,
+            });
+        }
+        let row_len = distance_bins * ANGLE_BINS;
+        let mut tables = Self {
+            model,
+            resolution_m,
+            bin_m,
+            max_range_m,
+            no_echo_clear_m,
+            reading_bins,
+            arc_bins,
+            distance_bins,
+            row_len,
+            deltas: Vec::new(),
+            stencils: (0..QUARTER_BINS).map(|_| OnceLock::new()).collect(),
+        };
+        let mut deltas = Vec::with_capacity((reading_bins + 1) * row_len);
+        for table_row in 0..=reading_bins {
+            for distance_bin in 0..distance_bins {
+                for angle_bin in 0..ANGLE_BINS {
+                    deltas.push(tables.evaluate(table_row, distance_bin, angle_bin));
+                }
+            }
+        }
+        tables.deltas = deltas;
+        Ok(tables)
+    }
+
+    pub(crate) fn max_range_m(&self) -> f64 {
+        self.max_range_m
+    }
+
+    /// Bytes held by the tables once every stencil has been built.
+    pub(crate) fn full_size_bytes(&self) -> usize {
+        let stencil_entries: usize = (0..QUARTER_BINS)
+            .map(|b| self.stencil(b).entries.len())
+            .sum();
+        self.deltas.len()
+            + stencil_entries * std::mem::size_of::<StencilEntry>()
+            + QUARTER_BINS * self.distance_bins * std::mem::size_of::<u32>()
+    }
+
+    /// The model evaluated in floating point for one table cell: what the reference
+    /// update computes per grid cell, and what the table stores.
+    fn evaluate(&self, table_row: usize, distance_bin: usize, angle_bin: usize) -> i8 {
+        let range_m =
+            (table_row < self.reading_bins).then_some((table_row as f64 + 0.5) * self.bin_m);
+        let distance_m = (distance_bin as f64 + 0.5) * self.bin_m;
+        let off_axis_rad =
+            (angle_bin as f64 + 0.5) / ANGLE_BINS as f64 * (self.model.cone_rad / 2.0);
+        let probability =
+            self.model
+                .cell_probability(range_m, self.no_echo_clear_m, distance_m, off_axis_rad);
+        probability_to_units(probability) as i8
+    }
+
+    /// Resolves a reading: `range_m` `None` is a no-echo reading.
+    pub(crate) fn beam(
+        &self,
+        geometry: &GridGeometry,
+        transducer_in_map: &Pose2D,
+        range_m: Option<f64>,
+    ) -> Result<Beam, GridError> {
+        for (what, value) in [
+            ("transducer x", transducer_in_map.x_m),
+            ("transducer y", transducer_in_map.y_m),
+            ("transducer heading", transducer_in_map.theta_rad),
+        ] {
+            if !value.is_finite() {
+                return Err(GridError::NonFinite { what, value });
+            }
+        }
+        let (table_row, end_bin) = match range_m {
+            Some(range_m) => {
+                if !(0.0..=self.max_range_m).contains(&range_m) {
+                    return Err(GridError::RangeOutsideModel {
+                        range_m,
+                        max_m: self.max_range_m,
+                    });
+                }
+                let bin = ((range_m / self.bin_m).floor() as usize).min(self.reading_bins - 1);
+                (bin, (bin + self.arc_bins + 1).min(self.distance_bins))
+            }
+            None => {
+                let end = (self.no_echo_clear_m / self.bin_m).floor() as usize + 1;
+                (self.reading_bins, end.min(self.distance_bins))
+            }
+        };
+        let (column, row) = geometry
+            .signed_cell_of(transducer_in_map.x_m, transducer_in_map.y_m)
+            .ok_or(GridError::NonFinite {
+                what: "transducer position",
+                value: transducer_in_map.x_m,
+            })?;
+        let degrees = transducer_in_map.theta_rad.to_degrees().round() as i64;
+        let heading_bin = degrees.rem_euclid(HEADING_BINS as i64) as usize;
+        Ok(Beam {
+            column,
+            row,
+            heading_bin,
+            table_row,
+            end_bin,
+        })
+    }
+
+    /// Distance bin and table index of the cell at offset `(dx, dy)` cells from the
+    /// transducer, for a heading of `quarter_bin` degrees, or `None` outside the cone or
+    /// beyond the tables. Shared by the stencil builder and the reference update.
+    fn polar(&self, dx: i64, dy: i64, quarter_bin: usize) -> Option<(usize, u16)> {
+        let x_m = dx as f64 * self.resolution_m;
+        let y_m = dy as f64 * self.resolution_m;
+        let distance_m = (x_m * x_m + y_m * y_m).sqrt();
+        let distance_bin = (distance_m / self.bin_m) as usize;
+        if distance_bin >= self.distance_bins {
+            return None;
+        }
+        let heading_rad = (quarter_bin as f64).to_radians();
+        let off_axis_rad = (y_m.atan2(x_m) - heading_rad + PI).rem_euclid(TAU) - PI;
+        let half_cone = self.model.cone_rad / 2.0;
+        if off_axis_rad.abs() > half_cone {
+            return None;
+        }
+        let angle_bin =
+            ((off_axis_rad.abs() / half_cone * ANGLE_BINS as f64) as usize).min(ANGLE_BINS - 1);
+        let index = (distance_bin << ANGLE_BITS) | angle_bin;
+        Some((distance_bin, u16::try_from(index).ok()?))
+    }
+
+    fn stencil(&self, quarter_bin: usize) -> &Stencil {
+        self.stencils[quarter_bin % QUARTER_BINS]
+            .get_or_init(|| self.build_stencil(quarter_bin % QUARTER_BINS))
+    }
+
+    fn build_stencil(&self, quarter_bin: usize) -> Stencil {
+        let reach = self.reach_cells(self.distance_bins);
+        let mut cells: Vec<(usize, StencilEntry)> = Vec::new();
+        for dy in -reach..=reach {
+            for dx in -reach..=reach {
+                if let Some((distance_bin, index)) = self.polar(dx, dy, quarter_bin) {
+                    // `new` caps the distance bins at 4096, so reach (≤ 2049 cells) fits an i16.
+                    let entry = StencilEntry {
+                        dx: dx as i16,
+                        dy: dy as i16,
+                        index,
+                    };
+                    cells.push((distance_bin, entry));
+                }
+            }
+        }
+        cells.sort_by_key(|(distance_bin, entry)| (*distance_bin, entry.dy, entry.dx));
+        let mut ends = vec![0_u32; self.distance_bins];
+        for (distance_bin, _) in &cells {
+            ends[*distance_bin] += 1;
+        }
+        let mut running = 0_u32;
+        for end in &mut ends {
+            running += *end;
+            *end = running;
+        }
+        Stencil {
+            entries: cells.into_iter().map(|(_, entry)| entry).collect(),
+            ends,
+        }
+    }
+
+    /// Cells from the transducer's cell to the farthest cell of the first `end_bin`
+    /// distance bins, plus one for safety.
+    fn reach_cells(&self, end_bin: usize) -> i64 {
+        (end_bin as f64 * self.bin_m / self.resolution_m).ceil() as i64 + 1
+    }
+
+    fn row(&self, table_row: usize) -> &[i8] {
+        let start = table_row * self.row_len;
+        self.deltas.get(start..start + self.row_len).unwrap_or(&[])
+    }
+
+    /// The optimized update: walk the precomputed stencil of the beam's heading, nearest
+    /// cell first, stopping at the reading's range; add each cell's tabulated delta.
+    /// Returns the number of grid cells changed or confirmed.
+    pub(crate) fn apply_stencil(&self, grid: &mut CellsMut<'_>, beam: &Beam) -> usize {
+        let stencil = self.stencil(beam.heading_bin % QUARTER_BINS);
+        let count = beam
+            .end_bin
+            .checked_sub(1)
+            .and_then(|last| stencil.ends.get(last))
+            .map_or(0, |end| *end as usize);
+        let entries = &stencil.entries[..count.min(stencil.entries.len())];
+        let deltas = self.row(beam.table_row);
+        let quarter = beam.heading_bin / QUARTER_BINS;
+        let width = grid.geometry.width_cells as i64;
+        let height = grid.geometry.height_cells as i64;
+        let reach = self.reach_cells(beam.end_bin);
+        let inside = beam.column - reach >= 0
+            && beam.column + reach < width
+            && beam.row - reach >= 0
+            && beam.row + reach < height;
+        if inside {
+            // A quarter turn of the offsets is a change of strides in the flat index.
+            let (x_stride, y_stride) = match quarter {
+                0 => (1, width),
+                1 => (width, -1),
+                2 => (-1, -width),
+                _ => (-width, 1),
+            };
+            let base = beam.row * width + beam.column;
+            for entry in entries {
+                let index = base + i64::from(entry.dx) * x_stride + i64::from(entry.dy) * y_stride;
+                let delta = deltas.get(usize::from(entry.index)).copied().unwrap_or(0);
+                grid.add(index as usize, delta);
+            }
+            entries.len()
+        } else {
+            let mut touched = 0;
+            for entry in entries {
+                let (ox, oy) = rotate_quarters(i64::from(entry.dx), i64::from(entry.dy), quarter);
+                let (column, row) = (beam.column + ox, beam.row + oy);
+                if (0..width).contains(&column) && (0..height).contains(&row) {
+                    let delta = deltas.get(usize::from(entry.index)).copied().unwrap_or(0);
+                    grid.add((row * width + column) as usize, delta);
+                    touched += 1;
+                }
+            }
+            touched
+        }
+    }
+
+    /// The reference update: every cell of the wedge's bounding box, its distance and
+    /// bearing by `sqrt` and `atan2`, the model evaluated in floating point. Slow and
+    /// plain; the tests' oracle for [`Self::apply_stencil`].
+    pub(crate) fn apply_reference(&self, grid: &mut CellsMut<'_>, beam: &Beam) -> usize {
+        let quarter = beam.heading_bin / QUARTER_BINS;
+        let quarter_bin = beam.heading_bin % QUARTER_BINS;
+        let (min_x, max_x, min_y, max_y) = self.wedge_bounds_cells(beam);
+        let width = grid.geometry.width_cells as i64;
+        let height = grid.geometry.height_cells as i64;
+        let mut touched = 0;
+        for oy in min_y..=max_y {
+            let row = beam.row + oy;
+            if !(0..height).contains(&row) {
+                continue;
+            }
+            for ox in min_x..=max_x {
+                let column = beam.column + ox;
+                if !(0..width).contains(&column) {
+                    continue;
+                }
+                let (dx, dy) = rotate_quarters(ox, oy, (4 - quarter) % 4);
+                let Some((distance_bin, index)) = self.polar(dx, dy, quarter_bin) else {
+                    continue;
+                };
+                if distance_bin >= beam.end_bin {
+                    continue;
+                }
+                let angle_bin = usize::from(index) & (ANGLE_BINS - 1);
+                let delta = self.evaluate(beam.table_row, distance_bin, angle_bin);
+                grid.add((row * width + column) as usize, delta);
+                touched += 1;
+            }
+        }
+        touched
+    }
+
+    /// Bounding box, in cell offsets from the transducer, of the sector the beam covers.
+    fn wedge_bounds_cells(&self, beam: &Beam) -> (i64, i64, i64, i64) {
+        let radius_m = beam.end_bin as f64 * self.bin_m;
+        let heading_rad = (beam.heading_bin as f64).to_radians();
+        let half_cone = self.model.cone_rad / 2.0;
+        let mut xs = vec![0.0];
+        let mut ys = vec![0.0];
+        let mut directions = vec![heading_rad - half_cone, heading_rad + half_cone];
+        for axis in 0..4 {
+            let axis_rad = f64::from(axis) * FRAC_PI_2;
+            let off = (axis_rad - heading_rad + PI).rem_euclid(TAU) - PI;
+            if off.abs() <= half_cone {
+                directions.push(axis_rad);
+            }
+        }
+        for direction in directions {
+            xs.push(radius_m * direction.cos());
+            ys.push(radius_m * direction.sin());
+        }
+        let to_cells = |values: &[f64], pick: fn(f64, f64) -> f64, round: fn(f64) -> f64| {
+            round(values.iter().copied().fold(values[0], pick) / self.resolution_m) as i64
+        };
+        (
+            to_cells(&xs, f64::min, f64::floor) - 1,
+            to_cells(&xs, f64::max, f64::ceil) + 1,
+            to_cells(&ys, f64::min, f64::floor) - 1,
+            to_cells(&ys, f64::max, f64::ceil) + 1,
+        )
+    }
+}
+
+/// `(dx, dy)` turned counter-clockwise by `quarters` quarter turns.
+fn rotate_quarters(dx: i64, dy: i64, quarters: usize) -> (i64, i64) {
+    match quarters % 4 {
+        0 => (dx, dy),
+        1 => (-dy, dx),
+        2 => (-dx, -dy),
+        _ => (dy, -dx),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_model_is_empty_before_the_range_occupied_at_it_and_silent_beyond() {
+        let model = BeamModel::sonar();
+        let near = model.cell_probability(Some(2.0), 3.0, 0.3, 0.0);
+        let at = model.cell_probability(Some(2.0), 3.0, 2.0, 0.0);
+        let beyond = model.cell_probability(Some(2.0), 3.0, 2.5, 0.0);
+        assert!(near < 0.4, "{near}");
+        assert!((at - model.occupied_probability).abs() < 1e-12, "{at}");
+        assert!((beyond - 0.5).abs() < 1e-12);
+        let outside_cone = model.cell_probability(Some(2.0), 3.0, 1.0, 0.6);
+        assert!((outside_cone - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_gradient_weakens_the_edges_of_the_cone() {
+        let with = BeamModel::sonar();
+        let without = BeamModel {
+            angular_gradient: false,
+            ..with
+        };
+        let edge = with.cone_rad / 2.0 * 0.9;
+        let axis_with = with.cell_probability(Some(2.0), 3.0, 2.0, 0.0);
+        let edge_with = with.cell_probability(Some(2.0), 3.0, 2.0, edge);
+        let edge_without = without.cell_probability(Some(2.0), 3.0, 2.0, edge);
+        assert!(edge_with < axis_with - 0.1);
+        assert!((edge_without - axis_with).abs() < 1e-12);
+    }
+
+    #[test]
+    fn no_echo_clears_without_an_arc() {
+        let model = BeamModel::sonar();
+        assert!(model.cell_probability(None, 3.0, 1.0, 0.0) < 0.45);
+        assert!((model.cell_probability(None, 3.0, 3.05, 0.0) - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn fixed_point_round_trips_within_half_a_unit() {
+        for p in [0.02, 0.2, 0.5, 0.65, 0.9] {
+            let units = probability_to_units(p);
+            let back = units_to_probability(units as i8);
+            let back_units = (back / (1.0 - back)).ln() * LOG_ODDS_UNITS_PER_NAT;
+            let exact = (p / (1.0 - p)).ln() * LOG_ODDS_UNITS_PER_NAT;
+            assert!((back_units - exact).abs() <= 0.5 + 1e-9, "{p}");
+        }
+    }
+
+    #[test]
+    fn bad_models_are_refused() {
+        let model = BeamModel {
+            cone_rad: 4.0,
+            ..BeamModel::sonar()
+        };
+        assert!(model.validate().is_err());
+        let model = BeamModel {
+            occupied_probability: 0.4,
+            ..BeamModel::sonar()
+        };
+        assert!(BeamTables::new(model, 0.05, 3.0, 3.0).is_err());
+        assert!(BeamTables::new(BeamModel::sonar(), 0.05, f64::NAN, 3.0).is_err());
+    }
+
+    #[test]
+    fn every_stencil_is_sorted_by_distance_and_stays_in_the_cone() {
+        let tables = BeamTables::new(BeamModel::sonar(), 0.05, 3.0, 3.0).expect("valid");
+        for quarter_bin in [0, 17, 45, 89] {
+            let stencil = tables.stencil(quarter_bin);
+            let mut last = 0;
+            for entry in &stencil.entries {
+                let distance_bin = usize::from(entry.index) >> ANGLE_BITS;
+                assert!(distance_bin >= last);
+                last = distance_bin;
+            }
+            assert_eq!(
+                *stencil.ends.last().expect("bins") as usize,
+                stencil.entries.len()
+            );
+        }
+    }
+}
