@@ -245,6 +245,8 @@ pub struct Simulation {
     /// Per transducer, the unit directions of its rays in the robot frame.
     sonar_rays: Vec<Vec<(f64, f64)>>,
     infrared_rays: Vec<Vec<(f64, f64)>>,
+    /// How far from the robot's centre an IR beam can see, with a raster's margin.
+    infrared_reach_m: f64,
     bias: OdometryBias,
 
     ticks: u64,
@@ -302,6 +304,13 @@ impl Simulation {
                 profile.ir_spec.cone_rad,
                 config.infrared.rays_per_beam,
             ),
+            infrared_reach_m: profile
+                .ir
+                .iter()
+                .map(|transducer| transducer.x_m.hypot(transducer.y_m))
+                .fold(0.0, f64::max)
+                + profile.ir_spec.max_range_m
+                + 2.0 * world.resolution_m(),
             bias,
             ticks: 0,
             last_stamp: None,
@@ -610,8 +619,16 @@ impl Simulation {
         let ring_due = self.ticks.is_multiple_of(3);
         self.readings.bumpers_due = ring_due;
         if ring_due {
+            // Far from every wall no IR beam can reach one: skip the casting (a beam that
+            // sees nothing draws no noise, so the run is the same either way).
+            let clearance_m = self.world.clearance_at(self.pose.x_m, self.pose.y_m);
+            let ring_blind = clearance_m > self.infrared_reach_m;
             for index in 0..self.config.profile.ir.len() {
-                let range_m = self.read_infrared(index);
+                let range_m = if ring_blind {
+                    None
+                } else {
+                    self.read_infrared(index)
+                };
                 self.readings.infrared.push(RangeReading {
                     index,
                     range_m,

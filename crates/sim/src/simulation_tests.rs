@@ -124,6 +124,25 @@ fn a_reading_inside_the_minimum_range_is_dropped() {
 }
 
 #[test]
+fn the_ir_ring_is_skipped_only_where_no_beam_can_reach_a_wall() {
+    let world = open_room(10.0, 0.05);
+    let config = SimConfig::new(5, Pose2D::new(5.0, 5.0, 0.0));
+    let mut simulation = Simulation::new(world.clone(), config).unwrap();
+    for x_m in [1.5, 1.2, 0.95, 0.9, 0.8, 0.7] {
+        simulation.pose = Pose2D::new(x_m, 5.0, 0.3);
+        let blind = world.clearance_at(x_m, 5.0) > simulation.infrared_reach_m;
+        let seen = (0..16).any(|index| simulation.read_infrared(index).is_some());
+        assert!(
+            !(blind && seen),
+            "skipped a ring that sees a wall at x = {x_m}"
+        );
+    }
+    // Close enough, the ring does see the wall.
+    simulation.pose = Pose2D::new(0.6, 5.0, 0.0);
+    assert!((0..16).any(|index| simulation.read_infrared(index).is_some()));
+}
+
+#[test]
 fn false_echoes_are_a_few_per_hundred() {
     let world = open_room(30.0, 0.05);
     // Facing an open 25 m of room: every echo heard is a false one.
