@@ -89,12 +89,17 @@ pub async fn run_capture(
             path: config.device_path.clone(),
             source,
         })?;
-    let format = capture.format().clone();
+    let negotiated = capture.format();
+    let (width, height, bytes_per_line) = (
+        negotiated.width(),
+        negotiated.height(),
+        negotiated.bytes_per_line(),
+    );
     let mut stream = capture.into_stream().map_err(|source| CaptureError::Open {
         path: config.device_path.clone(),
         source,
     })?;
-    debug!(?format, "V4L2 capture negotiated");
+    debug!(width, height, bytes_per_line, "V4L2 capture negotiated");
 
     // One frame in hand is enough: an old frame is worth nothing once a newer exists.
     let (frames, mut arrivals) = mpsc::channel::<RgbImage>(1);
@@ -106,27 +111,19 @@ pub async fn run_capture(
             let mut packed = Vec::new();
             while !stop.is_cancelled() {
                 let grabbed = stream.dequeue(|buffer| {
-                    compact_rows(
-                        &buffer,
-                        format.width(),
-                        format.height(),
-                        format.bytes_per_line(),
-                        &mut packed,
-                    );
+                    compact_rows(&buffer, width, height, bytes_per_line, &mut packed);
                     Ok(buffer.is_error())
                 });
                 match grabbed {
                     Ok(true) => debug!("V4L2 buffer flagged as damaged; skipped"),
-                    Ok(false) => {
-                        match convert(&grab_config, format.width(), format.height(), &packed) {
-                            Ok(image) => {
-                                if frames.blocking_send(image).is_err() {
-                                    return;
-                                }
+                    Ok(false) => match convert(&grab_config, width, height, &packed) {
+                        Ok(image) => {
+                            if frames.blocking_send(image).is_err() {
+                                return;
                             }
-                            Err(error) => warn!(%error, "V4L2 frame not convertible"),
                         }
-                    }
+                        Err(error) => warn!(%error, "V4L2 frame not convertible"),
+                    },
                     Err(error) => {
                         warn!(%error, "V4L2 dequeue failed; capture ends");
                         return;

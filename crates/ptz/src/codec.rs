@@ -1415,8 +1415,14 @@ mod tests {
             chunk in 1_usize..64,
         ) {
             let mut decoder = Decoder::new();
+            let (mut frames_ok, mut frames_bad) = (0_u64, 0_u64);
             for piece in bytes.chunks(chunk) {
                 for frame in decoder.feed(piece) {
+                    if frame.is_ok() {
+                        frames_ok += 1;
+                    } else {
+                        frames_bad += 1;
+                    }
                     // Typing whatever came through must not panic either.
                     match frame {
                         Ok(Frame::Answer(answer)) => {
@@ -1431,6 +1437,8 @@ mod tests {
                 }
             }
             let stats = decoder.stats();
+            prop_assert_eq!(stats.frames_ok, frames_ok);
+            prop_assert_eq!(stats.frames_malformed + stats.frames_truncated, frames_bad);
             prop_assert!(stats.garbage_bytes <= bytes.len() as u64);
         }
 
