@@ -76,7 +76,7 @@ pub use codec::{
 };
 pub use driver::{Vcc4Config, Vcc4Head};
 pub use pixels::{PixelError, rgb_from_yuyv, scale_frame};
-pub use serial::{SERIAL_BAUD_RATE, open_serial_stream};
+pub use serial::{SERIAL_BAUD_RATE, open_serial_stream, stream_of_port};
 pub use units::{
     CountRange, DEGREES_PER_COUNT, HOME_CODE, ZoomCurve, ZoomModel, counts_from_degrees,
     counts_of_code, degrees_from_counts, pan_counts_from_rep103, position_code,

@@ -30,7 +30,6 @@ pub fn open_serial_stream(path: &str, baud_rate: u32) -> Result<DuplexStream, Dr
         device: path.to_owned(),
         reason,
     };
-    let runtime = Handle::try_current().map_err(|error| open_error(error.to_string()))?;
     let mut port = serialport::new(path, baud_rate)
         .data_bits(DataBits::Eight)
         .parity(Parity::None)
@@ -44,9 +43,15 @@ pub fn open_serial_stream(path: &str, baud_rate: u32) -> Result<DuplexStream, Dr
     if let Err(error) = port.clear(ClearBuffer::Input) {
         warn!(%error, "could not flush the serial input");
     }
-    let reader = port
-        .try_clone()
-        .map_err(|error| open_error(error.to_string()))?;
+    stream_of_port(port).map_err(|error| open_error(error.to_string()))
+}
+
+/// Pumps an already configured port through an in-memory pipe and returns the driver's
+/// end. The port's read timeout sets how soon the reading thread notices the driver has
+/// gone. Must be called inside a tokio runtime.
+pub fn stream_of_port(port: Box<dyn SerialPort>) -> std::io::Result<DuplexStream> {
+    let runtime = Handle::try_current().map_err(std::io::Error::other)?;
+    let reader = port.try_clone().map_err(std::io::Error::other)?;
     let (driver_end, adapter_end) = tokio::io::duplex(PIPE_CAPACITY);
     let (from_driver, to_driver) = tokio::io::split(adapter_end);
     let driver_gone = Arc::new(AtomicBool::new(false));
@@ -56,7 +61,6 @@ pub fn open_serial_stream(path: &str, baud_rate: u32) -> Result<DuplexStream, Dr
             .name(name.to_owned())
             .spawn(body)
             .map(drop)
-            .map_err(|error| open_error(error.to_string()))
     };
     let gone = Arc::clone(&driver_gone);
     let handle = runtime.clone();
@@ -126,5 +130,57 @@ impl Vcc4Head<DuplexStream> {
             open_serial_stream(path, SERIAL_BAUD_RATE)?,
             config,
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serialport::TTYPort;
+
+    /// Through a pseudo-terminal pair: what the driver writes reaches the port, and what
+    /// the camera side writes reaches the driver. Real threads, so real (bounded) waits.
+    #[tokio::test]
+    async fn the_adapter_carries_bytes_both_ways() {
+        let (mut camera_side, mut host_side) = TTYPort::pair().expect("a pty pair");
+        host_side.set_timeout(READ_POLL).expect("timeout settable");
+        let mut stream = stream_of_port(Box::new(host_side)).expect("adapter starts");
+        let host_mode = [0xFF, 0x30, 0x30, 0x00, 0x90, 0x30, 0xEF];
+        stream.write_all(&host_mode).await.expect("pipe open");
+        camera_side
+            .set_timeout(Duration::from_secs(5))
+            .expect("timeout settable");
+        let received = tokio::task::spawn_blocking(move || {
+            let mut received = [0_u8; 7];
+            camera_side
+                .read_exact(&mut received)
+                .map(|()| (received, camera_side))
+        })
+        .await
+        .expect("reader thread ran");
+        let (received, mut camera_side) = received.expect("bytes reached the port");
+        assert_eq!(received, host_mode);
+
+        let ack = [0xFE, 0x30, 0x30, 0x30, 0x30, 0xEF];
+        camera_side.write_all(&ack).expect("pty writable");
+        let mut answer = [0_u8; 6];
+        tokio::time::timeout(Duration::from_secs(5), stream.read_exact(&mut answer))
+            .await
+            .expect("the answer arrives")
+            .expect("pipe open");
+        assert_eq!(answer, ack);
+    }
+
+    #[test]
+    fn a_missing_port_is_an_open_error() {
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .build()
+            .expect("runtime");
+        let _guard = runtime.enter();
+        let error =
+            open_serial_stream("/dev/no-such-vcc4", SERIAL_BAUD_RATE).expect_err("no such device");
+        assert!(
+            matches!(error, DriverError::Open { ref device, .. } if device == "/dev/no-such-vcc4")
+        );
     }
 }
