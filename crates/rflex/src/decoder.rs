@@ -287,9 +287,24 @@ impl Decoder {
                     }
                 }
             } else {
-                body[filled] = byte;
-                filled += 1;
-                index += 1;
+                // Copy the run of ordinary bytes up to the next escape at once, but never
+                // past one byte beyond the longest body the header allows, so that the
+                // length check below fires where it would byte by byte.
+                let most = if filled < HEADER_BYTES {
+                    HEADER_BYTES - filled
+                } else {
+                    HEADER_BYTES + usize::from(body[HEADER_BYTES - 1]) + 2 - filled
+                };
+                let rest = &bytes[index..];
+                let window = &rest[..rest.len().min(most)];
+                let run = window
+                    .iter()
+                    .position(|&b| b == ESCAPE)
+                    .unwrap_or(window.len());
+                body[filled..filled + run].copy_from_slice(&window[..run]);
+                filled += run;
+                index += run;
+                debug_assert!(byte != ESCAPE && run >= 1);
             }
             let announced = if filled > HEADER_BYTES - 1 {
                 usize::from(body[HEADER_BYTES - 1])

@@ -527,3 +527,41 @@ async fn a_closed_stream_marks_the_link_lost_and_shutdown_still_returns() {
     shutdown.cancel();
     assert_eq!(driver.await.unwrap(), Ok(()));
 }
+
+#[tokio::test(start_paused = true)]
+async fn a_state_channel_nobody_reads_ends_the_driver_safely() {
+    let mut rig = Rig::start("magellan-pro");
+    rig.skip_init().await;
+    let Rig {
+        mut controller,
+        state,
+        driver,
+        ..
+    } = rig;
+    drop(state);
+    let result = timeout(PATIENCE, driver).await.unwrap().unwrap();
+    assert_eq!(result, Err(DriverError::StateClosed));
+    // It still left the base braked.
+    let mut sent = Vec::new();
+    controller.read_to_end(&mut sent).await.unwrap();
+    assert!(sent.ends_with(&hex("1B 02 02 00 0B 00 09 1B 03")));
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_serial_port_that_cannot_be_opened_at_start_is_an_error() {
+    let profile = RflexProfile::load("magellan-pro").unwrap();
+    let (state, _state_receiver) = watch::channel(RobotState::for_profile(&profile.robot));
+    let (_commands, command_receiver) = watch::channel(None);
+    let link = BaseLink {
+        state,
+        commands: command_receiver,
+        clock: RunClock::start(),
+        shutdown: CancellationToken::new(),
+    };
+    let driver = RflexBase::serial(profile, "/dev/mage-no-such-port");
+    let result = driver.run(link).await;
+    assert!(
+        matches!(&result, Err(DriverError::Open { device, .. }) if device == "/dev/mage-no-such-port"),
+        "{result:?}"
+    );
+}
