@@ -582,20 +582,6 @@ impl Command {
         }
     }
 
-    /// True for the type-2 commands whose acceptance starts an operation that ends later
-    /// (and may be announced by a termination notification).
-    #[must_use]
-    pub const fn starts_an_operation(&self) -> bool {
-        matches!(
-            self,
-            Self::CameraPower { .. }
-                | Self::PedestalInitialise(_)
-                | Self::Home
-                | Self::PanTiltAbsolute { .. }
-                | Self::ZoomPosition { .. }
-        )
-    }
-
     /// Types the answer to this command: the camera's refusal, or what it reported.
     pub fn interpret(&self, answer: &Answer) -> Result<Reply, AnswerError> {
         if let Some(rejection) = answer.flags.rejection() {

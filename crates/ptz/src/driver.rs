@@ -224,6 +224,10 @@ where
                     // lost its initialisation: host mode and the start-up mend both.
                     warn!("VC-C4 mode error: re-entering host mode");
                     needs_start_up = true;
+                    // Should the mode error persist, do not hammer the line.
+                    if self.pause(self.config.busy_retry_delay).await.is_err() {
+                        break;
+                    }
                 }
                 Err(Fault::Rejected(rejection)) => {
                     warn!(%rejection, "VC-C4 refused a command; pausing");
