@@ -90,7 +90,7 @@ impl BaseDriver for RflexBase {
             Source::Serial { path } => Some(path.clone()),
             Source::Stream(_) => None,
         };
-        let mut stream: Box<dyn ByteStream> = match source {
+        let first_stream: Box<dyn ByteStream> = match source {
             Source::Stream(stream) => stream.ok_or_else(|| {
                 DriverError::Config("the driver's stream was already used".to_owned())
             })?,
@@ -103,11 +103,12 @@ impl BaseDriver for RflexBase {
                 })?)
             }
         };
+        let mut stream = Some(first_stream);
         let mut session = Session::new(profile, link);
         session.publish_health();
-        loop {
+        while let Some(current) = stream.as_mut() {
             match session
-                .run_connected(stream.as_mut(), reopen_path.is_some())
+                .run_connected(current.as_mut(), reopen_path.is_some())
                 .await
             {
                 Ended::Shutdown => return Ok(()),
@@ -115,20 +116,22 @@ impl BaseDriver for RflexBase {
                 Ended::Lost => {}
             }
             session.link_lost();
-            let Some(path) = &reopen_path else {
+            // Let go of the old port before opening it again: the port is opened
+            // exclusively, and its pump threads end once the driver's end is gone.
+            stream = None;
+            if let Some(path) = &reopen_path {
+                stream = session
+                    .reopen(path)
+                    .await
+                    .map(|reopened| Box::new(reopened) as Box<dyn ByteStream>);
+            } else {
                 tracing::warn!("rflex stream ended; it cannot be reopened");
                 session.link.shutdown.cancelled().await;
-                session.mark_shut_down();
-                return Ok(());
-            };
-            match session.reopen(path).await {
-                Some(reopened) => stream = Box::new(reopened),
-                None => {
-                    session.mark_shut_down();
-                    return Ok(());
-                }
             }
         }
+        // Shutdown came while the link was down: there is no device to leave safe.
+        session.mark_shut_down();
+        Ok(())
     }
 }
 
