@@ -13,6 +13,11 @@ use tokio::time::MissedTickBehavior;
 ///
 /// The true pose goes to the [`GroundTruth`] channel returned by [`SimBase::new`], never
 /// into the state vector.
+///
+/// [`BaseDriver::run`] returns `Ok(())` on `link.shutdown` after stopping the motors,
+/// [`DriverError::Config`] at start for a configuration that cannot work (a start pose
+/// in a wall, a bad parameter), and [`DriverError::StateClosed`] once nobody holds a
+/// receiver of the state channel.
 #[derive(Debug)]
 pub struct SimBase {
     world: Arc<World>,
