@@ -205,35 +205,8 @@ impl Session {
                     self.run_shutdown_sequence(stream).await;
                     return Ended::Shutdown;
                 }
-                read = stream.read(&mut buffer) => match read {
-                    Ok(0) => {
-                        tracing::warn!("rflex stream closed");
-                        return Ended::Lost;
-                    }
-                    Err(error) => {
-                        tracing::warn!(%error, "rflex read failed");
-                        return Ended::Lost;
-                    }
-                    Ok(count) => {
-                        if self.take_bytes(&buffer[..count]) {
-                            silence_deadline = Instant::now() + silence;
-                        }
-                    }
-                },
-                () = sleep_until(silence_deadline) => {
-                    tracing::warn!(?silence, "no frame from the rflex");
-                    if reopenable {
-                        return Ended::Lost;
-                    }
-                    // A caller's stream cannot be reopened, but the controller behind it
-                    // may have restarted and forgotten its streams: ask again, less often
-                    // each time.
-                    self.link_lost();
-                    if self.send_sequence(stream, &self.init_sequence()).await.is_err() {
-                        return Ended::Lost;
-                    }
-                    silence_deadline = Instant::now() + self.next_backoff();
-                }
+                // Timers and commands come before reading, so that a line that is never
+                // quiet cannot starve the watchdog of velocity pairs.
                 changed = self.link.commands.changed(), if !self.commands_closed => {
                     if changed.is_err() {
                         self.commands_closed = true;
@@ -262,6 +235,35 @@ impl Session {
                     if send(stream, &[Command::SystemStatusRequest]).await.is_err() {
                         return Ended::Lost;
                     }
+                }
+                read = stream.read(&mut buffer) => match read {
+                    Ok(0) => {
+                        tracing::warn!("rflex stream closed");
+                        return Ended::Lost;
+                    }
+                    Err(error) => {
+                        tracing::warn!(%error, "rflex read failed");
+                        return Ended::Lost;
+                    }
+                    Ok(count) => {
+                        if self.take_bytes(&buffer[..count]) {
+                            silence_deadline = Instant::now() + silence;
+                        }
+                    }
+                },
+                () = sleep_until(silence_deadline) => {
+                    tracing::warn!(?silence, "no frame from the rflex");
+                    if reopenable {
+                        return Ended::Lost;
+                    }
+                    // A caller's stream cannot be reopened, but the controller behind it
+                    // may have restarted and forgotten its streams: ask again, less often
+                    // each time.
+                    self.link_lost();
+                    if self.send_sequence(stream, &self.init_sequence()).await.is_err() {
+                        return Ended::Lost;
+                    }
+                    silence_deadline = Instant::now() + self.next_backoff();
                 }
             }
         }
