@@ -81,6 +81,55 @@ fn sonar_update(c: &mut Criterion) {
     group.finish();
 }
 
+/// The map schema's real workload: whole rings of 16 sonars entered from one robot pose
+/// at a time, the robot moving along a path, so consecutive readings share cache lines.
+fn sonar_ring(c: &mut Criterion) {
+    let profile = mage_robot::RobotProfile::magellan_pro();
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let readings: Vec<(Pose2D, f64)> = (0..16)
+        .flat_map(|step| {
+            let robot = Pose2D::new(
+                0.2 * f64::from(step),
+                0.05 * f64::from(step),
+                0.1 * f64::from(step),
+            );
+            let ranges: Vec<f64> = (0..profile.sonar.len())
+                .map(|_| rng.random_range(0.3..3.0))
+                .collect();
+            profile
+                .sonar
+                .iter()
+                .zip(ranges)
+                .map(move |(transducer, range_m)| (robot.compose(&transducer.as_pose()), range_m))
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    let mut group = c.benchmark_group("sonar_ring");
+    let mut scratch = grid(true);
+    let cells: usize = readings
+        .iter()
+        .map(|(pose, range_m)| {
+            scratch
+                .enter_beam(BeamKind::Sonar, pose, Some(*range_m))
+                .expect("valid reading")
+        })
+        .sum();
+    group.throughput(Throughput::Elements(cells as u64));
+    let mut optimized = grid(true);
+    group.bench_function("optimized/gradient", |b| {
+        b.iter(|| {
+            for (pose, range_m) in &readings {
+                black_box(
+                    optimized
+                        .enter_beam(BeamKind::Sonar, pose, Some(*range_m))
+                        .ok(),
+                );
+            }
+        });
+    });
+    group.finish();
+}
+
 fn corridor(c: &mut Criterion) {
     let mut map = grid(true);
     // A mapped grid: free space and arcs around the middle, as after some exploring.
@@ -126,5 +175,5 @@ fn corridor(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, sonar_update, corridor);
+criterion_group!(benches, sonar_update, sonar_ring, corridor);
 criterion_main!(benches);

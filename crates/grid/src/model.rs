@@ -178,13 +178,19 @@ pub(crate) fn units_to_probability(units: i8) -> f64 {
     1.0 / (1.0 + (-nats).exp())
 }
 
-/// The cells of a beam at one heading, nearest first.
+/// The cells of a beam at one heading, in bands of distance, nearest band first; within
+/// a band, row by row. (Sorting strictly by distance would make consecutive cells hop
+/// between grid rows; bands keep neighbouring cells on the same cache lines, and an update
+/// filters the cells of its last band by distance.)
 #[derive(Debug)]
 struct Stencil {
     entries: Vec<StencilEntry>,
-    /// `ends[d]`: how many entries lie in distance bins `0..=d`.
-    ends: Vec<u32>,
+    /// `band_ends[b]`: how many entries lie in bands `0..=b`.
+    band_ends: Vec<u32>,
 }
+
+/// Distance bins per stencil band.
+const BAND_BINS: usize = 8;
 
 /// One cell of a stencil: its offset from the transducer's cell, and its table index
 /// (distance bin in the high bits, angle bin in the low ones).
@@ -217,10 +223,17 @@ pub(crate) struct CellsMut<'a> {
 impl CellsMut<'_> {
     #[inline]
     fn add(&mut self, index: usize, delta: i8) {
-        if let Some(cell) = self.cells.get_mut(index) {
-            let sum = i16::from(*cell) + i16::from(delta);
-            *cell = sum.clamp(self.min_units, self.max_units) as i8;
-        }
+        add_clamped(self.cells, index, delta, self.min_units, self.max_units);
+    }
+}
+
+/// Adds `delta` to a cell, clamped. `max`/`min` rather than `clamp`, which would check
+/// `min <= max` on every call of the hot loop.
+#[inline]
+fn add_clamped(cells: &mut [i8], index: usize, delta: i8, min_units: i16, max_units: i16) {
+    if let Some(cell) = cells.get_mut(index) {
+        let sum = i16::from(*cell) + i16::from(delta);
+        *cell = sum.max(min_units).min(max_units) as i8;
     }
 }
 
@@ -425,19 +438,19 @@ impl BeamTables {
                 }
             }
         }
-        cells.sort_by_key(|(distance_bin, entry)| (*distance_bin, entry.dy, entry.dx));
-        let mut ends = vec![0_u32; self.distance_bins];
+        cells.sort_by_key(|(distance_bin, entry)| (*distance_bin / BAND_BINS, entry.dy, entry.dx));
+        let mut band_ends = vec![0_u32; self.distance_bins.div_ceil(BAND_BINS)];
         for (distance_bin, _) in &cells {
-            ends[*distance_bin] += 1;
+            band_ends[*distance_bin / BAND_BINS] += 1;
         }
         let mut running = 0_u32;
-        for end in &mut ends {
+        for end in &mut band_ends {
             running += *end;
             *end = running;
         }
         Stencil {
             entries: cells.into_iter().map(|(_, entry)| entry).collect(),
-            ends,
+            band_ends,
         }
     }
 
@@ -460,9 +473,11 @@ impl BeamTables {
         let count = beam
             .end_bin
             .checked_sub(1)
-            .and_then(|last| stencil.ends.get(last))
+            .and_then(|last| stencil.band_ends.get(last / BAND_BINS))
             .map_or(0, |end| *end as usize);
         let entries = &stencil.entries[..count.min(stencil.entries.len())];
+        // Table indices carry the distance bin in their high bits.
+        let limit = (beam.end_bin << ANGLE_BITS).min(usize::from(u16::MAX) + 1);
         let deltas = self.row(beam.table_row);
         let quarter = beam.heading_bin / QUARTER_BINS;
         let width = grid.geometry.width_cells as i64;
@@ -481,15 +496,25 @@ impl BeamTables {
                 _ => (-width, 1),
             };
             let base = beam.row * width + beam.column;
+            let (min_units, max_units) = (grid.min_units, grid.max_units);
+            let cells = &mut *grid.cells;
+            let mut touched = 0;
             for entry in entries {
+                if usize::from(entry.index) >= limit {
+                    continue;
+                }
                 let index = base + i64::from(entry.dx) * x_stride + i64::from(entry.dy) * y_stride;
                 let delta = deltas.get(usize::from(entry.index)).copied().unwrap_or(0);
-                grid.add(index as usize, delta);
+                add_clamped(cells, index as usize, delta, min_units, max_units);
+                touched += 1;
             }
-            entries.len()
+            touched
         } else {
             let mut touched = 0;
             for entry in entries {
+                if usize::from(entry.index) >= limit {
+                    continue;
+                }
                 let (ox, oy) = rotate_quarters(i64::from(entry.dx), i64::from(entry.dy), quarter);
                 let (column, row) = (beam.column + ox, beam.row + oy);
                 if (0..width).contains(&column) && (0..height).contains(&row) {
@@ -645,18 +670,18 @@ mod tests {
     }
 
     #[test]
-    fn every_stencil_is_sorted_by_distance_and_stays_in_the_cone() {
+    fn every_stencil_is_sorted_by_distance_band() {
         let tables = BeamTables::new(BeamModel::sonar(), 0.05, 3.0, 3.0).expect("valid");
         for quarter_bin in [0, 17, 45, 89] {
             let stencil = tables.stencil(quarter_bin);
             let mut last = 0;
             for entry in &stencil.entries {
-                let distance_bin = usize::from(entry.index) >> ANGLE_BITS;
-                assert!(distance_bin >= last);
-                last = distance_bin;
+                let band = (usize::from(entry.index) >> ANGLE_BITS) / BAND_BINS;
+                assert!(band >= last);
+                last = band;
             }
             assert_eq!(
-                *stencil.ends.last().expect("bins") as usize,
+                *stencil.band_ends.last().expect("bands") as usize,
                 stencil.entries.len()
             );
         }
