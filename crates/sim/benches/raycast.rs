@@ -2,6 +2,11 @@
 //!
 //! `cast_ray` reports throughput in rays per second; `sim_tick` the time of one tick
 //! (one sonar firing; 32 ticks make a simulated second).
+//!
+//! Measured 2026-12-13 on the shared 2-core machine while other builds ran (load ≈ 7),
+//! so these are upper bounds on the time: hicks 5 m rays 4.2 M/s, 0.5 m rays 10.9 M/s;
+//! lab 5 m 2.9 M/s, 0.5 m 11.4 M/s; one tick 1.66 µs (≈ 53 µs per simulated second;
+//! 1.17 µs by CPU time over 200 000 ticks).
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use mage_robot::{MotionCommand, RobotState};
