@@ -143,6 +143,45 @@ fn the_ir_ring_is_skipped_only_where_no_beam_can_reach_a_wall() {
 }
 
 #[test]
+fn the_sonar_barely_sees_a_chair_leg() {
+    // A 2.5 cm leg 2 m ahead in an open 30 m room: across the headings that put it in
+    // the front cone, only the few that line a ray up with it hear it.
+    let resolution_m = 0.02;
+    let cells_across = 1500;
+    let mut cells = vec![Cell::Free; cells_across * cells_across];
+    let leg = (15.2 / resolution_m) as usize;
+    cells[leg * cells_across + leg] = Cell::Occupied;
+    cells[leg * cells_across + leg + 1] = Cell::Occupied;
+    let world = Arc::new(
+        World::from_cells(
+            "leg",
+            resolution_m,
+            Pose2D::identity(),
+            cells_across,
+            cells_across,
+            cells,
+            None,
+        )
+        .unwrap(),
+    );
+    let config = quiet_sonar(SimConfig::new(12, Pose2D::new(13.0, 15.21, 0.0)));
+    let mut simulation = Simulation::new(world, config).unwrap();
+    let headings = 55_u32;
+    let heard = (0..headings)
+        .filter(|k| {
+            let heading = (f64::from(*k) - 27.0).to_radians();
+            simulation.pose = Pose2D::new(13.0, 15.21, heading);
+            simulation.fire_sonar(FRONT).is_some()
+        })
+        .count();
+    assert!(heard >= 1, "never heard");
+    assert!(
+        heard * 3 < headings as usize,
+        "heard at {heard} of {headings} headings"
+    );
+}
+
+#[test]
 fn false_echoes_are_a_few_per_hundred() {
     let world = open_room(30.0, 0.05);
     // Facing an open 25 m of room: every echo heard is a false one.

@@ -649,6 +649,37 @@ mod tests {
     }
 
     #[test]
+    fn a_diagonal_wall_has_a_diagonal_normal() {
+        // Everything above the line y = x (in cells) is wall: a 45° staircase.
+        let size = 200;
+        let cells = (0..size * size)
+            .map(|index| {
+                if index / size > index % size {
+                    Cell::Occupied
+                } else {
+                    Cell::Free
+                }
+            })
+            .collect();
+        let world =
+            World::from_cells("d", 0.05, Pose2D::identity(), size, size, cells, None).unwrap();
+        // From (6, 3) the wall's normal points to (1, −1): straight at it is 3π/4.
+        let head_on = world
+            .cast_ray(6.0, 3.0, 3.0 * PI / 4.0, 10.0)
+            .expect("wall");
+        assert!(
+            (head_on.distance_m - 3.0 / SQRT_2).abs() < 0.05,
+            "{head_on:?}"
+        );
+        assert!(head_on.incidence_rad < 10_f64.to_radians(), "{head_on:?}");
+        let oblique = world.cast_ray(6.0, 3.0, FRAC_PI_2, 10.0).expect("wall");
+        assert!(
+            (oblique.incidence_rad - PI / 4.0).abs() < 10_f64.to_radians(),
+            "{oblique:?}"
+        );
+    }
+
+    #[test]
     fn outside_the_map_is_wall() {
         let world = boxed(10, 10, 0.1);
         assert!(world.is_occupied_at(-0.5, 0.5));
