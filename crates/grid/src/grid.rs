@@ -518,7 +518,13 @@ mod beam_tests {
 
     #[test]
     fn a_reading_empties_the_wedge_and_marks_the_arc() {
-        let mut grid = grid_with(small());
+        let mut grid = grid_with(GridConfig {
+            sonar: BeamModel {
+                angular_gradient: true,
+                ..BeamModel::sonar()
+            },
+            ..small()
+        });
         let cells = grid
             .enter_beam(BeamKind::Sonar, &Pose2D::new(0.01, 0.01, 0.0), Some(2.0))
             .expect("valid");
@@ -539,7 +545,7 @@ mod beam_tests {
         );
         let arc_axis = at_polar(&grid, 2.0, 0.0);
         let arc_edge = at_polar(&grid, 2.0, 22.0);
-        assert!(arc_axis > 0.65, "{arc_axis}");
+        assert!(arc_axis > 0.54, "{arc_axis}");
         assert!(arc_edge > 0.5 && arc_edge < arc_axis, "{arc_edge}");
         for (range_m, bearing_deg) in [(2.3, 0.0), (1.0, 35.0), (1.0, -35.0), (1.0, 180.0)] {
             let p = at_polar(&grid, range_m, bearing_deg);
@@ -564,7 +570,7 @@ mod beam_tests {
             .expect("valid");
         let axis = at_polar(&grid, 2.0, 0.0);
         let edge = at_polar(&grid, 2.0, 22.0);
-        assert!(axis > 0.65 && (axis - edge).abs() < 0.02, "{axis} {edge}");
+        assert!(axis > 0.54 && (axis - edge).abs() < 0.02, "{axis} {edge}");
     }
 
     #[test]
@@ -639,7 +645,7 @@ mod beam_tests {
             .enter_range_pair(&robot, &sonar, Some(1.5), &infrared, None)
             .expect("valid");
         assert!(matches!(entered, Entered::Sonar { range_m, .. } if range_m == 1.5));
-        assert!(grid.probability_at(1.7, 0.0).expect("inside") > 0.65);
+        assert!(grid.probability_at(1.7, 0.0).expect("inside") > 0.53);
         // Neither hears anything: skipped by default...
         let entered = grid
             .enter_range_pair(&robot, &sonar, None, &infrared, None)

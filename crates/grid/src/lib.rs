@@ -75,8 +75,11 @@
 //! let profile = RobotProfile::magellan_pro();
 //! let start = Pose2D::new(0.0, 0.0, 0.0);
 //! let mut grid = EvidenceGrid::new(&GridConfig::default(), &start)?;
-//! // The front sonar (index 11) hears a wall 2 m ahead of the transducer.
-//! grid.enter_sonar(&start, &profile.sonar[11], Some(2.0))?;
+//! // The front sonar (index 11) hears a wall 2 m ahead of the transducer, five times:
+//! // one reading is weak evidence, several add up.
+//! for _ in 0..5 {
+//!     grid.enter_sonar(&start, &profile.sonar[11], Some(2.0))?;
+//! }
 //! grid.enter_footprint(&start, profile.body_radius_m);
 //! assert!(grid.probability_at(2.2, 0.0).unwrap() > 0.65); // the wall
 //! assert!(grid.probability_at(1.0, 0.0).unwrap() < 0.5); // free space before it

@@ -52,20 +52,24 @@ pub struct BeamModel {
 
 impl BeamModel {
     /// The Magellan Pro's Polaroid-type sonar: a 55° cone (the robot profile's
-    /// `sonar_spec.cone_rad`), a 10 cm arc tolerance.
+    /// `sonar_spec.cone_rad`), a 10 cm arc tolerance, and *no* angular gradient.
     ///
-    /// The angular gradient is on: in this implementation it costs nothing measurable
-    /// (the table absorbs it; see the crate's front page for the figures), and it keeps
-    /// the cone's edges, where a sonar rarely hears anything, from writing full-strength
-    /// walls.
+    /// Chosen by measurement (`examples/gradient_quality.rs`: a simulated robot driven
+    /// three times round a box in a 6 × 4 m room, nearest echo over the cone, ±2 cm
+    /// noise). Without the gradient the maps were as good or slightly better (coverage
+    /// 0.82 vs 0.79, wall precision 0.70 vs 0.65, recall 0.98 vs 0.96, log loss 1.04 vs
+    /// 1.11 bits) and the update about a third faster, as the paper found (3.8.1). The
+    /// weak evidence per reading (0.25 empty, 0.55 occupied) is what the same experiment
+    /// favoured: a 55° cone's arc claims far more cells than hold the echo, and stronger
+    /// arcs thickened walls into the free space (precision 0.43 at 0.35 / 0.70).
     #[must_use]
     pub fn sonar() -> Self {
         Self {
             cone_rad: 55.0_f64.to_radians(),
             range_tolerance_m: 0.10,
-            empty_probability: 0.35,
-            occupied_probability: 0.70,
-            angular_gradient: true,
+            empty_probability: 0.25,
+            occupied_probability: 0.55,
+            angular_gradient: false,
         }
     }
 
@@ -623,7 +627,10 @@ mod tests {
 
     #[test]
     fn the_gradient_weakens_the_edges_of_the_cone() {
-        let with = BeamModel::sonar();
+        let with = BeamModel {
+            angular_gradient: true,
+            ..BeamModel::sonar()
+        };
         let without = BeamModel {
             angular_gradient: false,
             ..with
@@ -632,7 +639,10 @@ mod tests {
         let axis_with = with.cell_probability(Some(2.0), 3.0, 2.0, 0.0);
         let edge_with = with.cell_probability(Some(2.0), 3.0, 2.0, edge);
         let edge_without = without.cell_probability(Some(2.0), 3.0, 2.0, edge);
-        assert!(edge_with < axis_with - 0.1);
+        assert!(
+            edge_with - 0.5 < 0.5 * (axis_with - 0.5),
+            "{edge_with} vs {axis_with}"
+        );
         assert!((edge_without - axis_with).abs() < 1e-12);
     }
 
