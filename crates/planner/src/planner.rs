@@ -1,0 +1,392 @@
+//! The planner task: runs a mission phase by phase, acting only through the period table
+//! and the goal.
+
+use crate::mission::{Mission, Mode, Phase, PhaseEnd};
+use mage_robot::{RunClock, Stamp};
+use mage_schema::{GoalRequest, MiddleSymbols, PeriodTable, Waypoint, names};
+use tokio::sync::watch;
+use tokio_util::sync::CancellationToken;
+
+/// How the planner turns modes into period tables.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlannerConfig {
+    /// The periods of explore: the paper's table restricted to the schemas that exist,
+    /// with the user's overrides. Its names are the schemas that exist; the planner never
+    /// writes any other name.
+    pub base_periods: PeriodTable,
+    /// Where the run started, in the map frame: return-home's goal.
+    pub home: Waypoint,
+    /// The goalpoint period of goto and return-home when the base table has goalpoint
+    /// off (the paper's table does: it only wandered).
+    pub goalpoint_period_ms: u64,
+    /// The landmark schema's period while surveying.
+    pub survey_landmark_period_ms: u64,
+}
+
+impl PlannerConfig {
+    /// A configuration for the schemas in `base_periods`, starting at `home`.
+    #[must_use]
+    pub fn new(base_periods: PeriodTable, home: Waypoint) -> Self {
+        Self {
+            base_periods,
+            home,
+            goalpoint_period_ms: 500,
+            survey_landmark_period_ms: 50,
+        }
+    }
+
+    /// The period table of `mode`.
+    ///
+    /// - explore: the base table with goalpoint off;
+    /// - survey: the motion schemas (wander, stalled, goalpoint) off, `lm` at
+    ///   `survey_landmark_period_ms`, the rest as in the base;
+    /// - goto, return-home: wander off, goalpoint on, the rest (boredom escapes included)
+    ///   as in the base.
+    #[must_use]
+    pub fn periods_for(&self, mode: &Mode) -> PeriodTable {
+        let mut table = self.base_periods.clone();
+        let mut set = |name: &str, period_ms: u64| {
+            if table.contains(name) {
+                table.set(name, period_ms);
+            }
+        };
+        match mode {
+            Mode::Explore => set(names::GOALPOINT, 0),
+            Mode::Survey => {
+                for name in names::MOTION {
+                    set(name, 0);
+                }
+                set(names::LANDMARK, self.survey_landmark_period_ms);
+            }
+            Mode::Goto(_) | Mode::ReturnHome => {
+                let base_goalpoint_ms = self.base_periods.period_ms(names::GOALPOINT);
+                let goalpoint_ms = if base_goalpoint_ms > 0 {
+                    base_goalpoint_ms
+                } else {
+                    self.goalpoint_period_ms
+                };
+                set(names::WANDER, 0);
+                set(names::GOALPOINT, goalpoint_ms);
+            }
+        }
+        table
+    }
+
+    fn goal_of(&self, mode: &Mode) -> Option<Waypoint> {
+        match mode {
+            Mode::Goto(point) => Some(*point),
+            Mode::ReturnHome => Some(self.home),
+            Mode::Explore | Mode::Survey => None,
+        }
+    }
+}
+
+/// The channels the planner writes and reads. It holds no other handle on the robot.
+#[derive(Debug)]
+pub struct PlannerLinks {
+    pub periods: watch::Sender<PeriodTable>,
+    pub goals: watch::Sender<GoalRequest>,
+    /// The middle layer's symbols (goal status).
+    pub symbols: watch::Receiver<MiddleSymbols>,
+    pub clock: RunClock,
+}
+
+/// A mission the schemas that exist cannot carry out.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum PlannerError {
+    #[error("phase {number} ({mode}) needs the `{schema}` schema, which this run does not have")]
+    MissingSchema {
+        number: usize,
+        mode: String,
+        schema: &'static str,
+    },
+}
+
+/// What happened in one phase.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PhaseRecord {
+    pub mode: String,
+    pub started_s: f64,
+    pub ended_s: f64,
+    /// "duration elapsed", "goal reached", "timed out", "run ended" or "middle layer ended".
+    pub outcome: String,
+}
+
+/// The mode in force, for the bin to log.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct CurrentMode {
+    /// The phase number, from 1; `None` before the mission and after it.
+    pub phase_number: Option<usize>,
+    /// The mode, as written in the mission; "idle" before it, "done" after it.
+    pub mode: String,
+    pub since: Stamp,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Outcome {
+    DurationElapsed,
+    GoalReached,
+    TimedOut,
+    RunEnded,
+    MiddleLayerEnded,
+}
+
+impl Outcome {
+    const fn describe(self) -> &'static str {
+        match self {
+            Self::DurationElapsed => "duration elapsed",
+            Self::GoalReached => "goal reached",
+            Self::TimedOut => "timed out",
+            Self::RunEnded => "run ended",
+            Self::MiddleLayerEnded => "middle layer ended",
+        }
+    }
+
+    /// True if the mission cannot go on after this.
+    const fn is_final(self) -> bool {
+        matches!(self, Self::RunEnded | Self::MiddleLayerEnded)
+    }
+}
+
+/// The top layer: a purely symbolic state machine over the phases of a [`Mission`].
+///
+/// It never sends a motor command and never touches a driver: at each phase it writes the
+/// mode's period table ([`PlannerConfig::periods_for`]) and goal, then waits for the
+/// phase's end (its length, arrival, a timeout, or the run's end). After the last phase
+/// it turns every schema off, withdraws the goal and returns, so that the bin can end
+/// the run.
+#[derive(Debug)]
+pub struct Planner {
+    mission: Mission,
+    config: PlannerConfig,
+    links: PlannerLinks,
+    mode_sender: watch::Sender<CurrentMode>,
+}
+
+impl Planner {
+    /// A planner for `mission`.
+    ///
+    /// # Errors
+    /// A goto or return-home phase when the base table has no goalpoint schema.
+    pub fn new(
+        mission: Mission,
+        config: PlannerConfig,
+        links: PlannerLinks,
+    ) -> Result<Self, PlannerError> {
+        for (index, phase) in mission.phases.iter().enumerate() {
+            if phase.mode.has_goal() && !config.base_periods.contains(names::GOALPOINT) {
+                return Err(PlannerError::MissingSchema {
+                    number: index + 1,
+                    mode: phase.mode.to_string(),
+                    schema: names::GOALPOINT,
+                });
+            }
+        }
+        let (mode_sender, _) = watch::channel(CurrentMode {
+            phase_number: None,
+            mode: "idle".to_owned(),
+            since: Stamp::ZERO,
+        });
+        Ok(Self {
+            mission,
+            config,
+            links,
+            mode_sender,
+        })
+    }
+
+    /// The mode in force, as it changes.
+    #[must_use]
+    pub fn mode(&self) -> watch::Receiver<CurrentMode> {
+        self.mode_sender.subscribe()
+    }
+
+    /// Runs the mission until its last phase ends or `shutdown` is cancelled, and returns
+    /// what happened in each phase begun.
+    pub async fn run(mut self, shutdown: CancellationToken) -> Vec<PhaseRecord> {
+        let mut records = Vec::with_capacity(self.mission.phases.len());
+        let mut goal_id = self.links.goals.borrow().id;
+        let phases = std::mem::take(&mut self.mission.phases);
+        for (index, phase) in phases.iter().enumerate() {
+            let started = self.links.clock.now();
+            let mode = phase.mode.to_string();
+            goal_id += 1;
+            let waypoints = self.config.goal_of(&phase.mode).into_iter().collect();
+            self.links.goals.send_replace(GoalRequest {
+                id: goal_id,
+                waypoints,
+            });
+            self.links
+                .periods
+                .send_replace(self.config.periods_for(&phase.mode));
+            self.mode_sender.send_replace(CurrentMode {
+                phase_number: Some(index + 1),
+                mode: mode.clone(),
+                since: started,
+            });
+            tracing::info!(phase = index + 1, %mode, at_s = started.as_secs_f64(), "phase begins");
+
+            let outcome = self.wait_for_end(phase, started, goal_id, &shutdown).await;
+            let ended = self.links.clock.now();
+            tracing::info!(
+                phase = index + 1,
+                %mode,
+                at_s = ended.as_secs_f64(),
+                outcome = outcome.describe(),
+                "phase ends"
+            );
+            records.push(PhaseRecord {
+                mode,
+                started_s: started.as_secs_f64(),
+                ended_s: ended.as_secs_f64(),
+                outcome: outcome.describe().to_owned(),
+            });
+            if outcome.is_final() {
+                return records;
+            }
+        }
+        self.links.periods.send_modify(PeriodTable::turn_all_off);
+        self.links.goals.send_replace(GoalRequest {
+            id: goal_id + 1,
+            waypoints: Vec::new(),
+        });
+        self.mode_sender.send_replace(CurrentMode {
+            phase_number: None,
+            mode: "done".to_owned(),
+            since: self.links.clock.now(),
+        });
+        tracing::info!("mission complete");
+        records
+    }
+
+    async fn wait_for_end(
+        &mut self,
+        phase: &Phase,
+        started: Stamp,
+        goal_id: u64,
+        shutdown: &CancellationToken,
+    ) -> Outcome {
+        let (deadline, on_deadline) = match phase.end {
+            PhaseEnd::After(length) => (Some(started + length), Outcome::DurationElapsed),
+            PhaseEnd::Arrival { timeout } => (timeout.map(|t| started + t), Outcome::TimedOut),
+            PhaseEnd::RunEnd => (None, Outcome::RunEnded),
+        };
+        let deadline = deadline.map(|stamp| self.links.clock.instant_of(stamp));
+        let awaits_goal = phase.mode.has_goal();
+        let symbols = &mut self.links.symbols;
+        tokio::select! {
+            biased;
+            () = shutdown.cancelled() => Outcome::RunEnded,
+            reached = symbols.wait_for(|symbols| symbols.reached(goal_id)), if awaits_goal => {
+                match reached {
+                    Ok(_) => Outcome::GoalReached,
+                    Err(_) => Outcome::MiddleLayerEnded,
+                }
+            }
+            () = sleep_until_or_forever(deadline) => on_deadline,
+        }
+    }
+}
+
+async fn sleep_until_or_forever(deadline: Option<tokio::time::Instant>) {
+    match deadline {
+        Some(deadline) => tokio::time::sleep_until(deadline).await,
+        None => std::future::pending().await,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn existing() -> PlannerConfig {
+        PlannerConfig::new(
+            PeriodTable::paper_default().restricted_to(&[
+                names::WANDER,
+                names::STALLED,
+                names::GOALPOINT,
+            ]),
+            Waypoint::new(0.0, 0.0),
+        )
+    }
+
+    #[test]
+    fn explore_runs_wander_and_boredom_at_the_papers_periods() {
+        let table = existing().periods_for(&Mode::Explore);
+        assert_eq!(
+            table.iter().collect::<Vec<_>>(),
+            [("goalpoint", 0), ("stalled", 2000), ("wander", 1000)]
+        );
+        let full = PlannerConfig::new(PeriodTable::paper_default(), Waypoint::default());
+        assert_eq!(
+            full.periods_for(&Mode::Explore),
+            PeriodTable::paper_default()
+        );
+    }
+
+    #[test]
+    fn survey_stops_motion_and_looks_for_landmarks_when_it_can() {
+        let table = existing().periods_for(&Mode::Survey);
+        assert!(table.iter().all(|(_, period)| period == 0), "{table:?}");
+        assert!(
+            !table.contains(names::LANDMARK),
+            "never names a schema that does not exist"
+        );
+        let full = PlannerConfig::new(PeriodTable::paper_default(), Waypoint::default());
+        let table = full.periods_for(&Mode::Survey);
+        assert_eq!(table.period_ms(names::LANDMARK), 50);
+        assert_eq!(table.period_ms(names::MAP), 300);
+        assert_eq!(table.period_ms(names::WANDER), 0);
+    }
+
+    #[test]
+    fn goto_swaps_wander_for_goalpoint() {
+        for mode in [Mode::Goto(Waypoint::new(1.0, 2.0)), Mode::ReturnHome] {
+            let table = existing().periods_for(&mode);
+            assert_eq!(table.period_ms(names::WANDER), 0);
+            assert_eq!(table.period_ms(names::GOALPOINT), 500);
+            assert_eq!(table.period_ms(names::STALLED), 2000);
+        }
+        let mut config = existing();
+        config.base_periods.set(names::GOALPOINT, 200);
+        assert_eq!(
+            config
+                .periods_for(&Mode::ReturnHome)
+                .period_ms(names::GOALPOINT),
+            200
+        );
+        assert_eq!(
+            config
+                .periods_for(&Mode::Explore)
+                .period_ms(names::GOALPOINT),
+            0
+        );
+    }
+
+    #[test]
+    fn a_goal_mission_needs_the_goalpoint_schema() {
+        let (periods, _) = watch::channel(PeriodTable::new());
+        let (goals, _) = watch::channel(GoalRequest::default());
+        let (_, symbols) = watch::channel(MiddleSymbols::default());
+        let links = PlannerLinks {
+            periods,
+            goals,
+            symbols,
+            clock: RunClock::start(),
+        };
+        let config = PlannerConfig::new(
+            PeriodTable::paper_default().restricted_to(&[names::WANDER]),
+            Waypoint::default(),
+        );
+        let mission = Mission::parse("explore:1m,return-home").expect("valid");
+        let error = Planner::new(mission, config, links).expect_err("no goalpoint");
+        assert_eq!(
+            error,
+            PlannerError::MissingSchema {
+                number: 2,
+                mode: "return-home".into(),
+                schema: "goalpoint"
+            }
+        );
+    }
+}

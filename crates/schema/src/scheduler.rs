@@ -1,0 +1,606 @@
+//! The scheduler: one tokio task that runs every schema at the period the table gives it.
+
+use crate::blackboard::{Blackboard, Goal, GoalRequest, MiddleSymbols};
+use crate::combine::{Combination, PostedBias, combine};
+use crate::period::{PeriodError, PeriodTable};
+use crate::schema::{Schema, SchemaContext};
+use hdrhistogram::Histogram;
+use mage_robot::{MotorBias, Pose2D, RobotState, RunClock, Stamp};
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
+use std::time::Duration;
+use tokio::sync::watch;
+use tokio::time::Instant;
+use tokio_util::sync::CancellationToken;
+
+/// A run that starts more than this after it was due is late: its next run is due one
+/// period after it started. Within the grace the run keeps to its grid, so that the
+/// few microseconds a task takes to wake do not make a schema drift (tokio's `Interval`
+/// uses the same 5 ms).
+pub const LATE_GRACE: Duration = Duration::from_millis(5);
+
+/// The largest lateness the statistics tell apart; anything later counts as this.
+const LATENESS_CEILING_US: u64 = 60_000_000;
+
+/// When a schema that was due at `due` and started at `started` is next due.
+///
+/// The missed-tick policy: a late schema runs once and is rescheduled from when it ran,
+/// never in a burst to catch up (tokio's `MissedTickBehavior::Delay`).
+///
+/// ```text
+///  period 100 ms; something holds the task from 120 to 330 ms
+///
+///  due       0     100    200    300    400    500    600
+///            │      │      :      :      │      │      │
+///  runs      ●      ●             ●──────────●──────●──────●
+///            0     100           330        430    530    630
+///
+///  The runs due at 200 and 300 were missed: one run at 330 (130 ms late) stands for
+///  both, and the grid restarts from it. A run within LATE_GRACE of its due time keeps
+///  the old grid (100, 200, 300, ...).
+/// ```
+#[must_use]
+pub fn next_due(due: Instant, started: Instant, period: Duration) -> Instant {
+    if started.saturating_duration_since(due) > LATE_GRACE {
+        started + period
+    } else {
+        due + period
+    }
+}
+
+/// Settings of the scheduler.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SchedulerConfig {
+    pub combination: Combination,
+    /// Besides after every run, the combined bias (whose weights change as biases age) and
+    /// the live statistics are republished this often; 0 turns the refresh off. It keeps
+    /// the reactive layer's bias fresh while only slow schemas, or none, run.
+    pub refresh_period_ms: u64,
+    /// The robot's pose in the map frame when the run starts.
+    pub start_in_map: Pose2D,
+}
+
+impl Default for SchedulerConfig {
+    fn default() -> Self {
+        Self {
+            combination: Combination::Decay,
+            refresh_period_ms: 250,
+            start_in_map: Pose2D::identity(),
+        }
+    }
+}
+
+/// The channels the scheduler reads and writes.
+#[derive(Debug)]
+pub struct SchedulerLinks {
+    /// The drivers' state vector.
+    pub state: watch::Receiver<RobotState>,
+    /// The planner's period table.
+    pub periods: watch::Receiver<PeriodTable>,
+    /// The planner's goals, copied into the blackboard as they change.
+    pub goals: watch::Receiver<GoalRequest>,
+    /// The combined motor bias, for the reactive layer.
+    pub bias: watch::Sender<Option<MotorBias>>,
+    pub clock: RunClock,
+}
+
+/// A scheduler that cannot be built.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum SchedulerError {
+    /// Two schemas answer to the same name, so the period table could not tell them apart.
+    #[error("two schemas are named `{name}`")]
+    DuplicateSchema { name: &'static str },
+}
+
+/// One schema's record.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct SchemaStats {
+    pub name: &'static str,
+    /// The period in force (at the end of the run, for a report).
+    pub period_ms: u64,
+    pub run_count: u64,
+    /// CPU time spent in the schema's `run`, measured by the wall clock (under paused
+    /// time the run's clock does not move while a schema runs).
+    pub busy_total: Duration,
+    pub busy_max: Duration,
+    /// How long after it was due each run started.
+    pub lateness_p50: Duration,
+    pub lateness_p99: Duration,
+    pub lateness_max: Duration,
+}
+
+/// The scheduler's statistics, live on a `watch` channel and at the end in the report.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct SchedulerStats {
+    pub schemas: Vec<SchemaStats>,
+    /// Period-table entries the scheduler refused (names of schemas it does not have).
+    pub config_errors: Vec<PeriodError>,
+    /// Escapes the boredom schema began.
+    pub stuck_escapes: u64,
+    /// When these statistics were taken.
+    pub at: Stamp,
+}
+
+impl SchedulerStats {
+    /// The record of the schema called `name`.
+    #[must_use]
+    pub fn schema(&self, name: &str) -> Option<&SchemaStats> {
+        self.schemas.iter().find(|stats| stats.name == name)
+    }
+
+    /// How many times the schema called `name` ran (0 if there is none).
+    #[must_use]
+    pub fn run_count(&self, name: &str) -> u64 {
+        self.schema(name).map_or(0, |stats| stats.run_count)
+    }
+}
+
+/// What a finished scheduler hands back: its statistics and the blackboard with all the
+/// middle layer's products (the grid, the maps) for saving.
+#[derive(Debug)]
+pub struct SchedulerReport {
+    pub stats: SchedulerStats,
+    pub blackboard: Blackboard,
+}
+
+struct Slot {
+    schema: Box<dyn Schema>,
+    name: &'static str,
+    period_ms: u64,
+    /// Bumped whenever the schedule of this schema changes; heap entries of an older
+    /// generation are skipped.
+    generation: u64,
+    last_started: Option<Instant>,
+    bias: Option<MotorBias>,
+    bias_sequence: u64,
+    run_count: u64,
+    busy_total: Duration,
+    busy_max: Duration,
+    lateness_us: Option<Histogram<u64>>,
+}
+
+impl Slot {
+    fn stats(&self) -> SchemaStats {
+        let quantile = |q: f64| {
+            self.lateness_us.as_ref().map_or(Duration::ZERO, |h| {
+                Duration::from_micros(h.value_at_quantile(q))
+            })
+        };
+        SchemaStats {
+            name: self.name,
+            period_ms: self.period_ms,
+            run_count: self.run_count,
+            busy_total: self.busy_total,
+            busy_max: self.busy_max,
+            lateness_p50: quantile(0.5),
+            lateness_p99: quantile(0.99),
+            lateness_max: self
+                .lateness_us
+                .as_ref()
+                .map_or(Duration::ZERO, |h| Duration::from_micros(h.max())),
+        }
+    }
+}
+
+/// Why the scheduler's wait ended.
+enum Wake {
+    Shutdown,
+    Periods(bool),
+    Goals(bool),
+    Due,
+}
+
+/// Runs the middle layer's schemas, each at its period from the [`PeriodTable`], all in
+/// one task, deterministically under paused time.
+///
+/// # Timing conventions
+///
+/// - A schema's first run is at the instant it is turned on (t = 0 for a schema the
+///   initial table turns on), then every period: over a span of `D` from its start it
+///   runs `⌈D / period⌉` times, at `0, period, 2·period, ...` (a run due exactly at the
+///   end of the span does not happen if the run ends then).
+/// - A table or goal written at instant `t` applies to the runs due at `t` and after:
+///   the scheduler yields once when it wakes, so writers woken at the same instant go
+///   first. A shutdown at `t` likewise ends the run before the runs due at `t`.
+/// - A new period takes effect at once: the next run is due one new period after the
+///   last one started (or now, if that is past). A period of 0 stops the schema at once:
+///   its stop hook runs and its bias is withdrawn.
+/// - Missed ticks: see [`next_due`].
+///
+/// After every run the posted biases are combined ([`Combination`]) and sent to the
+/// reactive layer; the blackboard's symbols go to the planner when they change.
+pub struct Scheduler {
+    slots: Vec<Slot>,
+    heap: BinaryHeap<Reverse<(Instant, usize, u64)>>,
+    blackboard: Blackboard,
+    config: SchedulerConfig,
+    links: SchedulerLinks,
+    epoch: Instant,
+    bias_sequence: u64,
+    config_errors: Vec<PeriodError>,
+    stats_sender: watch::Sender<SchedulerStats>,
+    symbols_sender: watch::Sender<MiddleSymbols>,
+}
+
+impl std::fmt::Debug for Scheduler {
+    fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        formatter
+            .debug_struct("Scheduler")
+            .field("schemas", &self.schema_names())
+            .field("config", &self.config)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Scheduler {
+    /// A scheduler for `schemas`.
+    ///
+    /// # Errors
+    /// Two schemas with the same name.
+    pub fn new(
+        schemas: Vec<Box<dyn Schema>>,
+        config: SchedulerConfig,
+        links: SchedulerLinks,
+    ) -> Result<Self, SchedulerError> {
+        let mut slots: Vec<Slot> = Vec::with_capacity(schemas.len());
+        for schema in schemas {
+            let name = schema.name();
+            if slots.iter().any(|slot| slot.name == name) {
+                return Err(SchedulerError::DuplicateSchema { name });
+            }
+            let lateness_us = Histogram::new_with_max(LATENESS_CEILING_US, 2)
+                .inspect_err(|error| tracing::warn!(schema = name, ?error, "no lateness histogram"))
+                .ok();
+            slots.push(Slot {
+                schema,
+                name,
+                period_ms: 0,
+                generation: 0,
+                last_started: None,
+                bias: None,
+                bias_sequence: 0,
+                run_count: 0,
+                busy_total: Duration::ZERO,
+                busy_max: Duration::ZERO,
+                lateness_us,
+            });
+        }
+        let (stats_sender, _) = watch::channel(SchedulerStats::default());
+        let (symbols_sender, _) = watch::channel(MiddleSymbols::default());
+        Ok(Self {
+            slots,
+            heap: BinaryHeap::new(),
+            blackboard: Blackboard::new(config.start_in_map),
+            epoch: links.clock.instant_of(Stamp::ZERO),
+            config,
+            links,
+            bias_sequence: 0,
+            config_errors: Vec::new(),
+            stats_sender,
+            symbols_sender,
+        })
+    }
+
+    /// The names of the schemas, in the order they were given.
+    #[must_use]
+    pub fn schema_names(&self) -> Vec<&'static str> {
+        self.slots.iter().map(|slot| slot.name).collect()
+    }
+
+    /// Live statistics, refreshed every `refresh_period_ms` and at the end.
+    #[must_use]
+    pub fn stats(&self) -> watch::Receiver<SchedulerStats> {
+        self.stats_sender.subscribe()
+    }
+
+    /// The middle layer's symbols for the planner.
+    #[must_use]
+    pub fn symbols(&self) -> watch::Receiver<MiddleSymbols> {
+        self.symbols_sender.subscribe()
+    }
+
+    /// The blackboard, to seed products (a prior map) before the run.
+    pub fn blackboard_mut(&mut self) -> &mut Blackboard {
+        &mut self.blackboard
+    }
+
+    /// Runs the schemas until `shutdown` is cancelled, then runs the stop hooks of the
+    /// schemas that are on, sends a zero bias, and reports.
+    pub async fn run(mut self, shutdown: CancellationToken) -> SchedulerReport {
+        let started = Instant::now();
+        let table = self.links.periods.borrow_and_update().clone();
+        self.apply_table(&table, started);
+        let request = self.links.goals.borrow_and_update().clone();
+        self.apply_goal(&request);
+        self.publish_bias(started);
+        let refresh_period = Duration::from_millis(self.config.refresh_period_ms);
+        let mut next_refresh = (!refresh_period.is_zero()).then(|| started + refresh_period);
+        let (mut periods_open, mut goals_open) = (true, true);
+
+        loop {
+            let next_run = self.heap.peek().map(|Reverse((due, _, _))| *due);
+            let wake_at = match (next_run, next_refresh) {
+                (Some(run), Some(refresh)) => Some(run.min(refresh)),
+                (run, refresh) => run.or(refresh),
+            };
+            if wake_at.is_none_or(|at| at > Instant::now()) {
+                let wake = tokio::select! {
+                    biased;
+                    () = shutdown.cancelled() => Wake::Shutdown,
+                    changed = self.links.periods.changed(), if periods_open => Wake::Periods(changed.is_ok()),
+                    changed = self.links.goals.changed(), if goals_open => Wake::Goals(changed.is_ok()),
+                    () = sleep_until_or_forever(wake_at) => Wake::Due,
+                };
+                match wake {
+                    Wake::Shutdown => break,
+                    Wake::Periods(open) => {
+                        periods_open = open;
+                        if open {
+                            self.take_table(Instant::now());
+                        }
+                        continue;
+                    }
+                    Wake::Goals(open) => {
+                        goals_open = open;
+                        if open {
+                            self.take_goal(Instant::now());
+                        }
+                        continue;
+                    }
+                    // Writers woken at this same instant (the planner at a phase
+                    // boundary) go first, so that what they write applies now.
+                    Wake::Due => tokio::task::yield_now().await,
+                }
+            }
+            if shutdown.is_cancelled() {
+                break;
+            }
+            let now = Instant::now();
+            if periods_open {
+                match self.links.periods.has_changed() {
+                    Ok(true) => self.take_table(now),
+                    Ok(false) => {}
+                    Err(_) => periods_open = false,
+                }
+            }
+            if goals_open {
+                match self.links.goals.has_changed() {
+                    Ok(true) => self.take_goal(now),
+                    Ok(false) => {}
+                    Err(_) => goals_open = false,
+                }
+            }
+            self.run_due(now);
+            if let Some(refresh) = next_refresh
+                && refresh <= now
+            {
+                self.publish_bias(now);
+                self.publish_stats(now);
+                next_refresh = Some(next_due(refresh, now, refresh_period));
+            }
+        }
+        self.finish()
+    }
+
+    fn take_table(&mut self, now: Instant) {
+        let table = self.links.periods.borrow_and_update().clone();
+        self.apply_table(&table, now);
+    }
+
+    fn take_goal(&mut self, now: Instant) {
+        let request = self.links.goals.borrow_and_update().clone();
+        self.apply_goal(&request);
+        self.publish_symbols(now);
+    }
+
+    fn stamp_of(&self, instant: Instant) -> Stamp {
+        instant.saturating_duration_since(self.epoch)
+    }
+
+    fn apply_goal(&mut self, request: &GoalRequest) {
+        tracing::debug!(
+            id = request.id,
+            waypoints = request.waypoints.len(),
+            "new goal"
+        );
+        self.blackboard.goal = Goal::from_request(request);
+    }
+
+    fn apply_table(&mut self, table: &PeriodTable, now: Instant) {
+        let known = self.schema_names();
+        for error in table.unknown_names(&known) {
+            if !self.config_errors.contains(&error) {
+                tracing::error!(%error, "period table entry ignored: no such schema");
+                self.config_errors.push(error);
+            }
+        }
+        let stamp = self.stamp_of(now);
+        for index in 0..self.slots.len() {
+            let slot = &mut self.slots[index];
+            let old_period_ms = slot.period_ms;
+            let new_period_ms = table.period_ms(slot.name);
+            if old_period_ms == new_period_ms {
+                continue;
+            }
+            slot.period_ms = new_period_ms;
+            slot.generation += 1;
+            let state = self.links.state.borrow();
+            let mut context = SchemaContext::new(
+                stamp,
+                new_period_ms,
+                &state,
+                &mut self.blackboard,
+                &mut slot.bias,
+            );
+            if new_period_ms == 0 {
+                tracing::debug!(schema = slot.name, "stopping");
+                slot.schema.stop(&mut context);
+                slot.bias = None;
+                continue;
+            }
+            let due = if old_period_ms == 0 {
+                tracing::debug!(schema = slot.name, period_ms = new_period_ms, "starting");
+                slot.schema.start(&mut context);
+                now
+            } else {
+                slot.last_started.map_or(now, |last| {
+                    (last + Duration::from_millis(new_period_ms)).max(now)
+                })
+            };
+            drop(state);
+            if slot.bias.is_some() {
+                self.bias_sequence += 1;
+                slot.bias_sequence = self.bias_sequence;
+            }
+            self.heap.push(Reverse((due, index, slot.generation)));
+        }
+        self.publish_bias(now);
+        self.publish_symbols(now);
+    }
+
+    fn run_due(&mut self, now: Instant) {
+        while let Some(&Reverse((due, index, generation))) = self.heap.peek() {
+            if due > now {
+                break;
+            }
+            self.heap.pop();
+            let Some(slot) = self.slots.get(index) else {
+                continue;
+            };
+            if slot.generation != generation || slot.period_ms == 0 {
+                continue;
+            }
+            let started = Instant::now();
+            self.run_one(index, due, started);
+            let slot = &self.slots[index];
+            let next = next_due(due, started, Duration::from_millis(slot.period_ms));
+            self.heap.push(Reverse((next, index, generation)));
+            self.publish_bias(started);
+            self.publish_symbols(started);
+        }
+    }
+
+    fn run_one(&mut self, index: usize, due: Instant, started: Instant) {
+        let stamp = self.stamp_of(started);
+        let slot = &mut self.slots[index];
+        let bias_before = slot.bias;
+        let state = self.links.state.borrow();
+        let mut context = SchemaContext::new(
+            stamp,
+            slot.period_ms,
+            &state,
+            &mut self.blackboard,
+            &mut slot.bias,
+        );
+        let busy = measure_busy(|| slot.schema.run(&mut context));
+        drop(state);
+        if slot.bias.is_some() && slot.bias != bias_before {
+            self.bias_sequence += 1;
+            slot.bias_sequence = self.bias_sequence;
+        }
+        slot.last_started = Some(started);
+        slot.run_count += 1;
+        slot.busy_total += busy;
+        slot.busy_max = slot.busy_max.max(busy);
+        if let Some(histogram) = slot.lateness_us.as_mut() {
+            let lateness_us = started.saturating_duration_since(due).as_micros();
+            histogram.saturating_record(u64::try_from(lateness_us).unwrap_or(u64::MAX));
+        }
+    }
+
+    fn publish_bias(&self, now: Instant) {
+        let posted = self.slots.iter().filter_map(|slot| {
+            slot.bias.map(|bias| PostedBias {
+                bias,
+                period_ms: slot.period_ms,
+                sequence: slot.bias_sequence,
+            })
+        });
+        let combined = combine(posted, self.config.combination, self.stamp_of(now));
+        self.links.bias.send_replace(Some(combined));
+    }
+
+    fn publish_symbols(&self, now: Instant) {
+        let symbols = {
+            let state = self.links.state.borrow();
+            self.blackboard.symbols(&state, self.stamp_of(now))
+        };
+        self.symbols_sender.send_if_modified(|current| {
+            let unchanged = MiddleSymbols {
+                updated_at: current.updated_at,
+                ..symbols
+            } == *current;
+            if !unchanged {
+                *current = symbols;
+            }
+            !unchanged
+        });
+    }
+
+    fn current_stats(&self, now: Instant) -> SchedulerStats {
+        SchedulerStats {
+            schemas: self.slots.iter().map(Slot::stats).collect(),
+            config_errors: self.config_errors.clone(),
+            stuck_escapes: self.blackboard.stuck_escapes,
+            at: self.stamp_of(now),
+        }
+    }
+
+    fn publish_stats(&self, now: Instant) {
+        self.stats_sender.send_replace(self.current_stats(now));
+    }
+
+    fn finish(mut self) -> SchedulerReport {
+        let now = Instant::now();
+        let stamp = self.stamp_of(now);
+        for slot in self.slots.iter_mut().filter(|slot| slot.period_ms > 0) {
+            let state = self.links.state.borrow();
+            let mut context = SchemaContext::new(
+                stamp,
+                slot.period_ms,
+                &state,
+                &mut self.blackboard,
+                &mut slot.bias,
+            );
+            slot.schema.stop(&mut context);
+            drop(state);
+            slot.bias = None;
+        }
+        self.publish_bias(now);
+        self.publish_symbols(now);
+        let stats = self.current_stats(now);
+        self.stats_sender.send_replace(stats.clone());
+        tracing::info!(
+            runs = stats
+                .schemas
+                .iter()
+                .map(|schema| schema.run_count)
+                .sum::<u64>(),
+            escapes = stats.stuck_escapes,
+            "scheduler ended"
+        );
+        SchedulerReport {
+            stats,
+            blackboard: self.blackboard,
+        }
+    }
+}
+
+async fn sleep_until_or_forever(deadline: Option<Instant>) {
+    match deadline {
+        Some(deadline) => tokio::time::sleep_until(deadline).await,
+        None => std::future::pending().await,
+    }
+}
+
+/// The CPU cost of one schema run. This is the one place in the library that reads the
+/// wall clock: under paused time the run's clock stands still while a schema computes.
+#[allow(
+    clippy::disallowed_methods,
+    reason = "measures the CPU cost of a schema run, not the run's time"
+)]
+fn measure_busy(run: impl FnOnce()) -> Duration {
+    let begun = std::time::Instant::now();
+    run();
+    begun.elapsed()
+}
