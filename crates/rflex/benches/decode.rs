@@ -1,5 +1,9 @@
 //! Decode throughput over a long stream of the reports a Magellan Pro sends, stuffed as
 //! the controller sends them (target: at least 100 MB/s).
+//!
+//! Measured 2026-12-13 on the shared 2-core build machine, under load from other builds:
+//! frames alone ~155 MiB/s, frames parsed on into typed reports ~91 MiB/s (the report
+//! vectors of sonar and IR allocate).
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use mage_rflex::{
