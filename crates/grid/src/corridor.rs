@@ -2,7 +2,7 @@
 //! topological map asks this several times a second.
 
 use crate::error::GridError;
-use crate::geometry::{Cell, GridGeometry};
+use crate::geometry::GridGeometry;
 use crate::grid::EvidenceGrid;
 use crate::model::LOG_ODDS_UNITS_PER_NAT;
 use serde::{Deserialize, Serialize};
@@ -52,10 +52,6 @@ impl CorridorRule {
             })
         }
     }
-
-    fn blocks(&self, units: i8, threshold_units: f64) -> bool {
-        f64::from(units) > threshold_units || (units == 0 && self.unknown == UnknownCells::Blocked)
-    }
 }
 
 impl EvidenceGrid {
@@ -81,23 +77,38 @@ impl EvidenceGrid {
         rule: &CorridorRule,
     ) -> bool {
         let p = rule.blocked_above_probability.clamp(1.0e-6, 1.0 - 1.0e-6);
-        let threshold_units = (p / (1.0 - p)).ln() * LOG_ODDS_UNITS_PER_NAT;
-        for_each_corridor_cell(self.geometry(), from, to, width_m, |cell| {
-            cell.and_then(|cell| self.units(cell))
-                .is_some_and(|units| !rule.blocks(units, threshold_units))
+        // For integer units, `units > t` is `units > floor(t)`.
+        let threshold_units = ((p / (1.0 - p)).ln() * LOG_ODDS_UNITS_PER_NAT).floor() as i16;
+        let unknown_blocks = rule.unknown == UnknownCells::Blocked;
+        let geometry = self.geometry();
+        let (width, height) = (geometry.width_cells as i64, geometry.height_cells as i64);
+        let cells = self.log_odds_units();
+        for_each_corridor_row(geometry, from, to, width_m, |row, first, last| {
+            if row < 0 || row >= height || first < 0 || last >= width {
+                return false;
+            }
+            let start = (row * width + first) as usize;
+            let end = (row * width + last) as usize;
+            cells.get(start..=end).is_some_and(|span| {
+                !span.iter().any(|units| {
+                    i16::from(*units) > threshold_units || (unknown_blocks && *units == 0)
+                })
+            })
         })
     }
 }
 
-/// Calls `visit` on every cell of the corridor, row by row (`None` for a corridor cell
-/// outside the grid), until `visit` returns false. Returns false if it was stopped, or
+/// Calls `visit(row, first_column, last_column)` for every grid row the corridor crosses
+/// (signed indices, possibly outside the grid; `first_column <= last_column`), until
+/// `visit` returns false. The corridor is every cell whose centre lies within
+/// `width_m / 2` plus half a cell of the segment. Returns false if it was stopped, or
 /// if the input was not finite.
-pub(crate) fn for_each_corridor_cell(
+fn for_each_corridor_row(
     geometry: &GridGeometry,
     from: (f64, f64),
     to: (f64, f64),
     width_m: f64,
-    mut visit: impl FnMut(Option<Cell>) -> bool,
+    mut visit: impl FnMut(i64, i64, i64) -> bool,
 ) -> bool {
     let finite = [from.0, from.1, to.0, to.1, width_m]
         .iter()
@@ -116,15 +127,28 @@ pub(crate) fn for_each_corridor_cell(
         let Some((min_x_m, max_x_m)) = capsule_row_span(from, to, radius_m, y_m) else {
             continue;
         };
-        for column in
-            first_index(min_x_m, geometry.origin_x_m)..=last_index(max_x_m, geometry.origin_x_m)
-        {
-            if !visit(geometry.cell_at(column, row)) {
-                return false;
-            }
+        let first = first_index(min_x_m, geometry.origin_x_m);
+        let last = last_index(max_x_m, geometry.origin_x_m);
+        if first <= last && !visit(row, first, last) {
+            return false;
         }
     }
     true
+}
+
+/// Every cell of the corridor, one at a time (`None` outside the grid): the row scan
+/// unrolled, for the tests.
+#[cfg(test)]
+fn for_each_corridor_cell(
+    geometry: &GridGeometry,
+    from: (f64, f64),
+    to: (f64, f64),
+    width_m: f64,
+    mut visit: impl FnMut(Option<crate::geometry::Cell>) -> bool,
+) -> bool {
+    for_each_corridor_row(geometry, from, to, width_m, |row, first, last| {
+        (first..=last).all(|column| visit(geometry.cell_at(column, row)))
+    })
 }
 
 /// The x-interval where the horizontal line at `y_m` meets the capsule of `radius_m`
@@ -174,6 +198,7 @@ fn solve_linear(slope: f64, offset: f64, low: f64, high: f64) -> Option<(f64, f6
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::Cell;
     use crate::grid::GridConfig;
     use mage_robot::Pose2D;
     use proptest::prelude::*;
@@ -248,6 +273,34 @@ mod tests {
     }
 
     proptest! {
+        #[test]
+        fn a_corridor_is_clear_exactly_when_no_cell_within_reach_blocks(
+            ax in -1.9..1.9f64, ay in -1.9..1.9f64, bx in -1.9..1.9f64, by in -1.9..1.9f64,
+            width in 0.0..0.6f64,
+            walls in proptest::collection::vec((0usize..80, 0usize..80, 0.0..1.0f64), 0..40),
+        ) {
+            let mut grid = grid();
+            for (column, row, p) in &walls {
+                grid.set_probability(Cell { column: *column, row: *row }, *p);
+            }
+            let g = *grid.geometry();
+            let radius = width / 2.0 + g.resolution_m / 2.0;
+            let mut knife_edge = false;
+            let mut blocked = false;
+            for row in -10i64..90 {
+                for column in -10i64..90 {
+                    let d = segment_distance(g.centre_of_signed(column, row), (ax, ay), (bx, by));
+                    knife_edge |= (d - radius).abs() < 1e-9;
+                    if d < radius {
+                        let cell = g.cell_at(column, row);
+                        blocked |= cell.and_then(|cell| grid.probability(cell)).is_none_or(|p| p > 0.65);
+                    }
+                }
+            }
+            prop_assume!(!knife_edge);
+            prop_assert_eq!(grid.is_clear_corridor((ax, ay), (bx, by), width), !blocked);
+        }
+
         #[test]
         fn the_row_scan_visits_exactly_the_capsule(
             ax in -2.5..2.5f64, ay in -2.5..2.5f64, bx in -2.5..2.5f64, by in -2.5..2.5f64,
