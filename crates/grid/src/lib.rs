@@ -35,30 +35,38 @@
 //! the map able to change its mind (a door that opens), and an `i8` makes the addition
 //! a cheap saturating add that a 30 m map holds in 360 kB — it stays in the L2 cache,
 //! which is what the update is bound by. The beam tables, shared by all clones of a
-//! grid, add about 1 MB.
+//! grid, add about 1.3 MB.
 //!
 //! The update is bound by the number of cells a beam covers (≈ 1 800 for a 3 m sonar
 //! reading with a 55° cone). The model is defined on a quantized domain (transducer at its
 //! cell's centre, heading to a degree, ranges in half-cell bins; see `model.rs`), so each
 //! heading's wedge is a precomputed *stencil*, its cells sorted by distance, and each
 //! reading's effect a row of a precomputed table. An update walks the stencil up to the
-//! reading's range adding table entries: no `sqrt`, `atan2` or `ln` per cell. The
+//! reading's range adding table entries: no `sqrt`, `atan2` or `ln` per cell. (The
+//! stencil is sorted in 20 cm distance bands, row by row within a band, so that
+//! neighbouring cells share cache lines.) The
 //! reference update evaluates the same model per cell in floating point; the two agree
 //! cell for cell (a property test).
 //!
-//! Measured (criterion, release, one core of the 2-core development machine, random
-//! 0.3–3 m readings on the default grid):
+//! Measured (criterion, release, one core of the shared 2-core development machine under
+//! a load average of 5–9, so ±20 %; 256 random 0.3–3 m readings over the default 30 m
+//! grid, about 660 cells each):
 //!
-//! | update | cells/s | |
+//! | update | cells/s | speedup |
 //! |---|---|---|
-//! | optimized, with angular gradient | MEASURED_OPT_GRAD | |
-//! | optimized, without | MEASURED_OPT_FLAT | |
-//! | reference, with angular gradient | MEASURED_REF_GRAD | |
-//! | reference, without | MEASURED_REF_FLAT | |
+//! | optimized, with angular gradient | 446 M | 59× |
+//! | optimized, without (default) | 379 M | 38× |
+//! | reference, with angular gradient | 7.6 M | |
+//! | reference, without | 10.1 M | |
+//! | optimized, whole rings of 16 from one pose | 419 M | |
 //!
-//! The paper found dropping the angular gradient halved the map schema's time; here the
-//! table absorbs it and the two optimized figures are within noise, so the gradient
-//! stays on by default ([`BeamModel::sonar`]).
+//! The paper found dropping the angular gradient halved the map schema's time; the
+//! per-cell reference shows the same effect (a third faster without it), while the
+//! tabulated update costs the same either way (the two figures swap places between runs).
+//! The default is without the gradient because the maps were no worse
+//! ([`BeamModel::sonar`] has the figures). A corridor trace 0.5 m wide and 1–6 m long
+//! takes about 5 µs (≈ 200 000 traces/s). A 30 m grid is 360 000 bytes of cells, plus
+//! 1.33 MB of beam tables once every heading has been used (1.69 MB in all).
 //!
 //! ## Conventions
 //!

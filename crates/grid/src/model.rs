@@ -58,7 +58,8 @@ impl BeamModel {
     /// three times round a box in a 6 × 4 m room, nearest echo over the cone, ±2 cm
     /// noise). Without the gradient the maps were as good or slightly better (coverage
     /// 0.82 vs 0.79, wall precision 0.70 vs 0.65, recall 0.98 vs 0.96, log loss 1.04 vs
-    /// 1.11 bits) and the update about a third faster, as the paper found (3.8.1). The
+    /// 1.11 bits), and the paper found the same (3.8.1). Speed does not decide it here: the
+    /// table absorbs the gradient (see the crate's front page). The
     /// weak evidence per reading (0.25 empty, 0.55 occupied) is what the same experiment
     /// favoured: a 55° cone's arc claims far more cells than hold the echo, and stronger
     /// arcs thickened walls into the free space (precision 0.43 at 0.35 / 0.70).

@@ -100,3 +100,46 @@ fn draw_disc(image: &mut RgbImage, (cx, cy): (i64, i64), radius: i64, colour: Rg
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mage_grid::GridConfig;
+    use mage_robot::Pose2D;
+
+    #[test]
+    fn nodes_edges_and_the_base_are_drawn_where_they_are() {
+        let config = GridConfig {
+            width_m: 4.0,
+            height_m: 4.0,
+            ..GridConfig::default()
+        };
+        // Cells span −2 .. 2 m; pixel (x, y) covers map x = −2 + 0.05·x, y = 2 − 0.05·y.
+        let grid = EvidenceGrid::new(&config, &Pose2D::identity()).expect("valid");
+        let mut map = TopoMap::new((-1.0, 0.0), crate::TopoConfig::default()).expect("valid");
+        let far = map.add_node((1.0, 0.0)).expect("finite");
+        let up = map.add_node((-1.0, 1.5)).expect("finite");
+        assert!(map.add_edge(map.base(), far));
+        assert!(map.add_edge(map.base(), up));
+        assert!(map.set_edge_blocked(map.base(), up, true));
+        let image = map.draw_over(&grid);
+        assert_eq!((image.width(), image.height()), (80, 80));
+        let pixel = |x_m: f64, y_m: f64| {
+            *image.get_pixel(((x_m + 2.0) / 0.05) as u32, ((2.0 - y_m) / 0.05) as u32)
+        };
+        assert_eq!(pixel(-1.0, 0.0), BASE_COLOUR);
+        assert_eq!(pixel(1.0, 0.0), NODE_COLOUR);
+        assert_eq!(pixel(0.0, 0.0), EDGE_COLOUR);
+        assert_eq!(pixel(-1.0, 0.8), BLOCKED_EDGE_COLOUR);
+        assert_eq!(
+            pixel(0.5, 1.0),
+            Rgb([128, 128, 128]),
+            "unknown grey elsewhere"
+        );
+        let dir = tempfile::tempdir().expect("temp dir");
+        let path = dir.path().join("topo.png");
+        map.write_png(&grid, &path).expect("written");
+        let back = image::open(&path).expect("decodes").to_rgb8();
+        assert_eq!(back, image);
+    }
+}
