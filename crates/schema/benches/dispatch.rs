@@ -1,6 +1,18 @@
 //! The scheduler's dispatch overhead per schema run, under paused time: each run of a
 //! schema that does nothing costs the heap, the timer, the state borrow, the bias
 //! combination and the sends. Target: under 1 µs per run.
+//!
+//! Measured (2026-12-13, release, a 2-core machine shared with other builds, so noisy):
+//!
+//! | case                     | per virtual second | per run  |
+//! |--------------------------|--------------------|----------|
+//! | 8 schemas due together   | 3.94 ms, 8000 runs | 0.49 µs  |
+//! | 1 schema at 1 ms         | 1.70 ms, 1000 runs | 1.70 µs  |
+//! | 8 schemas staggered      | 1.61 ms, ~1000 runs| 1.6 µs   |
+//!
+//! Runs that share a wake meet the target; a run that needs its own timer wake costs
+//! about 1.6 µs, most of it tokio's timer, the task wake-up and the deliberate
+//! `yield_now` of the same-instant convention, not the dispatch itself.
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use mage_robot::{RobotState, RunClock};

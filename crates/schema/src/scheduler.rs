@@ -604,3 +604,42 @@ fn measure_busy(run: impl FnOnce()) -> Duration {
     run();
     begun.elapsed()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn at(base: Instant, millis: u64) -> Instant {
+        base + Duration::from_millis(millis)
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_run_on_time_keeps_to_its_grid() {
+        let base = Instant::now();
+        let period = Duration::from_millis(100);
+        assert_eq!(
+            next_due(at(base, 200), at(base, 200), period),
+            at(base, 300)
+        );
+        // Within the grace: still on the grid, no drift.
+        assert_eq!(
+            next_due(at(base, 200), at(base, 204), period),
+            at(base, 300)
+        );
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_late_run_is_rescheduled_from_when_it_ran_never_in_a_burst() {
+        let base = Instant::now();
+        let period = Duration::from_millis(100);
+        // Due at 200, ran at 330 (the ticks of 200 and 300 missed): next at 430, not 300.
+        assert_eq!(
+            next_due(at(base, 200), at(base, 330), period),
+            at(base, 430)
+        );
+        assert_eq!(
+            next_due(at(base, 200), at(base, 206), period),
+            at(base, 306)
+        );
+    }
+}
