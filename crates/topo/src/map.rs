@@ -376,6 +376,13 @@ impl TopoMap {
             graph.add_node(*node);
         }
         for edge in &file.edges {
+            // Dijkstra is only right with non-negative weights.
+            if !(edge.length_m.is_finite() && edge.length_m >= 0.0) {
+                return Err(TopoError::BadValue {
+                    what: "edge length_m",
+                    value: edge.length_m,
+                });
+            }
             graph.add_edge(
                 check(edge.from)?,
                 check(edge.to)?,
@@ -579,6 +586,12 @@ mod tests {
         assert!(matches!(
             TopoMap::from_json(&broken),
             Err(TopoError::BadIndex { index: 17, .. })
+        ));
+        let negative = json.replacen("\"length_m\": 1.0", "\"length_m\": -1.0", 1);
+        assert_ne!(negative, json);
+        assert!(matches!(
+            TopoMap::from_json(&negative),
+            Err(TopoError::BadValue { .. })
         ));
     }
 
