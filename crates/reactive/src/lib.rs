@@ -306,7 +306,11 @@ impl ReactiveLayer {
         bias: Option<&MotorBias>,
         now: Stamp,
     ) -> (MotionCommand, Decision) {
-        let any_sensor = state.sonar.iter().chain(state.ir.iter()).any(Option::is_some);
+        let any_sensor = state
+            .sonar
+            .iter()
+            .chain(state.ir.iter())
+            .any(Option::is_some);
         if state.base_link.stale || !any_sensor {
             return (MotionCommand::stop(now), Decision::Blind);
         }
@@ -341,7 +345,10 @@ impl ReactiveLayer {
                 _ if front_bumped => open_side * parameters.front_rotate_rad_per_s,
                 _ => 0.0,
             };
-            return (self.clamped(translate, rotate, now), Decision::BumperOverride);
+            return (
+                self.clamped(translate, rotate, now),
+                Decision::BumperOverride,
+            );
         }
 
         let translate = translate_in - parameters.front_translate_m_per_s * front

@@ -38,7 +38,11 @@ const NOW: Duration = Duration::from_secs(100);
 fn every_meta_sensor_of_the_magellan_sees_five_sonars() {
     let layout = MetaSensorLayout::for_profile(&profile());
     for direction in 0..4 {
-        assert_eq!(layout.sonar_group(direction).len(), 5, "direction {direction}");
+        assert_eq!(
+            layout.sonar_group(direction).len(),
+            5,
+            "direction {direction}"
+        );
     }
     // Sonar 11 faces forward (rflex.md §5.2) and feeds the front only.
     assert!(layout.sonar_group(0).contains(&11));
@@ -80,7 +84,10 @@ fn an_obstacle_ahead_slows_and_turns() {
         stamp: NOW,
     });
     let (command, _) = layer().decide(&state, Some(&bias(0.25, 0.0, NOW)), NOW);
-    assert!(command.rotate_rad_per_s < 0.0, "turns away, to the right: {command:?}");
+    assert!(
+        command.rotate_rad_per_s < 0.0,
+        "turns away, to the right: {command:?}"
+    );
 }
 
 #[test]
@@ -92,7 +99,10 @@ fn a_very_close_obstacle_ahead_reverses() {
         stamp: NOW,
     });
     let (command, _) = layer().decide(&state, Some(&bias(0.25, 0.0, NOW)), NOW);
-    assert!(command.translate_m_per_s < 0.0, "the IR fills the sonar's blind zone: {command:?}");
+    assert!(
+        command.translate_m_per_s < 0.0,
+        "the IR fills the sonar's blind zone: {command:?}"
+    );
 }
 
 #[test]

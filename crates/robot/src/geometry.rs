@@ -8,7 +8,11 @@ use std::f64::consts::{PI, TAU};
 #[must_use]
 pub fn normalize_angle(angle_rad: f64) -> f64 {
     let wrapped = (angle_rad + PI).rem_euclid(TAU) - PI;
-    if wrapped <= -PI { wrapped + TAU } else { wrapped }
+    if wrapped <= -PI {
+        wrapped + TAU
+    } else {
+        wrapped
+    }
 }
 
 /// A pose in the plane: position in metres and heading in radians, counter-clockwise from

@@ -1,0 +1,37 @@
+//! # mage-bin: the `mage` command, and the wiring of a run
+//!
+//! The library half of the `mage` binary. It wires the layers together for one run and
+//! measures it; `main.rs` only parses flags and reports errors. The end-to-end tests in
+//! `tests/` call the same functions as the command line, so what is tested is what runs.
+//!
+//! ## Main types
+//!
+//! - [`SimRunOptions`] → [`run_sim`] → [`SimRunResult`]: one simulated run, under paused
+//!   virtual time (as fast as the CPU allows) or paced at wall-clock speed.
+//! - [`Summary`]: the stable `summary.json` contract (see its docs); later issues extend it.
+//! - [`WorldChoice`]: a built-in world name or a ROS map_server YAML path.
+//! - [`output`]: the run directory (`summary.json`, `trajectory.csv`, `trajectory.png`).
+//! - [`bench`]: the figures printed by `mage bench`.
+//!
+//! ## Where it sits
+//!
+//! ```text
+//!   SimBase ──RobotState──▶ reactive ──MotionCommand──▶ SimBase
+//!      │                      ▲
+//!      │                      └── MotorBias ── wander bias (until the schema layer lands)
+//!      └── GroundTruth ──▶ sampler (pose error every simulated second) ──▶ Summary
+//! ```
+//!
+//! The ground truth flows only to the measuring side, never to a layer.
+
+pub mod bench;
+pub mod output;
+mod sim_run;
+mod summary;
+#[cfg(feature = "rerun")]
+mod viz;
+
+pub use sim_run::{
+    RunError, SimRunOptions, SimRunResult, TrajectorySample, VizTarget, WorldChoice, run_sim,
+};
+pub use summary::{ErrorStats, Summary};

@@ -1,0 +1,218 @@
+//! `mage`: run the three-layer robot in the simulator (or, later, on an rFlex base) and
+//! watch it in Rerun. `mage` alone runs ten simulated minutes in the built-in `hicks`.
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand};
+use mage_app::{SimRunOptions, VizTarget, WorldChoice, output, run_sim};
+use mage_robot::Pose2D;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Duration;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "mage",
+    version,
+    about = "A three-layer mobile robot: wander, map, localize. Runs `mage sim` when no command is given.",
+    args_conflicts_with_subcommands = true
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    sim: SimArgs,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Run the robot in a simulated world (the default).
+    Sim(SimArgs),
+    /// List the worlds built into the binary.
+    Worlds,
+    /// Measure the hot paths and print the figures.
+    Bench {
+        /// Print one JSON object of named figures.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Debug, Args, Clone)]
+struct SimArgs {
+    /// A built-in world (see `mage worlds`) or a ROS map_server YAML file.
+    #[arg(long, default_value = "hicks", value_name = "NAME|PATH.yaml")]
+    world: String,
+    /// Start pose in the map frame, metres and radians (default: the world's start).
+    #[arg(long, value_name = "X,Y,THETA", value_parser = parse_pose, allow_hyphen_values = true)]
+    start: Option<Pose2D>,
+    /// Simulated minutes to run.
+    #[arg(long, default_value_t = 10.0, value_parser = parse_minutes, allow_hyphen_values = true)]
+    minutes: f64,
+    /// The seed of every random number of the run.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Pace the run at wall-clock speed instead of as fast as possible.
+    #[arg(long)]
+    realtime: bool,
+    /// Directory for the run's files (default: runs/<UTC timestamp>).
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// Also write summary.json here.
+    #[arg(long, value_name = "PATH")]
+    summary_json: Option<PathBuf>,
+    /// Save a Rerun recording to this .rrd file.
+    #[arg(long, value_name = "PATH", conflicts_with = "connect")]
+    rrd: Option<PathBuf>,
+    /// Stream to a running Rerun viewer (default rerun+http://127.0.0.1:9876/proxy).
+    #[arg(long, value_name = "URL", num_args = 0..=1, default_missing_value = "")]
+    connect: Option<String>,
+}
+
+fn parse_pose(text: &str) -> Result<Pose2D, String> {
+    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
+    let [x, y, theta] = parts.as_slice() else {
+        return Err(format!("expected X,Y,THETA (three numbers), got `{text}`"));
+    };
+    let number = |name: &str, value: &str| -> Result<f64, String> {
+        value
+            .parse::<f64>()
+            .ok()
+            .filter(|number| number.is_finite())
+            .ok_or_else(|| format!("{name} must be a finite number, got `{value}`"))
+    };
+    Ok(Pose2D::new(
+        number("X", x)?,
+        number("Y", y)?,
+        number("THETA", theta)?,
+    ))
+}
+
+fn parse_minutes(text: &str) -> Result<f64, String> {
+    let minutes: f64 = text
+        .parse()
+        .map_err(|_| format!("expected a number of minutes, got `{text}`"))?;
+    if !minutes.is_finite() || minutes < 0.0 {
+        return Err(format!(
+            "the duration must be zero or more minutes, got `{text}`"
+        ));
+    }
+    Ok(minutes)
+}
+
+/// An error that ends the program, with its exit code.
+struct Failure {
+    code: u8,
+    error: anyhow::Error,
+}
+
+impl From<anyhow::Error> for Failure {
+    fn from(error: anyhow::Error) -> Self {
+        Self { code: 1, error }
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let result = match cli.command {
+        Some(Command::Sim(args)) => sim(&args),
+        None => sim(&cli.sim),
+        Some(Command::Worlds) => {
+            for (name, description) in mage_sim::World::builtin_names() {
+                println!("{name:8} {description}");
+            }
+            Ok(())
+        }
+        Some(Command::Bench { json }) => bench(json),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(failure) => {
+            eprintln!("error: {:#}", failure.error);
+            ExitCode::from(failure.code)
+        }
+    }
+}
+
+fn sim(args: &SimArgs) -> Result<(), Failure> {
+    let mut options = SimRunOptions::new(WorldChoice::parse(&args.world));
+    options.start = args.start;
+    options.duration = Duration::from_secs_f64(args.minutes * 60.0);
+    options.seed = args.seed;
+    options.realtime = args.realtime;
+    options.progress = true;
+    options.viz = match (&args.rrd, &args.connect) {
+        (Some(path), _) => VizTarget::Save(path.clone()),
+        (None, Some(url)) if url.is_empty() => VizTarget::Connect(None),
+        (None, Some(url)) => VizTarget::Connect(Some(url.clone())),
+        (None, None) => VizTarget::None,
+    };
+    let out_dir = match &args.out {
+        Some(dir) => dir.clone(),
+        None => output::timestamped_run_dir(&PathBuf::from("runs"), unix_seconds_now()),
+    };
+    let result = run_sim(&options).map_err(|error| Failure {
+        code: if error.is_bad_input() { 2 } else { 1 },
+        error: anyhow::Error::new(error),
+    })?;
+    output::write_run_dir(&out_dir, &result).context("writing the run directory")?;
+    if let Some(path) = &args.summary_json {
+        output::write_summary(path, &result.summary).context("writing --summary-json")?;
+    }
+    let summary = &result.summary;
+    println!(
+        "mage sim: {} for {:.0} simulated s (seed {}) in {:.2} wall s, {:.0}x real time",
+        summary.world,
+        summary.sim_seconds,
+        summary.seed,
+        summary.wall_seconds,
+        summary.real_time_factor
+    );
+    println!(
+        "  travelled {:.1} m with {} contact(s); pose error final {:.2} m (rms {:.2}, max {:.2}), heading error final {:.3} rad",
+        summary.distance_m,
+        summary.contacts,
+        summary.pose_error_m.final_value,
+        summary.pose_error_m.rms,
+        summary.pose_error_m.max,
+        summary.heading_error_rad.final_value
+    );
+    println!("  files in {}", out_dir.display());
+    Ok(())
+}
+
+fn bench(json: bool) -> Result<(), Failure> {
+    if cfg!(debug_assertions) {
+        eprintln!(
+            "warning: this is a debug build; run `cargo run --release -- bench` for real figures"
+        );
+    }
+    let figures = mage_app::bench::all_figures()?;
+    if json {
+        println!(
+            "{}",
+            serde_json::to_string(&figures).context("encoding the figures")?
+        );
+    } else {
+        for (name, value) in &figures {
+            println!("{name:28} {value:>16.1}");
+        }
+    }
+    Ok(())
+}
+
+#[allow(
+    clippy::disallowed_methods,
+    reason = "the run directory is named by the wall clock; no layer sees it"
+)]
+fn unix_seconds_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |elapsed| elapsed.as_secs())
+}

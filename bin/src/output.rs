@@ -1,0 +1,197 @@
+//! The files a run leaves behind: `summary.json`, `trajectory.csv` and `trajectory.png`.
+
+use crate::sim_run::{SimRunResult, TrajectorySample};
+use crate::summary::Summary;
+use image::{Rgb, RgbImage};
+use mage_sim::World;
+use std::fs;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// A file of the run directory that could not be written.
+#[derive(Debug, thiserror::Error)]
+#[error("cannot write {path}: {reason}")]
+pub struct OutputError {
+    pub path: PathBuf,
+    pub reason: String,
+}
+
+fn failed(path: &Path, reason: impl std::fmt::Display) -> OutputError {
+    OutputError {
+        path: path.to_path_buf(),
+        reason: reason.to_string(),
+    }
+}
+
+/// `runs/<UTC timestamp>` under `base`, e.g. `runs/20261213-193000`; a suffix keeps two
+/// runs started in the same second apart.
+#[must_use]
+pub fn timestamped_run_dir(base: &Path, unix_seconds: u64) -> PathBuf {
+    let days = (unix_seconds / 86_400) as i64;
+    let seconds_of_day = unix_seconds % 86_400;
+    let (year, month, day) = civil_from_days(days);
+    let stem = format!(
+        "{year:04}{month:02}{day:02}-{:02}{:02}{:02}",
+        seconds_of_day / 3600,
+        (seconds_of_day / 60) % 60,
+        seconds_of_day % 60
+    );
+    let mut candidate = base.join(&stem);
+    let mut suffix = 1;
+    while candidate.exists() {
+        suffix += 1;
+        candidate = base.join(format!("{stem}-{suffix}"));
+    }
+    candidate
+}
+
+/// Howard Hinnant's days-to-civil algorithm (proleptic Gregorian, UTC).
+fn civil_from_days(days_since_epoch: i64) -> (i64, u32, u32) {
+    let z = days_since_epoch + 719_468;
+    let era = z.div_euclid(146_097);
+    let day_of_era = z.rem_euclid(146_097);
+    let year_of_era =
+        (day_of_era - day_of_era / 1460 + day_of_era / 36_524 - day_of_era / 146_096) / 365;
+    let day_of_year = day_of_era - (365 * year_of_era + year_of_era / 4 - year_of_era / 100);
+    let month_index = (5 * day_of_year + 2) / 153;
+    let day = (day_of_year - (153 * month_index + 2) / 5 + 1) as u32;
+    let month = if month_index < 10 {
+        month_index + 3
+    } else {
+        month_index - 9
+    } as u32;
+    let year = year_of_era + era * 400 + i64::from(month <= 2);
+    (year, month, day)
+}
+
+/// Writes `summary` as pretty JSON.
+///
+/// # Errors
+/// The path that could not be written.
+pub fn write_summary(path: &Path, summary: &Summary) -> Result<(), OutputError> {
+    if let Some(parent) = path
+        .parent()
+        .filter(|parent| !parent.as_os_str().is_empty())
+    {
+        fs::create_dir_all(parent).map_err(|error| failed(parent, error))?;
+    }
+    let json = serde_json::to_string_pretty(summary).map_err(|error| failed(path, error))?;
+    fs::write(path, json + "\n").map_err(|error| failed(path, error))
+}
+
+/// Writes the run directory: summary, trajectory table and picture.
+///
+/// # Errors
+/// The first file that could not be written.
+pub fn write_run_dir(dir: &Path, result: &SimRunResult) -> Result<(), OutputError> {
+    fs::create_dir_all(dir).map_err(|error| failed(dir, error))?;
+    write_summary(&dir.join("summary.json"), &result.summary)?;
+    write_trajectory_csv(&dir.join("trajectory.csv"), &result.trajectory)?;
+    let png = dir.join("trajectory.png");
+    let picture = plot_trajectory(&result.world, &result.trajectory);
+    // Three pixels a cell: a 5 cm map of a 16 m floor is then about a thousand pixels wide.
+    let (width, height) = picture.dimensions();
+    image::imageops::resize(
+        &picture,
+        width * 3,
+        height * 3,
+        image::imageops::FilterType::Nearest,
+    )
+    .save(&png)
+    .map_err(|error| failed(&png, error))
+}
+
+/// One row per simulated second: the truth and the robot's estimate.
+///
+/// # Errors
+/// The path that could not be written.
+pub fn write_trajectory_csv(
+    path: &Path,
+    trajectory: &[TrajectorySample],
+) -> Result<(), OutputError> {
+    let mut text =
+        String::from("sim_s,true_x_m,true_y_m,true_theta_rad,est_x_m,est_y_m,est_theta_rad\n");
+    for sample in trajectory {
+        text.push_str(&format!(
+            "{},{},{},{},{},{},{}\n",
+            sample.sim_seconds,
+            sample.truth.x_m,
+            sample.truth.y_m,
+            sample.truth.theta_rad,
+            sample.estimate.x_m,
+            sample.estimate.y_m,
+            sample.estimate.theta_rad
+        ));
+    }
+    let mut file = fs::File::create(path).map_err(|error| failed(path, error))?;
+    file.write_all(text.as_bytes())
+        .map_err(|error| failed(path, error))
+}
+
+/// The floor plan with the true path (green) and the robot's estimate (red), north up.
+#[must_use]
+pub fn plot_trajectory(world: &World, trajectory: &[TrajectorySample]) -> RgbImage {
+    const WALL: Rgb<u8> = Rgb([40, 40, 40]);
+    const FLOOR: Rgb<u8> = Rgb([235, 235, 230]);
+    let width = world.width_cells() as u32;
+    let height = world.height_cells() as u32;
+    let resolution = world.resolution_m();
+    let origin = world.origin();
+    let mut picture = RgbImage::from_pixel(width.max(1), height.max(1), FLOOR);
+    for row in 0..height {
+        for column in 0..width {
+            let x_m = origin.x_m + (f64::from(column) + 0.5) * resolution;
+            let y_m = origin.y_m + (f64::from(row) + 0.5) * resolution;
+            if world.is_occupied_at(x_m, y_m) {
+                picture.put_pixel(column, height - 1 - row, WALL);
+            }
+        }
+    }
+    let mut mark = |x_m: f64, y_m: f64, colour: Rgb<u8>| {
+        let column = ((x_m - origin.x_m) / resolution).floor();
+        let row = ((y_m - origin.y_m) / resolution).floor();
+        if column >= 0.0 && row >= 0.0 && column < f64::from(width) && row < f64::from(height) {
+            picture.put_pixel(column as u32, height - 1 - row as u32, colour);
+        }
+    };
+    for pair in trajectory.windows(2) {
+        for (from, to, colour) in [
+            (pair[0].truth, pair[1].truth, Rgb([0, 150, 0])),
+            (pair[0].estimate, pair[1].estimate, Rgb([200, 0, 0])),
+        ] {
+            let steps = (from.distance_to(&to) / (resolution / 2.0)).ceil().max(1.0) as usize;
+            for step in 0..=steps {
+                let fraction = step as f64 / steps as f64;
+                mark(
+                    from.x_m + (to.x_m - from.x_m) * fraction,
+                    from.y_m + (to.y_m - from.y_m) * fraction,
+                    colour,
+                );
+            }
+        }
+    }
+    picture
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn run_dirs_are_named_by_utc_time() {
+        let base = tempfile::tempdir().unwrap();
+        // 2026-12-13 19:30:00 UTC.
+        let dir = timestamped_run_dir(base.path(), 1_797_190_200);
+        assert_eq!(dir.file_name().unwrap(), "20261213-193000");
+        fs::create_dir_all(&dir).unwrap();
+        let second = timestamped_run_dir(base.path(), 1_797_190_200);
+        assert_eq!(second.file_name().unwrap(), "20261213-193000-2");
+    }
+
+    #[test]
+    fn civil_dates_around_leap_years() {
+        assert_eq!(civil_from_days(0), (1970, 1, 1));
+        assert_eq!(civil_from_days(11_016), (2000, 2, 29));
+        assert_eq!(civil_from_days(-1), (1969, 12, 31));
+    }
+}

@@ -1,0 +1,407 @@
+//! One simulated run: the world, the simulated base, the reactive layer, the biases from
+//! above, and the measuring side, all on one current-thread tokio runtime so that the same
+//! seed gives the same run, bit for bit.
+
+use crate::summary::{ErrorStats, Summary};
+use mage_reactive::{ReactiveLayer, ReactiveParameters};
+use mage_robot::{
+    BaseDriver, BaseLink, DriverError, MotorBias, Pose2D, RobotProfile, RobotState, RunClock,
+};
+use mage_sim::{GroundTruth, SimBase, SimConfig, World, WorldError};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::watch;
+use tokio_util::sync::CancellationToken;
+
+/// The paper's wander schema (section 3.6.2): "a weak forward bias", posted once a second
+/// (its period in the paper's table). Stands in for the middle layer until the scheduler
+/// and its schemas run here.
+const WANDER_TRANSLATE_M_PER_S: f64 = 0.25;
+const WANDER_PERIOD: Duration = Duration::from_millis(1000);
+
+/// How often the measuring side samples the pose error.
+const SAMPLE_PERIOD: Duration = Duration::from_secs(1);
+
+/// Which world to run in.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum WorldChoice {
+    /// A world built into the binary (`mage worlds` lists them).
+    Builtin(String),
+    /// A ROS map_server YAML file.
+    File(PathBuf),
+}
+
+impl WorldChoice {
+    /// `NAME` or `PATH.yaml`: anything ending in `.yaml`/`.yml` or containing a path
+    /// separator is a file.
+    #[must_use]
+    pub fn parse(text: &str) -> Self {
+        let looks_like_file = text.ends_with(".yaml")
+            || text.ends_with(".yml")
+            || text.contains(std::path::MAIN_SEPARATOR)
+            || text.contains('/');
+        if looks_like_file {
+            Self::File(PathBuf::from(text))
+        } else {
+            Self::Builtin(text.to_owned())
+        }
+    }
+
+    /// Loads the world.
+    ///
+    /// # Errors
+    /// The simulator's error, naming the file or the unknown name.
+    pub fn load(&self) -> Result<World, WorldError> {
+        match self {
+            Self::Builtin(name) => World::builtin(name),
+            Self::File(path) => World::load(path),
+        }
+    }
+
+    /// How the world is named in the summary.
+    #[must_use]
+    pub fn label(&self) -> String {
+        match self {
+            Self::Builtin(name) => name.clone(),
+            Self::File(path) => path.display().to_string(),
+        }
+    }
+}
+
+/// Where a run's Rerun recording goes.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub enum VizTarget {
+    #[default]
+    None,
+    /// Save to an `.rrd` file.
+    Save(PathBuf),
+    /// Stream to a running viewer (`None`: the default local address).
+    Connect(Option<String>),
+}
+
+/// Everything that decides a simulated run.
+#[derive(Debug, Clone)]
+pub struct SimRunOptions {
+    pub world: WorldChoice,
+    /// The start pose in the map frame; the world's default start if `None`.
+    pub start: Option<Pose2D>,
+    pub duration: Duration,
+    pub seed: u64,
+    /// Pace the run at wall-clock speed instead of running as fast as possible.
+    pub realtime: bool,
+    pub viz: VizTarget,
+    /// Show a progress bar on the terminal (hidden anyway when stderr is not a terminal).
+    pub progress: bool,
+}
+
+impl SimRunOptions {
+    /// Ten minutes in `hicks` with seed 1, as `mage` alone runs.
+    #[must_use]
+    pub fn new(world: WorldChoice) -> Self {
+        Self {
+            world,
+            start: None,
+            duration: Duration::from_secs(600),
+            seed: 1,
+            realtime: false,
+            viz: VizTarget::None,
+            progress: false,
+        }
+    }
+}
+
+/// One sample of the measuring side.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrajectorySample {
+    pub sim_seconds: f64,
+    pub truth: Pose2D,
+    /// The robot's own estimate (odometry in the map frame until localization lands).
+    pub estimate: Pose2D,
+}
+
+/// What a run produced.
+#[derive(Debug, Clone)]
+pub struct SimRunResult {
+    pub summary: Summary,
+    pub trajectory: Vec<TrajectorySample>,
+    pub world: Arc<World>,
+}
+
+/// Why a run could not start or went wrong.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// Bad input: the program should exit with code 2.
+    #[error(transparent)]
+    World(#[from] WorldError),
+    #[error(
+        "--start {x_m},{y_m},{theta_rad}: the robot does not fit there (a wall is within its body radius of {radius_m} m)"
+    )]
+    StartBlocked {
+        x_m: f64,
+        y_m: f64,
+        theta_rad: f64,
+        radius_m: f64,
+    },
+    #[error("cannot start the runtime: {0}")]
+    Runtime(#[source] std::io::Error),
+    #[error("the simulated base failed: {0}")]
+    Driver(#[from] DriverError),
+    #[error("a task of the run panicked: {0}")]
+    TaskPanicked(String),
+    #[cfg(feature = "rerun")]
+    #[error("rerun: {0}")]
+    Viz(String),
+}
+
+impl RunError {
+    /// True for errors caused by the user's input (exit code 2).
+    #[must_use]
+    pub fn is_bad_input(&self) -> bool {
+        matches!(self, Self::World(_) | Self::StartBlocked { .. })
+    }
+}
+
+/// True if a disc of `radius_m` around `(x_m, y_m)` is free in the world.
+fn body_fits(world: &World, x_m: f64, y_m: f64, radius_m: f64) -> bool {
+    let step_m = world.resolution_m().max(0.01);
+    let steps = (radius_m / step_m).ceil() as i64;
+    for i in -steps..=steps {
+        for j in -steps..=steps {
+            let dx = i as f64 * step_m;
+            let dy = j as f64 * step_m;
+            if dx.hypot(dy) <= radius_m && world.is_occupied_at(x_m + dx, y_m + dy) {
+                return false;
+            }
+        }
+    }
+    true
+}
+
+/// Runs one simulated run to its end and measures it.
+///
+/// # Errors
+/// A world that does not load, a start pose where the robot does not fit, or a failure of
+/// a task of the run.
+pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
+    let world = Arc::new(options.world.load()?);
+    let profile = RobotProfile::magellan_pro();
+    let start = options.start.unwrap_or_else(|| world.default_start());
+    if !body_fits(&world, start.x_m, start.y_m, profile.body_radius_m) {
+        return Err(RunError::StartBlocked {
+            x_m: start.x_m,
+            y_m: start.y_m,
+            theta_rad: start.theta_rad,
+            radius_m: profile.body_radius_m,
+        });
+    }
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_time()
+        .start_paused(!options.realtime)
+        .build()
+        .map_err(RunError::Runtime)?;
+    #[allow(
+        clippy::disallowed_methods,
+        reason = "wall time is measured, not used: it feeds only wall_seconds"
+    )]
+    let wall_start = std::time::Instant::now();
+    let (trajectory, truth) = runtime.block_on(drive(options, &world, &profile, start))?;
+    let wall_seconds = wall_start.elapsed().as_secs_f64();
+
+    let sim_seconds = options.duration.as_secs_f64();
+    let position_errors: Vec<f64> = trajectory
+        .iter()
+        .map(|sample| sample.estimate.distance_to(&sample.truth))
+        .collect();
+    let heading_errors: Vec<f64> = trajectory
+        .iter()
+        .map(|sample| sample.truth.heading_difference(&sample.estimate).abs())
+        .collect();
+    let summary = Summary {
+        world: options.world.label(),
+        seed: options.seed,
+        start: [start.x_m, start.y_m, start.theta_rad],
+        sim_seconds,
+        wall_seconds,
+        real_time_factor: if wall_seconds > 0.0 {
+            sim_seconds / wall_seconds
+        } else {
+            f64::INFINITY
+        },
+        distance_m: truth.distance_m,
+        contacts: truth.contacts,
+        pose_error_m: ErrorStats::of(&position_errors),
+        heading_error_rad: ErrorStats::of(&heading_errors),
+    };
+    Ok(SimRunResult {
+        summary,
+        trajectory,
+        world,
+    })
+}
+
+/// The run itself, inside the runtime.
+async fn drive(
+    options: &SimRunOptions,
+    world: &Arc<World>,
+    profile: &RobotProfile,
+    start: Pose2D,
+) -> Result<(Vec<TrajectorySample>, GroundTruth), RunError> {
+    let clock = RunClock::start();
+    let shutdown = CancellationToken::new();
+    let (state_tx, state_rx) = watch::channel(RobotState::for_profile(profile));
+    let (command_tx, command_rx) = watch::channel(None);
+    let (bias_tx, bias_rx) = watch::channel(None);
+
+    let mut config = SimConfig::new(options.seed, start);
+    config.profile = profile.clone();
+    let (base, truth_rx) = SimBase::new(Arc::clone(world), config);
+    let driver = tokio::spawn(base.run(BaseLink {
+        state: state_tx,
+        commands: command_rx,
+        clock,
+        shutdown: shutdown.clone(),
+    }));
+    let reactive = tokio::spawn(mage_reactive::run(
+        state_rx.clone(),
+        bias_rx,
+        command_tx,
+        clock,
+        ReactiveLayer::new(profile, ReactiveParameters::default()),
+        shutdown.clone(),
+    ));
+    let wander = tokio::spawn(wander(bias_tx, clock, shutdown.clone()));
+
+    #[cfg(feature = "rerun")]
+    let viz = crate::viz::Viz::open(&options.viz, world, profile)?.map(|viz| {
+        tokio::spawn(viz.run(
+            state_rx.clone(),
+            truth_rx.clone(),
+            start,
+            clock,
+            shutdown.clone(),
+        ))
+    });
+
+    let sampler = tokio::spawn(sample(
+        state_rx,
+        truth_rx.clone(),
+        start,
+        clock,
+        options.duration,
+        options.progress,
+    ));
+    let trajectory = sampler
+        .await
+        .map_err(|error| RunError::TaskPanicked(error.to_string()))?;
+    shutdown.cancel();
+
+    let driver_result = driver
+        .await
+        .map_err(|error| RunError::TaskPanicked(error.to_string()))?;
+    reactive
+        .await
+        .map_err(|error| RunError::TaskPanicked(error.to_string()))?;
+    wander
+        .await
+        .map_err(|error| RunError::TaskPanicked(error.to_string()))?;
+    #[cfg(feature = "rerun")]
+    if let Some(viz) = viz {
+        viz.await
+            .map_err(|error| RunError::TaskPanicked(error.to_string()))?;
+    }
+    driver_result?;
+    let truth = *truth_rx.borrow();
+    Ok((trajectory, truth))
+}
+
+/// The stand-in middle layer: the wander bias, once a period.
+async fn wander(
+    biases: watch::Sender<Option<MotorBias>>,
+    clock: RunClock,
+    shutdown: CancellationToken,
+) {
+    let mut ticks = tokio::time::interval(WANDER_PERIOD);
+    ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            biased;
+            () = shutdown.cancelled() => break,
+            _ = ticks.tick() => {
+                biases.send_replace(Some(MotorBias {
+                    translate_m_per_s: WANDER_TRANSLATE_M_PER_S,
+                    rotate_rad_per_s: 0.0,
+                    produced_at: clock.now(),
+                }));
+            }
+        }
+    }
+}
+
+/// The measuring side: every simulated second, the robot's own estimate against the
+/// truth. It ends the run when the duration has passed.
+async fn sample(
+    state: watch::Receiver<RobotState>,
+    truth: watch::Receiver<GroundTruth>,
+    start: Pose2D,
+    clock: RunClock,
+    duration: Duration,
+    progress: bool,
+) -> Vec<TrajectorySample> {
+    let bar = if progress {
+        let bar = indicatif::ProgressBar::new(duration.as_secs());
+        if let Ok(style) = indicatif::ProgressStyle::with_template(
+            "{spinner} simulated {pos}/{len} s [{bar:40}] {per_sec} eta {eta}",
+        ) {
+            bar.set_style(style.progress_chars("=> "));
+        }
+        bar
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let mut samples = Vec::with_capacity(duration.as_secs() as usize + 1);
+    let mut ticks = tokio::time::interval_at(clock.instant_of(SAMPLE_PERIOD), SAMPLE_PERIOD);
+    ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        ticks.tick().await;
+        let now = clock.now();
+        if now > duration {
+            break;
+        }
+        let odometry = state.borrow().odometry;
+        let truth_now = *truth.borrow();
+        let estimate = odometry.map_or(start, |odometry| start.compose(&odometry.pose_in_odom));
+        samples.push(TrajectorySample {
+            sim_seconds: now.as_secs_f64(),
+            truth: truth_now.pose,
+            estimate,
+        });
+        bar.set_position(now.as_secs());
+        if now >= duration {
+            break;
+        }
+    }
+    bar.finish_and_clear();
+    samples
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn world_choice_tells_names_from_paths() {
+        assert_eq!(
+            WorldChoice::parse("hicks"),
+            WorldChoice::Builtin("hicks".into())
+        );
+        assert_eq!(
+            WorldChoice::parse("maps/office.yaml"),
+            WorldChoice::File(PathBuf::from("maps/office.yaml"))
+        );
+        assert_eq!(
+            WorldChoice::parse("office.yml"),
+            WorldChoice::File(PathBuf::from("office.yml"))
+        );
+    }
+}

@@ -1,0 +1,250 @@
+//! The Rerun view of a run. Everything is logged from this one task, so the per-thread
+//! current time of the Rerun SDK is set and used without an `.await` in between.
+//!
+//! Entity tree (in the `map` frame, z up, metres):
+//! - `world/floorplan`: the simulator's floor plan, a `GridMap` (static);
+//! - `world/robot/truth`, `world/robot/odometry`: the true and the odometry pose (the
+//!   body as a point of its radius, the heading as an arrow), with `…/trail` line strips;
+//! - `world/robot/sonar/<k>`: each sonar cone as it fires (the cone's edges and its arc
+//!   at the echo range, or at the maximum range, dimmed, for no echo);
+//! - `world/robot/bumpers`: the pressed bumper panels.
+//!
+//! The timeline is `sim_time`, in seconds of the run's clock.
+
+use crate::sim_run::{RunError, VizTarget};
+use mage_robot::{Pose2D, RobotProfile, RobotState, RunClock, Stamp};
+use mage_sim::{GroundTruth, World};
+use std::time::Duration;
+use tokio::sync::watch;
+use tokio_util::sync::CancellationToken;
+
+const TIMELINE: &str = "sim_time";
+/// Trails are re-logged whole, so not at every tick.
+const TRAIL_PERIOD: Duration = Duration::from_secs(1);
+
+pub struct Viz {
+    stream: rerun::RecordingStream,
+    profile: RobotProfile,
+}
+
+impl Viz {
+    /// Opens the sink; `None` when the run is not visualised.
+    pub fn open(
+        target: &VizTarget,
+        world: &World,
+        profile: &RobotProfile,
+    ) -> Result<Option<Self>, RunError> {
+        let builder = rerun::RecordingStreamBuilder::new("mage");
+        let stream = match target {
+            VizTarget::None => return Ok(None),
+            VizTarget::Save(path) => builder.save(path),
+            VizTarget::Connect(None) => builder.connect_grpc(),
+            VizTarget::Connect(Some(url)) => builder.connect_grpc_opts(url.clone()),
+        }
+        .map_err(|error| RunError::Viz(error.to_string()))?;
+        let viz = Self {
+            stream,
+            profile: profile.clone(),
+        };
+        viz.log_world(world);
+        Ok(Some(viz))
+    }
+
+    fn warn_on_error(result: Result<(), rerun::RecordingStreamError>) {
+        if let Err(error) = result {
+            tracing::warn!("rerun: {error}");
+        }
+    }
+
+    fn log_world(&self, world: &World) {
+        Self::warn_on_error(
+            self.stream
+                .log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP()),
+        );
+        let width = world.width_cells();
+        let height = world.height_cells();
+        let resolution = world.resolution_m();
+        let origin = world.origin();
+        // ROS OccupancyGrid values, row 0 at the bottom (the map's origin).
+        let mut cells = Vec::with_capacity(width * height);
+        for row in 0..height {
+            for column in 0..width {
+                let x_m = origin.x_m + (column as f64 + 0.5) * resolution;
+                let y_m = origin.y_m + (row as f64 + 0.5) * resolution;
+                cells.push(if world.is_occupied_at(x_m, y_m) {
+                    100u8
+                } else {
+                    0
+                });
+            }
+        }
+        let grid = rerun::GridMap::new(
+            cells,
+            rerun::components::ImageFormat::from_color_model(
+                [width as u32, height as u32],
+                rerun::ColorModel::L,
+                rerun::ChannelDatatype::U8,
+            ),
+            resolution as f32,
+        )
+        .with_translation([origin.x_m as f32, origin.y_m as f32, -0.01])
+        .with_colormap(rerun::components::Colormap::RvizMap);
+        Self::warn_on_error(self.stream.log_static("world/floorplan", &grid));
+    }
+
+    /// Logs until shutdown, at every new state.
+    pub async fn run(
+        self,
+        mut state: watch::Receiver<RobotState>,
+        truth: watch::Receiver<GroundTruth>,
+        start: Pose2D,
+        clock: RunClock,
+        shutdown: CancellationToken,
+    ) {
+        let mut last_sonar: Vec<Stamp> = vec![Duration::ZERO; self.profile.sonar.len()];
+        let mut truth_trail: Vec<[f32; 3]> = Vec::new();
+        let mut odometry_trail: Vec<[f32; 3]> = Vec::new();
+        let mut next_trail = Duration::ZERO;
+        loop {
+            tokio::select! {
+                biased;
+                () = shutdown.cancelled() => break,
+                changed = state.changed() => {
+                    if changed.is_err() {
+                        break;
+                    }
+                }
+            }
+            let now = clock.now();
+            self.stream.set_duration_secs(TIMELINE, now.as_secs_f64());
+            let snapshot = state.borrow_and_update().clone();
+            let truth_now = *truth.borrow();
+            let odometry_in_map = snapshot
+                .odometry
+                .map_or(start, |odometry| start.compose(&odometry.pose_in_odom));
+            self.log_pose("world/robot/truth", &truth_now.pose, [0, 160, 0]);
+            self.log_pose("world/robot/odometry", &odometry_in_map, [200, 40, 40]);
+            self.log_sonar(&snapshot, &truth_now.pose, &mut last_sonar);
+            self.log_bumpers(&snapshot, &truth_now.pose);
+            if now >= next_trail {
+                next_trail = now + TRAIL_PERIOD;
+                truth_trail.push(point(&truth_now.pose));
+                odometry_trail.push(point(&odometry_in_map));
+                for (path, trail, colour) in [
+                    ("world/robot/truth/trail", &truth_trail, [0, 160, 0]),
+                    ("world/robot/odometry/trail", &odometry_trail, [200, 40, 40]),
+                ] {
+                    Self::warn_on_error(
+                        self.stream.log(
+                            path,
+                            &rerun::LineStrips3D::new([trail.clone()]).with_colors([
+                                rerun::Color::from_rgb(colour[0], colour[1], colour[2]),
+                            ]),
+                        ),
+                    );
+                }
+            }
+        }
+        if let Err(error) = self.stream.flush_with_timeout(Duration::from_secs(5)) {
+            tracing::warn!("rerun: could not flush the recording: {error}");
+        }
+    }
+
+    fn log_pose(&self, path: &str, pose: &Pose2D, colour: [u8; 3]) {
+        let colour = rerun::Color::from_rgb(colour[0], colour[1], colour[2]);
+        Self::warn_on_error(
+            self.stream.log(
+                path,
+                &rerun::Points3D::new([point(pose)])
+                    .with_radii([self.profile.body_radius_m as f32])
+                    .with_colors([colour]),
+            ),
+        );
+        let (sin, cos) = pose.theta_rad.sin_cos();
+        let length = self.profile.body_radius_m * 1.5;
+        Self::warn_on_error(
+            self.stream.log(
+                format!("{path}/heading"),
+                &rerun::Arrows3D::from_vectors([[
+                    (cos * length) as f32,
+                    (sin * length) as f32,
+                    0.0,
+                ]])
+                .with_origins([point(pose)])
+                .with_colors([colour]),
+            ),
+        );
+    }
+
+    /// The cones that fired since the last look, drawn at the true pose (the sensors sit
+    /// on the real robot).
+    fn log_sonar(&self, state: &RobotState, pose: &Pose2D, last_seen: &mut [Stamp]) {
+        let half_cone = self.profile.sonar_spec.cone_rad / 2.0;
+        for reading in state.sonar.iter().flatten() {
+            let Some(seen) = last_seen.get_mut(reading.index) else {
+                continue;
+            };
+            if reading.stamp <= *seen {
+                continue;
+            }
+            *seen = reading.stamp;
+            let Some(transducer) = self.profile.sonar.get(reading.index) else {
+                continue;
+            };
+            let sensor = pose.compose(&transducer.as_pose());
+            let (range_m, colour) = match reading.range_m {
+                Some(range_m) => (
+                    range_m,
+                    rerun::Color::from_unmultiplied_rgba(255, 200, 0, 200),
+                ),
+                None => (
+                    self.profile.sonar_spec.max_range_m,
+                    rerun::Color::from_unmultiplied_rgba(120, 120, 120, 60),
+                ),
+            };
+            let mut outline = vec![point(&sensor)];
+            for step in 0..=8 {
+                let angle = sensor.theta_rad - half_cone + half_cone * f64::from(step) / 4.0;
+                outline.push([
+                    (sensor.x_m + angle.cos() * range_m) as f32,
+                    (sensor.y_m + angle.sin() * range_m) as f32,
+                    0.0,
+                ]);
+            }
+            outline.push(point(&sensor));
+            Self::warn_on_error(self.stream.log(
+                format!("world/robot/sonar/{}", reading.index),
+                &rerun::LineStrips3D::new([outline]).with_colors([colour]),
+            ));
+        }
+    }
+
+    fn log_bumpers(&self, state: &RobotState, pose: &Pose2D) {
+        let pressed: Vec<[f32; 3]> = state
+            .bumpers
+            .iter()
+            .flatten()
+            .filter(|bumper| bumper.pressed)
+            .filter_map(|bumper| self.profile.bumpers.get(bumper.index))
+            .map(|panel| {
+                let (x_m, y_m) = pose.transform_point(
+                    panel.heading_rad.cos() * self.profile.body_radius_m,
+                    panel.heading_rad.sin() * self.profile.body_radius_m,
+                );
+                [x_m as f32, y_m as f32, 0.0]
+            })
+            .collect();
+        Self::warn_on_error(
+            self.stream.log(
+                "world/robot/bumpers",
+                &rerun::Points3D::new(pressed)
+                    .with_radii([0.05])
+                    .with_colors([rerun::Color::from_rgb(255, 0, 0)]),
+            ),
+        );
+    }
+}
+
+fn point(pose: &Pose2D) -> [f32; 3] {
+    [pose.x_m as f32, pose.y_m as f32, 0.0]
+}

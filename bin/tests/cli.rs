@@ -1,0 +1,157 @@
+//! The `mage` command line: bad input ends with a one-line error naming what was wrong and
+//! exit code 2, never a panic; a good run leaves its files.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn mage(arguments: &[&str], working_dir: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_mage"))
+        .args(arguments)
+        .current_dir(working_dir)
+        .output()
+        .expect("the mage binary runs")
+}
+
+fn assert_bad_input(output: &Output, must_name: &str) {
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(output.status.code(), Some(2), "stderr: {stderr}");
+    assert!(
+        stderr.contains(must_name),
+        "the error names `{must_name}`: {stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}
+
+#[test]
+fn an_unknown_world_name_is_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let output = mage(&["--world", "atlantis", "--minutes", "0.1"], dir.path());
+    assert_bad_input(&output, "atlantis");
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("hicks"), "lists the known worlds: {stderr}");
+}
+
+#[test]
+fn a_missing_world_file_is_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let output = mage(&["--world", "nowhere/office.yaml"], dir.path());
+    assert_bad_input(&output, "office.yaml");
+}
+
+#[test]
+fn a_malformed_world_file_is_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("broken.yaml"),
+        "image: [unclosed\nresolution: -",
+    )
+    .unwrap();
+    let output = mage(&["--world", "broken.yaml"], dir.path());
+    assert_bad_input(&output, "broken.yaml");
+}
+
+#[test]
+fn an_image_that_does_not_match_its_yaml_is_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("map.pgm"),
+        b"P5\n2 2\n255\nnot enough bytes here?",
+    )
+    .unwrap();
+    std::fs::write(
+        dir.path().join("map.yaml"),
+        "image: map.pgm\nresolution: 0.05\norigin: [0.0, 0.0, 0.0]\nnegate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n",
+    )
+    .unwrap();
+    // A 2×2 image cannot hold the robot: either the image is rejected or the start is.
+    let output = mage(&["--world", "map.yaml"], dir.path());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(output.status.code(), Some(2), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+}
+
+#[test]
+fn a_negative_duration_is_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let output = mage(&["--minutes", "-3"], dir.path());
+    assert_bad_input(&output, "-3");
+}
+
+#[test]
+fn a_malformed_start_pose_is_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let output = mage(&["--start", "1,2"], dir.path());
+    assert_bad_input(&output, "X,Y,THETA");
+}
+
+#[test]
+fn a_start_inside_a_wall_is_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let output = mage(
+        &["--start", "-1000,-1000,0", "--minutes", "0.1"],
+        dir.path(),
+    );
+    assert_bad_input(&output, "--start");
+}
+
+#[test]
+fn a_short_run_leaves_its_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let output = mage(
+        &[
+            "sim",
+            "--minutes",
+            "0.5",
+            "--out",
+            "run",
+            "--summary-json",
+            "extra/summary.json",
+        ],
+        dir.path(),
+    );
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{stderr}");
+    for file in [
+        "run/summary.json",
+        "run/trajectory.csv",
+        "run/trajectory.png",
+        "extra/summary.json",
+    ] {
+        assert!(dir.path().join(file).is_file(), "{file} exists");
+    }
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("run/summary.json")).unwrap(),
+    )
+    .unwrap();
+    for key in [
+        "world",
+        "seed",
+        "start",
+        "sim_seconds",
+        "wall_seconds",
+        "real_time_factor",
+        "distance_m",
+        "contacts",
+        "pose_error_m",
+        "heading_error_rad",
+    ] {
+        assert!(
+            summary.get(key).is_some(),
+            "summary.json has `{key}`: {summary}"
+        );
+    }
+    assert_eq!(summary["world"], "hicks");
+    assert_eq!(summary["sim_seconds"], 30.0);
+}
+
+#[test]
+fn worlds_lists_the_built_in_worlds() {
+    let dir = tempfile::tempdir().unwrap();
+    let output = mage(&["worlds"], dir.path());
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(output.status.success());
+    assert!(
+        stdout.contains("hicks") && stdout.contains("lab"),
+        "{stdout}"
+    );
+}

@@ -1,0 +1,7 @@
+//! mage's end-to-end scenarios: the whole stack against the simulator, under paused time,
+//! compiled into one test binary (fast to build). Each module says what it covers;
+//! shared fixtures live in `support`.
+
+mod determinism;
+mod support;
+mod wander;
