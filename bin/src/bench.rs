@@ -58,6 +58,120 @@ pub fn sim_real_time_factor(repeats: usize) -> Result<f64, crate::RunError> {
     Ok(best)
 }
 
+/// A schema that does nothing, to measure the scheduler alone.
+struct Idle(&'static str);
+
+impl mage_schema::Schema for Idle {
+    fn name(&self) -> &'static str {
+        self.0
+    }
+
+    fn run(&mut self, context: &mut mage_schema::SchemaContext<'_>) {
+        std::hint::black_box(context.now);
+    }
+}
+
+/// The six schemas of the paper's table (section 3.6.3), as idle stand-ins.
+fn paper_table_schemas() -> Vec<Box<dyn mage_schema::Schema>> {
+    use mage_schema::names;
+    [
+        names::PATH,
+        names::WANDER,
+        names::STALLED,
+        names::MAP,
+        names::LANDMARK,
+        names::DROP_LANDMARK,
+    ]
+    .into_iter()
+    .map(|name| Box::new(Idle(name)) as Box<dyn mage_schema::Schema>)
+    .collect()
+}
+
+/// Runs the scheduler over the paper's table for `duration` of its clock and returns its
+/// report and the wall time it took.
+fn run_paper_table(
+    paused: bool,
+    duration: Duration,
+) -> anyhow::Result<(mage_schema::SchedulerReport, Duration)> {
+    use mage_robot::{RobotState, RunClock};
+    use mage_schema::{GoalRequest, PeriodTable, Scheduler, SchedulerConfig, SchedulerLinks};
+    use tokio::sync::watch;
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_time()
+        .start_paused(paused)
+        .build()?;
+    runtime.block_on(async {
+        let (_state_tx, state) = watch::channel(RobotState::default());
+        let (_periods_tx, periods) = watch::channel(PeriodTable::paper_default());
+        let (_goals_tx, goals) = watch::channel(GoalRequest::default());
+        let (bias, _bias_rx) = watch::channel(None);
+        let links = SchedulerLinks {
+            state,
+            periods,
+            goals,
+            bias,
+            clock: RunClock::start(),
+        };
+        let scheduler = Scheduler::new(paper_table_schemas(), SchedulerConfig::default(), links)?;
+        let shutdown = tokio_util::sync::CancellationToken::new();
+        #[allow(clippy::disallowed_methods, reason = "a benchmark measures wall time")]
+        let started = std::time::Instant::now();
+        let task = tokio::spawn(scheduler.run(shutdown.clone()));
+        tokio::time::sleep(duration).await;
+        shutdown.cancel();
+        let report = task.await?;
+        Ok((report, started.elapsed()))
+    })
+}
+
+/// The scheduler's wall time per schema run under paused time: its own dispatch cost
+/// (the idle schemas do nothing), over an hour of the paper's table.
+///
+/// # Errors
+/// The runtime could not start.
+pub fn schema_dispatch_overhead_us() -> anyhow::Result<f64> {
+    let (report, wall) = run_paper_table(true, Duration::from_secs(3600))?;
+    let runs: u64 = report
+        .stats
+        .schemas
+        .iter()
+        .map(|stats| stats.run_count)
+        .sum();
+    Ok(wall.as_secs_f64() * 1e6 / runs.max(1) as f64)
+}
+
+/// The 99th percentile of lateness of the paper's six schemas at their periods, in real
+/// time, with the other core kept busy by a spinning thread.
+///
+/// # Errors
+/// The runtime or the load thread could not start.
+pub fn schema_realtime_late_ms_p99(seconds: u64) -> anyhow::Result<f64> {
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let load = {
+        let stop = std::sync::Arc::clone(&stop);
+        std::thread::Builder::new()
+            .name("bench-load".into())
+            .spawn(move || {
+                let mut counter = 0u64;
+                while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                    counter = std::hint::black_box(counter.wrapping_add(1));
+                }
+            })?
+    };
+    let result = run_paper_table(false, Duration::from_secs(seconds));
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    if load.join().is_err() {
+        anyhow::bail!("the load thread panicked");
+    }
+    let (report, _) = result?;
+    Ok(report
+        .stats
+        .schemas
+        .iter()
+        .map(|stats| stats.lateness_p99.as_secs_f64() * 1000.0)
+        .fold(0.0, f64::max))
+}
+
 /// Every figure of `mage bench`.
 ///
 /// # Errors
@@ -66,5 +180,13 @@ pub fn all_figures() -> anyhow::Result<Figures> {
     let mut figures = Figures::new();
     figures.insert("sim.rays_per_s".into(), rays_per_second(2_000_000)?);
     figures.insert("sim.real_time_factor".into(), sim_real_time_factor(3)?);
+    figures.insert(
+        "schema.dispatch_overhead_us".into(),
+        schema_dispatch_overhead_us()?,
+    );
+    figures.insert(
+        "schema.realtime_late_ms_p99".into(),
+        schema_realtime_late_ms_p99(20)?,
+    );
     Ok(figures)
 }

@@ -16,10 +16,10 @@
 //! ## Where it sits
 //!
 //! ```text
-//!   SimBase ──RobotState──▶ reactive ──MotionCommand──▶ SimBase
-//!      │                      ▲
-//!      │                      └── MotorBias ── wander bias (until the schema layer lands)
-//!      └── GroundTruth ──▶ sampler (pose error every simulated second) ──▶ Summary
+//!   planner ──PeriodTable, goals──▶ scheduler (schemas) ──MotorBias──▶ reactive
+//!      ▲                              │  ▲                               │
+//!      └──────── MiddleSymbols ───────┘  └──── RobotState ◀── SimBase ◀──┘ MotionCommand
+//!                                                               └── GroundTruth ──▶ sampler ──▶ Summary
 //! ```
 //!
 //! The ground truth flows only to the measuring side, never to a layer.
@@ -34,4 +34,4 @@ mod viz;
 pub use sim_run::{
     RunError, SimRunOptions, SimRunResult, TrajectorySample, VizTarget, WorldChoice, run_sim,
 };
-pub use summary::{ErrorStats, Summary};
+pub use summary::{ErrorStats, PhaseSummary, SchemaSummary, Summary};

@@ -26,7 +26,7 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Run the robot in a simulated world (the default).
-    Sim(SimArgs),
+    Sim(Box<SimArgs>),
     /// List the worlds built into the binary.
     Worlds,
     /// Measure the hot paths and print the figures.
@@ -66,6 +66,13 @@ struct SimArgs {
     /// Stream to a running Rerun viewer (default rerun+http://127.0.0.1:9876/proxy).
     #[arg(long, value_name = "URL", num_args = 0..=1, default_missing_value = "")]
     connect: Option<String>,
+    /// The planner's mission: phases with lengths (s, m) or end conditions, e.g.
+    /// `explore:10m,survey:1m,explore:4m`, `goto:X,Y`, `return-home`.
+    #[arg(long, default_value = "explore", value_name = "SPEC")]
+    mission: String,
+    /// Override schema periods in milliseconds (0 turns a schema off), e.g. `stalled=0`.
+    #[arg(long, value_name = "NAME=MS,...", allow_hyphen_values = true)]
+    periods: Option<String>,
 }
 
 fn parse_pose(text: &str) -> Result<Pose2D, String> {
@@ -147,6 +154,8 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
     options.seed = args.seed;
     options.realtime = args.realtime;
     options.progress = true;
+    options.mission = args.mission.clone();
+    options.periods = args.periods.clone();
     options.viz = match (&args.rrd, &args.connect) {
         (Some(path), _) => VizTarget::Save(path.clone()),
         (None, Some(url)) if url.is_empty() => VizTarget::Connect(None),
@@ -159,7 +168,8 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
     };
     let result = run_sim(&options).map_err(|error| Failure {
         code: if error.is_bad_input() { 2 } else { 1 },
-        error: anyhow::Error::new(error),
+        // The run error's message already names its cause; no chain to repeat.
+        error: anyhow::anyhow!("{error}"),
     })?;
     output::write_run_dir(&out_dir, &result).context("writing the run directory")?;
     if let Some(path) = &args.summary_json {
@@ -183,6 +193,20 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
         summary.pose_error_m.max,
         summary.heading_error_rad.final_value
     );
+    if summary.mission.len() > 1 {
+        for phase in &summary.mission {
+            println!(
+                "  phase {:12} {:7.1} s .. {:7.1} s  {}",
+                phase.mode, phase.started_s, phase.ended_s, phase.outcome
+            );
+        }
+    }
+    if summary.stuck_escapes > 0 {
+        println!(
+            "  the boredom schema escaped {} time(s)",
+            summary.stuck_escapes
+        );
+    }
     println!("  files in {}", out_dir.display());
     Ok(())
 }

@@ -1,24 +1,24 @@
-//! One simulated run: the world, the simulated base, the reactive layer, the biases from
-//! above, and the measuring side, all on one current-thread tokio runtime so that the same
-//! seed gives the same run, bit for bit.
+//! One simulated run: the world, the simulated base, the reactive layer, the middle
+//! layer's scheduler and the planner, and the measuring side, all on one current-thread
+//! tokio runtime so that the same seed gives the same run, bit for bit.
 
-use crate::summary::{ErrorStats, Summary};
+use crate::summary::{ErrorStats, PhaseSummary, SchemaSummary, Summary};
+use mage_planner::{
+    Mission, MissionError, PhaseRecord, Planner, PlannerConfig, PlannerError, PlannerLinks,
+};
 use mage_reactive::{ReactiveLayer, ReactiveParameters};
-use mage_robot::{
-    BaseDriver, BaseLink, DriverError, MotorBias, Pose2D, RobotProfile, RobotState, RunClock,
+use mage_robot::{BaseDriver, BaseLink, DriverError, Pose2D, RobotProfile, RobotState, RunClock};
+use mage_schema::{
+    GoalRequest, MiddleSymbols, PeriodError, PeriodTable, Scheduler, SchedulerConfig,
+    SchedulerError, SchedulerLinks, SchedulerReport, Waypoint,
 };
 use mage_sim::{GroundTruth, SimBase, SimConfig, World, WorldError};
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
-
-/// The paper's wander schema (section 3.6.2): "a weak forward bias", posted once a second
-/// (its period in the paper's table). Stands in for the middle layer until the scheduler
-/// and its schemas run here.
-const WANDER_TRANSLATE_M_PER_S: f64 = 0.25;
-const WANDER_PERIOD: Duration = Duration::from_millis(1000);
 
 /// How often the measuring side samples the pose error.
 const SAMPLE_PERIOD: Duration = Duration::from_secs(1);
@@ -91,6 +91,12 @@ pub struct SimRunOptions {
     /// Pace the run at wall-clock speed instead of running as fast as possible.
     pub realtime: bool,
     pub viz: VizTarget,
+    /// The planner's mission (`--mission`), e.g. `explore:10m,survey:1m,explore:4m`.
+    pub mission: String,
+    /// Overrides of the period table (`--periods name=ms,...`).
+    pub periods: Option<String>,
+    /// The bottom layer's scale factors and repulsion.
+    pub reactive: ReactiveParameters,
     /// Show a progress bar on the terminal (hidden anyway when stderr is not a terminal).
     pub progress: bool,
 }
@@ -106,6 +112,9 @@ impl SimRunOptions {
             seed: 1,
             realtime: false,
             viz: VizTarget::None,
+            mission: "explore".to_owned(),
+            periods: None,
+            reactive: ReactiveParameters::default(),
             progress: false,
         }
     }
@@ -143,6 +152,14 @@ pub enum RunError {
         theta_rad: f64,
         radius_m: f64,
     },
+    #[error("--mission: {0}")]
+    Mission(#[from] MissionError),
+    #[error("--periods: {0}")]
+    Periods(#[from] PeriodError),
+    #[error("--mission: {0}")]
+    Planner(#[from] PlannerError),
+    #[error("the middle layer: {0}")]
+    Scheduler(#[from] SchedulerError),
     #[error("cannot start the runtime: {0}")]
     Runtime(#[source] std::io::Error),
     #[error("the simulated base failed: {0}")]
@@ -158,7 +175,14 @@ impl RunError {
     /// True for errors caused by the user's input (exit code 2).
     #[must_use]
     pub fn is_bad_input(&self) -> bool {
-        matches!(self, Self::World(_) | Self::StartBlocked { .. })
+        matches!(
+            self,
+            Self::World(_)
+                | Self::StartBlocked { .. }
+                | Self::Mission(_)
+                | Self::Periods(_)
+                | Self::Planner(_)
+        )
     }
 }
 
@@ -184,6 +208,7 @@ fn body_fits(world: &World, x_m: f64, y_m: f64, radius_m: f64) -> bool {
 /// A world that does not load, a start pose where the robot does not fit, or a failure of
 /// a task of the run.
 pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
+    let mission = Mission::parse(&options.mission)?;
     let world = Arc::new(options.world.load()?);
     let profile = RobotProfile::magellan_pro();
     let start = options.start.unwrap_or_else(|| world.default_start());
@@ -205,7 +230,13 @@ pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
         reason = "wall time is measured, not used: it feeds only wall_seconds"
     )]
     let wall_start = std::time::Instant::now();
-    let (trajectory, truth) = runtime.block_on(drive(options, &world, &profile, start))?;
+    let outcome = runtime.block_on(drive(options, mission, &world, &profile, start))?;
+    let Outcome {
+        trajectory,
+        truth,
+        middle,
+        phases,
+    } = outcome;
     let wall_seconds = wall_start.elapsed().as_secs_f64();
 
     let sim_seconds = options.duration.as_secs_f64();
@@ -232,6 +263,17 @@ pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
         contacts: truth.contacts,
         pose_error_m: ErrorStats::of(&position_errors),
         heading_error_rad: ErrorStats::of(&heading_errors),
+        schemas: schema_summaries(&middle),
+        stuck_escapes: middle.stats.stuck_escapes,
+        mission: phases
+            .into_iter()
+            .map(|phase| PhaseSummary {
+                mode: phase.mode,
+                started_s: phase.started_s,
+                ended_s: phase.ended_s,
+                outcome: phase.outcome,
+            })
+            .collect(),
     };
     Ok(SimRunResult {
         summary,
@@ -240,18 +282,95 @@ pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
     })
 }
 
+/// What the tasks of a run hand back.
+struct Outcome {
+    trajectory: Vec<TrajectorySample>,
+    truth: GroundTruth,
+    middle: SchedulerReport,
+    phases: Vec<PhaseRecord>,
+}
+
+fn milliseconds(duration: Duration) -> f64 {
+    duration.as_secs_f64() * 1000.0
+}
+
+fn schema_summaries(report: &SchedulerReport) -> BTreeMap<String, SchemaSummary> {
+    report
+        .stats
+        .schemas
+        .iter()
+        .map(|stats| {
+            (
+                stats.name.to_owned(),
+                SchemaSummary {
+                    runs: stats.run_count,
+                    period_ms: stats.period_ms,
+                    late_ms_p50: milliseconds(stats.lateness_p50),
+                    late_ms_p99: milliseconds(stats.lateness_p99),
+                    late_ms_max: milliseconds(stats.lateness_max),
+                    busy_ms: milliseconds(stats.busy_total),
+                },
+            )
+        })
+        .collect()
+}
+
+fn joined<T>(result: Result<T, tokio::task::JoinError>) -> Result<T, RunError> {
+    result.map_err(|error| RunError::TaskPanicked(error.to_string()))
+}
+
 /// The run itself, inside the runtime.
 async fn drive(
     options: &SimRunOptions,
+    mission: Mission,
     world: &Arc<World>,
     profile: &RobotProfile,
     start: Pose2D,
-) -> Result<(Vec<TrajectorySample>, GroundTruth), RunError> {
+) -> Result<Outcome, RunError> {
     let clock = RunClock::start();
     let shutdown = CancellationToken::new();
     let (state_tx, state_rx) = watch::channel(RobotState::for_profile(profile));
     let (command_tx, command_rx) = watch::channel(None);
     let (bias_tx, bias_rx) = watch::channel(None);
+    let (periods_tx, periods_rx) = watch::channel(PeriodTable::new());
+    let (goals_tx, goals_rx) = watch::channel(GoalRequest::default());
+
+    // The middle layer, and the top layer that drives it through the period table.
+    let scheduler = Scheduler::new(
+        mage_schema::standard_schemas(),
+        SchedulerConfig {
+            start_in_map: start,
+            ..SchedulerConfig::default()
+        },
+        SchedulerLinks {
+            state: state_rx.clone(),
+            periods: periods_rx,
+            goals: goals_rx,
+            bias: bias_tx,
+            clock,
+        },
+    )?;
+    let mut base_periods = PeriodTable::paper_default().restricted_to(&scheduler.schema_names());
+    if let Some(spec) = &options.periods {
+        base_periods.apply_overrides(spec)?;
+    }
+    let symbols = scheduler.symbols();
+    #[cfg(feature = "rerun")]
+    let schema_stats = scheduler.stats();
+    #[cfg(feature = "rerun")]
+    let periods_seen = periods_tx.subscribe();
+    let planner = Planner::new(
+        mission,
+        PlannerConfig::new(base_periods, Waypoint::of_pose(&start)),
+        PlannerLinks {
+            periods: periods_tx,
+            goals: goals_tx,
+            symbols: symbols.clone(),
+            clock,
+        },
+    )?;
+    #[cfg(feature = "rerun")]
+    let mode = planner.mode();
 
     let mut config = SimConfig::new(options.seed, start);
     config.profile = profile.clone();
@@ -267,17 +386,23 @@ async fn drive(
         bias_rx,
         command_tx,
         clock,
-        ReactiveLayer::new(profile, ReactiveParameters::default()),
+        ReactiveLayer::new(profile, options.reactive),
         shutdown.clone(),
     ));
-    let wander = tokio::spawn(wander(bias_tx, clock, shutdown.clone()));
+    let middle = tokio::spawn(scheduler.run(shutdown.clone()));
+    let top = tokio::spawn(planner.run(shutdown.clone()));
 
     #[cfg(feature = "rerun")]
     let viz = crate::viz::Viz::open(&options.viz, world, profile)?.map(|viz| {
         tokio::spawn(viz.run(
-            state_rx.clone(),
-            truth_rx.clone(),
-            start,
+            crate::viz::Sources {
+                state: state_rx.clone(),
+                truth: truth_rx.clone(),
+                symbols: symbols.clone(),
+                mode,
+                periods: periods_seen,
+                schema_stats,
+            },
             clock,
             shutdown.clone(),
         ))
@@ -286,56 +411,30 @@ async fn drive(
     let sampler = tokio::spawn(sample(
         state_rx,
         truth_rx.clone(),
-        start,
+        symbols,
         clock,
         options.duration,
         options.progress,
     ));
-    let trajectory = sampler
-        .await
-        .map_err(|error| RunError::TaskPanicked(error.to_string()))?;
+    let trajectory = joined(sampler.await)?;
     shutdown.cancel();
 
-    let driver_result = driver
-        .await
-        .map_err(|error| RunError::TaskPanicked(error.to_string()))?;
-    reactive
-        .await
-        .map_err(|error| RunError::TaskPanicked(error.to_string()))?;
-    wander
-        .await
-        .map_err(|error| RunError::TaskPanicked(error.to_string()))?;
+    let driver_result = joined(driver.await)?;
+    joined(reactive.await)?;
+    let middle = joined(middle.await)?;
+    let phases = joined(top.await)?;
     #[cfg(feature = "rerun")]
     if let Some(viz) = viz {
-        viz.await
-            .map_err(|error| RunError::TaskPanicked(error.to_string()))?;
+        joined(viz.await)?;
     }
     driver_result?;
     let truth = *truth_rx.borrow();
-    Ok((trajectory, truth))
-}
-
-/// The stand-in middle layer: the wander bias, once a period.
-async fn wander(
-    biases: watch::Sender<Option<MotorBias>>,
-    clock: RunClock,
-    shutdown: CancellationToken,
-) {
-    let mut ticks = tokio::time::interval(WANDER_PERIOD);
-    ticks.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    loop {
-        tokio::select! {
-            biased;
-            () = shutdown.cancelled() => break,
-            _ = ticks.tick() => {
-                biases.send_replace(Some(MotorBias {
-                    translate_m_per_s: WANDER_TRANSLATE_M_PER_S,
-                    rotate_rad_per_s: 0.0,
-                    produced_at: clock.now(),
-                }));
-            }
-        }
-    }
+    Ok(Outcome {
+        trajectory,
+        truth,
+        middle,
+        phases,
+    })
 }
 
 /// The measuring side: every simulated second, the robot's own estimate against the
@@ -343,7 +442,7 @@ async fn wander(
 async fn sample(
     state: watch::Receiver<RobotState>,
     truth: watch::Receiver<GroundTruth>,
-    start: Pose2D,
+    symbols: watch::Receiver<MiddleSymbols>,
     clock: RunClock,
     duration: Duration,
     progress: bool,
@@ -370,7 +469,11 @@ async fn sample(
         }
         let odometry = state.borrow().odometry;
         let truth_now = *truth.borrow();
-        let estimate = odometry.map_or(start, |odometry| start.compose(&odometry.pose_in_odom));
+        // The middle layer's estimate, with the latest odometry.
+        let map_from_odom = symbols.borrow().map_from_odom;
+        let estimate = odometry.map_or(map_from_odom, |odometry| {
+            map_from_odom.compose(&odometry.pose_in_odom)
+        });
         samples.push(TrajectorySample {
             sim_seconds: now.as_secs_f64(),
             truth: truth_now.pose,

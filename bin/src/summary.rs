@@ -1,6 +1,7 @@
 //! `summary.json`: the stable contract of a run. Fields are only ever added.
 
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 /// Final, root-mean-square and maximum of an error sampled over a run.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
@@ -28,8 +29,33 @@ impl ErrorStats {
     }
 }
 
-/// What a run did, for people and for scripts. `wall_seconds` and `real_time_factor` are
-/// the only fields that differ between two runs with the same flags and seed.
+/// One schema's record over the run (`schemas` in `summary.json`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct SchemaSummary {
+    pub runs: u64,
+    /// The period in force when the run ended (0: off).
+    pub period_ms: u64,
+    /// How long after its due time each run started.
+    pub late_ms_p50: f64,
+    pub late_ms_p99: f64,
+    pub late_ms_max: f64,
+    /// CPU time spent in the schema, measured by the wall clock.
+    pub busy_ms: f64,
+}
+
+/// One phase of the planner's mission (`mission` in `summary.json`).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct PhaseSummary {
+    pub mode: String,
+    pub started_s: f64,
+    pub ended_s: f64,
+    /// How it ended: "duration elapsed", "goal reached", "timed out", "run ended".
+    pub outcome: String,
+}
+
+/// What a run did, for people and for scripts. `wall_seconds`, `real_time_factor` and the
+/// schemas' `busy_ms` are the only fields that differ between two runs with the same flags
+/// and seed: they measure this machine, not the run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
     /// The world's name (a built-in name, or the YAML file's path).
@@ -48,15 +74,34 @@ pub struct Summary {
     /// The robot's own pose estimate against the truth, sampled every simulated second.
     pub pose_error_m: ErrorStats,
     pub heading_error_rad: ErrorStats,
+    /// The middle layer's schemas, by name.
+    pub schemas: BTreeMap<String, SchemaSummary>,
+    /// How many times the boredom schema began an escape.
+    pub stuck_escapes: u64,
+    /// The planner's phases, in order.
+    pub mission: Vec<PhaseSummary>,
 }
 
 impl Summary {
-    /// The same summary with the wall-clock fields zeroed, for comparing two runs.
+    /// The same summary with the machine-measured fields zeroed, for comparing two runs.
     #[must_use]
     pub fn without_wall_time(&self) -> Self {
         Self {
             wall_seconds: 0.0,
             real_time_factor: 0.0,
+            schemas: self
+                .schemas
+                .iter()
+                .map(|(name, schema)| {
+                    (
+                        name.clone(),
+                        SchemaSummary {
+                            busy_ms: 0.0,
+                            ..*schema
+                        },
+                    )
+                })
+                .collect(),
             ..self.clone()
         }
     }

@@ -7,12 +7,19 @@
 //!   body as a point of its radius, the heading as an arrow), with `…/trail` line strips;
 //! - `world/robot/sonar/<k>`: each sonar cone as it fires (the cone's edges and its arc
 //!   at the echo range, or at the maximum range, dimmed, for no echo);
-//! - `world/robot/bumpers`: the pressed bumper panels.
+//! - `world/robot/bumpers`: the pressed bumper panels;
+//! - `planner/mode`: the planner's mode as coloured lanes over time (`StateChange`), and
+//!   `planner/log` a line at each change;
+//! - `planner/periods/<schema>`: each schema's period as lanes ("1000 ms", "off");
+//! - `plots/schema_runs/<schema>`: each schema's run count over time;
+//! - `plots/pose_error`: the distance between the robot's estimate and the truth.
 //!
 //! The timeline is `sim_time`, in seconds of the run's clock.
 
 use crate::sim_run::{RunError, VizTarget};
+use mage_planner::CurrentMode;
 use mage_robot::{Pose2D, RobotProfile, RobotState, RunClock, Stamp};
+use mage_schema::{MiddleSymbols, PeriodTable, SchedulerStats};
 use mage_sim::{GroundTruth, World};
 use std::time::Duration;
 use tokio::sync::watch;
@@ -21,6 +28,16 @@ use tokio_util::sync::CancellationToken;
 const TIMELINE: &str = "sim_time";
 /// Trails are re-logged whole, so not at every tick.
 const TRAIL_PERIOD: Duration = Duration::from_secs(1);
+
+/// The channels the view reads.
+pub struct Sources {
+    pub state: watch::Receiver<RobotState>,
+    pub truth: watch::Receiver<GroundTruth>,
+    pub symbols: watch::Receiver<MiddleSymbols>,
+    pub mode: watch::Receiver<CurrentMode>,
+    pub periods: watch::Receiver<PeriodTable>,
+    pub schema_stats: watch::Receiver<SchedulerStats>,
+}
 
 pub struct Viz {
     stream: rerun::RecordingStream,
@@ -93,23 +110,19 @@ impl Viz {
     }
 
     /// Logs until shutdown, at every new state.
-    pub async fn run(
-        self,
-        mut state: watch::Receiver<RobotState>,
-        truth: watch::Receiver<GroundTruth>,
-        start: Pose2D,
-        clock: RunClock,
-        shutdown: CancellationToken,
-    ) {
+    pub async fn run(self, mut sources: Sources, clock: RunClock, shutdown: CancellationToken) {
+        let start = sources.symbols.borrow().map_from_odom;
         let mut last_sonar: Vec<Stamp> = vec![Duration::ZERO; self.profile.sonar.len()];
         let mut truth_trail: Vec<[f32; 3]> = Vec::new();
         let mut odometry_trail: Vec<[f32; 3]> = Vec::new();
         let mut next_trail = Duration::ZERO;
+        sources.mode.mark_changed();
+        sources.periods.mark_changed();
         loop {
             tokio::select! {
                 biased;
                 () = shutdown.cancelled() => break,
-                changed = state.changed() => {
+                changed = sources.state.changed() => {
                     if changed.is_err() {
                         break;
                     }
@@ -117,15 +130,47 @@ impl Viz {
             }
             let now = clock.now();
             self.stream.set_duration_secs(TIMELINE, now.as_secs_f64());
-            let snapshot = state.borrow_and_update().clone();
-            let truth_now = *truth.borrow();
-            let odometry_in_map = snapshot
-                .odometry
-                .map_or(start, |odometry| start.compose(&odometry.pose_in_odom));
+            let snapshot = sources.state.borrow_and_update().clone();
+            let truth_now = *sources.truth.borrow();
+            let map_from_odom = sources.symbols.borrow().map_from_odom;
+            let (odometry_in_map, estimate) =
+                snapshot
+                    .odometry
+                    .map_or((start, map_from_odom), |odometry| {
+                        (
+                            start.compose(&odometry.pose_in_odom),
+                            map_from_odom.compose(&odometry.pose_in_odom),
+                        )
+                    });
             self.log_pose("world/robot/truth", &truth_now.pose, [0, 160, 0]);
             self.log_pose("world/robot/odometry", &odometry_in_map, [200, 40, 40]);
             self.log_sonar(&snapshot, &truth_now.pose, &mut last_sonar);
             self.log_bumpers(&snapshot, &truth_now.pose);
+            if sources.mode.has_changed().unwrap_or(false) {
+                let mode = sources.mode.borrow_and_update().clone();
+                Self::warn_on_error(self.stream.log(
+                    "planner/mode",
+                    &rerun::StateChange::single(mode.mode.clone()),
+                ));
+                Self::warn_on_error(self.stream.log(
+                    "planner/log",
+                    &rerun::TextLog::new(format!("mode: {}", mode.mode)),
+                ));
+            }
+            if sources.periods.has_changed().unwrap_or(false) {
+                let table = sources.periods.borrow_and_update().clone();
+                for (name, period_ms) in table.iter() {
+                    let text = if period_ms == 0 {
+                        "off".to_owned()
+                    } else {
+                        format!("{period_ms} ms")
+                    };
+                    Self::warn_on_error(self.stream.log(
+                        format!("planner/periods/{name}"),
+                        &rerun::StateChange::single(text),
+                    ));
+                }
+            }
             if now >= next_trail {
                 next_trail = now + TRAIL_PERIOD;
                 truth_trail.push(point(&truth_now.pose));
@@ -142,6 +187,17 @@ impl Viz {
                             ]),
                         ),
                     );
+                }
+                Self::warn_on_error(self.stream.log(
+                    "plots/pose_error",
+                    &rerun::Scalars::single(estimate.distance_to(&truth_now.pose)),
+                ));
+                let stats = sources.schema_stats.borrow().clone();
+                for schema in &stats.schemas {
+                    Self::warn_on_error(self.stream.log(
+                        format!("plots/schema_runs/{}", schema.name),
+                        &rerun::Scalars::single(schema.run_count as f64),
+                    ));
                 }
             }
         }

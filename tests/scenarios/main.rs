@@ -3,5 +3,6 @@
 //! shared fixtures live in `support`.
 
 mod determinism;
+mod layers;
 mod support;
 mod wander;

@@ -30,6 +30,17 @@
 //! met head-on (where left and right cancel and the robot would stall until the boredom
 //! schema fires): `se·f(Dfront)` turns the robot toward the more open side, left on a tie.
 //!
+//! ## Two refinements of the paper's lines
+//!
+//! - **Only what is in the way blocks the way.** The front and behind meta-sensors count an
+//!   echo only if it lies in the band the body sweeps driving straight (the body's width
+//!   plus [`PATH_MARGIN_M`] each side); an echo beside the path still pushes the robot
+//!   sideways through the left or right meta-sensor. Without this a door frame seen by the
+//!   diagonal sonars stops the robot in front of every doorway.
+//! - **No bias, no motion.** When the middle layer asks for nothing (the planner's survey
+//!   mode: "sit still and look for landmarks"), the robot stands still unless something
+//!   comes within `keep_out_m`; sonar noise alone must not make it drift.
+//!
 //! ## The repulsion `f`
 //!
 //! `f(d) = clamp((d_influence − d) / (d_influence − d_contact), 0, 1)`: nothing beyond the
@@ -61,6 +72,11 @@ pub const BIAS_TIMEOUT: Duration = Duration::from_secs(1);
 /// A range reading older than this is ignored: the sonar ring refreshes every half
 /// second, so a reading twice that old belongs to a pose the robot has left.
 pub const READING_MAX_AGE: Duration = Duration::from_secs(1);
+
+/// How much wider than the body the band is in which an echo ahead (or behind) blocks the
+/// way. Echoes outside it still push the robot sideways through the left and right
+/// meta-sensors.
+pub const PATH_MARGIN_M: f64 = 0.1;
 
 /// The four directions of the meta-sensors, as body-frame headings.
 const DIRECTIONS_RAD: [f64; 4] = [0.0, FRAC_PI_2, PI, -FRAC_PI_2];
@@ -186,7 +202,14 @@ impl MetaSensorLayout {
                     continue;
                 }
                 let clearance_m = self.clearance_m(transducer, range_m);
+                let in_path = self.in_swept_path(transducer, range_m);
                 for &direction in &transducer.groups {
+                    // Ahead and behind, only what lies in the robot's path blocks it: a
+                    // door frame beside the path must not stop it in the doorway.
+                    let along_path = direction == 0 || direction == 2;
+                    if along_path && !in_path {
+                        continue;
+                    }
                     let slot = sensors.by_direction_mut(direction);
                     *slot = slot.min(clearance_m);
                 }
@@ -204,6 +227,13 @@ impl MetaSensorLayout {
             }
         }
         sensors
+    }
+
+    /// True if the echo lies in the band the body sweeps when it drives straight, widened
+    /// by [`PATH_MARGIN_M`] on each side.
+    fn in_swept_path(&self, transducer: &Transducer, range_m: f64) -> bool {
+        let echo_y = transducer.y_m + transducer.heading_rad.sin() * range_m;
+        echo_y.abs() <= self.body_radius_m + PATH_MARGIN_M
     }
 
     /// How far the echo lies from the body's edge: the echo point is the transducer's
@@ -233,6 +263,9 @@ pub struct ReactiveParameters {
     pub influence_m: f64,
     /// Clearance at which the force is full.
     pub contact_m: f64,
+    /// With no bias from above, the robot stands still unless something comes nearer
+    /// than this (then the two lines push it away).
+    pub keep_out_m: f64,
     /// Speed at which a bumper contact backs the robot off.
     pub bump_backoff_m_per_s: f64,
 }
@@ -247,6 +280,7 @@ impl Default for ReactiveParameters {
             front_rotate_rad_per_s: 1.0,
             influence_m: 0.9,
             contact_m: 0.0,
+            keep_out_m: 0.15,
             bump_backoff_m_per_s: 0.1,
         }
     }
@@ -257,6 +291,8 @@ impl Default for ReactiveParameters {
 pub enum Decision {
     /// The two lines, obeying the biases as far as the obstacles allow.
     Avoid,
+    /// No bias from above and nothing too near: standing still.
+    Idle,
     /// A bumper is pressed: backing off, whatever the biases say.
     BumperOverride,
     /// The driver's link is stale or no sensor has reported: stop.
@@ -351,6 +387,14 @@ impl ReactiveLayer {
             );
         }
 
+        let nearest_m = sensors
+            .front_m
+            .min(sensors.behind_m)
+            .min(sensors.left_m)
+            .min(sensors.right_m);
+        if translate_in == 0.0 && rotate_in == 0.0 && nearest_m >= parameters.keep_out_m {
+            return (MotionCommand::stop(now), Decision::Idle);
+        }
         let translate = translate_in - parameters.front_translate_m_per_s * front
             + parameters.behind_translate_m_per_s * behind;
         let rotate = rotate_in + parameters.right_rotate_rad_per_s * right
@@ -403,7 +447,7 @@ pub async fn run(
                 let (command, decision) = layer.decide(&state.borrow_and_update(), bias.as_ref(), now);
                 report.decisions += 1;
                 match decision {
-                    Decision::Avoid => {}
+                    Decision::Avoid | Decision::Idle => {}
                     Decision::BumperOverride => report.bumper_overrides += 1,
                     Decision::Blind => report.blind_stops += 1,
                 }

@@ -209,3 +209,46 @@ async fn the_task_decides_at_every_reading_and_stops_on_shutdown() {
     assert_eq!(report.decisions, 3);
     assert!(command_rx.borrow().unwrap().is_stop());
 }
+
+#[test]
+fn with_no_bias_the_robot_stands_still_unless_something_comes_too_near() {
+    let mut state = open_state(NOW);
+    state.set_sonar(RangeReading {
+        index: 11,
+        range_m: Some(0.5),
+        stamp: NOW,
+    });
+    let (command, decision) = layer().decide(&state, None, NOW);
+    assert!(command.is_stop());
+    assert_eq!(decision, Decision::Idle);
+    state.set_ir(RangeReading {
+        index: 15,
+        range_m: Some(0.1),
+        stamp: NOW,
+    });
+    let (command, decision) = layer().decide(&state, None, NOW);
+    assert_eq!(decision, Decision::Avoid);
+    assert!(command.translate_m_per_s < 0.0, "backs away: {command:?}");
+}
+
+#[test]
+fn a_door_frame_beside_the_path_does_not_block_the_way() {
+    let mut state = open_state(NOW);
+    // The diagonal sonars (9 at 45°, 13 at −45°) see the frames of a 1.2 m door 0.5 m
+    // ahead: their echoes lie 0.6 m to each side, outside the body's path.
+    for index in [9, 13] {
+        state.set_sonar(RangeReading {
+            index,
+            range_m: Some(0.65),
+            stamp: NOW,
+        });
+    }
+    let sensors = layer().layout().measure(&state, NOW);
+    assert!(sensors.front_m.is_infinite(), "{sensors:?}");
+    assert!(
+        sensors.left_m.is_finite() && sensors.right_m.is_finite(),
+        "{sensors:?}"
+    );
+    let (command, _) = layer().decide(&state, Some(&bias(0.2, 0.0, NOW)), NOW);
+    assert!(command.translate_m_per_s > 0.15, "{command:?}");
+}

@@ -172,6 +172,7 @@ impl Blackboard {
             stuck_escapes: self.stuck_escapes,
             escaping: self.escaping,
             pose_estimate: self.pose_estimate(state),
+            map_from_odom: self.map_from_odom,
             updated_at: now,
         }
     }
@@ -187,6 +188,9 @@ pub struct MiddleSymbols {
     pub stuck_escapes: u64,
     pub escaping: bool,
     pub pose_estimate: Option<Pose2D>,
+    /// The correction in force: with the latest odometry it gives the estimate at any
+    /// moment, fresher than `pose_estimate`, which is as of `updated_at`.
+    pub map_from_odom: Pose2D,
     pub updated_at: Stamp,
 }
 

@@ -266,11 +266,15 @@ impl Scheduler {
             });
         }
         let (stats_sender, _) = watch::channel(SchedulerStats::default());
-        let (symbols_sender, _) = watch::channel(MiddleSymbols::default());
+        let blackboard = Blackboard::new(config.start_in_map);
+        // The first symbols already carry the start pose, so a reader never sees the
+        // identity correction of an empty default.
+        let first_symbols = blackboard.symbols(&links.state.borrow(), Stamp::ZERO);
+        let (symbols_sender, _) = watch::channel(first_symbols);
         Ok(Self {
             slots,
             heap: BinaryHeap::new(),
-            blackboard: Blackboard::new(config.start_in_map),
+            blackboard,
             epoch: links.clock.instant_of(Stamp::ZERO),
             config,
             links,
