@@ -17,6 +17,9 @@
 //! - [`EvidenceGrid::write_png`] draws the paper's pictures, [`EvidenceGrid::write_ros_map`]
 //!   writes a ROS `map_server` map that [`RosMap::read`] (or the simulator) loads back.
 //! - [`map_quality`] scores a map against ground truth.
+//! - [`MapSchema`] is the middle layer's mapping schema (`mage_schema::names::MAP`): it
+//!   keeps the grid in the blackboard's products and enters each period's new readings
+//!   at the pose estimate; [`MapStats`] counts what it entered.
 //!
 //! ## Where it sits
 //!
@@ -25,8 +28,8 @@
 //!                                                          └──write_png / write_ros_map──▶ files
 //! ```
 //!
-//! A pure library: no tasks, no clocks. The map schema of the middle layer owns a grid and
-//! calls it at its period.
+//! No tasks, no clocks: the scheduler of `mage-schema` runs [`MapSchema`] at its period,
+//! and the grid lives in the blackboard, where the path schema of `mage-topo` reads it.
 //!
 //! ## The key decision: `i8` log-odds and precomputed stencils
 //!
@@ -103,6 +106,7 @@ mod grid;
 mod mapping;
 mod model;
 mod quality;
+mod schema;
 
 pub use corridor::{CorridorRule, UnknownCells};
 pub use error::GridError;
@@ -114,3 +118,4 @@ pub use model::{ANGLE_BINS, BeamModel, LOG_ODDS_UNITS_PER_NAT};
 pub use quality::{
     FREE_BELOW, MapQuality, OCCUPIED_ABOVE, TruthRaster, WALL_TOLERANCE_M, map_quality,
 };
+pub use schema::{MapSchema, MapStats};

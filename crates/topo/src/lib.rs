@@ -17,6 +17,10 @@
 //!   lengths), skipping edges marked blocked by [`TopoMap::set_edge_blocked`].
 //! - [`TopoMap::to_json`] / [`TopoMap::from_json`] save and load it;
 //!   [`TopoMap::draw_over`] draws it over the evidence grid as in the paper's Figure 10.
+//! - [`PathSchema`] is the middle layer's path-laying schema (`mage_schema::names::PATH`):
+//!   it keeps the map in the blackboard's products and updates it at the pose estimate
+//!   over the grid the map schema of `mage-grid` keeps there; [`PathStats`] counts what
+//!   it did.
 //!
 //! ## Where it sits
 //!
@@ -71,7 +75,9 @@
 
 mod draw;
 mod map;
+mod schema;
 
 pub use draw::{BASE_COLOUR, BLOCKED_EDGE_COLOUR, EDGE_COLOUR, NODE_COLOUR};
 pub use map::{CorridorQuery, TopoConfig, TopoEdge, TopoError, TopoMap, TopoNode, TopoUpdate};
 pub use petgraph::graph::{EdgeIndex, NodeIndex};
+pub use schema::{PathSchema, PathStats};

@@ -439,14 +439,14 @@ struct EdgeRecord {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use mage_grid::GridConfig;
     use mage_robot::Pose2D;
 
     /// An L-shaped corridor a metre wide, drawn by hand: east from (0, 0) to (4, 0), then
     /// north to (4, 4). Everything else is wall.
-    fn l_corridor() -> EvidenceGrid {
+    pub(crate) fn l_corridor() -> EvidenceGrid {
         let config = GridConfig {
             width_m: 8.0,
             height_m: 8.0,
