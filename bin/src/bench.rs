@@ -72,19 +72,20 @@ impl mage_schema::Schema for Idle {
 }
 
 /// The six schemas of the paper's table (section 3.6.3), as idle stand-ins.
+const PAPER_TABLE: [&str; 6] = [
+    mage_schema::names::PATH,
+    mage_schema::names::WANDER,
+    mage_schema::names::STALLED,
+    mage_schema::names::MAP,
+    mage_schema::names::LANDMARK,
+    mage_schema::names::DROP_LANDMARK,
+];
+
 fn paper_table_schemas() -> Vec<Box<dyn mage_schema::Schema>> {
-    use mage_schema::names;
-    [
-        names::PATH,
-        names::WANDER,
-        names::STALLED,
-        names::MAP,
-        names::LANDMARK,
-        names::DROP_LANDMARK,
-    ]
-    .into_iter()
-    .map(|name| Box::new(Idle(name)) as Box<dyn mage_schema::Schema>)
-    .collect()
+    PAPER_TABLE
+        .into_iter()
+        .map(|name| Box::new(Idle(name)) as Box<dyn mage_schema::Schema>)
+        .collect()
 }
 
 /// Runs the scheduler over the paper's table for `duration` of its clock and returns its
@@ -93,6 +94,14 @@ fn run_paper_table(
     paused: bool,
     duration: Duration,
 ) -> anyhow::Result<(mage_schema::SchedulerReport, Duration)> {
+    let config = SchedulerConfig {
+        precise_wake: if paused {
+            Duration::ZERO
+        } else {
+            crate::PRECISE_WAKE
+        },
+        ..SchedulerConfig::default()
+    };
     use mage_robot::{RobotState, RunClock};
     use mage_schema::{GoalRequest, PeriodTable, Scheduler, SchedulerConfig, SchedulerLinks};
     use tokio::sync::watch;
@@ -102,7 +111,8 @@ fn run_paper_table(
         .build()?;
     runtime.block_on(async {
         let (_state_tx, state) = watch::channel(RobotState::default());
-        let (_periods_tx, periods) = watch::channel(PeriodTable::paper_default());
+        let (_periods_tx, periods) =
+            watch::channel(PeriodTable::paper_default().restricted_to(&PAPER_TABLE));
         let (_goals_tx, goals) = watch::channel(GoalRequest::default());
         let (bias, _bias_rx) = watch::channel(None);
         let links = SchedulerLinks {
@@ -112,7 +122,7 @@ fn run_paper_table(
             bias,
             clock: RunClock::start(),
         };
-        let scheduler = Scheduler::new(paper_table_schemas(), SchedulerConfig::default(), links)?;
+        let scheduler = Scheduler::new(paper_table_schemas(), config, links)?;
         let shutdown = tokio_util::sync::CancellationToken::new();
         #[allow(clippy::disallowed_methods, reason = "a benchmark measures wall time")]
         let started = std::time::Instant::now();

@@ -31,6 +31,10 @@ mod summary;
 #[cfg(feature = "rerun")]
 mod viz;
 
+/// How early the scheduler wakes before a run is due in real time, to start it on the
+/// microsecond rather than on tokio's millisecond timer tick.
+pub const PRECISE_WAKE: std::time::Duration = std::time::Duration::from_micros(1500);
+
 pub use sim_run::{
     RunError, SimRunOptions, SimRunResult, TrajectorySample, VizTarget, WorldChoice, run_sim,
 };

@@ -340,6 +340,11 @@ async fn drive(
         mage_schema::standard_schemas(),
         SchedulerConfig {
             start_in_map: start,
+            precise_wake: if options.realtime {
+                crate::PRECISE_WAKE
+            } else {
+                Duration::ZERO
+            },
             ..SchedulerConfig::default()
         },
         SchedulerLinks {

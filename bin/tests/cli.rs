@@ -155,3 +155,35 @@ fn worlds_lists_the_built_in_worlds() {
         "{stdout}"
     );
 }
+
+#[test]
+fn a_rerun_recording_is_saved() {
+    let dir = tempfile::tempdir().unwrap();
+    let output = mage(
+        &["--minutes", "0.2", "--out", "run", "--rrd", "run.rrd"],
+        dir.path(),
+    );
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{stderr}");
+    let bytes = std::fs::read(dir.path().join("run.rrd")).unwrap();
+    // An .rrd file opens with Rerun's magic and holds the floor plan and the robot: far
+    // more than an empty stream's header.
+    assert!(
+        bytes.starts_with(b"RRF2"),
+        "{:?}",
+        &bytes[..bytes.len().min(8)]
+    );
+    assert!(bytes.len() > 10_000, "{} bytes", bytes.len());
+}
+
+#[test]
+fn a_bad_mission_or_period_table_is_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    assert_bad_input(&mage(&["--mission", "explore:2x"], dir.path()), "2x");
+    assert_bad_input(&mage(&["--mission", "dance:1m"], dir.path()), "dance");
+    assert_bad_input(&mage(&["--periods", "wander=-5"], dir.path()), "-5");
+    assert_bad_input(
+        &mage(&["--periods", "teleport=100"], dir.path()),
+        "teleport",
+    );
+}

@@ -58,6 +58,11 @@ pub struct SchedulerConfig {
     pub refresh_period_ms: u64,
     /// The robot's pose in the map frame when the run starts.
     pub start_in_map: Pose2D,
+    /// In real time, wake this long before a run is due and yield until it is: tokio's
+    /// timer has millisecond granularity, so a plain sleep starts runs up to a millisecond
+    /// late. Zero sleeps plainly. Must be zero under paused time, where the run's clock
+    /// does not move while a task keeps yielding.
+    pub precise_wake: Duration,
 }
 
 impl Default for SchedulerConfig {
@@ -66,6 +71,7 @@ impl Default for SchedulerConfig {
             combination: Combination::Decay,
             refresh_period_ms: 250,
             start_in_map: Pose2D::identity(),
+            precise_wake: Duration::ZERO,
         }
     }
 }
@@ -333,7 +339,7 @@ impl Scheduler {
                     () = shutdown.cancelled() => Wake::Shutdown,
                     changed = self.links.periods.changed(), if periods_open => Wake::Periods(changed.is_ok()),
                     changed = self.links.goals.changed(), if goals_open => Wake::Goals(changed.is_ok()),
-                    () = sleep_until_or_forever(wake_at) => Wake::Due,
+                    () = sleep_until_or_forever(wake_at, self.config.precise_wake) => Wake::Due,
                 };
                 match wake {
                     Wake::Shutdown => break,
@@ -590,10 +596,16 @@ impl Scheduler {
     }
 }
 
-async fn sleep_until_or_forever(deadline: Option<Instant>) {
-    match deadline {
-        Some(deadline) => tokio::time::sleep_until(deadline).await,
-        None => std::future::pending().await,
+async fn sleep_until_or_forever(deadline: Option<Instant>, precise_wake: Duration) {
+    let Some(deadline) = deadline else {
+        return std::future::pending().await;
+    };
+    if precise_wake.is_zero() {
+        return tokio::time::sleep_until(deadline).await;
+    }
+    tokio::time::sleep_until(deadline.checked_sub(precise_wake).unwrap_or(deadline)).await;
+    while Instant::now() < deadline {
+        tokio::task::yield_now().await;
     }
 }
 
