@@ -11,7 +11,7 @@
 //! - [`Summary`]: the stable `summary.json` contract (see its docs); later issues extend it.
 //! - [`WorldChoice`]: a built-in world name or a ROS map_server YAML path.
 //! - [`output`]: the run directory (`summary.json`, `trajectory.csv`, `trajectory.png`).
-//! - [`bench`]: the figures printed by `mage bench`.
+//! - [`mod@bench`]: the figures printed by `mage bench`.
 //!
 //! ## Where it sits
 //!

@@ -54,7 +54,7 @@ struct SimArgs {
     /// Pace the run at wall-clock speed instead of as fast as possible.
     #[arg(long)]
     realtime: bool,
-    /// Directory for the run's files (default: runs/<UTC timestamp>).
+    /// Directory for the run's files (default: a new folder in runs/ named by the UTC time).
     #[arg(long, value_name = "DIR")]
     out: Option<PathBuf>,
     /// Also write summary.json here.
