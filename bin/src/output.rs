@@ -138,11 +138,9 @@ pub fn plot_trajectory(world: &World, trajectory: &[TrajectorySample]) -> RgbIma
     let resolution = world.resolution_m();
     let origin = world.origin();
     let mut picture = RgbImage::from_pixel(width.max(1), height.max(1), FLOOR);
-    for row in 0..height {
-        for column in 0..width {
-            let x_m = origin.x_m + (f64::from(column) + 0.5) * resolution;
-            let y_m = origin.y_m + (f64::from(row) + 0.5) * resolution;
-            if world.is_occupied_at(x_m, y_m) {
+    for (row, cells) in (0..height).zip(world.occupancy_rows()) {
+        for (column, cell) in (0..width).zip(cells) {
+            if cell.blocks() {
                 picture.put_pixel(column, height - 1 - row, WALL);
             }
         }

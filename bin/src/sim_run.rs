@@ -186,22 +186,6 @@ impl RunError {
     }
 }
 
-/// True if a disc of `radius_m` around `(x_m, y_m)` is free in the world.
-fn body_fits(world: &World, x_m: f64, y_m: f64, radius_m: f64) -> bool {
-    let step_m = world.resolution_m().max(0.01);
-    let steps = (radius_m / step_m).ceil() as i64;
-    for i in -steps..=steps {
-        for j in -steps..=steps {
-            let dx = i as f64 * step_m;
-            let dy = j as f64 * step_m;
-            if dx.hypot(dy) <= radius_m && world.is_occupied_at(x_m + dx, y_m + dy) {
-                return false;
-            }
-        }
-    }
-    true
-}
-
 /// Runs one simulated run to its end and measures it.
 ///
 /// # Errors
@@ -212,7 +196,8 @@ pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
     let world = Arc::new(options.world.load()?);
     let profile = RobotProfile::magellan_pro();
     let start = options.start.unwrap_or_else(|| world.default_start());
-    if !body_fits(&world, start.x_m, start.y_m, profile.body_radius_m) {
+    // The simulator's own collision test: the distance field it moves the body through.
+    if world.clearance_at(start.x_m, start.y_m) < profile.body_radius_m {
         return Err(RunError::StartBlocked {
             x_m: start.x_m,
             y_m: start.y_m,

@@ -82,19 +82,12 @@ impl Viz {
         let height = world.height_cells();
         let resolution = world.resolution_m();
         let origin = world.origin();
-        // ROS OccupancyGrid values, row 0 at the bottom (the map's origin).
-        let mut cells = Vec::with_capacity(width * height);
-        for row in 0..height {
-            for column in 0..width {
-                let x_m = origin.x_m + (column as f64 + 0.5) * resolution;
-                let y_m = origin.y_m + (row as f64 + 0.5) * resolution;
-                cells.push(if world.is_occupied_at(x_m, y_m) {
-                    100u8
-                } else {
-                    0
-                });
-            }
-        }
+        // ROS OccupancyGrid values; `occupancy_rows` starts at the bottom row, as GridMap does.
+        let cells: Vec<u8> = world
+            .occupancy_rows()
+            .flatten()
+            .map(|cell| if cell.blocks() { 100 } else { 0 })
+            .collect();
         let grid = rerun::GridMap::new(
             cells,
             rerun::components::ImageFormat::from_color_model(
