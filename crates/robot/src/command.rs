@@ -48,3 +48,13 @@ pub struct HeadCommand {
     pub zoom_ratio: f64,
     pub issued_at: Stamp,
 }
+
+/// A request to the ring dispenser to drop one landmark ring (paper 3.6.2, drop-landmark
+/// schema). The robot only knows where it thinks it is: `estimated_in_map` is its pose
+/// estimate at the request, which the dispenser ignores; the ring lands wherever the
+/// robot truly is.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RingDrop {
+    pub estimated_in_map: crate::Pose2D,
+    pub requested_at: Stamp,
+}

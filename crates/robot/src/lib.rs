@@ -49,7 +49,7 @@ mod readings;
 mod state;
 mod time;
 
-pub use command::{HeadCommand, MotionCommand, MotorBias};
+pub use command::{HeadCommand, MotionCommand, MotorBias, RingDrop};
 pub use driver::{
     BaseDriver, BaseLink, COMMAND_TIMEOUT, DriverError, HeadDriver, HeadLink, command_is_fresh,
 };

@@ -55,16 +55,21 @@
 //! ```
 
 mod builtin;
+mod camera;
 mod driver;
 mod error;
 mod map_file;
 mod simulation;
 mod world;
 
+pub use camera::{
+    CameraConfig, CameraError, CameraPose, FrameContents, PlacedRing, SimHead, SimHeadChannels,
+    render_frame,
+};
 pub use driver::SimBase;
 pub use error::WorldError;
 pub use simulation::{
     BatteryModel, ContactModel, GroundTruth, InfraredModel, OdometryBias, OdometryErrorModel,
     SimConfig, SimError, Simulation, SonarModel,
 };
-pub use world::{Cell, RayHit, World};
+pub use world::{Cell, Distractor, RayHit, World};

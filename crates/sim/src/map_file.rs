@@ -12,7 +12,7 @@
 //! and a ray, and grey on a display, as map_server's trinary mode would show the pixel.
 
 use crate::error::WorldError;
-use crate::world::{Cell, World};
+use crate::world::{Cell, Distractor, World};
 use mage_robot::Pose2D;
 use serde_norway::Value;
 use std::fmt::Write as _;
@@ -166,7 +166,9 @@ impl World {
             || "map".to_owned(),
             |stem| stem.to_string_lossy().into_owned(),
         );
+        let distractors = keys.distractors()?;
         World::from_cells(name, resolution_m, origin, width, height, cells, None)
+            .map(|world| world.with_distractors(distractors))
     }
 }
 
@@ -248,6 +250,53 @@ impl Keys<'_> {
         }
     }
 
+    /// The optional `distractors: [[x1, y1, x2, y2], ...]`: green cables on the floor.
+    fn distractors(&self) -> Result<Vec<Distractor>, WorldError> {
+        const KEY: &str = "distractors";
+        let items = match self.document.get(KEY) {
+            None | Some(Value::Null) => return Ok(Vec::new()),
+            Some(Value::Sequence(items)) => items,
+            Some(value) => {
+                return Err(self.invalid(
+                    KEY,
+                    format!(
+                        "must be a list of [x1, y1, x2, y2], got {}",
+                        describe(value)
+                    ),
+                ));
+            }
+        };
+        items
+            .iter()
+            .map(|item| {
+                let numbers: Option<Vec<f64>> = item
+                    .as_sequence()
+                    .and_then(|values| values.iter().map(Value::as_f64).collect());
+                match numbers.as_deref() {
+                    Some(&[start_x_m, start_y_m, end_x_m, end_y_m])
+                        if [start_x_m, start_y_m, end_x_m, end_y_m]
+                            .iter()
+                            .all(|value| value.is_finite()) =>
+                    {
+                        Ok(Distractor {
+                            start_x_m,
+                            start_y_m,
+                            end_x_m,
+                            end_y_m,
+                        })
+                    }
+                    _ => Err(self.invalid(
+                        KEY,
+                        format!(
+                            "each entry must be four finite numbers [x1, y1, x2, y2], got {}",
+                            describe(item)
+                        ),
+                    )),
+                }
+            })
+            .collect()
+    }
+
     fn origin(&self) -> Result<Pose2D, WorldError> {
         const KEY: &str = "origin";
         let value = self.required(KEY)?;
@@ -318,6 +367,19 @@ pub(crate) fn write(world: &World, yaml_path: &Path) -> Result<(), WorldError> {
     let _ = writeln!(yaml, "occupied_thresh: {SAVED_OCCUPIED_THRESH}");
     let _ = writeln!(yaml, "free_thresh: {SAVED_FREE_THRESH}");
     let _ = writeln!(yaml, "mode: trinary");
+    if !world.distractors().is_empty() {
+        let entries: Vec<String> = world
+            .distractors()
+            .iter()
+            .map(|cable| {
+                format!(
+                    "[{}, {}, {}, {}]",
+                    cable.start_x_m, cable.start_y_m, cable.end_x_m, cable.end_y_m
+                )
+            })
+            .collect();
+        let _ = writeln!(yaml, "distractors: [{}]", entries.join(", "));
+    }
     std::fs::write(yaml_path, yaml).map_err(|source| write_error(yaml_path, source))
 }
 
@@ -434,6 +496,56 @@ mod tests {
         assert_eq!(
             cells_top_first(&World::load(&negated).unwrap()),
             vec![vec![U, U, U, F]]
+        );
+    }
+
+    #[test]
+    fn distractors_load_when_listed_and_old_files_have_none() {
+        let dir = TempDir::new().unwrap();
+        gray_image().save(dir.path().join("d.pgm")).unwrap();
+        let plain = write_yaml(&dir, "plain.yaml", &yaml("d.pgm", ""));
+        assert!(World::load(&plain).unwrap().distractors().is_empty());
+        let listed = write_yaml(
+            &dir,
+            "listed.yaml",
+            &yaml(
+                "d.pgm",
+                "distractors: [[0.1, 0.2, 1.5, 0.2], [1, 1, 1, 2]]\n",
+            ),
+        );
+        let world = World::load(&listed).unwrap();
+        assert_eq!(
+            world.distractors(),
+            &[
+                Distractor {
+                    start_x_m: 0.1,
+                    start_y_m: 0.2,
+                    end_x_m: 1.5,
+                    end_y_m: 0.2
+                },
+                Distractor {
+                    start_x_m: 1.0,
+                    start_y_m: 1.0,
+                    end_x_m: 1.0,
+                    end_y_m: 2.0
+                },
+            ]
+        );
+        let copy = dir.path().join("copy.yaml");
+        world.write_map_server(&copy).unwrap();
+        assert_eq!(
+            World::load(&copy).unwrap().distractors(),
+            world.distractors()
+        );
+        let bad = write_yaml(
+            &dir,
+            "bad.yaml",
+            &yaml("d.pgm", "distractors: [[1, 2, 3]]\n"),
+        );
+        let message = World::load(&bad).unwrap_err().to_string();
+        assert!(
+            message.contains("distractors") && message.contains("four"),
+            "{message}"
         );
     }
 

@@ -51,6 +51,19 @@ pub struct World {
     /// negative for cells that block, so the ray loop needs one load per step.
     safe_step_cells: Vec<f32>,
     default_start: Pose2D,
+    /// Green things on the floor that are not rings (see [`Distractor`]).
+    distractors: Vec<Distractor>,
+}
+
+/// A green object on the floor that a camera may mistake for a ring: the paper's green
+/// ethernet cables in the robot lab (section 3.9.1). A straight cable from one map-frame
+/// point to another; in a world file, `distractors: [[x1, y1, x2, y2], ...]` in metres.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Distractor {
+    pub start_x_m: f64,
+    pub start_y_m: f64,
+    pub end_x_m: f64,
+    pub end_y_m: f64,
 }
 
 impl World {
@@ -122,6 +135,7 @@ impl World {
             clearance_m,
             safe_step_cells,
             default_start: Pose2D::identity(),
+            distractors: Vec::new(),
         };
         world.default_start = match default_start {
             Some(start) => start,
@@ -150,6 +164,19 @@ impl World {
     /// As [`World::builtin`].
     pub fn builtin_shared(name: &str) -> Result<Arc<World>, WorldError> {
         Self::builtin(name).map(Arc::new)
+    }
+
+    /// The same world with these green distractors on its floor.
+    #[must_use]
+    pub fn with_distractors(mut self, distractors: Vec<Distractor>) -> World {
+        self.distractors = distractors;
+        self
+    }
+
+    /// The green distractors on the floor (none unless the world names some).
+    #[must_use]
+    pub fn distractors(&self) -> &[Distractor] {
+        &self.distractors
     }
 
     #[must_use]

@@ -1,0 +1,705 @@
+//! The landmark schemas: `lm` turns sightings into corrections of the pose estimate
+//! (paper 3.6.1), `droplm` drops rings (paper 3.6.2), and `survey` makes `lm` pan the
+//! head to look around.
+//!
+//! Their products live in the blackboard's [`mage_schema::Products`]: [`KnownRings`]
+//! (where the robot believes its rings are), [`LandmarkStats`] (counters and the logs of
+//! sightings, corrections and drops) and [`HeadMode`].
+
+use crate::LandmarkConfig;
+use crate::correction::{GrowingState, blend, correction_size, minimum_correction};
+use crate::detect::RingDetector;
+use crate::ekf::PoseFilter;
+use crate::geometry::{RingObservation, ring_position};
+use crate::mode::LocalizeMode;
+use mage_robot::{CameraFrame, HeadCommand, Odometry, Pose2D, RingDrop, Stamp};
+use mage_schema::{Blackboard, Schema, SchemaContext, names};
+use std::collections::VecDeque;
+use std::time::Duration;
+use tokio::sync::{mpsc, watch};
+
+/// The name of the survey schema in the period table (not yet in `mage_schema::names`).
+pub const SURVEY: &str = "survey";
+
+/// A ring the robot dropped, where it believed it dropped it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KnownRing {
+    /// The ring's number: its index in [`KnownRings::rings`].
+    pub id: usize,
+    pub x_m: f64,
+    pub y_m: f64,
+    pub dropped_at: Stamp,
+}
+
+/// The landmark list (paper 3.6.2: "every time a landmark was dropped, the robot stored
+/// the location in a landmark list"), in the blackboard's products.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct KnownRings {
+    pub rings: Vec<KnownRing>,
+}
+
+impl KnownRings {
+    /// Adds a ring and returns its id.
+    pub fn add(&mut self, x_m: f64, y_m: f64, dropped_at: Stamp) -> usize {
+        let id = self.rings.len();
+        self.rings.push(KnownRing {
+            id,
+            x_m,
+            y_m,
+            dropped_at,
+        });
+        id
+    }
+
+    /// The ring nearest a point, and its distance.
+    #[must_use]
+    pub fn nearest(&self, x_m: f64, y_m: f64) -> Option<(&KnownRing, f64)> {
+        self.rings
+            .iter()
+            .map(|ring| (ring, (ring.x_m - x_m).hypot(ring.y_m - y_m)))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+    }
+}
+
+/// What became of a sighting.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SightingOutcome {
+    /// Matched a known ring and corrected the estimate.
+    Corrected,
+    /// Matched a known ring; the mode does not correct (`off`, `truth`).
+    Observed,
+    /// Matched a ring already used less than a second ago.
+    Throttled,
+    /// No known ring within the guard (or the EKF's gate): taken for a false sighting.
+    Rejected,
+}
+
+/// One sighting: a frame with a green blob.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SightingRecord {
+    /// When the frame was taken.
+    pub frame_stamp: Stamp,
+    pub pixel_count: usize,
+    pub centroid_x_px: f64,
+    pub centroid_y_px: f64,
+    pub range_m: f64,
+    pub bearing_rad: f64,
+    /// The pose estimate at the frame's moment, and the ring's perceived position.
+    pub estimate: Pose2D,
+    pub perceived_x_m: f64,
+    pub perceived_y_m: f64,
+    /// The nearest known ring and how far the perceived position was from it.
+    pub matched_ring: Option<usize>,
+    pub match_distance_m: Option<f64>,
+    pub outcome: SightingOutcome,
+}
+
+/// One correction of the pose estimate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CorrectionEvent {
+    /// When the frame was taken (the correction applies to that moment's pose).
+    pub stamp: Stamp,
+    pub ring: usize,
+    /// How many corrections this ring had given before (0: its first).
+    pub ring_use: u32,
+    pub old_estimate: Pose2D,
+    pub new_estimate: Pose2D,
+    pub ring_distance_m: f64,
+    pub position_gain: f64,
+    pub heading_gain: f64,
+    /// Time since the previous correction by any ring (paper figure 27).
+    pub since_last_correction: Option<Duration>,
+}
+
+impl CorrectionEvent {
+    /// The size of the correction: metres moved and the signed heading change.
+    #[must_use]
+    pub fn size(&self) -> (f64, f64) {
+        correction_size(&self.old_estimate, &self.new_estimate)
+    }
+}
+
+/// One drop request that went out.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DropRecord {
+    pub stamp: Stamp,
+    pub ring: usize,
+    pub estimate: Pose2D,
+}
+
+/// The landmark counters and logs, in the blackboard's products.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct LandmarkStats {
+    pub dropped: u64,
+    pub sightings: u64,
+    pub accepted: u64,
+    pub rejected: u64,
+    pub throttled: u64,
+    pub corrections: u64,
+    /// Sums of |position change| and |heading change| over the corrections.
+    pub correction_sum_m: f64,
+    pub correction_sum_rad: f64,
+    pub sighting_log: Vec<SightingRecord>,
+    pub correction_log: Vec<CorrectionEvent>,
+    pub drop_log: Vec<DropRecord>,
+    /// Log entries left out once a log reached its cap.
+    pub log_entries_dropped: u64,
+}
+
+impl LandmarkStats {
+    #[must_use]
+    pub fn mean_correction_m(&self) -> f64 {
+        if self.corrections == 0 {
+            0.0
+        } else {
+            self.correction_sum_m / self.corrections as f64
+        }
+    }
+
+    #[must_use]
+    pub fn mean_correction_rad(&self) -> f64 {
+        if self.corrections == 0 {
+            0.0
+        } else {
+            self.correction_sum_rad / self.corrections as f64
+        }
+    }
+}
+
+fn push_capped<T>(log: &mut Vec<T>, entry: T, cap: usize, dropped: &mut u64) {
+    if log.len() < cap {
+        log.push(entry);
+    } else {
+        *dropped += 1;
+    }
+}
+
+/// Runs `change` on the blackboard's [`LandmarkStats`], creating them if absent. (Taken
+/// out and put back: moving the struct moves no log entries.)
+fn with_stats<T>(blackboard: &mut Blackboard, change: impl FnOnce(&mut LandmarkStats) -> T) -> T {
+    let mut stats = blackboard
+        .products
+        .remove::<LandmarkStats>()
+        .unwrap_or_default();
+    let result = change(&mut stats);
+    blackboard.products.insert(stats);
+    result
+}
+
+/// What the head should do, in the blackboard's products (absent means `Ahead`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum HeadMode {
+    /// Look ahead at the floor, at the configured tilt.
+    #[default]
+    Ahead,
+    /// Pan from side to side, dwelling at each stop, to look for rings.
+    Survey,
+}
+
+/// The `lm` schema: each run, the newest camera frame's largest green blob becomes a
+/// sighting; matched to the nearest known ring within the guard (or the EKF's gate),
+/// and at most once a second per ring, it corrects `blackboard.map_from_odom` by the
+/// [`LocalizeMode`]'s gain.
+///
+/// The pose a frame was taken from is the estimate at the frame's stamp: the schema keeps
+/// the odometry readings it has seen and interpolates between them.
+///
+/// With a head sender ([`LandmarkSchema::with_head`]) it also points the head: ahead and
+/// down at `look_tilt_rad`, or sweeping through `survey_pans_rad` while the blackboard's
+/// [`HeadMode`] is `Survey`.
+#[derive(Debug)]
+pub struct LandmarkSchema {
+    config: LandmarkConfig,
+    mode: LocalizeMode,
+    detector: RingDetector,
+    head: Option<watch::Sender<Option<HeadCommand>>>,
+    last_head_target: Option<(f64, f64, f64)>,
+    survey_index: usize,
+    survey_arrived_at: Option<Stamp>,
+    last_frame: Option<Stamp>,
+    odometry_history: VecDeque<Odometry>,
+    previous_odometry: Option<Odometry>,
+    ring_last_used: Vec<Option<Stamp>>,
+    ring_uses: Vec<u32>,
+    last_correction_at: Option<Stamp>,
+    growing: GrowingState,
+    filter: PoseFilter,
+}
+
+impl LandmarkSchema {
+    #[must_use]
+    pub fn new(config: LandmarkConfig, mode: LocalizeMode) -> Self {
+        Self {
+            detector: RingDetector::new(config.threshold, config.min_blob_pixels),
+            growing: config.growing.initial(),
+            filter: PoseFilter::new(config.ekf),
+            config,
+            mode,
+            head: None,
+            last_head_target: None,
+            survey_index: 0,
+            survey_arrived_at: None,
+            last_frame: None,
+            odometry_history: VecDeque::new(),
+            previous_odometry: None,
+            ring_last_used: Vec::new(),
+            ring_uses: Vec::new(),
+            last_correction_at: None,
+        }
+    }
+
+    /// Lets the schema command the camera head through `head` (the `commands` channel
+    /// of the head driver's [`mage_robot::HeadLink`]).
+    #[must_use]
+    pub fn with_head(mut self, head: watch::Sender<Option<HeadCommand>>) -> Self {
+        self.head = Some(head);
+        self
+    }
+
+    #[must_use]
+    pub fn mode(&self) -> LocalizeMode {
+        self.mode
+    }
+
+    /// The EKF's covariance (meaningful in `ekf` mode).
+    #[must_use]
+    pub fn filter(&self) -> &PoseFilter {
+        &self.filter
+    }
+
+    fn remember_odometry(&mut self, odometry: Odometry, blackboard: &Blackboard) {
+        if self
+            .odometry_history
+            .back()
+            .is_some_and(|last| last.stamp >= odometry.stamp)
+        {
+            return;
+        }
+        if let Some(previous) = self.previous_odometry {
+            let motion = previous.pose_in_odom.relative(&odometry.pose_in_odom);
+            let before = blackboard.map_from_odom.compose(&previous.pose_in_odom);
+            self.filter.predict(&before, &motion);
+            self.growing = self.config.growing.grow(
+                self.growing,
+                odometry.distance_travelled_m - previous.distance_travelled_m,
+                motion.theta_rad,
+            );
+        }
+        self.previous_odometry = Some(odometry);
+        self.odometry_history.push_back(odometry);
+        while self.odometry_history.len() > 16 {
+            self.odometry_history.pop_front();
+        }
+    }
+
+    /// The odometry pose at `stamp`: interpolated between the readings seen, or carried
+    /// forward by the latest velocity past the newest.
+    fn odometry_at(&self, stamp: Stamp) -> Option<Pose2D> {
+        let newest = self.odometry_history.back()?;
+        if stamp >= newest.stamp {
+            let dt = (stamp - newest.stamp).as_secs_f64();
+            let turn = newest.velocity.rotate_rad_per_s * dt;
+            let travel = newest.velocity.translate_m_per_s * dt;
+            return Some(newest.pose_in_odom.compose(&Pose2D::new(
+                travel * (turn / 2.0).cos(),
+                travel * (turn / 2.0).sin(),
+                turn,
+            )));
+        }
+        let later_index = self
+            .odometry_history
+            .iter()
+            .position(|odometry| odometry.stamp >= stamp)?;
+        let later = self.odometry_history[later_index];
+        if later_index == 0 {
+            return Some(later.pose_in_odom);
+        }
+        let earlier = self.odometry_history[later_index - 1];
+        let span = (later.stamp - earlier.stamp).as_secs_f64();
+        let fraction = if span > 0.0 {
+            (stamp - earlier.stamp).as_secs_f64() / span
+        } else {
+            1.0
+        };
+        let (a, b) = (earlier.pose_in_odom, later.pose_in_odom);
+        Some(Pose2D::new(
+            a.x_m + fraction * (b.x_m - a.x_m),
+            a.y_m + fraction * (b.y_m - a.y_m),
+            a.theta_rad + fraction * a.heading_difference(&b),
+        ))
+    }
+
+    fn steer_head(&mut self, context: &SchemaContext<'_>) {
+        let Some(head) = &self.head else {
+            return;
+        };
+        let mode = context
+            .blackboard
+            .products
+            .get::<HeadMode>()
+            .copied()
+            .unwrap_or_default();
+        let tilt = self.config.look_tilt_rad;
+        let target = match mode {
+            HeadMode::Ahead => {
+                self.survey_arrived_at = None;
+                (0.0, tilt, 1.0)
+            }
+            HeadMode::Survey if self.config.survey_pans_rad.is_empty() => (0.0, tilt, 1.0),
+            HeadMode::Survey => {
+                let stops = &self.config.survey_pans_rad;
+                let pan = stops[self.survey_index % stops.len()];
+                let arrived = context
+                    .state
+                    .head
+                    .is_some_and(|state| !state.moving && (state.pan_rad - pan).abs() < 0.02);
+                if arrived {
+                    let since = *self.survey_arrived_at.get_or_insert(context.now);
+                    if context.now.saturating_sub(since) >= self.config.survey_dwell {
+                        self.survey_index = (self.survey_index + 1) % stops.len();
+                        self.survey_arrived_at = None;
+                    }
+                }
+                (stops[self.survey_index % stops.len()], tilt, 1.0)
+            }
+        };
+        if self.last_head_target != Some(target) {
+            self.last_head_target = Some(target);
+            head.send_replace(Some(HeadCommand {
+                pan_rad: target.0,
+                tilt_rad: target.1,
+                zoom_ratio: target.2,
+                issued_at: context.now,
+            }));
+        }
+    }
+
+    fn process_frame(&mut self, frame: &CameraFrame, blackboard: &mut Blackboard) {
+        let Some(blob) = self.detector.detect(&frame.image) else {
+            return;
+        };
+        let Some(observation) = self.config.camera.observe(
+            blob.centroid_x_px,
+            blob.centroid_y_px,
+            f64::from(frame.image.width()),
+            f64::from(frame.image.height()),
+            &frame.head,
+        ) else {
+            return;
+        };
+        let Some(odometry_then) = self.odometry_at(frame.stamp) else {
+            return;
+        };
+        let estimate = blackboard.map_from_odom.compose(&odometry_then);
+        let (perceived_x_m, perceived_y_m) = ring_position(
+            &estimate,
+            frame.head.pan_rad,
+            observation.alpha_rad,
+            observation.range_m,
+        );
+        let cap = self.config.max_log_entries;
+        let known = blackboard
+            .products
+            .get::<KnownRings>()
+            .cloned()
+            .unwrap_or_default();
+        let nearest = known
+            .nearest(perceived_x_m, perceived_y_m)
+            .map(|(ring, distance)| (*ring, distance));
+        // The match: the EKF gates on the innovation over every known ring; the paper's
+        // variants take the nearest ring within the guard.
+        let mut ekf_update = None;
+        let matched = if self.mode == LocalizeMode::Ekf {
+            known
+                .rings
+                .iter()
+                .filter_map(|ring| {
+                    self.filter
+                        .update(
+                            &estimate,
+                            (ring.x_m, ring.y_m),
+                            observation.range_m,
+                            observation.bearing_rad,
+                        )
+                        .map(|update| (*ring, update))
+                })
+                .min_by(|a, b| a.1.mahalanobis2.total_cmp(&b.1.mahalanobis2))
+                .map(|(ring, update)| {
+                    ekf_update = Some(update);
+                    ring
+                })
+        } else {
+            nearest
+                .filter(|(_, distance)| *distance <= self.config.match_radius_m)
+                .map(|(ring, _)| ring)
+        };
+        let outcome = match matched {
+            None => SightingOutcome::Rejected,
+            Some(ring) => {
+                if self.ring_last_used.len() <= ring.id {
+                    self.ring_last_used.resize(ring.id + 1, None);
+                    self.ring_uses.resize(ring.id + 1, 0);
+                }
+                let recently = self.ring_last_used[ring.id].is_some_and(|used| {
+                    frame.stamp.saturating_sub(used) < self.config.reuse_interval
+                });
+                if recently {
+                    SightingOutcome::Throttled
+                } else if !self.mode.corrects() {
+                    self.ring_last_used[ring.id] = Some(frame.stamp);
+                    SightingOutcome::Observed
+                } else {
+                    self.ring_last_used[ring.id] = Some(frame.stamp);
+                    let (new_estimate, position_gain, heading_gain) =
+                        self.corrected(&estimate, &ring, &observation, ekf_update.as_ref());
+                    blackboard.map_from_odom = new_estimate.compose(&odometry_then.inverse());
+                    let event = CorrectionEvent {
+                        stamp: frame.stamp,
+                        ring: ring.id,
+                        ring_use: self.ring_uses[ring.id],
+                        old_estimate: estimate,
+                        new_estimate,
+                        ring_distance_m: observation.range_m,
+                        position_gain,
+                        heading_gain,
+                        since_last_correction: self
+                            .last_correction_at
+                            .map(|last| frame.stamp.saturating_sub(last)),
+                    };
+                    self.ring_uses[ring.id] += 1;
+                    self.last_correction_at = Some(frame.stamp);
+                    let (moved_m, turned_rad) = event.size();
+                    with_stats(blackboard, |stats| {
+                        stats.corrections += 1;
+                        stats.correction_sum_m += moved_m;
+                        stats.correction_sum_rad += turned_rad.abs();
+                        push_capped(
+                            &mut stats.correction_log,
+                            event,
+                            cap,
+                            &mut stats.log_entries_dropped,
+                        );
+                    });
+                    SightingOutcome::Corrected
+                }
+            }
+        };
+        with_stats(blackboard, |stats| {
+            stats.sightings += 1;
+            match outcome {
+                SightingOutcome::Rejected => stats.rejected += 1,
+                SightingOutcome::Throttled => {
+                    stats.accepted += 1;
+                    stats.throttled += 1;
+                }
+                SightingOutcome::Observed | SightingOutcome::Corrected => stats.accepted += 1,
+            }
+            let record = SightingRecord {
+                frame_stamp: frame.stamp,
+                pixel_count: blob.pixel_count,
+                centroid_x_px: blob.centroid_x_px,
+                centroid_y_px: blob.centroid_y_px,
+                range_m: observation.range_m,
+                bearing_rad: observation.bearing_rad,
+                estimate,
+                perceived_x_m,
+                perceived_y_m,
+                matched_ring: nearest.map(|(ring, _)| ring.id),
+                match_distance_m: nearest.map(|(_, distance)| distance),
+                outcome,
+            };
+            push_capped(
+                &mut stats.sighting_log,
+                record,
+                cap,
+                &mut stats.log_entries_dropped,
+            );
+        });
+    }
+
+    /// The corrected estimate and the gains used.
+    fn corrected(
+        &mut self,
+        estimate: &Pose2D,
+        ring: &KnownRing,
+        observation: &RingObservation,
+        ekf_update: Option<&crate::ekf::EkfUpdate>,
+    ) -> (Pose2D, f64, f64) {
+        let target = minimum_correction(
+            estimate,
+            (ring.x_m, ring.y_m),
+            observation.range_m,
+            observation.bearing_rad,
+        );
+        let distance = observation.range_m;
+        let band = self.config.band;
+        let (position_gain, heading_gain) = match self.mode {
+            LocalizeMode::Off | LocalizeMode::Truth => (0.0, 0.0),
+            LocalizeMode::Jump => (1.0, 1.0),
+            LocalizeMode::Constant { position, heading } => (position, heading),
+            LocalizeMode::Distance { near, far } => {
+                let gain = band.interpolate(distance, near, far);
+                (gain, gain)
+            }
+            LocalizeMode::PerAxis => {
+                let gains = self.config.per_axis;
+                (
+                    band.interpolate(distance, gains.position_near, gains.position_far),
+                    band.interpolate(distance, gains.heading_near, gains.heading_far),
+                )
+            }
+            LocalizeMode::Growing => {
+                let (position, heading, after) = self.config.growing.gains(self.growing, distance);
+                self.growing = after;
+                (position, heading)
+            }
+            LocalizeMode::Ekf => {
+                if let Some(update) = ekf_update {
+                    self.filter.accept(update);
+                    return (update.corrected, f64::NAN, f64::NAN);
+                }
+                (0.0, 0.0)
+            }
+        };
+        (
+            blend(estimate, &target, position_gain, heading_gain),
+            position_gain,
+            heading_gain,
+        )
+    }
+}
+
+impl Schema for LandmarkSchema {
+    fn name(&self) -> &'static str {
+        names::LANDMARK
+    }
+
+    fn run(&mut self, context: &mut SchemaContext<'_>) {
+        if let Some(odometry) = context.state.odometry {
+            self.remember_odometry(odometry, context.blackboard);
+        }
+        self.steer_head(context);
+        let Some(frame) = context.state.camera.as_ref() else {
+            return;
+        };
+        if self.last_frame == Some(frame.stamp) {
+            return;
+        }
+        self.last_frame = Some(frame.stamp);
+        self.process_frame(frame, context.blackboard);
+    }
+
+    fn start(&mut self, context: &mut SchemaContext<'_>) {
+        // A fresh activation must not predict over the time it was off as one step.
+        self.previous_odometry = None;
+        self.odometry_history.clear();
+        self.last_head_target = None;
+        with_stats(context.blackboard, |_| ());
+    }
+}
+
+/// The `droplm` schema: drops a ring when the nearest known ring is more than
+/// `spacing_m` (3 m, the paper's) from the pose estimate, and records the estimated drop
+/// point in [`KnownRings`]. The ring lands under the robot's centre, so the recorded
+/// point is the estimate's position.
+#[derive(Debug)]
+pub struct DropLandmarkSchema {
+    dispenser: Option<mpsc::Sender<RingDrop>>,
+    spacing_m: f64,
+    warned: bool,
+}
+
+impl DropLandmarkSchema {
+    /// A schema that asks `dispenser` for rings (the sender `mage_sim::SimHead::new`
+    /// returns; `None` where the robot has no dispenser: nothing is dropped).
+    #[must_use]
+    pub fn new(dispenser: Option<mpsc::Sender<RingDrop>>, spacing_m: f64) -> Self {
+        Self {
+            dispenser,
+            spacing_m,
+            warned: false,
+        }
+    }
+}
+
+impl Schema for DropLandmarkSchema {
+    fn name(&self) -> &'static str {
+        names::DROP_LANDMARK
+    }
+
+    fn run(&mut self, context: &mut SchemaContext<'_>) {
+        let Some(dispenser) = &self.dispenser else {
+            return;
+        };
+        let Some(estimate) = context.blackboard.pose_estimate(context.state) else {
+            return;
+        };
+        let far_enough = context
+            .blackboard
+            .products
+            .get::<KnownRings>()
+            .and_then(|known| known.nearest(estimate.x_m, estimate.y_m))
+            .is_none_or(|(_, distance)| distance > self.spacing_m);
+        if !far_enough {
+            return;
+        }
+        let request = RingDrop {
+            estimated_in_map: estimate,
+            requested_at: context.now,
+        };
+        match dispenser.try_send(request) {
+            Ok(()) => {
+                if context.blackboard.products.get::<KnownRings>().is_none() {
+                    context.blackboard.products.insert(KnownRings::default());
+                }
+                let ring = context
+                    .blackboard
+                    .products
+                    .get_mut::<KnownRings>()
+                    .map_or(0, |known| {
+                        known.add(estimate.x_m, estimate.y_m, context.now)
+                    });
+                with_stats(context.blackboard, |stats| {
+                    stats.dropped += 1;
+                    stats.drop_log.push(DropRecord {
+                        stamp: context.now,
+                        ring,
+                        estimate,
+                    });
+                });
+            }
+            // The dispenser is busy: try again next period.
+            Err(mpsc::error::TrySendError::Full(_)) => {}
+            Err(mpsc::error::TrySendError::Closed(_)) => {
+                if !self.warned {
+                    self.warned = true;
+                    tracing::warn!("the ring dispenser is gone; no more rings will be dropped");
+                }
+            }
+        }
+    }
+}
+
+/// The `survey` schema: while it is on, the head sweeps (it sets [`HeadMode::Survey`]
+/// in the blackboard, and [`HeadMode::Ahead`] again when turned off). The planner turns
+/// it on, like any schema, through the period table.
+#[derive(Debug, Default)]
+pub struct SurveySchema;
+
+impl Schema for SurveySchema {
+    fn name(&self) -> &'static str {
+        SURVEY
+    }
+
+    fn run(&mut self, context: &mut SchemaContext<'_>) {
+        context.blackboard.products.insert(HeadMode::Survey);
+    }
+
+    fn start(&mut self, context: &mut SchemaContext<'_>) {
+        context.blackboard.products.insert(HeadMode::Survey);
+    }
+
+    fn stop(&mut self, context: &mut SchemaContext<'_>) {
+        context.blackboard.products.insert(HeadMode::Ahead);
+    }
+}

@@ -1,0 +1,940 @@
+//! The simulated camera head: a pan-tilt-zoom head with the Canon VC-C4's ranges and
+//! speeds, a pinhole camera on it rendering cheap RGB frames of the floor, the walls and
+//! the green rings, and the ring dispenser.
+//!
+//! ## The camera model
+//!
+//! The lens sits `height_m` above the floor, straight above the robot's centre. The head
+//! turns it by pan ρ (counter-clockwise positive, REP-103) and tilt (up positive; the
+//! paper's declination δ is the angle below the horizon, `δ = −tilt`). A pixel (column
+//! `c`, row `r`, row 0 at the top) looks along
+//!
+//! ```text
+//!   ray = forward − nx·tan(φ/2)·left + ny·tan(χ/2)·up,
+//!   nx = (c + ½ − τ/2)/(τ/2) (right positive),   ny = (υ/2 − r − ½)/(υ/2) (up positive),
+//! ```
+//!
+//! with φ, χ the horizontal and vertical fields of view (from the zoom ratio), τ × υ the
+//! image size, and forward/left/up the camera's axes after pan and tilt. This is an exact
+//! pinhole: the paper's linear angle formulas are an approximation of it, which the
+//! landmark crate uses and measures.
+//!
+//! ## Rendering cheaply
+//!
+//! A frame is rendered every `frame_period` (5 Hz by default), so it must cost tens of
+//! microseconds. Per image column, one ray cast gives the distance to the wall along the
+//! column's central direction; each row's floor distance is a closed form, so the
+//! floor/wall boundary of a column is a short scan. Pixels get their base colour from a
+//! per-row (floor) or per-column (wall) table, plus noise from a counter-based hash of
+//! (seed, frame, row): the same seed renders the same frames, bit for bit, with no
+//! generator state to carry. Rings and distractors are drawn by back-projecting only the
+//! pixels of their bounding boxes onto the floor, and only where the column sees floor
+//! (not wall) at that row, which hides them behind walls.
+
+use crate::simulation::GroundTruth;
+use crate::world::World;
+use image::RgbImage;
+use mage_robot::{
+    CameraFrame, DriverError, HeadCommand, HeadDriver, HeadLink, HeadState, LinkHealth, Pose2D,
+    RingDrop, Stamp,
+};
+use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::{mpsc, watch};
+use tokio::time::MissedTickBehavior;
+
+/// Everything about the simulated head and camera, with documented defaults.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CameraConfig {
+    /// Seeds the pixel noise, brightness changes and speckles. Default 1.
+    pub seed: u64,
+    /// Image size τ × υ. Default 160 × 120, the paper's frame grabber.
+    pub width_px: u32,
+    pub height_px: u32,
+    /// Lens height H above the floor. Default 0.45 m (a VC-C4 on a Magellan Pro's top).
+    pub height_m: f64,
+    /// Time between frames. Default 200 ms (5 Hz).
+    pub frame_period: Duration,
+    /// Time between head-state updates while the head moves. Default 100 ms.
+    pub head_period: Duration,
+    /// Where the head points before anyone commands it: ahead, looking down at the
+    /// floor. Default pan 0, tilt −25° (then the floor from 0.5 to 3.3 m fills the image).
+    pub initial_pan_rad: f64,
+    pub initial_tilt_rad: f64,
+    /// VC-C4 ranges (vcc4.md §3.4): pan ±100°, tilt −30° … +90° (widened range).
+    pub pan_min_rad: f64,
+    pub pan_max_rad: f64,
+    pub tilt_min_rad: f64,
+    pub tilt_max_rad: f64,
+    /// VC-C4 top speeds: pan 90°/s, tilt 70°/s.
+    pub pan_speed_rad_per_s: f64,
+    pub tilt_speed_rad_per_s: f64,
+    /// Wide end to tele end at zoom speed 7. No Canon figure exists; default 2.5 s.
+    pub zoom_full_travel_s: f64,
+    /// Horizontal field of view at the wide and tele ends (ARIA's 45° and 1.97°); the
+    /// vertical one follows from the image's aspect ratio, as for one focal length.
+    pub wide_horizontal_fov_rad: f64,
+    pub tele_horizontal_fov_rad: f64,
+    /// Rings and distractors farther than this are not drawn. Default 6 m.
+    pub max_view_m: f64,
+    /// The rings: flat annuli on the floor. Default outer radius 7.5 cm, inner 5 cm.
+    pub ring_outer_radius_m: f64,
+    pub ring_inner_radius_m: f64,
+    /// Width of a green cable distractor. Default 2 cm.
+    pub distractor_width_m: f64,
+    /// Pixel noise: each channel gets a uniform offset in ±this. Default 8.
+    pub pixel_noise: u8,
+    /// Frame-to-frame brightness: each frame's gain is uniform in 1 ± this. Default 0.12.
+    pub brightness_spread: f64,
+    /// Mean number of tiny green specular speckles (1–4 pixels each, never touching)
+    /// per frame. Default 1.5.
+    pub speckles_per_frame: f64,
+    /// Rings already on the floor at start, in the map frame (none by default).
+    pub initial_rings: Vec<(f64, f64)>,
+    /// How many drop requests may wait for the dispenser. Default 4.
+    pub drop_queue: usize,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        Self {
+            seed: 1,
+            width_px: 160,
+            height_px: 120,
+            height_m: 0.45,
+            frame_period: Duration::from_millis(200),
+            head_period: Duration::from_millis(100),
+            initial_pan_rad: 0.0,
+            initial_tilt_rad: (-25.0_f64).to_radians(),
+            pan_min_rad: (-100.0_f64).to_radians(),
+            pan_max_rad: 100.0_f64.to_radians(),
+            tilt_min_rad: (-30.0_f64).to_radians(),
+            tilt_max_rad: 90.0_f64.to_radians(),
+            pan_speed_rad_per_s: 90.0_f64.to_radians(),
+            tilt_speed_rad_per_s: 70.0_f64.to_radians(),
+            zoom_full_travel_s: 2.5,
+            wide_horizontal_fov_rad: 45.0_f64.to_radians(),
+            tele_horizontal_fov_rad: 1.97_f64.to_radians(),
+            max_view_m: 6.0,
+            ring_outer_radius_m: 0.075,
+            ring_inner_radius_m: 0.05,
+            distractor_width_m: 0.02,
+            pixel_noise: 8,
+            brightness_spread: 0.12,
+            speckles_per_frame: 1.5,
+            initial_rings: Vec::new(),
+            drop_queue: 4,
+        }
+    }
+}
+
+/// A camera configuration that cannot work.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum CameraError {
+    #[error("camera parameter {name} = {value} is out of range")]
+    InvalidParameter { name: &'static str, value: f64 },
+}
+
+impl CameraConfig {
+    /// The zoom ratio at the tele end.
+    #[must_use]
+    pub fn max_zoom_ratio(&self) -> f64 {
+        (self.wide_horizontal_fov_rad / 2.0).tan() / (self.tele_horizontal_fov_rad / 2.0).tan()
+    }
+
+    /// Horizontal and vertical fields of view at a zoom ratio (1 = wide end).
+    #[must_use]
+    pub fn fields_of_view_rad(&self, zoom_ratio: f64) -> (f64, f64) {
+        let ratio = zoom_ratio.clamp(1.0, self.max_zoom_ratio().max(1.0));
+        let half_tan = (self.wide_horizontal_fov_rad / 2.0).tan() / ratio;
+        let aspect = f64::from(self.height_px) / f64::from(self.width_px.max(1));
+        (2.0 * half_tan.atan(), 2.0 * (half_tan * aspect).atan())
+    }
+
+    /// Checks every parameter.
+    ///
+    /// # Errors
+    /// [`CameraError::InvalidParameter`] naming the first bad one.
+    pub fn validate(&self) -> Result<(), CameraError> {
+        let positive = |name, value: f64| {
+            if value.is_finite() && value > 0.0 {
+                Ok(())
+            } else {
+                Err(CameraError::InvalidParameter { name, value })
+            }
+        };
+        if !(8..=4096).contains(&self.width_px) {
+            return Err(CameraError::InvalidParameter {
+                name: "width_px",
+                value: f64::from(self.width_px),
+            });
+        }
+        if !(8..=4096).contains(&self.height_px) {
+            return Err(CameraError::InvalidParameter {
+                name: "height_px",
+                value: f64::from(self.height_px),
+            });
+        }
+        positive("height_m", self.height_m)?;
+        positive("frame_period_s", self.frame_period.as_secs_f64())?;
+        positive("head_period_s", self.head_period.as_secs_f64())?;
+        positive("pan_speed_rad_per_s", self.pan_speed_rad_per_s)?;
+        positive("tilt_speed_rad_per_s", self.tilt_speed_rad_per_s)?;
+        positive("zoom_full_travel_s", self.zoom_full_travel_s)?;
+        positive("max_view_m", self.max_view_m)?;
+        positive("ring_inner_radius_m", self.ring_inner_radius_m)?;
+        positive("distractor_width_m", self.distractor_width_m)?;
+        positive("drop_queue", self.drop_queue as f64)?;
+        if !(self.ring_outer_radius_m.is_finite()
+            && self.ring_outer_radius_m > self.ring_inner_radius_m)
+        {
+            return Err(CameraError::InvalidParameter {
+                name: "ring_outer_radius_m",
+                value: self.ring_outer_radius_m,
+            });
+        }
+        if !(self.wide_horizontal_fov_rad > 0.0 && self.wide_horizontal_fov_rad < 3.0) {
+            return Err(CameraError::InvalidParameter {
+                name: "wide_horizontal_fov_rad",
+                value: self.wide_horizontal_fov_rad,
+            });
+        }
+        if !(self.tele_horizontal_fov_rad > 0.0
+            && self.tele_horizontal_fov_rad <= self.wide_horizontal_fov_rad)
+        {
+            return Err(CameraError::InvalidParameter {
+                name: "tele_horizontal_fov_rad",
+                value: self.tele_horizontal_fov_rad,
+            });
+        }
+        for (name, low, high) in [
+            ("pan_min_rad", self.pan_min_rad, self.pan_max_rad),
+            ("tilt_min_rad", self.tilt_min_rad, self.tilt_max_rad),
+        ] {
+            if !(low.is_finite() && high.is_finite() && low <= high) {
+                return Err(CameraError::InvalidParameter { name, value: low });
+            }
+        }
+        if !(0.0..1.0).contains(&self.brightness_spread) {
+            return Err(CameraError::InvalidParameter {
+                name: "brightness_spread",
+                value: self.brightness_spread,
+            });
+        }
+        if !(self.speckles_per_frame.is_finite() && self.speckles_per_frame >= 0.0) {
+            return Err(CameraError::InvalidParameter {
+                name: "speckles_per_frame",
+                value: self.speckles_per_frame,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// A ring on the floor, where it truly lies.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PlacedRing {
+    /// The true position of the ring's centre in the map frame.
+    pub x_m: f64,
+    pub y_m: f64,
+    /// When it was dropped (zero for rings there from the start).
+    pub dropped_at: Stamp,
+    /// Where the robot believed it was when it asked for the drop (`None` for rings
+    /// placed at start): the difference is the error the landmark map inherits.
+    pub estimated_in_map: Option<Pose2D>,
+}
+
+/// Where the camera is and how it points, for rendering one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CameraPose {
+    /// The robot's true pose in the map frame.
+    pub robot: Pose2D,
+    pub pan_rad: f64,
+    pub tilt_rad: f64,
+    pub zoom_ratio: f64,
+}
+
+/// What one rendered frame contains, for tests of the detector.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct FrameContents {
+    /// Pixels painted for each ring, in the order the rings were given.
+    pub ring_pixels: Vec<usize>,
+    /// Pixels painted for distractors.
+    pub distractor_pixels: usize,
+    /// Speckles drawn and their total pixels.
+    pub speckles: usize,
+    pub speckle_pixels: usize,
+}
+
+const FLOOR_RGB: [f64; 3] = [118.0, 104.0, 88.0];
+const WALL_RGB: [f64; 3] = [168.0, 160.0, 146.0];
+const RING_RGB: [f64; 3] = [52.0, 205.0, 70.0];
+const CABLE_RGB: [f64; 3] = [48.0, 190.0, 64.0];
+const SPECKLE_RGB: [f64; 3] = [150.0, 245.0, 150.0];
+
+/// The camera geometry of one frame: axes and per-row/per-column constants.
+struct View {
+    eye_x_m: f64,
+    eye_y_m: f64,
+    height_m: f64,
+    forward: [f64; 3],
+    left: [f64; 3],
+    up: [f64; 3],
+    tan_half_h: f64,
+    tan_half_v: f64,
+    width: usize,
+    height: usize,
+}
+
+impl View {
+    fn new(config: &CameraConfig, pose: &CameraPose) -> Self {
+        let (h_fov, v_fov) = config.fields_of_view_rad(pose.zoom_ratio);
+        let yaw = pose.robot.theta_rad + pose.pan_rad;
+        let (sin_yaw, cos_yaw) = yaw.sin_cos();
+        let (sin_tilt, cos_tilt) = pose.tilt_rad.sin_cos();
+        Self {
+            eye_x_m: pose.robot.x_m,
+            eye_y_m: pose.robot.y_m,
+            height_m: config.height_m,
+            forward: [cos_tilt * cos_yaw, cos_tilt * sin_yaw, sin_tilt],
+            left: [-sin_yaw, cos_yaw, 0.0],
+            up: [-sin_tilt * cos_yaw, -sin_tilt * sin_yaw, cos_tilt],
+            tan_half_h: (h_fov / 2.0).tan(),
+            tan_half_v: (v_fov / 2.0).tan(),
+            width: config.width_px as usize,
+            height: config.height_px as usize,
+        }
+    }
+
+    /// Normalised image coordinates of a pixel centre: right and up positive, ±1 at edges.
+    fn normalised(&self, column: usize, row: usize) -> (f64, f64) {
+        let half_w = self.width as f64 / 2.0;
+        let half_h = self.height as f64 / 2.0;
+        (
+            (column as f64 + 0.5 - half_w) / half_w,
+            (half_h - row as f64 - 0.5) / half_h,
+        )
+    }
+
+    fn ray(&self, nx: f64, ny: f64) -> [f64; 3] {
+        let side = -nx * self.tan_half_h;
+        let lift = ny * self.tan_half_v;
+        [
+            self.forward[0] + side * self.left[0] + lift * self.up[0],
+            self.forward[1] + side * self.left[1] + lift * self.up[1],
+            self.forward[2] + side * self.left[2] + lift * self.up[2],
+        ]
+    }
+
+    /// Where a pixel's ray meets the floor, if it looks down.
+    fn floor_point(&self, column: usize, row: usize) -> Option<(f64, f64)> {
+        let (nx, ny) = self.normalised(column, row);
+        let ray = self.ray(nx, ny);
+        (ray[2] < -1e-9).then(|| {
+            let t = self.height_m / -ray[2];
+            (self.eye_x_m + t * ray[0], self.eye_y_m + t * ray[1])
+        })
+    }
+
+    /// The (fractional) pixel coordinates of a floor point, if it is in front.
+    fn project(&self, x_m: f64, y_m: f64) -> Option<(f64, f64)> {
+        let v = [x_m - self.eye_x_m, y_m - self.eye_y_m, -self.height_m];
+        let dot = |axis: &[f64; 3]| v[0] * axis[0] + v[1] * axis[1] + v[2] * axis[2];
+        let ahead = dot(&self.forward);
+        if ahead < 0.05 {
+            return None;
+        }
+        let nx = -dot(&self.left) / (ahead * self.tan_half_h);
+        let ny = dot(&self.up) / (ahead * self.tan_half_v);
+        let half_w = self.width as f64 / 2.0;
+        let half_h = self.height as f64 / 2.0;
+        Some((half_w + nx * half_w, half_h - ny * half_h))
+    }
+
+    /// How far in front of the camera's image plane a floor point is.
+    fn ahead_of(&self, x_m: f64, y_m: f64) -> f64 {
+        (x_m - self.eye_x_m) * self.forward[0] + (y_m - self.eye_y_m) * self.forward[1]
+            - self.height_m * self.forward[2]
+    }
+
+    /// The pixel box (inclusive) around projected points, clamped to the image.
+    fn pixel_box(
+        &self,
+        points: &[(f64, f64)],
+        margin: f64,
+    ) -> Option<(usize, usize, usize, usize)> {
+        let mut low = (f64::INFINITY, f64::INFINITY);
+        let mut high = (f64::NEG_INFINITY, f64::NEG_INFINITY);
+        for &(x, y) in points {
+            low = (low.0.min(x), low.1.min(y));
+            high = (high.0.max(x), high.1.max(y));
+        }
+        let max_x = self.width as f64 - 1.0;
+        let max_y = self.height as f64 - 1.0;
+        if !(low.0.is_finite() && high.0.is_finite())
+            || high.0 + margin < 0.0
+            || high.1 + margin < 0.0
+            || low.0 - margin > max_x
+            || low.1 - margin > max_y
+        {
+            return None;
+        }
+        Some((
+            (low.0 - margin).clamp(0.0, max_x) as usize,
+            (low.1 - margin).clamp(0.0, max_y) as usize,
+            (high.0 + margin).clamp(0.0, max_x) as usize,
+            (high.1 + margin).clamp(0.0, max_y) as usize,
+        ))
+    }
+}
+
+/// SplitMix64's finaliser: a good 64-bit hash of a counter.
+fn mix(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+fn unit_interval(hash: u64) -> f64 {
+    (hash >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// wyrand: one multiply per 64 random bits, for the per-pixel noise of a row.
+struct RowNoise(u64);
+
+impl RowNoise {
+    fn next(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0xa076_1d64_78bd_642f);
+        let product = u128::from(self.0) * u128::from(self.0 ^ 0xe703_7ed1_a0b4_28db);
+        ((product >> 64) as u64) ^ (product as u64)
+    }
+}
+
+fn to_rgb(colour: [f64; 3], gain: f64) -> [i32; 3] {
+    colour.map(|channel| (channel * gain).round().clamp(0.0, 255.0) as i32)
+}
+
+/// Renders one frame: the floor and walls as seen from `pose`, the `rings`, the world's
+/// distractors, speckles, noise and this frame's brightness. `frame_index` selects the
+/// frame's random draws: the same seed and index give the same image.
+#[must_use]
+pub fn render_frame(
+    world: &World,
+    config: &CameraConfig,
+    pose: &CameraPose,
+    rings: &[PlacedRing],
+    frame_index: u64,
+) -> (RgbImage, FrameContents) {
+    let view = View::new(config, pose);
+    let (width, height) = (view.width, view.height);
+    let frame_hash = mix(config.seed ^ mix(frame_index));
+    let gain = 1.0 + config.brightness_spread * (2.0 * unit_interval(frame_hash) - 1.0);
+    let mut contents = FrameContents::default();
+
+    // Per column: the horizontal direction of its central ray, its wall distance, and
+    // the horizontal size of its ray per unit forward length.
+    let mut wall_distance = vec![f64::INFINITY; width];
+    let mut side_tan = vec![0.0; width];
+    for column in 0..width {
+        let (nx, _) = view.normalised(column, 0);
+        let ray = view.ray(nx, 0.0);
+        side_tan[column] = nx * view.tan_half_h;
+        let angle = ray[1].atan2(ray[0]);
+        wall_distance[column] = world
+            .cast_ray(view.eye_x_m, view.eye_y_m, angle, 50.0)
+            .map_or(50.0, |hit| hit.distance_m);
+    }
+    // Per row: the ray's downward and forward parts (independent of the column).
+    let sin_tilt = view.forward[2];
+    let cos_tilt = view.up[2];
+    let mut floor_scale = vec![f64::INFINITY; height];
+    for (row, scale) in floor_scale.iter_mut().enumerate() {
+        let (_, ny) = view.normalised(0, row);
+        let down = -(sin_tilt + ny * view.tan_half_v * cos_tilt);
+        if down > 1e-9 {
+            *scale = view.height_m / down;
+        }
+    }
+    let forward_part = |row: usize| {
+        let (_, ny) = view.normalised(0, row);
+        cos_tilt - ny * view.tan_half_v * sin_tilt
+    };
+    // The first row (from the top) of each column that shows floor nearer than the wall.
+    let mut floor_from_row = vec![height; width];
+    for column in 0..width {
+        let mut row = height;
+        while row > 0 {
+            let candidate = row - 1;
+            let scale = floor_scale[candidate];
+            if !scale.is_finite() {
+                break;
+            }
+            let forward = forward_part(candidate);
+            let distance = scale * forward.hypot(side_tan[column]);
+            if distance >= wall_distance[column] {
+                break;
+            }
+            row = candidate;
+        }
+        floor_from_row[column] = row;
+    }
+
+    // Base colours: the floor darkens with distance, walls with their distance.
+    let floor_colour: Vec<[i32; 3]> = (0..height)
+        .map(|row| {
+            let distance = floor_scale[row] * forward_part(row).abs();
+            let shade = 1.0 / (1.0 + 0.06 * distance.min(20.0));
+            to_rgb(FLOOR_RGB, gain * shade)
+        })
+        .collect();
+    let wall_colour: Vec<[i32; 3]> = wall_distance
+        .iter()
+        .map(|distance| to_rgb(WALL_RGB, gain / (1.0 + 0.05 * distance.min(20.0))))
+        .collect();
+
+    let noise = i32::from(config.pixel_noise);
+    let span = 2 * noise + 1;
+    let mut pixels = vec![0u8; width * height * 3];
+    for (row, line) in pixels.chunks_exact_mut(width * 3).enumerate() {
+        let mut random = RowNoise(frame_hash ^ mix(row as u64 + 1));
+        let mut bits = 0u64;
+        for (column, pixel) in line.chunks_exact_mut(3).enumerate() {
+            if column % 2 == 0 {
+                bits = random.next();
+            } else {
+                bits >>= 24;
+            }
+            let base = if row >= floor_from_row[column] {
+                floor_colour[row]
+            } else {
+                wall_colour[column]
+            };
+            for (channel, value) in pixel.iter_mut().enumerate() {
+                let byte = ((bits >> (8 * channel)) & 0xFF) as i32;
+                let offset = ((byte * span) >> 8) - noise;
+                *value = (base[channel] + offset).clamp(0, 255) as u8;
+            }
+        }
+    }
+
+    let paint = |pixels: &mut [u8], column: usize, row: usize, colour: [i32; 3], salt: u64| {
+        let bits = mix(frame_hash ^ salt ^ ((row * width + column) as u64));
+        let index = (row * width + column) * 3;
+        for channel in 0..3 {
+            let byte = ((bits >> (8 * channel)) & 0xFF) as i32;
+            let offset = ((byte * span) >> 8) - noise;
+            pixels[index + channel] = (colour[channel] + offset).clamp(0, 255) as u8;
+        }
+    };
+    let visible = |column: usize, row: usize| row >= floor_from_row[column];
+
+    // Rings, each hidden if a wall stands between the lens and its centre.
+    let ring_colour = to_rgb(RING_RGB, gain);
+    let outer_sq = config.ring_outer_radius_m.powi(2);
+    let inner_sq = config.ring_inner_radius_m.powi(2);
+    for ring in rings {
+        let dx = ring.x_m - view.eye_x_m;
+        let dy = ring.y_m - view.eye_y_m;
+        let distance = dx.hypot(dy);
+        let mut painted = 0;
+        let in_range = distance <= config.max_view_m && distance > 1e-6;
+        let unoccluded = in_range
+            && world
+                .cast_ray(view.eye_x_m, view.eye_y_m, dy.atan2(dx), distance)
+                .is_none();
+        if unoccluded {
+            let outline: Vec<(f64, f64)> = (0..8)
+                .filter_map(|step| {
+                    let angle = f64::from(step) * std::f64::consts::FRAC_PI_4;
+                    view.project(
+                        ring.x_m + config.ring_outer_radius_m * angle.cos(),
+                        ring.y_m + config.ring_outer_radius_m * angle.sin(),
+                    )
+                })
+                .collect();
+            if outline.len() == 8
+                && let Some((x0, y0, x1, y1)) = view.pixel_box(&outline, 1.0)
+            {
+                for row in y0..=y1 {
+                    for column in x0..=x1 {
+                        if !visible(column, row) {
+                            continue;
+                        }
+                        if let Some((fx, fy)) = view.floor_point(column, row) {
+                            let r_sq = (fx - ring.x_m).powi(2) + (fy - ring.y_m).powi(2);
+                            if (inner_sq..=outer_sq).contains(&r_sq) {
+                                paint(&mut pixels, column, row, ring_colour, 0x51);
+                                painted += 1;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        contents.ring_pixels.push(painted);
+    }
+
+    // Green cables: each clipped to the floor in front of the lens and within view.
+    let cable_colour = to_rgb(CABLE_RGB, gain);
+    let half_width = config.distractor_width_m / 2.0;
+    for cable in world.distractors() {
+        let (mut ax, mut ay, mut bx, mut by) = (
+            cable.start_x_m,
+            cable.start_y_m,
+            cable.end_x_m,
+            cable.end_y_m,
+        );
+        let (front_a, front_b) = (view.ahead_of(ax, ay), view.ahead_of(bx, by));
+        let near = 0.1;
+        if front_a < near && front_b < near {
+            continue;
+        }
+        if front_a < near || front_b < near {
+            let t = (near - front_a) / (front_b - front_a);
+            let (cx, cy) = (ax + t * (bx - ax), ay + t * (by - ay));
+            if front_a < near {
+                (ax, ay) = (cx, cy);
+            } else {
+                (bx, by) = (cx, cy);
+            }
+        }
+        let ends: Vec<(f64, f64)> = [(ax, ay), (bx, by)]
+            .iter()
+            .filter_map(|&(x, y)| view.project(x, y))
+            .collect();
+        let Some((x0, y0, x1, y1)) = view.pixel_box(&ends, 2.0) else {
+            continue;
+        };
+        let (sx, sy) = (bx - ax, by - ay);
+        let length_sq = (sx * sx + sy * sy).max(1e-12);
+        for row in y0..=y1 {
+            for column in x0..=x1 {
+                if !visible(column, row) {
+                    continue;
+                }
+                let Some((fx, fy)) = view.floor_point(column, row) else {
+                    continue;
+                };
+                if (fx - view.eye_x_m).hypot(fy - view.eye_y_m) > config.max_view_m {
+                    continue;
+                }
+                let t = (((fx - ax) * sx + (fy - ay) * sy) / length_sq).clamp(0.0, 1.0);
+                let gap = (fx - ax - t * sx).hypot(fy - ay - t * sy);
+                if gap <= half_width {
+                    paint(&mut pixels, column, row, cable_colour, 0xCA);
+                    contents.distractor_pixels += 1;
+                }
+            }
+        }
+    }
+
+    // Speckles: 1–4 pixels in a 2 × 2 block, one per 10-pixel cell, so none touch.
+    const CELL: usize = 10;
+    let (cells_x, cells_y) = (width / CELL, height / CELL);
+    let cells = cells_x * cells_y;
+    if cells > 0 && config.speckles_per_frame > 0.0 {
+        let count_hash = mix(frame_hash ^ 0x5EC);
+        let count = (unit_interval(count_hash) * (2.0 * config.speckles_per_frame + 1.0))
+            .floor()
+            .min(cells as f64) as usize;
+        let first_cell = (mix(count_hash) % cells as u64) as usize;
+        // A stride coprime with the cell count visits distinct cells.
+        let stride = (cells / 3 + 1..cells)
+            .find(|step| gcd(*step, cells) == 1)
+            .unwrap_or(1);
+        let speckle_colour = to_rgb(SPECKLE_RGB, gain);
+        for index in 0..count {
+            let cell = (first_cell + index * stride) % cells;
+            let hash = mix(frame_hash ^ (0xABC0 + index as u64));
+            let column = (cell % cells_x) * CELL + (hash % 8) as usize;
+            let row = (cell / cells_x) * CELL + ((hash >> 8) % 8) as usize;
+            let shape = (hash >> 16) & 0xF;
+            let mut drawn = 0;
+            for (bit, (dx, dy)) in [(0, 0), (1, 0), (0, 1), (1, 1)].into_iter().enumerate() {
+                // The first pixel always, the others by the hash's bits.
+                if bit == 0 || shape & (1 << bit) != 0 {
+                    paint(&mut pixels, column + dx, row + dy, speckle_colour, 0x5B);
+                    drawn += 1;
+                }
+            }
+            contents.speckles += 1;
+            contents.speckle_pixels += drawn;
+        }
+    }
+
+    let image = RgbImage::from_raw(width as u32, height as u32, pixels)
+        .unwrap_or_else(|| RgbImage::new(width as u32, height as u32));
+    (image, contents)
+}
+
+fn gcd(mut a: usize, mut b: usize) -> usize {
+    while b != 0 {
+        (a, b) = (b, a % b);
+    }
+    a
+}
+
+/// The head's mechanics: where it points, and where it was told to point.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct HeadMechanics {
+    pan_rad: f64,
+    tilt_rad: f64,
+    /// Zoom as lens travel, 0 (wide) … 1 (tele): the zoom motor moves it linearly.
+    zoom_travel: f64,
+    target: (f64, f64, f64),
+}
+
+impl HeadMechanics {
+    fn moving(&self) -> bool {
+        (self.pan_rad - self.target.0).abs() > 1e-9
+            || (self.tilt_rad - self.target.1).abs() > 1e-9
+            || (self.zoom_travel - self.target.2).abs() > 1e-9
+    }
+
+    fn advance(&mut self, config: &CameraConfig, elapsed_s: f64) {
+        let approach = |from: f64, to: f64, step: f64| {
+            if (to - from).abs() <= step {
+                to
+            } else {
+                from + step * (to - from).signum()
+            }
+        };
+        self.pan_rad = approach(
+            self.pan_rad,
+            self.target.0,
+            config.pan_speed_rad_per_s * elapsed_s,
+        );
+        self.tilt_rad = approach(
+            self.tilt_rad,
+            self.target.1,
+            config.tilt_speed_rad_per_s * elapsed_s,
+        );
+        self.zoom_travel = approach(
+            self.zoom_travel,
+            self.target.2,
+            elapsed_s / config.zoom_full_travel_s,
+        );
+    }
+
+    fn zoom_ratio(&self, config: &CameraConfig) -> f64 {
+        config.max_zoom_ratio().max(1.0).powf(self.zoom_travel)
+    }
+}
+
+/// The simulated camera head: a [`HeadDriver`] that moves at the VC-C4's speeds, renders
+/// a frame every `frame_period` from the robot's true pose, and lays rings on request.
+///
+/// Frames go into `RobotState::camera` with the head state at the moment they were
+/// taken; the head state into `RobotState::head` at every head tick and frame.
+///
+/// The dispenser lays each requested ring at the robot's **true centre** (it drops the
+/// ring through the body's middle), whatever the robot believes; the true positions are
+/// published on the `watch` channel [`SimHead::new`] returns, for the measuring side only.
+#[derive(Debug)]
+pub struct SimHead {
+    world: Arc<World>,
+    config: CameraConfig,
+    truth: watch::Receiver<GroundTruth>,
+    drops: mpsc::Receiver<RingDrop>,
+    rings: watch::Sender<Vec<PlacedRing>>,
+}
+
+/// The channels a [`SimHead`] comes with.
+#[derive(Debug)]
+pub struct SimHeadChannels {
+    /// Ask the dispenser for a ring (bounded: `try_send` fails while `drop_queue`
+    /// requests wait).
+    pub drops: mpsc::Sender<RingDrop>,
+    /// The rings on the floor, where they truly are.
+    pub rings: watch::Receiver<Vec<PlacedRing>>,
+}
+
+impl SimHead {
+    /// A head in `world` that reads the robot's true pose from `truth` (the receiver
+    /// [`crate::SimBase::new`] returns). The configuration is checked when the driver
+    /// starts.
+    #[must_use]
+    pub fn new(
+        world: Arc<World>,
+        config: CameraConfig,
+        truth: watch::Receiver<GroundTruth>,
+    ) -> (SimHead, SimHeadChannels) {
+        let (drop_sender, drops) = mpsc::channel(config.drop_queue.max(1));
+        let initial: Vec<PlacedRing> = config
+            .initial_rings
+            .iter()
+            .map(|&(x_m, y_m)| PlacedRing {
+                x_m,
+                y_m,
+                dropped_at: Stamp::ZERO,
+                estimated_in_map: None,
+            })
+            .collect();
+        let (rings, ring_receiver) = watch::channel(initial);
+        (
+            SimHead {
+                world,
+                config,
+                truth,
+                drops,
+                rings,
+            },
+            SimHeadChannels {
+                drops: drop_sender,
+                rings: ring_receiver,
+            },
+        )
+    }
+}
+
+fn head_state(config: &CameraConfig, head: &HeadMechanics, stamp: Stamp) -> HeadState {
+    let zoom_ratio = head.zoom_ratio(config);
+    let (horizontal_fov_rad, vertical_fov_rad) = config.fields_of_view_rad(zoom_ratio);
+    HeadState {
+        pan_rad: head.pan_rad,
+        tilt_rad: head.tilt_rad,
+        zoom_ratio,
+        horizontal_fov_rad,
+        vertical_fov_rad,
+        moving: head.moving(),
+        stamp,
+    }
+}
+
+impl SimHead {
+    fn clamp_target(&self, command: &HeadCommand) -> (f64, f64, f64) {
+        let config = &self.config;
+        let finite_or =
+            |value: f64, fallback: f64| if value.is_finite() { value } else { fallback };
+        let max_ratio = config.max_zoom_ratio().max(1.0);
+        let ratio = finite_or(command.zoom_ratio, 1.0).clamp(1.0, max_ratio);
+        let travel = if max_ratio > 1.0 {
+            ratio.ln() / max_ratio.ln()
+        } else {
+            0.0
+        };
+        (
+            finite_or(command.pan_rad, 0.0).clamp(config.pan_min_rad, config.pan_max_rad),
+            finite_or(command.tilt_rad, 0.0).clamp(config.tilt_min_rad, config.tilt_max_rad),
+            travel,
+        )
+    }
+}
+
+impl HeadDriver for SimHead {
+    async fn run(mut self, link: HeadLink) -> Result<(), DriverError> {
+        self.config
+            .validate()
+            .map_err(|error| DriverError::Config(error.to_string()))?;
+        let config = self.config.clone();
+        let start_pan = config
+            .initial_pan_rad
+            .clamp(config.pan_min_rad, config.pan_max_rad);
+        let start_tilt = config
+            .initial_tilt_rad
+            .clamp(config.tilt_min_rad, config.tilt_max_rad);
+        let mut head = HeadMechanics {
+            pan_rad: start_pan,
+            tilt_rad: start_tilt,
+            zoom_travel: 0.0,
+            target: (start_pan, start_tilt, 0.0),
+        };
+        let mut rings = self.rings.borrow().clone();
+        let mut last_command: Option<HeadCommand> = None;
+        let mut last_advance = link.clock.now();
+        let mut frame_index = 0u64;
+        link.state.send_modify(|state| {
+            state.head = Some(head_state(&config, &head, last_advance));
+            state.head_link = LinkHealth {
+                connected: true,
+                ..LinkHealth::default()
+            };
+        });
+        let mut head_ticks = tokio::time::interval(config.head_period);
+        head_ticks.set_missed_tick_behavior(MissedTickBehavior::Delay);
+        let mut frame_ticks = tokio::time::interval(config.frame_period);
+        frame_ticks.set_missed_tick_behavior(MissedTickBehavior::Delay);
+        loop {
+            enum Event {
+                Head,
+                Frame,
+                Drop(RingDrop),
+            }
+            // Biased: the order of readiness must not depend on a random draw.
+            let event = tokio::select! {
+                biased;
+                () = link.shutdown.cancelled() => break,
+                Some(request) = self.drops.recv() => Event::Drop(request),
+                _ = frame_ticks.tick() => Event::Frame,
+                _ = head_ticks.tick() => Event::Head,
+            };
+            if link.state.is_closed() {
+                return Err(DriverError::StateClosed);
+            }
+            let now = link.clock.now();
+            let was_moving = head.moving();
+            head.advance(&config, now.saturating_sub(last_advance).as_secs_f64());
+            last_advance = now;
+            let command = *link.commands.borrow();
+            if let Some(command) = command
+                && last_command != Some(command)
+            {
+                last_command = Some(command);
+                head.target = self.clamp_target(&command);
+            }
+            match event {
+                Event::Drop(request) => {
+                    let truth = *self.truth.borrow();
+                    rings.push(PlacedRing {
+                        x_m: truth.pose.x_m,
+                        y_m: truth.pose.y_m,
+                        dropped_at: now,
+                        estimated_in_map: Some(request.estimated_in_map),
+                    });
+                    tracing::debug!(
+                        true_x_m = truth.pose.x_m,
+                        true_y_m = truth.pose.y_m,
+                        believed_x_m = request.estimated_in_map.x_m,
+                        believed_y_m = request.estimated_in_map.y_m,
+                        "ring dropped"
+                    );
+                    self.rings.send_replace(rings.clone());
+                }
+                Event::Head => {
+                    if was_moving || head.moving() {
+                        let state_now = head_state(&config, &head, now);
+                        link.state.send_modify(|state| state.head = Some(state_now));
+                    }
+                }
+                Event::Frame => {
+                    let truth = *self.truth.borrow();
+                    let pose = CameraPose {
+                        robot: truth.pose,
+                        pan_rad: head.pan_rad,
+                        tilt_rad: head.tilt_rad,
+                        zoom_ratio: head.zoom_ratio(&config),
+                    };
+                    let (image, _) = render_frame(&self.world, &config, &pose, &rings, frame_index);
+                    frame_index += 1;
+                    let state_now = head_state(&config, &head, now);
+                    let frame = CameraFrame {
+                        image: Arc::new(image),
+                        head: state_now,
+                        stamp: now,
+                    };
+                    link.state.send_modify(|state| {
+                        state.head = Some(state_now);
+                        state.camera = Some(frame);
+                        state.head_link.frames_ok += 1;
+                    });
+                }
+            }
+        }
+        head.target = (head.pan_rad, head.tilt_rad, head.zoom_travel);
+        let stopped = head_state(&config, &head, link.clock.now());
+        link.state.send_modify(|state| state.head = Some(stopped));
+        Ok(())
+    }
+}
