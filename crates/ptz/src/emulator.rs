@@ -1,6 +1,10 @@
-//! A small VC-C4 emulator for the driver tests: power-on state, host mode, pedestal
-//! initialise, constant-speed pan/tilt and zoom in tokio time, the check order mode →
-//! command → parameter → busy (spec §8), and injectable faults.
+//! A virtual VC-C4 (vcc4.md §8): the power-on state, host mode, pedestal initialise,
+//! pan and tilt at the set speeds (8–800 and 8–622 pulses/s, both axes together), zoom at
+//! its speed level, home at top speed, all in tokio time; the check order mode → command
+//! → parameter → busy; and faults a test switches on (busy answers, silence, noise).
+//!
+//! The driver's tests run it over an in-memory pipe; `mage-sim` serves it on a
+//! pseudo-terminal for `mage emulate`. It answers any `AsyncRead + AsyncWrite` stream.
 
 use crate::codec::{
     Axis, Command, CommandError, Decoder, DeviceNumber, ErrorFlags, Frame, OperationStatus, Reply,
@@ -9,13 +13,20 @@ use crate::codec::{
 use crate::units::CountRange;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
-use tokio::io::{AsyncReadExt, AsyncWriteExt, DuplexStream};
+use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 use tokio::time::{Instant, sleep};
 
+/// The camera answers about 10 ms after a command (§8).
 pub const ANSWER_DELAY: Duration = Duration::from_millis(10);
 pub const INITIALISE_DURATION: Duration = Duration::from_secs(3);
+/// The programmer's manual's example unit.
 pub const ZOOM_MAX: u16 = 2145;
-const ZOOM_COUNTS_PER_S: f64 = 1000.0;
+/// [inferred] Wide to tele in 2.5 s at speed level 7; level n takes 8/(n+1) times longer.
+const ZOOM_FULL_RANGE_AT_TOP_SPEED: Duration = Duration::from_millis(2500);
+const PAN_SPEED_MAX: u16 = 800;
+const TILT_SPEED_MAX: u16 = 622;
+/// Commands kept in [`Camera::received`]; older ones are dropped.
+const RECEIVED_KEPT: usize = 4096;
 
 /// One axis moving at constant speed from `from` to `to`, starting at `start`.
 #[derive(Debug, Clone, Copy)]
@@ -75,6 +86,7 @@ pub struct Camera {
     zoom: Motion,
     pan_speed: f64,
     tilt_speed: f64,
+    zoom_level: u8,
     pub tilt_range: CountRange,
     /// Every command received, in order, typed when it parsed.
     pub received: Vec<Result<Command, CommandError>>,
@@ -96,8 +108,9 @@ impl Camera {
             pan: Motion::still(120.0),
             tilt: Motion::still(-40.0),
             zoom: Motion::still(0.0),
-            pan_speed: 800.0,
-            tilt_speed: 622.0,
+            pan_speed: f64::from(PAN_SPEED_MAX),
+            tilt_speed: f64::from(TILT_SPEED_MAX),
+            zoom_level: 7,
             tilt_range: CountRange::TILT_POWER_ON,
             received: Vec::new(),
             busy_answers: 0,
@@ -109,6 +122,17 @@ impl Camera {
     pub fn pan_tilt(&self) -> (f64, f64) {
         let now = Instant::now();
         (self.pan.position(now), self.tilt.position(now))
+    }
+
+    /// The zoom position now, in counts.
+    pub fn zoom(&self) -> f64 {
+        self.zoom.position(Instant::now())
+    }
+
+    fn zoom_counts_per_s(&self) -> f64 {
+        let full_range_s =
+            ZOOM_FULL_RANGE_AT_TOP_SPEED.as_secs_f64() * 8.0 / (f64::from(self.zoom_level) + 1.0);
+        f64::from(ZOOM_MAX) / full_range_s
     }
 
     pub fn commands(&self) -> Vec<Command> {
@@ -152,6 +176,9 @@ impl Camera {
     /// The answer to one command frame, or `None` to stay silent.
     fn answer(&mut self, code: u16, parameters: &[u8], out: &mut Vec<u8>) {
         let parsed = Command::from_wire(code, parameters);
+        if self.received.len() >= RECEIVED_KEPT {
+            self.received.drain(..RECEIVED_KEPT / 2);
+        }
         self.received.push(parsed);
         let device = DeviceNumber::SINGLE;
         let reject = |flags, out: &mut Vec<u8>| encode_answer(device, flags, &[], out);
@@ -212,15 +239,12 @@ impl Camera {
                 Reply::Ack
             }
             Command::PanSpeed { pulses_per_s } | Command::TiltSpeed { pulses_per_s } => {
-                let max = if matches!(command, Command::PanSpeed { .. }) {
-                    800
-                } else {
-                    622
-                };
+                let pan = matches!(command, Command::PanSpeed { .. });
+                let max = if pan { PAN_SPEED_MAX } else { TILT_SPEED_MAX };
                 if !(8..=max).contains(&pulses_per_s) {
                     return reject(ErrorFlags::PARAMETER_ERROR, out);
                 }
-                if max == 800 {
+                if pan {
                     self.pan_speed = f64::from(pulses_per_s);
                 } else {
                     self.tilt_speed = f64::from(pulses_per_s);
@@ -276,7 +300,24 @@ impl Camera {
                 if counts > ZOOM_MAX {
                     return reject(ErrorFlags::PARAMETER_ERROR, out);
                 }
-                self.zoom.go(f64::from(counts), ZOOM_COUNTS_PER_S, now);
+                let speed = self.zoom_counts_per_s();
+                self.zoom.go(f64::from(counts), speed, now);
+                Reply::Ack
+            }
+            Command::ZoomSpeed { level } => {
+                if level > 7 {
+                    return reject(ErrorFlags::PARAMETER_ERROR, out);
+                }
+                self.zoom_level = level;
+                Reply::Ack
+            }
+            Command::Home => {
+                if self.pan.moving(now) || self.tilt.moving(now) {
+                    return reject(ErrorFlags::BUSY, out);
+                }
+                // Home runs at the top speeds, whatever speeds are set (PM §11.10).
+                self.pan.go(0.0, f64::from(PAN_SPEED_MAX), now);
+                self.tilt.go(0.0, f64::from(TILT_SPEED_MAX), now);
                 Reply::Ack
             }
             Command::ZoomPositionRequest => Reply::ZoomPosition {
@@ -299,15 +340,16 @@ impl Camera {
     }
 }
 
-/// The test's handle on a running emulator.
+/// The handle on a running emulator: its camera, to look at and to fault.
 #[derive(Debug, Clone)]
 pub struct Emulator {
     camera: Arc<Mutex<Camera>>,
 }
 
 impl Emulator {
-    /// Starts an emulator answering on `stream`, in the power-on state.
-    pub fn spawn(mut stream: DuplexStream) -> Self {
+    /// Starts an emulator answering on `stream`, in the power-on state, as a tokio task
+    /// that ends when the stream does.
+    pub fn spawn(mut stream: impl AsyncRead + AsyncWrite + Unpin + Send + 'static) -> Self {
         let camera = Arc::new(Mutex::new(Camera::power_on()));
         let shared = Arc::clone(&camera);
         tokio::spawn(async move {

@@ -12,6 +12,8 @@
 //!   [`ZoomModel`] from zoom counts to zoom ratio and field of view;
 //! - **the driver task** [`Vcc4Head`], a [`mage_robot::HeadDriver`] over any
 //!   `AsyncRead + AsyncWrite` stream, with [`Vcc4Head::open_serial`] for a real port;
+//! - **a virtual VC-C4** ([`emulator::Emulator`]) that answers the driver as the camera
+//!   would, for tests and for `mage emulate`;
 //! - **frame capture** (module `capture`, cargo feature `v4l`, off by default): V4L2 frames
 //!   scaled and published as [`mage_robot::CameraFrame`]s. The pixel conversions it
 //!   uses ([`rgb_from_yuyv`], [`scale_frame`]) are always built.
@@ -63,8 +65,7 @@
 pub mod capture;
 mod codec;
 mod driver;
-#[cfg(test)]
-mod emulator;
+pub mod emulator;
 mod pixels;
 mod serial;
 mod units;

@@ -16,6 +16,8 @@
 //!   its [`GroundTruth`] channel for scoring the layers above.
 //! - [`SimConfig`]: the seed, the start pose, the robot profile and every model's
 //!   parameters, with documented defaults.
+//! - [`emulator`]: the same simulation behind the real bytes: a virtual rFlex controller
+//!   ([`RflexEmulator`]) and a virtual VC-C4, over a pseudo-terminal or an in-memory pipe.
 //!
 //! ## The key decision: a distance field, computed once
 //!
@@ -55,21 +57,18 @@
 //! ```
 
 mod builtin;
-mod camera;
 mod driver;
+pub mod emulator;
 mod error;
 mod map_file;
 mod simulation;
 mod world;
 
-pub use camera::{
-    CameraConfig, CameraError, CameraPose, FrameContents, PlacedRing, SimHead, SimHeadChannels,
-    render_frame,
-};
 pub use driver::SimBase;
+pub use emulator::{ControllerOptions, RflexEmulator, RflexFaults, RflexHandle};
 pub use error::WorldError;
 pub use simulation::{
     BatteryModel, ContactModel, GroundTruth, InfraredModel, OdometryBias, OdometryErrorModel,
     SimConfig, SimError, Simulation, SonarModel,
 };
-pub use world::{Cell, Distractor, RayHit, World};
+pub use world::{Cell, RayHit, World};

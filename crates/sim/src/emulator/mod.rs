@@ -1,0 +1,31 @@
+//! Emulators that speak the real bytes: a virtual rFlex controller and a virtual VC-C4,
+//! so that the real drivers can be run, unmodified, against the simulated robot.
+//!
+//! - [`RflexEmulator`]: the controller of shared/protocols/rflex.md §8 on a
+//!   [`Simulation`](crate::Simulation): it decodes the host's command frames, drives the
+//!   simulated base with them (and stops it when they stop: the watchdog), and streams
+//!   odometry, sonar, IR, bumper and status reports in the byte format of the chosen
+//!   [`mage_rflex::RflexProfile`]. [`RflexFaults`] injects line faults on demand: garbage,
+//!   bad checksums, truncated frames, a stalled output, a pulled and replugged cable.
+//! - [`Vcc4Emulator`]: the camera head of vcc4.md §8, which lives with its driver in
+//!   `mage-ptz` and is re-exported here.
+//! - [`Pty`]: a pseudo-terminal to serve either on, for `mage emulate` and `mage robot`.
+//!   Tests join driver and emulator with a `tokio::io::duplex` pipe instead.
+//!
+//! ```text
+//!   RflexBase ──command frames──▶ RflexEmulator ──MotionCommand──▶ Simulation ──▶ World
+//!             ◀──report frames───       │  ◀──── readings, odometry, truth ──────┘
+//!                                       └── GroundTruth (watch), ControllerStatus (watch)
+//! ```
+//!
+//! Time comes from `tokio::time`: under a paused runtime minutes of protocol run in
+//! seconds, and the seed fixes the world's noise and the faults alike.
+
+mod faults;
+mod pty;
+mod rflex;
+
+pub use faults::{FaultCounters, FaultRates, RflexFaults};
+pub use mage_ptz::emulator::{Camera as Vcc4Camera, Emulator as Vcc4Emulator};
+pub use pty::{Pty, PtyError};
+pub use rflex::{ControllerOptions, ControllerStatus, RflexEmulator, RflexHandle, TimingMark};
