@@ -57,6 +57,7 @@
 //! ```
 
 mod builtin;
+mod camera;
 mod driver;
 pub mod emulator;
 mod error;
@@ -64,6 +65,10 @@ mod map_file;
 mod simulation;
 mod world;
 
+pub use camera::{
+    CameraConfig, CameraError, CameraPose, FrameContents, PlacedRing, SimHead, SimHeadChannels,
+    render_frame,
+};
 pub use driver::SimBase;
 pub use emulator::{ControllerOptions, RflexEmulator, RflexFaults, RflexHandle};
 pub use error::WorldError;
@@ -71,4 +76,4 @@ pub use simulation::{
     BatteryModel, ContactModel, GroundTruth, InfraredModel, OdometryBias, OdometryErrorModel,
     SimConfig, SimError, Simulation, SonarModel,
 };
-pub use world::{Cell, RayHit, World};
+pub use world::{Cell, Distractor, RayHit, World};
