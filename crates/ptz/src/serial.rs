@@ -38,8 +38,11 @@ pub fn open_serial_stream(path: &str, baud_rate: u32) -> Result<DuplexStream, Dr
         .timeout(READ_POLL)
         .open()
         .map_err(|error| open_error(error.to_string()))?;
-    port.write_request_to_send(true)
-        .map_err(|error| open_error(error.to_string()))?;
+    // A pseudo-terminal (an emulated camera) has no modem lines to set. A real port that
+    // refuses is no worse: the camera stays silent and the driver reports the link stale.
+    if let Err(error) = port.write_request_to_send(true) {
+        warn!(%error, path, "could not assert RTS; a real VC-C4 will not answer without it");
+    }
     if let Err(error) = port.clear(ClearBuffer::Input) {
         warn!(%error, "could not flush the serial input");
     }

@@ -354,7 +354,12 @@ impl RflexEmulator {
         let fresh = controller
             .last_velocity_at
             .is_some_and(|at| at.elapsed() <= self.options.watchdog_timeout);
-        if !fresh && controller.last_velocity_at.is_some() && !controller.status.watchdog_tripped {
+        // A braked base has nothing to stop: the host's shutdown sequence ends that way.
+        if !fresh
+            && controller.last_velocity_at.is_some()
+            && !controller.status.watchdog_tripped
+            && !controller.status.brake_engaged
+        {
             controller.status.watchdog_tripped = true;
             controller.status.watchdog_trips += 1;
             tracing::debug!("rflex emulator: watchdog stopped the motors");
