@@ -15,6 +15,10 @@
 //! - **Driver**: [`RflexBase`], a [`mage_robot::BaseDriver`] over any async byte stream,
 //!   or over a serial port that it reopens when the link is lost.
 //!
+//! `mage robot` runs the driver on a real port; `mage-sim`'s `RflexEmulator` is a virtual
+//! controller that answers it byte for byte from the simulator, for end-to-end tests and
+//! `mage emulate`.
+//!
 //! ## Where it sits
 //!
 //! ```text
