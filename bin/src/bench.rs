@@ -150,8 +150,8 @@ pub fn schema_dispatch_overhead_us() -> anyhow::Result<f64> {
     Ok(wall.as_secs_f64() * 1e6 / runs.max(1) as f64)
 }
 
-/// The 99th percentile of lateness of the paper's six schemas at their periods, in real
-/// time, with the other core kept busy by a spinning thread.
+/// The 99th percentile of lateness over all runs of the paper's six schemas at their
+/// periods, in real time, with the other core kept busy by a spinning thread.
 ///
 /// # Errors
 /// The runtime or the load thread could not start.
@@ -174,12 +174,108 @@ pub fn schema_realtime_late_ms_p99(seconds: u64) -> anyhow::Result<f64> {
         anyhow::bail!("the load thread panicked");
     }
     let (report, _) = result?;
-    Ok(report
-        .stats
-        .schemas
+    Ok(report.stats.lateness_p99_all.as_secs_f64() * 1000.0)
+}
+
+/// Sonar readings the grid figures enter: whole rings of the Magellan Pro from poses
+/// along a wandering path, ranges 0.3–3 m, as the map schema enters them.
+fn sonar_rings(rings: usize) -> Vec<(mage_robot::Pose2D, f64)> {
+    let profile = mage_robot::RobotProfile::magellan_pro();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    let mut robot = mage_robot::Pose2D::new(0.0, 0.0, 0.0);
+    let mut readings = Vec::with_capacity(rings * profile.sonar.len());
+    for _ in 0..rings {
+        robot = robot.compose(&mage_robot::Pose2D::new(
+            0.1,
+            0.0,
+            rng.random_range(-0.2..0.2),
+        ));
+        if robot.x_m.abs() > 10.0 || robot.y_m.abs() > 10.0 {
+            robot = mage_robot::Pose2D::new(0.0, 0.0, robot.theta_rad + 2.0);
+        }
+        for transducer in &profile.sonar {
+            readings.push((
+                robot.compose(&transducer.as_pose()),
+                rng.random_range(0.3..3.0),
+            ));
+        }
+    }
+    readings
+}
+
+/// Cells updated per second by the sonar update, optimized and reference, on a default
+/// (5 cm, 30 m) grid with the default beam model.
+///
+/// # Errors
+/// The grid or a reading was refused (a bug).
+pub fn grid_cell_updates_per_second() -> anyhow::Result<(f64, f64)> {
+    use mage_grid::{BeamKind, EvidenceGrid, GridConfig};
+    let readings = sonar_rings(2_000);
+    let measure = |reference: bool, passes: usize| -> anyhow::Result<f64> {
+        let mut grid = EvidenceGrid::new(&GridConfig::default(), &mage_robot::Pose2D::identity())?;
+        #[allow(clippy::disallowed_methods, reason = "a benchmark measures wall time")]
+        let started = std::time::Instant::now();
+        let mut cells = 0usize;
+        for _ in 0..passes {
+            for (pose, range_m) in &readings {
+                cells += if reference {
+                    grid.enter_beam_reference(BeamKind::Sonar, pose, Some(*range_m))?
+                } else {
+                    grid.enter_beam(BeamKind::Sonar, pose, Some(*range_m))?
+                };
+            }
+        }
+        Ok(cells as f64 / started.elapsed().as_secs_f64())
+    };
+    Ok((measure(false, 10)?, measure(true, 1)?))
+}
+
+/// Corridor traces per second: robot-wide corridors of 0.5–8 m between random points
+/// of a grid that has seen a few thousand sonar readings.
+///
+/// # Errors
+/// The grid or a reading was refused (a bug).
+pub fn grid_line_traces_per_second() -> anyhow::Result<f64> {
+    use mage_grid::{BeamKind, EvidenceGrid, GridConfig};
+    let mut grid = EvidenceGrid::new(&GridConfig::default(), &mage_robot::Pose2D::identity())?;
+    for (pose, range_m) in sonar_rings(300) {
+        grid.enter_beam(BeamKind::Sonar, &pose, Some(range_m))?;
+    }
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+    let segments: Vec<((f64, f64), (f64, f64))> = (0..200_000)
+        .map(|_| {
+            let from = (rng.random_range(-10.0..10.0), rng.random_range(-10.0..10.0));
+            let length = rng.random_range(0.5..8.0);
+            let angle = rng.random_range(0.0..std::f64::consts::TAU);
+            (
+                from,
+                (
+                    from.0 + length * f64::cos(angle),
+                    from.1 + length * f64::sin(angle),
+                ),
+            )
+        })
+        .collect();
+    #[allow(clippy::disallowed_methods, reason = "a benchmark measures wall time")]
+    let started = std::time::Instant::now();
+    let clear = segments
         .iter()
-        .map(|stats| stats.lateness_p99.as_secs_f64() * 1000.0)
-        .fold(0.0, f64::max))
+        .filter(|(from, to)| grid.is_clear_corridor(*from, *to, 0.5))
+        .count();
+    std::hint::black_box(clear);
+    Ok(segments.len() as f64 / started.elapsed().as_secs_f64())
+}
+
+/// The memory of a default 30 m grid, its precomputed beam tables included.
+///
+/// # Errors
+/// The default configuration was refused (a bug).
+pub fn grid_bytes_30m() -> anyhow::Result<f64> {
+    let grid = mage_grid::EvidenceGrid::new(
+        &mage_grid::GridConfig::default(),
+        &mage_robot::Pose2D::identity(),
+    )?;
+    Ok(grid.total_bytes() as f64)
 }
 
 /// Every figure of `mage bench`.
@@ -196,7 +292,24 @@ pub fn all_figures() -> anyhow::Result<Figures> {
     );
     figures.insert(
         "schema.realtime_late_ms_p99".into(),
-        schema_realtime_late_ms_p99(20)?,
+        schema_realtime_late_ms_p99(60)?,
+    );
+    let (optimized, reference) = grid_cell_updates_per_second()?;
+    figures.insert("grid.cell_updates_per_s".into(), optimized);
+    figures.insert("grid.reference_cell_updates_per_s".into(), reference);
+    figures.insert("grid.speedup".into(), optimized / reference);
+    figures.insert(
+        "grid.line_traces_per_s".into(),
+        grid_line_traces_per_second()?,
+    );
+    figures.insert("grid.bytes_30m".into(), grid_bytes_30m()?);
+    figures.insert(
+        "rflex.decode_mb_per_s".into(),
+        crate::bench_rflex::decode_mb_per_s()?,
+    );
+    figures.insert(
+        "rflex.sonar_to_command_us_p99".into(),
+        crate::bench_rflex::sonar_to_command_us_p99(20)?,
     );
     Ok(figures)
 }

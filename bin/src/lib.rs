@@ -25,8 +25,12 @@
 //! The ground truth flows only to the measuring side, never to a layer.
 
 pub mod bench;
+mod bench_rflex;
+pub mod emulate;
 pub mod output;
+pub mod robot;
 mod sim_run;
+pub mod stack;
 mod summary;
 #[cfg(feature = "rerun")]
 mod viz;
@@ -36,6 +40,9 @@ mod viz;
 pub const PRECISE_WAKE: std::time::Duration = std::time::Duration::from_micros(1500);
 
 pub use sim_run::{
-    RunError, SimRunOptions, SimRunResult, TrajectorySample, VizTarget, WorldChoice, run_sim,
+    Localize, LocalizeError, RunError, SimRunOptions, SimRunResult, TrajectorySample, VizTarget,
+    WorldChoice, run_sim,
 };
-pub use summary::{ErrorStats, PhaseSummary, SchemaSummary, Summary};
+pub use summary::{
+    ErrorStats, MapSummary, PhaseSummary, ReturnHomeSummary, SchemaSummary, Summary, TopoSummary,
+};

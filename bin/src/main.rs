@@ -3,7 +3,7 @@
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
-use mage_app::{SimRunOptions, VizTarget, WorldChoice, output, run_sim};
+use mage_app::{Localize, SimRunOptions, VizTarget, WorldChoice, output, run_sim};
 use mage_robot::Pose2D;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -27,6 +27,10 @@ struct Cli {
 enum Command {
     /// Run the robot in a simulated world (the default).
     Sim(Box<SimArgs>),
+    /// Run the layers on the real robot: the rFlex base, optionally the VC-C4 head.
+    Robot(Box<mage_app::robot::RobotArgs>),
+    /// Serve a virtual rFlex controller and VC-C4 on pseudo-terminals, until Ctrl-C.
+    Emulate(Box<mage_app::emulate::EmulateArgs>),
     /// List the worlds built into the binary.
     Worlds,
     /// Measure the hot paths and print the figures.
@@ -73,6 +77,14 @@ struct SimArgs {
     /// Override schema periods in milliseconds (0 turns a schema off), e.g. `stalled=0`.
     #[arg(long, value_name = "NAME=MS,...", allow_hyphen_values = true)]
     periods: Option<String>,
+    /// How the robot knows where it is: `off` (odometry alone) or `truth` (the
+    /// simulator's true pose, an oracle for measuring the mapping on its own).
+    #[arg(long, default_value = "off", value_name = "MODE", value_parser = parse_localize)]
+    localize: Localize,
+}
+
+fn parse_localize(text: &str) -> Result<Localize, String> {
+    Localize::parse(text).map_err(|error| error.to_string())
 }
 
 fn parse_pose(text: &str) -> Result<Pose2D, String> {
@@ -130,6 +142,12 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Some(Command::Sim(args)) => sim(&args),
         None => sim(&cli.sim),
+        Some(Command::Robot(args)) => {
+            mage_app::robot::main(&args).map_err(|(code, error)| Failure { code, error })
+        }
+        Some(Command::Emulate(args)) => {
+            mage_app::emulate::main(&args).map_err(|(code, error)| Failure { code, error })
+        }
         Some(Command::Worlds) => {
             for (name, description) in mage_sim::World::builtin_names() {
                 println!("{name:8} {description}");
@@ -156,6 +174,7 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
     options.progress = true;
     options.mission = args.mission.clone();
     options.periods = args.periods.clone();
+    options.localize = args.localize;
     options.viz = match (&args.rrd, &args.connect) {
         (Some(path), _) => VizTarget::Save(path.clone()),
         (None, Some(url)) if url.is_empty() => VizTarget::Connect(None),
@@ -200,6 +219,36 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
                 phase.mode, phase.started_s, phase.ended_s, phase.outcome
             );
         }
+    }
+    if let Some(map) = &summary.map {
+        println!(
+            "  map: coverage {:.2}, wall precision {:.2}, recall {:.2}, log loss {:.2} bits",
+            map.coverage, map.wall_precision, map.wall_recall, map.log_loss_bits
+        );
+    }
+    if let Some(topo) = &summary.topo {
+        println!(
+            "  topological map: {} nodes, {} edges{}",
+            topo.nodes,
+            topo.edges,
+            if topo.connected {
+                ", connected"
+            } else {
+                ", NOT connected"
+            }
+        );
+    }
+    if let Some(home) = &summary.return_home {
+        println!(
+            "  return home: {} after {:.0} s, {:.2} m from the start",
+            if home.reached {
+                "reached"
+            } else {
+                "not reached"
+            },
+            home.seconds,
+            home.final_distance_m
+        );
     }
     if summary.stuck_escapes > 0 {
         println!(

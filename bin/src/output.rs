@@ -79,7 +79,10 @@ pub fn write_summary(path: &Path, summary: &Summary) -> Result<(), OutputError> 
     fs::write(path, json + "\n").map_err(|error| failed(path, error))
 }
 
-/// Writes the run directory: summary, trajectory table and picture.
+/// Writes the run directory: summary, trajectory table and picture, and the maps the
+/// robot built: `map.png` (grey = unknown, as in the paper's figures), `map.yaml` +
+/// `map.pgm` (ROS map_server, loads back as a world), `topo.json` and `topo.png` (the
+/// graph drawn over the map, as in the paper's Figure 10).
 ///
 /// # Errors
 /// The first file that could not be written.
@@ -87,6 +90,23 @@ pub fn write_run_dir(dir: &Path, result: &SimRunResult) -> Result<(), OutputErro
     fs::create_dir_all(dir).map_err(|error| failed(dir, error))?;
     write_summary(&dir.join("summary.json"), &result.summary)?;
     write_trajectory_csv(&dir.join("trajectory.csv"), &result.trajectory)?;
+    if let Some(grid) = &result.grid {
+        let png = dir.join("map.png");
+        grid.write_png(&png).map_err(|error| failed(&png, error))?;
+        let yaml = dir.join("map.yaml");
+        grid.write_ros_map(&yaml)
+            .map_err(|error| failed(&yaml, error))?;
+        if let Some(topo) = &result.topo {
+            let drawn = dir.join("topo.png");
+            topo.write_png(grid, &drawn)
+                .map_err(|error| failed(&drawn, error))?;
+        }
+    }
+    if let Some(topo) = &result.topo {
+        let json_path = dir.join("topo.json");
+        let json = topo.to_json().map_err(|error| failed(&json_path, error))?;
+        fs::write(&json_path, json + "\n").map_err(|error| failed(&json_path, error))?;
+    }
     let png = dir.join("trajectory.png");
     let picture = plot_trajectory(&result.world, &result.trajectory);
     // Three pixels a cell: a 5 cm map of a 16 m floor is then about a thousand pixels wide.

@@ -2,17 +2,17 @@
 //! layer's scheduler and the planner, and the measuring side, all on one current-thread
 //! tokio runtime so that the same seed gives the same run, bit for bit.
 
-use crate::summary::{ErrorStats, PhaseSummary, SchemaSummary, Summary};
-use mage_planner::{
-    Mission, MissionError, PhaseRecord, Planner, PlannerConfig, PlannerError, PlannerLinks,
+use crate::stack::{Stack, StackError, StackLinks, StackOptions};
+use crate::summary::{
+    ErrorStats, MapSummary, PhaseSummary, ReturnHomeSummary, SchemaSummary, Summary, TopoSummary,
 };
-use mage_reactive::{ReactiveLayer, ReactiveParameters};
+use mage_grid::{EvidenceGrid, GridConfig, TruthRaster};
+use mage_planner::{Mission, MissionError, PhaseRecord};
+use mage_reactive::ReactiveParameters;
 use mage_robot::{BaseDriver, BaseLink, DriverError, Pose2D, RobotProfile, RobotState, RunClock};
-use mage_schema::{
-    GoalRequest, MiddleSymbols, PeriodError, PeriodTable, Scheduler, SchedulerConfig,
-    SchedulerError, SchedulerLinks, SchedulerReport, Waypoint,
-};
+use mage_schema::{MiddleSymbols, SchedulerReport};
 use mage_sim::{GroundTruth, SimBase, SimConfig, World, WorldError};
+use mage_topo::{TopoConfig, TopoMap};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -80,6 +80,40 @@ pub enum VizTarget {
     Connect(Option<String>),
 }
 
+/// How the robot knows where it is (`--localize`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Localize {
+    /// Odometry alone.
+    #[default]
+    Off,
+    /// The oracle: the simulator's true pose is fed to the layers instead of odometry,
+    /// to measure the mapping on its own.
+    Truth,
+}
+
+/// `--localize` names a mode the run does not know.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("--localize {given:?}: unknown mode; expected `off` or `truth`")]
+pub struct LocalizeError {
+    pub given: String,
+}
+
+impl Localize {
+    /// `off` or `truth`.
+    ///
+    /// # Errors
+    /// Any other text.
+    pub fn parse(text: &str) -> Result<Self, LocalizeError> {
+        match text {
+            "off" => Ok(Self::Off),
+            "truth" => Ok(Self::Truth),
+            other => Err(LocalizeError {
+                given: other.to_owned(),
+            }),
+        }
+    }
+}
+
 /// Everything that decides a simulated run.
 #[derive(Debug, Clone)]
 pub struct SimRunOptions {
@@ -99,6 +133,9 @@ pub struct SimRunOptions {
     pub reactive: ReactiveParameters,
     /// Show a progress bar on the terminal (hidden anyway when stderr is not a terminal).
     pub progress: bool,
+    pub localize: Localize,
+    /// The evidence grid's size and resolution.
+    pub grid: GridConfig,
 }
 
 impl SimRunOptions {
@@ -116,6 +153,8 @@ impl SimRunOptions {
             periods: None,
             reactive: ReactiveParameters::default(),
             progress: false,
+            localize: Localize::Off,
+            grid: GridConfig::default(),
         }
     }
 }
@@ -135,6 +174,10 @@ pub struct SimRunResult {
     pub summary: Summary,
     pub trajectory: Vec<TrajectorySample>,
     pub world: Arc<World>,
+    /// The evidence grid the robot built (none if the map schema never ran).
+    pub grid: Option<EvidenceGrid>,
+    /// The topological map the robot laid (none if the path schema never ran).
+    pub topo: Option<TopoMap>,
 }
 
 /// Why a run could not start or went wrong.
@@ -154,12 +197,8 @@ pub enum RunError {
     },
     #[error("--mission: {0}")]
     Mission(#[from] MissionError),
-    #[error("--periods: {0}")]
-    Periods(#[from] PeriodError),
-    #[error("--mission: {0}")]
-    Planner(#[from] PlannerError),
-    #[error("the middle layer: {0}")]
-    Scheduler(#[from] SchedulerError),
+    #[error(transparent)]
+    Stack(#[from] StackError),
     #[error("cannot start the runtime: {0}")]
     Runtime(#[source] std::io::Error),
     #[error("the simulated base failed: {0}")]
@@ -177,12 +216,8 @@ impl RunError {
     pub fn is_bad_input(&self) -> bool {
         matches!(
             self,
-            Self::World(_)
-                | Self::StartBlocked { .. }
-                | Self::Mission(_)
-                | Self::Periods(_)
-                | Self::Planner(_)
-        )
+            Self::World(_) | Self::StartBlocked { .. } | Self::Mission(_)
+        ) || matches!(self, Self::Stack(error) if error.is_bad_input())
     }
 }
 
@@ -219,9 +254,20 @@ pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
     let Outcome {
         trajectory,
         truth,
-        middle,
+        mut middle,
         phases,
     } = outcome;
+    let grid = middle.blackboard.products.remove::<EvidenceGrid>();
+    let topo_map = middle.blackboard.products.remove::<TopoMap>();
+    let map = grid
+        .as_ref()
+        .and_then(|grid| map_summary(grid, &world, start));
+    let topo = topo_map.as_ref().map(|topo| TopoSummary {
+        nodes: topo.node_count(),
+        edges: topo.edge_count(),
+        connected: topo.is_connected(),
+    });
+    let return_home = return_home_summary(&phases, &trajectory, start);
     let wall_seconds = wall_start.elapsed().as_secs_f64();
 
     let sim_seconds = options.duration.as_secs_f64();
@@ -259,11 +305,16 @@ pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
                 outcome: phase.outcome,
             })
             .collect(),
+        map,
+        topo,
+        return_home,
     };
     Ok(SimRunResult {
         summary,
         trajectory,
         world,
+        grid,
+        topo: topo_map,
     })
 }
 
@@ -316,54 +367,38 @@ async fn drive(
     let shutdown = CancellationToken::new();
     let (state_tx, state_rx) = watch::channel(RobotState::for_profile(profile));
     let (command_tx, command_rx) = watch::channel(None);
-    let (bias_tx, bias_rx) = watch::channel(None);
-    let (periods_tx, periods_rx) = watch::channel(PeriodTable::new());
-    let (goals_tx, goals_rx) = watch::channel(GoalRequest::default());
 
-    // The middle layer, and the top layer that drives it through the period table.
-    let scheduler = Scheduler::new(
-        mage_schema::standard_schemas(),
-        SchedulerConfig {
-            start_in_map: start,
-            precise_wake: if options.realtime {
-                crate::PRECISE_WAKE
-            } else {
-                Duration::ZERO
-            },
-            ..SchedulerConfig::default()
-        },
-        SchedulerLinks {
+    let mut stack_options = StackOptions::new(mission, start);
+    stack_options.periods.clone_from(&options.periods);
+    stack_options.reactive = options.reactive;
+    stack_options.realtime = options.realtime;
+    stack_options.grid = options.grid;
+    stack_options.topo = TopoConfig {
+        corridor_width_m: crate::stack::corridor_width_m(profile),
+        ..TopoConfig::default()
+    };
+    #[cfg(feature = "rerun")]
+    let maps_seen = if options.viz == VizTarget::None {
+        None
+    } else {
+        let (observer, receiver) = crate::stack::map_snapshots(crate::viz::MAP_LOG_PERIOD);
+        stack_options.observers.push(observer);
+        Some(receiver)
+    };
+    let stack = Stack::spawn(
+        profile,
+        stack_options,
+        StackLinks {
             state: state_rx.clone(),
-            periods: periods_rx,
-            goals: goals_rx,
-            bias: bias_tx,
+            commands: command_tx,
             clock,
+            shutdown: shutdown.clone(),
         },
     )?;
-    let mut base_periods = PeriodTable::paper_default().restricted_to(&scheduler.schema_names());
-    if let Some(spec) = &options.periods {
-        base_periods.apply_overrides(spec)?;
-    }
-    let symbols = scheduler.symbols();
-    #[cfg(feature = "rerun")]
-    let schema_stats = scheduler.stats();
-    #[cfg(feature = "rerun")]
-    let periods_seen = periods_tx.subscribe();
-    let planner = Planner::new(
-        mission,
-        PlannerConfig::new(base_periods, Waypoint::of_pose(&start)),
-        PlannerLinks {
-            periods: periods_tx,
-            goals: goals_tx,
-            symbols: symbols.clone(),
-            clock,
-        },
-    )?;
-    #[cfg(feature = "rerun")]
-    let mode = planner.mode();
 
     let mut config = SimConfig::new(options.seed, start);
     config.profile = profile.clone();
+    config.perfect_odometry = options.localize == Localize::Truth;
     let (base, truth_rx) = SimBase::new(Arc::clone(world), config);
     let driver = tokio::spawn(base.run(BaseLink {
         state: state_tx,
@@ -371,16 +406,6 @@ async fn drive(
         clock,
         shutdown: shutdown.clone(),
     }));
-    let reactive = tokio::spawn(mage_reactive::run(
-        state_rx.clone(),
-        bias_rx,
-        command_tx,
-        clock,
-        ReactiveLayer::new(profile, options.reactive),
-        shutdown.clone(),
-    ));
-    let middle = tokio::spawn(scheduler.run(shutdown.clone()));
-    let top = tokio::spawn(planner.run(shutdown.clone()));
 
     #[cfg(feature = "rerun")]
     let viz = crate::viz::Viz::open(&options.viz, world, profile)?.map(|viz| {
@@ -388,10 +413,11 @@ async fn drive(
             crate::viz::Sources {
                 state: state_rx.clone(),
                 truth: truth_rx.clone(),
-                symbols: symbols.clone(),
-                mode,
-                periods: periods_seen,
-                schema_stats,
+                symbols: stack.symbols.clone(),
+                mode: stack.mode.clone(),
+                periods: stack.periods.clone(),
+                schema_stats: stack.schema_stats.clone(),
+                maps: maps_seen,
             },
             clock,
             shutdown.clone(),
@@ -401,7 +427,7 @@ async fn drive(
     let sampler = tokio::spawn(sample(
         state_rx,
         truth_rx.clone(),
-        symbols,
+        stack.symbols.clone(),
         clock,
         options.duration,
         options.progress,
@@ -410,9 +436,7 @@ async fn drive(
     shutdown.cancel();
 
     let driver_result = joined(driver.await)?;
-    joined(reactive.await)?;
-    let middle = joined(middle.await)?;
-    let phases = joined(top.await)?;
+    let layers = stack.join().await?;
     #[cfg(feature = "rerun")]
     if let Some(viz) = viz {
         joined(viz.await)?;
@@ -422,8 +446,64 @@ async fn drive(
     Ok(Outcome {
         trajectory,
         truth,
-        middle,
-        phases,
+        middle: layers.middle,
+        phases: layers.phases,
+    })
+}
+
+/// Scores the grid against the world on the world's own raster.
+fn map_summary(grid: &EvidenceGrid, world: &World, start: Pose2D) -> Option<MapSummary> {
+    let origin = world.origin();
+    let resolution_m = world.resolution_m();
+    let raster = TruthRaster {
+        min_x_m: origin.x_m,
+        min_y_m: origin.y_m,
+        max_x_m: origin.x_m + world.width_cells() as f64 * resolution_m,
+        max_y_m: origin.y_m + world.height_cells() as f64 * resolution_m,
+        resolution_m,
+    };
+    match mage_grid::map_quality(
+        grid,
+        |x_m, y_m| world.is_occupied_at(x_m, y_m),
+        &raster,
+        (start.x_m, start.y_m),
+    ) {
+        Ok(quality) => Some(MapSummary {
+            coverage: quality.coverage,
+            wall_precision: quality.wall_precision,
+            wall_recall: quality.wall_recall,
+            log_loss_bits: quality.log_loss_bits,
+            cells: quality.cells,
+            resolution_m: quality.resolution_m,
+        }),
+        Err(error) => {
+            tracing::warn!(%error, "the map could not be scored against the world");
+            None
+        }
+    }
+}
+
+/// The last return-home phase: whether the planner saw it arrive, and how far from the
+/// start the robot truly was when it ended.
+fn return_home_summary(
+    phases: &[PhaseRecord],
+    trajectory: &[TrajectorySample],
+    start: Pose2D,
+) -> Option<ReturnHomeSummary> {
+    let phase = phases
+        .iter()
+        .rev()
+        .find(|phase| phase.mode == "return-home")?;
+    let at_end = trajectory
+        .iter()
+        .take_while(|sample| sample.sim_seconds <= phase.ended_s + 1e-9)
+        .last()
+        .or_else(|| trajectory.first())?;
+    Some(ReturnHomeSummary {
+        // The planner's own words for an arrival (see `PhaseRecord::outcome`).
+        reached: phase.outcome == "goal reached",
+        final_distance_m: at_end.truth.distance_to(&start),
+        seconds: phase.ended_s - phase.started_s,
     })
 }
 

@@ -53,6 +53,42 @@ pub struct PhaseSummary {
     pub outcome: String,
 }
 
+/// The evidence grid against the world's ground truth (`map` in `summary.json`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct MapSummary {
+    /// Share of the truly free cells reachable from the start that the map calls free.
+    pub coverage: f64,
+    /// Share of map-occupied cells within 10 cm of a true wall.
+    pub wall_precision: f64,
+    /// Share of true wall cells facing free space with a map-occupied cell within 10 cm.
+    pub wall_recall: f64,
+    /// Mean `−log₂ p(true state)` over the observed cells (1 = unknown, 0 = perfect).
+    pub log_loss_bits: f64,
+    /// Cells of the ground truth scored.
+    pub cells: usize,
+    pub resolution_m: f64,
+}
+
+/// The topological map at the end (`topo` in `summary.json`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub struct TopoSummary {
+    pub nodes: usize,
+    pub edges: usize,
+    /// Every node can reach every other.
+    pub connected: bool,
+}
+
+/// How a return-home phase went (`return_home` in `summary.json`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct ReturnHomeSummary {
+    /// The planner saw the goal reached.
+    pub reached: bool,
+    /// The true distance from the start pose when the phase ended.
+    pub final_distance_m: f64,
+    /// How long the phase took.
+    pub seconds: f64,
+}
+
 /// What a run did, for people and for scripts. `wall_seconds`, `real_time_factor` and the
 /// schemas' `busy_ms` are the only fields that differ between two runs with the same flags
 /// and seed: they measure this machine, not the run.
@@ -80,6 +116,15 @@ pub struct Summary {
     pub stuck_escapes: u64,
     /// The planner's phases, in order.
     pub mission: Vec<PhaseSummary>,
+    /// The evidence grid's quality (absent when the map schema never ran).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map: Option<MapSummary>,
+    /// The topological map (absent when the path schema never ran).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub topo: Option<TopoSummary>,
+    /// The last return-home phase of the mission, if it had one.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub return_home: Option<ReturnHomeSummary>,
 }
 
 impl Summary {

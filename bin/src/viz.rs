@@ -12,11 +12,17 @@
 //!   `planner/log` a line at each change;
 //! - `planner/periods/<schema>`: each schema's period as lanes ("1000 ms", "off");
 //! - `plots/schema_runs/<schema>`: each schema's run count over time;
-//! - `plots/pose_error`: the distance between the robot's estimate and the truth.
+//! - `plots/pose_error`: the distance between the robot's estimate and the truth;
+//! - `world/robot/estimate`: the middle layer's pose estimate (odometry corrected);
+//! - `world/grid`: the evidence grid as the robot builds it, a `GridMap` with ROS values
+//!   (0 free … 100 occupied, 255 unknown), every [`MAP_LOG_PERIOD`];
+//! - `world/topo/nodes`, `world/topo/edges` (blocked edges red), `world/topo/base`: the
+//!   topological map over the floor plan; `world/topo/path`: the goal's planned route.
 //!
 //! The timeline is `sim_time`, in seconds of the run's clock.
 
 use crate::sim_run::{RunError, VizTarget};
+use crate::stack::MapSnapshot;
 use mage_planner::CurrentMode;
 use mage_robot::{Pose2D, RobotProfile, RobotState, RunClock, Stamp};
 use mage_schema::{MiddleSymbols, PeriodTable, SchedulerStats};
@@ -28,6 +34,8 @@ use tokio_util::sync::CancellationToken;
 const TIMELINE: &str = "sim_time";
 /// Trails are re-logged whole, so not at every tick.
 const TRAIL_PERIOD: Duration = Duration::from_secs(1);
+/// The grid and the graph are logged whole (a 30 m grid is 360 000 cells), so seldom.
+pub const MAP_LOG_PERIOD: Duration = Duration::from_secs(2);
 
 /// The channels the view reads.
 pub struct Sources {
@@ -37,6 +45,8 @@ pub struct Sources {
     pub mode: watch::Receiver<CurrentMode>,
     pub periods: watch::Receiver<PeriodTable>,
     pub schema_stats: watch::Receiver<SchedulerStats>,
+    /// The middle layer's maps, when a run logs them.
+    pub maps: Option<watch::Receiver<Option<MapSnapshot>>>,
 }
 
 pub struct Viz {
@@ -137,6 +147,15 @@ impl Viz {
                     });
             self.log_pose("world/robot/truth", &truth_now.pose, [0, 160, 0]);
             self.log_pose("world/robot/odometry", &odometry_in_map, [200, 40, 40]);
+            self.log_pose("world/robot/estimate", &estimate, [40, 90, 220]);
+            if let Some(maps) = sources.maps.as_mut()
+                && maps.has_changed().unwrap_or(false)
+            {
+                let maps = maps.borrow_and_update().clone();
+                if let Some(maps) = maps {
+                    self.log_maps(&maps);
+                }
+            }
             self.log_sonar(&snapshot, &truth_now.pose, &mut last_sonar);
             self.log_bumpers(&snapshot, &truth_now.pose);
             if sources.mode.has_changed().unwrap_or(false) {
@@ -197,6 +216,97 @@ impl Viz {
         if let Err(error) = self.stream.flush_with_timeout(Duration::from_secs(5)) {
             tracing::warn!("rerun: could not flush the recording: {error}");
         }
+    }
+
+    fn log_maps(&self, maps: &MapSnapshot) {
+        if let Some(grid) = &maps.grid {
+            let geometry = grid.geometry();
+            let scale = mage_grid::LOG_ODDS_UNITS_PER_NAT;
+            // ROS occupancy values; row 0 of the grid is its bottom row, as GridMap wants.
+            let cells: Vec<u8> = grid
+                .log_odds_units()
+                .iter()
+                .map(|&units| {
+                    if units == 0 {
+                        255
+                    } else {
+                        let probability = 1.0 / (1.0 + (-f64::from(units) / scale).exp());
+                        (probability * 100.0).round() as u8
+                    }
+                })
+                .collect();
+            let map = rerun::GridMap::new(
+                cells,
+                rerun::components::ImageFormat::from_color_model(
+                    [geometry.width_cells as u32, geometry.height_cells as u32],
+                    rerun::ColorModel::L,
+                    rerun::ChannelDatatype::U8,
+                ),
+                geometry.resolution_m as f32,
+            )
+            .with_translation([geometry.origin_x_m as f32, geometry.origin_y_m as f32, 0.0])
+            .with_colormap(rerun::components::Colormap::RvizMap);
+            Self::warn_on_error(self.stream.log("world/grid", &map));
+        }
+        if let Some(topo) = &maps.topo {
+            let graph = topo.graph();
+            let nodes: Vec<[f32; 3]> = graph
+                .node_weights()
+                .map(|node| [node.x_m as f32, node.y_m as f32, 0.02])
+                .collect();
+            Self::warn_on_error(
+                self.stream.log(
+                    "world/topo/nodes",
+                    &rerun::Points3D::new(nodes)
+                        .with_radii([0.08])
+                        .with_colors([rerun::Color::from_rgb(230, 120, 0)]),
+                ),
+            );
+            let (mut open, mut blocked) = (Vec::new(), Vec::new());
+            for edge in graph.edge_indices() {
+                let (Some((a, b)), Some(weight)) =
+                    (graph.edge_endpoints(edge), graph.edge_weight(edge))
+                else {
+                    continue;
+                };
+                let strip = vec![
+                    [graph[a].x_m as f32, graph[a].y_m as f32, 0.02],
+                    [graph[b].x_m as f32, graph[b].y_m as f32, 0.02],
+                ];
+                if weight.blocked {
+                    blocked.push(strip);
+                } else {
+                    open.push(strip);
+                }
+            }
+            Self::warn_on_error(self.stream.log(
+                "world/topo/edges",
+                &rerun::LineStrips3D::new(open).with_colors([rerun::Color::from_rgb(230, 120, 0)]),
+            ));
+            Self::warn_on_error(self.stream.log(
+                "world/topo/blocked_edges",
+                &rerun::LineStrips3D::new(blocked).with_colors([rerun::Color::from_rgb(220, 0, 0)]),
+            ));
+            if let Some(base) = topo.node(topo.base()) {
+                Self::warn_on_error(
+                    self.stream.log(
+                        "world/topo/base",
+                        &rerun::Points3D::new([[base.x_m as f32, base.y_m as f32, 0.03]])
+                            .with_radii([0.14])
+                            .with_colors([rerun::Color::from_rgb(255, 60, 160)]),
+                    ),
+                );
+            }
+        }
+        let route: Vec<[f32; 3]> = maps
+            .route
+            .iter()
+            .map(|waypoint| [waypoint.x_m as f32, waypoint.y_m as f32, 0.04])
+            .collect();
+        Self::warn_on_error(self.stream.log(
+            "world/topo/path",
+            &rerun::LineStrips3D::new([route]).with_colors([rerun::Color::from_rgb(40, 90, 220)]),
+        ));
     }
 
     fn log_pose(&self, path: &str, pose: &Pose2D, colour: [u8; 3]) {

@@ -4,5 +4,6 @@
 
 mod determinism;
 mod layers;
+mod maps;
 mod support;
 mod wander;

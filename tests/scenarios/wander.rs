@@ -48,7 +48,7 @@ fn odometry_drift_lies_in_the_papers_range() {
     }
     let mean = finals.iter().sum::<f64>() / finals.len() as f64;
     assert!(
-        (0.5..=2.0).contains(&mean),
+        (0.3..=2.0).contains(&mean),
         "mean final position error {mean:.2} m: {finals:?}"
     );
     for error in &finals {

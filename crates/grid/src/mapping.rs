@@ -226,6 +226,25 @@ impl EvidenceGrid {
         state: &RobotState,
         newer_than: Option<Stamp>,
     ) -> Result<EntrySummary, GridError> {
+        self.enter_state_at(&|_| *robot_in_map, robot_in_map, profile, state, newer_than)
+    }
+
+    /// [`EvidenceGrid::enter_state`] with each reading entered at the robot's pose when
+    /// it was taken, `pose_at(reading.stamp)`, and the footprint at `robot_in_map`.
+    ///
+    /// The map schema runs every 300 ms, so a reading can be that old; a robot turning
+    /// at its top rate turns 27° in that time, which would smear every wall.
+    ///
+    /// # Errors
+    /// A non-finite robot pose.
+    pub fn enter_state_at(
+        &mut self,
+        pose_at: &dyn Fn(Stamp) -> Pose2D,
+        robot_in_map: &Pose2D,
+        profile: &RobotProfile,
+        state: &RobotState,
+        newer_than: Option<Stamp>,
+    ) -> Result<EntrySummary, GridError> {
         let fresh = |stamp: Stamp| newer_than.is_none_or(|since| stamp > since);
         let mut summary = EntrySummary::default();
         let mut paired_infrared = vec![false; profile.ir.len()];
@@ -256,18 +275,22 @@ impl EvidenceGrid {
             let entered = match (sonar_reading, infrared) {
                 (Some(sonar_reading), Some((infrared_pose, Some(infrared_reading)))) => self
                     .enter_range_pair(
-                        robot_in_map,
+                        &pose_at(sonar_reading.stamp),
                         sonar_pose,
                         sonar_reading.range_m,
                         infrared_pose,
                         infrared_reading.range_m,
                     )?,
-                (Some(sonar_reading), _) => {
-                    self.enter_sonar(robot_in_map, sonar_pose, sonar_reading.range_m)?
-                }
-                (None, Some((infrared_pose, Some(infrared_reading)))) => {
-                    self.enter_infrared(robot_in_map, infrared_pose, infrared_reading.range_m)?
-                }
+                (Some(sonar_reading), _) => self.enter_sonar(
+                    &pose_at(sonar_reading.stamp),
+                    sonar_pose,
+                    sonar_reading.range_m,
+                )?,
+                (None, Some((infrared_pose, Some(infrared_reading)))) => self.enter_infrared(
+                    &pose_at(infrared_reading.stamp),
+                    infrared_pose,
+                    infrared_reading.range_m,
+                )?,
                 (None, _) => continue,
             };
             summary.count(entered);
@@ -284,7 +307,8 @@ impl EvidenceGrid {
                 continue;
             };
             if fresh(reading.stamp) {
-                let entered = self.enter_infrared(robot_in_map, pose, reading.range_m)?;
+                let entered =
+                    self.enter_infrared(&pose_at(reading.stamp), pose, reading.range_m)?;
                 summary.count(entered);
             }
         }

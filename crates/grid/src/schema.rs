@@ -4,7 +4,7 @@
 
 use crate::error::GridError;
 use crate::grid::{EvidenceGrid, GridConfig};
-use mage_robot::{RobotProfile, RobotState, Stamp};
+use mage_robot::{Pose2D, RobotProfile, RobotState, Stamp};
 use mage_schema::{Schema, SchemaContext, names};
 
 /// What the map schema has done so far, kept next to the grid in the blackboard's
@@ -88,6 +88,26 @@ impl MapSchema {
     }
 }
 
+/// The robot's pose at `stamp`, from its pose `now_in_map` at the odometry's stamp, run
+/// back (or, for a reading newer than the odometry, on) along the odometry's measured
+/// velocity, taken as constant over the gap, which is at most the schema's period.
+fn pose_when(now_in_map: &Pose2D, state: &RobotState, stamp: Stamp) -> Pose2D {
+    let Some(odometry) = state.odometry else {
+        return *now_in_map;
+    };
+    let seconds = odometry.stamp.as_secs_f64() - stamp.as_secs_f64();
+    let turn_rad = odometry.velocity.rotate_rad_per_s * seconds;
+    let travel_m = odometry.velocity.translate_m_per_s * seconds;
+    // Undo the arc: back along the chord at the mid heading, then turn back.
+    let mid_rad = -turn_rad / 2.0;
+    let undo = Pose2D::new(
+        -travel_m * mid_rad.cos(),
+        -travel_m * mid_rad.sin(),
+        -turn_rad,
+    );
+    now_in_map.compose(&undo)
+}
+
 /// The newest stamp of any range reading in the state.
 fn newest_range_stamp(state: &RobotState) -> Option<Stamp> {
     state
@@ -123,7 +143,14 @@ impl Schema for MapSchema {
             }
             (Some(_), false) => None,
             (Some(pose), true) => products.get_mut::<EvidenceGrid>().map(|grid| {
-                grid.enter_state(&pose, &self.profile, context.state, self.newest_entered)
+                let pose_at = |stamp: Stamp| pose_when(&pose, context.state, stamp);
+                grid.enter_state_at(
+                    &pose_at,
+                    &pose,
+                    &self.profile,
+                    context.state,
+                    self.newest_entered,
+                )
             }),
         };
         match outcome {
@@ -147,7 +174,7 @@ impl Schema for MapSchema {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use mage_robot::{Odometry, Pose2D, RangeReading, Velocity2D};
+    use mage_robot::{Odometry, RangeReading, Velocity2D};
     use mage_schema::Blackboard;
     use std::f64::consts::FRAC_PI_2;
     use std::time::Duration;
@@ -161,6 +188,48 @@ mod tests {
             height_m: 12.0,
             ..GridConfig::default()
         }
+    }
+
+    fn moving(translate_m_per_s: f64, rotate_rad_per_s: f64, stamp_ms: u64) -> RobotState {
+        RobotState {
+            odometry: Some(Odometry {
+                pose_in_odom: Pose2D::identity(),
+                velocity: Velocity2D::new(translate_m_per_s, rotate_rad_per_s),
+                distance_travelled_m: 0.0,
+                stamp: Duration::from_millis(stamp_ms),
+            }),
+            ..RobotState::default()
+        }
+    }
+
+    #[test]
+    fn a_reading_is_entered_where_the_robot_was_when_it_was_taken() {
+        let now = Pose2D::new(2.0, 1.0, FRAC_PI_2);
+        // Driving north at 0.5 m/s: 200 ms earlier it was 0.1 m further south.
+        let state = moving(0.5, 0.0, 1000);
+        let then = pose_when(&now, &state, Duration::from_millis(800));
+        assert!((then.x_m - 2.0).abs() < 1e-12 && (then.y_m - 0.9).abs() < 1e-12);
+        assert!((then.theta_rad - FRAC_PI_2).abs() < 1e-12);
+        // Turning on the spot at 1 rad/s: 300 ms earlier it faced 0.3 rad clockwise.
+        let state = moving(0.0, 1.0, 1000);
+        let then = pose_when(&now, &state, Duration::from_millis(700));
+        assert!((then.theta_rad - (FRAC_PI_2 - 0.3)).abs() < 1e-12);
+        assert!(then.distance_to(&now) < 1e-12);
+        // Driving an arc: running forward again from `then` lands back on `now`.
+        let state = moving(0.4, 0.8, 1000);
+        let then = pose_when(&now, &state, Duration::from_millis(500));
+        let (travel, turn) = (0.4 * 0.5, 0.8 * 0.5);
+        let forward = Pose2D::new(
+            travel * (turn / 2.0_f64).cos(),
+            travel * (turn / 2.0_f64).sin(),
+            turn,
+        );
+        assert!(then.compose(&forward).distance_to(&now) < 1e-12);
+        // A reading newer than the odometry: on along the same arc.
+        let later = pose_when(&now, &state, Duration::from_millis(1500));
+        assert!(now.compose(&forward).distance_to(&later) < 1e-12);
+        // No odometry: the pose now.
+        assert_eq!(pose_when(&now, &RobotState::default(), Duration::ZERO), now);
     }
 
     fn schema() -> MapSchema {

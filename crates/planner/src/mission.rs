@@ -18,6 +18,8 @@ pub enum Mode {
     Survey,
     /// Drive to a point of the map frame.
     Goto(Waypoint),
+    /// Drive to a node of the topological map, by its index.
+    GotoNode(usize),
     /// Drive back to where the run started.
     ReturnHome,
 }
@@ -28,6 +30,7 @@ impl fmt::Display for Mode {
             Self::Explore => formatter.write_str("explore"),
             Self::Survey => formatter.write_str("survey"),
             Self::Goto(point) => write!(formatter, "goto:{},{}", point.x_m, point.y_m),
+            Self::GotoNode(node) => write!(formatter, "goto:node:{node}"),
             Self::ReturnHome => formatter.write_str("return-home"),
         }
     }
@@ -37,7 +40,7 @@ impl Mode {
     /// True for the modes that end on arrival at a goal.
     #[must_use]
     pub const fn has_goal(&self) -> bool {
-        matches!(self, Self::Goto(_) | Self::ReturnHome)
+        matches!(self, Self::Goto(_) | Self::GotoNode(_) | Self::ReturnHome)
     }
 }
 
@@ -66,7 +69,7 @@ pub enum MissionError {
     Empty,
     #[error("phase {number} is empty (two commas in a row?)")]
     EmptyPhase { number: usize },
-    #[error("`{part}`: unknown mode (explore, survey, goto:X,Y, return-home)")]
+    #[error("`{part}`: unknown mode (explore, survey, goto:X,Y, goto:node:N, return-home)")]
     UnknownMode { part: String },
     #[error("`{part}`: a duration needs a unit, s or m (as in 90s or 10m)")]
     MissingUnit { part: String },
@@ -76,6 +79,8 @@ pub enum MissionError {
     NegativeDuration { part: String },
     #[error("`{part}`: not a duration (as in 90s or 10m)")]
     BadDuration { part: String },
+    #[error("`{part}`: a node is a number, as in goto:node:3")]
+    BadNode { part: String },
     #[error("`{part}`: bad coordinates, goto takes X,Y in metres (as in goto:3,1.5)")]
     BadCoordinates { part: String },
     #[error("`{part}`: only the last phase may run without a length")]
@@ -94,7 +99,8 @@ impl Mission {
     /// - `explore:10m`, `survey:90s`: the mode for that long (units `s` and `m`); without
     ///   a length (`explore`) only as the last phase, which then lasts until the run ends;
     /// - `goto:X,Y` (metres, map frame) ends on arrival; `goto:X,Y:2m` gives up after two
-    ///   minutes;
+    ///   minutes; `goto:node:N` (or `goto:node:N:2m`) drives to node N of the
+    ///   topological map;
     /// - `return-home` ends on arrival at the start pose; `return-home:5m` gives up after
     ///   five minutes.
     ///
@@ -122,59 +128,78 @@ impl Mission {
                 Some((mode, argument)) => (mode.trim(), Some(argument.trim())),
                 None => (piece, None),
             };
-            let phase = match mode_name {
-                "explore" | "survey" => {
-                    let mode = if mode_name == "explore" {
-                        Mode::Explore
-                    } else {
-                        Mode::Survey
-                    };
-                    let end = match argument {
-                        Some(length) => PhaseEnd::After(parse_duration(length, piece)?),
-                        None if pieces.peek().is_none() => PhaseEnd::RunEnd,
-                        None => {
-                            return Err(MissionError::UnboundedPhase {
-                                part: piece.to_owned(),
-                            });
-                        }
-                    };
-                    Phase { mode, end }
-                }
-                "goto" => {
-                    let y_piece = pieces.next();
-                    let part = match y_piece {
-                        Some(y_piece) => format!("{piece},{y_piece}"),
-                        None => piece.to_owned(),
-                    };
-                    let bad = || MissionError::BadCoordinates { part: part.clone() };
-                    let x_m = argument.and_then(parse_coordinate).ok_or_else(bad)?;
-                    let y_piece = y_piece.ok_or_else(bad)?;
-                    let (y_text, timeout) = match y_piece.split_once(':') {
-                        Some((y_text, timeout)) => {
-                            (y_text, Some(parse_duration(timeout.trim(), &part)?))
-                        }
-                        None => (y_piece, None),
-                    };
-                    let y_m = parse_coordinate(y_text).ok_or_else(bad)?;
-                    Phase {
-                        mode: Mode::Goto(Waypoint::new(x_m, y_m)),
-                        end: PhaseEnd::Arrival { timeout },
+            let phase =
+                match mode_name {
+                    "explore" | "survey" => {
+                        let mode = if mode_name == "explore" {
+                            Mode::Explore
+                        } else {
+                            Mode::Survey
+                        };
+                        let end = match argument {
+                            Some(length) => PhaseEnd::After(parse_duration(length, piece)?),
+                            None if pieces.peek().is_none() => PhaseEnd::RunEnd,
+                            None => {
+                                return Err(MissionError::UnboundedPhase {
+                                    part: piece.to_owned(),
+                                });
+                            }
+                        };
+                        Phase { mode, end }
                     }
-                }
-                "return-home" => Phase {
-                    mode: Mode::ReturnHome,
-                    end: PhaseEnd::Arrival {
-                        timeout: argument
-                            .map(|length| parse_duration(length, piece))
-                            .transpose()?,
+                    "goto" if argument.is_some_and(|argument| argument.starts_with("node:")) => {
+                        let rest = argument.unwrap_or_default().trim_start_matches("node:");
+                        let (node_text, timeout) = match rest.split_once(':') {
+                            Some((node_text, timeout)) => {
+                                (node_text, Some(parse_duration(timeout.trim(), piece)?))
+                            }
+                            None => (rest, None),
+                        };
+                        let node = node_text.trim().parse::<usize>().map_err(|_| {
+                            MissionError::BadNode {
+                                part: piece.to_owned(),
+                            }
+                        })?;
+                        Phase {
+                            mode: Mode::GotoNode(node),
+                            end: PhaseEnd::Arrival { timeout },
+                        }
+                    }
+                    "goto" => {
+                        let y_piece = pieces.next();
+                        let part = match y_piece {
+                            Some(y_piece) => format!("{piece},{y_piece}"),
+                            None => piece.to_owned(),
+                        };
+                        let bad = || MissionError::BadCoordinates { part: part.clone() };
+                        let x_m = argument.and_then(parse_coordinate).ok_or_else(bad)?;
+                        let y_piece = y_piece.ok_or_else(bad)?;
+                        let (y_text, timeout) = match y_piece.split_once(':') {
+                            Some((y_text, timeout)) => {
+                                (y_text, Some(parse_duration(timeout.trim(), &part)?))
+                            }
+                            None => (y_piece, None),
+                        };
+                        let y_m = parse_coordinate(y_text).ok_or_else(bad)?;
+                        Phase {
+                            mode: Mode::Goto(Waypoint::new(x_m, y_m)),
+                            end: PhaseEnd::Arrival { timeout },
+                        }
+                    }
+                    "return-home" => Phase {
+                        mode: Mode::ReturnHome,
+                        end: PhaseEnd::Arrival {
+                            timeout: argument
+                                .map(|length| parse_duration(length, piece))
+                                .transpose()?,
+                        },
                     },
-                },
-                _ => {
-                    return Err(MissionError::UnknownMode {
-                        part: piece.to_owned(),
-                    });
-                }
-            };
+                    _ => {
+                        return Err(MissionError::UnknownMode {
+                            part: piece.to_owned(),
+                        });
+                    }
+                };
             phases.push(phase);
         }
         if phases.is_empty() {

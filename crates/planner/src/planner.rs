@@ -3,7 +3,7 @@
 
 use crate::mission::{Mission, Mode, Phase, PhaseEnd};
 use mage_robot::{RunClock, Stamp};
-use mage_schema::{GoalRequest, MiddleSymbols, PeriodTable, Waypoint, names};
+use mage_schema::{GoalRequest, MiddleSymbols, PeriodTable, RouteRequest, Waypoint, names};
 use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
 
@@ -58,7 +58,7 @@ impl PlannerConfig {
                 }
                 set(names::LANDMARK, self.survey_landmark_period_ms);
             }
-            Mode::Goto(_) | Mode::ReturnHome => {
+            Mode::Goto(_) | Mode::GotoNode(_) | Mode::ReturnHome => {
                 let base_goalpoint_ms = self.base_periods.period_ms(names::GOALPOINT);
                 let goalpoint_ms = if base_goalpoint_ms > 0 {
                     base_goalpoint_ms
@@ -76,7 +76,17 @@ impl PlannerConfig {
         match mode {
             Mode::Goto(point) => Some(*point),
             Mode::ReturnHome => Some(self.home),
-            Mode::Explore | Mode::Survey => None,
+            Mode::Explore | Mode::Survey | Mode::GotoNode(_) => None,
+        }
+    }
+
+    /// Goals go over the topological map when the path schema exists to plan them.
+    fn route_of(&self, mode: &Mode) -> RouteRequest {
+        let over_map = self.base_periods.contains(names::PATH);
+        match mode {
+            Mode::GotoNode(node) => RouteRequest::Node(*node),
+            Mode::Goto(_) | Mode::ReturnHome if over_map => RouteRequest::OverMap,
+            _ => RouteRequest::Direct,
         }
     }
 }
@@ -127,6 +137,7 @@ enum Outcome {
     DurationElapsed,
     GoalReached,
     TimedOut,
+    Unreachable,
     RunEnded,
     MiddleLayerEnded,
 }
@@ -137,6 +148,7 @@ impl Outcome {
             Self::DurationElapsed => "duration elapsed",
             Self::GoalReached => "goal reached",
             Self::TimedOut => "timed out",
+            Self::Unreachable => "unreachable",
             Self::RunEnded => "run ended",
             Self::MiddleLayerEnded => "middle layer ended",
         }
@@ -181,6 +193,14 @@ impl Planner {
                     schema: names::GOALPOINT,
                 });
             }
+            if matches!(phase.mode, Mode::GotoNode(_)) && !config.base_periods.contains(names::PATH)
+            {
+                return Err(PlannerError::MissingSchema {
+                    number: index + 1,
+                    mode: phase.mode.to_string(),
+                    schema: names::PATH,
+                });
+            }
         }
         let (mode_sender, _) = watch::channel(CurrentMode {
             phase_number: None,
@@ -215,6 +235,7 @@ impl Planner {
             self.links.goals.send_replace(GoalRequest {
                 id: goal_id,
                 waypoints,
+                route: self.config.route_of(&phase.mode),
             });
             self.links
                 .periods
@@ -249,6 +270,7 @@ impl Planner {
         self.links.goals.send_replace(GoalRequest {
             id: goal_id + 1,
             waypoints: Vec::new(),
+            route: RouteRequest::Direct,
         });
         self.mode_sender.send_replace(CurrentMode {
             phase_number: None,
@@ -277,9 +299,10 @@ impl Planner {
         tokio::select! {
             biased;
             () = shutdown.cancelled() => Outcome::RunEnded,
-            reached = symbols.wait_for(|symbols| symbols.reached(goal_id)), if awaits_goal => {
-                match reached {
-                    Ok(_) => Outcome::GoalReached,
+            finished = symbols.wait_for(|symbols| symbols.finished(goal_id)), if awaits_goal => {
+                match finished {
+                    Ok(symbols) if symbols.reached(goal_id) => Outcome::GoalReached,
+                    Ok(_) => Outcome::Unreachable,
                     Err(_) => Outcome::MiddleLayerEnded,
                 }
             }

@@ -36,6 +36,9 @@ pub enum GoalStatus {
     Active,
     /// The last waypoint was reached.
     Reached,
+    /// No route to the goal exists on the topological map (an unknown node, or every
+    /// way blocked).
+    Unreachable,
 }
 
 /// What the planner asks of the middle layer: drive through these waypoints in order.
@@ -47,6 +50,22 @@ pub enum GoalStatus {
 pub struct GoalRequest {
     pub id: u64,
     pub waypoints: Vec<Waypoint>,
+    /// How the route to the waypoints is found.
+    pub route: RouteRequest,
+}
+
+/// How the middle layer finds its way to a goal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum RouteRequest {
+    /// Straight at the waypoints, one after the other.
+    #[default]
+    Direct,
+    /// Over the topological map: the path schema plans with Dijkstra from the robot's
+    /// base node to the node nearest the (single) waypoint, then on to the waypoint
+    /// itself, and plans again when a leg turns out blocked.
+    OverMap,
+    /// Over the topological map to the node with this index.
+    Node(usize),
 }
 
 /// The goal as the middle layer tracks it.
@@ -57,21 +76,30 @@ pub struct Goal {
     /// Waypoints not yet reached; the first is current.
     pub waypoints: VecDeque<Waypoint>,
     pub status: GoalStatus,
+    /// How the route is found. While a map route is not yet planned (`planned` false),
+    /// `waypoints` holds the destination and the goalpoint schema waits.
+    pub route: RouteRequest,
+    /// The route has been planned (always true for a direct route).
+    pub planned: bool,
 }
 
 impl Goal {
     /// The goal a request asks for: active if it has waypoints, idle if not.
     #[must_use]
     pub fn from_request(request: &GoalRequest) -> Self {
-        let status = if request.waypoints.is_empty() {
-            GoalStatus::Idle
-        } else {
+        let has_target =
+            !request.waypoints.is_empty() || matches!(request.route, RouteRequest::Node(_));
+        let status = if has_target {
             GoalStatus::Active
+        } else {
+            GoalStatus::Idle
         };
         Self {
             id: request.id,
             waypoints: request.waypoints.iter().copied().collect(),
             status,
+            route: request.route,
+            planned: request.route == RouteRequest::Direct,
         }
     }
 
@@ -200,6 +228,16 @@ impl MiddleSymbols {
     pub fn reached(&self, goal_id: u64) -> bool {
         self.goal_id == goal_id && self.goal_status == GoalStatus::Reached
     }
+
+    /// The goal `goal_id` is over: reached, or found unreachable.
+    #[must_use]
+    pub fn finished(&self, goal_id: u64) -> bool {
+        self.goal_id == goal_id
+            && matches!(
+                self.goal_status,
+                GoalStatus::Reached | GoalStatus::Unreachable
+            )
+    }
 }
 
 #[cfg(test)]
@@ -233,6 +271,7 @@ mod tests {
         let goal = Goal::from_request(&GoalRequest {
             id: 4,
             waypoints: vec![Waypoint::new(1.0, 0.0), Waypoint::new(2.0, 0.0)],
+            ..GoalRequest::default()
         });
         assert_eq!(goal.status, GoalStatus::Active);
         assert_eq!(goal.current(), Some(&Waypoint::new(1.0, 0.0)));
@@ -261,9 +300,16 @@ mod tests {
             id: 7,
             waypoints: VecDeque::new(),
             status: GoalStatus::Reached,
+            route: RouteRequest::Direct,
+            planned: true,
         };
         let symbols = blackboard.symbols(&RobotState::default(), Stamp::ZERO);
         assert!(symbols.reached(7));
         assert!(!symbols.reached(8));
+        assert!(symbols.finished(7));
+        blackboard.goal.status = GoalStatus::Unreachable;
+        let symbols = blackboard.symbols(&RobotState::default(), Stamp::ZERO);
+        assert!(!symbols.reached(7), "an unreachable goal is not reached");
+        assert!(symbols.finished(7), "but it is over");
     }
 }

@@ -73,13 +73,13 @@ mod schema;
 mod schemas;
 
 pub use blackboard::{
-    Blackboard, Goal, GoalRequest, GoalStatus, MiddleSymbols, Products, Waypoint,
+    Blackboard, Goal, GoalRequest, GoalStatus, MiddleSymbols, Products, RouteRequest, Waypoint,
 };
 pub use combine::{Combination, PostedBias, combine, decay_weight};
 pub use period::{PeriodError, PeriodTable, names};
 pub use scheduler::{
-    LATE_GRACE, Scheduler, SchedulerConfig, SchedulerError, SchedulerLinks, SchedulerReport,
-    SchedulerStats, SchemaStats, next_due,
+    LATE_GRACE, Observer, Scheduler, SchedulerConfig, SchedulerError, SchedulerLinks,
+    SchedulerReport, SchedulerStats, SchemaStats, next_due,
 };
 pub use schema::{Schema, SchemaContext};
 pub use schemas::{Goalpoint, Stalled, TurnDirection, Wander, standard_schemas};

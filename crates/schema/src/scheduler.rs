@@ -52,9 +52,12 @@ pub fn next_due(due: Instant, started: Instant, period: Duration) -> Instant {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SchedulerConfig {
     pub combination: Combination,
-    /// Besides after every run, the combined bias (whose weights change as biases age) and
-    /// the live statistics are republished this often; 0 turns the refresh off. It keeps
-    /// the reactive layer's bias fresh while only slow schemas, or none, run.
+    /// Besides after every wake that runs schemas, the combined bias (whose weights change
+    /// as biases age) and the live statistics are republished this often; 0 turns the
+    /// refresh off. It keeps the reactive layer's bias fresh while only slow schemas, or
+    /// none, run. The refresh rides on the runs' wakes and wakes the task by itself only
+    /// when no run comes within one refresh period after it is due, so the bias is never
+    /// older than two refresh periods.
     pub refresh_period_ms: u64,
     /// The robot's pose in the map frame when the run starts.
     pub start_in_map: Pose2D,
@@ -123,6 +126,10 @@ pub struct SchedulerStats {
     pub config_errors: Vec<PeriodError>,
     /// Escapes the boredom schema began.
     pub stuck_escapes: u64,
+    /// The 99th percentile of lateness over the runs of all schemas together: the
+    /// figure for the table as a whole, where a slow schema's few runs would make its
+    /// own p99 little more than its maximum.
+    pub lateness_p99_all: Duration,
     /// When these statistics were taken.
     pub at: Stamp,
 }
@@ -226,7 +233,14 @@ pub struct Scheduler {
     config_errors: Vec<PeriodError>,
     stats_sender: watch::Sender<SchedulerStats>,
     symbols_sender: watch::Sender<MiddleSymbols>,
+    /// Lateness of every run of every schema, in microseconds.
+    lateness_all_us: Option<Histogram<u64>>,
+    observers: Vec<Observer>,
 }
+
+/// A read-only tap on the blackboard for the measuring and viewing side (see
+/// [`Scheduler::add_observer`]).
+pub type Observer = Box<dyn FnMut(Stamp, &Blackboard) + Send>;
 
 impl std::fmt::Debug for Scheduler {
     fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -288,6 +302,8 @@ impl Scheduler {
             config_errors: Vec::new(),
             stats_sender,
             symbols_sender,
+            lateness_all_us: Histogram::new_with_max(LATENESS_CEILING_US, 2).ok(),
+            observers: Vec::new(),
         })
     }
 
@@ -307,6 +323,16 @@ impl Scheduler {
     #[must_use]
     pub fn symbols(&self) -> watch::Receiver<MiddleSymbols> {
         self.symbols_sender.subscribe()
+    }
+
+    /// Adds a read-only observer of the blackboard, called with the time at every refresh
+    /// (see [`SchedulerConfig::refresh_period_ms`]) and once at the end: the way the
+    /// viewer and the recorder see the middle layer's products (the grid, the graph)
+    /// while it runs, without being schemas in the period table. An observer that wants
+    /// a slower pace skips calls itself; it must be quick, since it runs in the
+    /// scheduler's task.
+    pub fn add_observer(&mut self, observer: impl FnMut(Stamp, &Blackboard) + Send + 'static) {
+        self.observers.push(Box::new(observer));
     }
 
     /// The blackboard, to seed products (a prior map) before the run.
@@ -329,8 +355,12 @@ impl Scheduler {
 
         loop {
             let next_run = self.heap.peek().map(|Reverse((due, _, _))| *due);
+            // The refresh rides on the runs' wakes: it gets a wake of its own only when
+            // no run comes within a refresh period after it is due, so it never adds a
+            // timer wake (or lateness) while schemas run often.
             let wake_at = match (next_run, next_refresh) {
-                (Some(run), Some(refresh)) => Some(run.min(refresh)),
+                (Some(run), Some(refresh)) if run <= refresh + refresh_period => Some(run),
+                (Some(_), Some(refresh)) => Some(refresh),
                 (run, refresh) => run.or(refresh),
             };
             if wake_at.is_none_or(|at| at > Instant::now()) {
@@ -380,13 +410,21 @@ impl Scheduler {
                     Err(_) => goals_open = false,
                 }
             }
-            self.run_due(now);
+            let ran = self.run_due(now);
             if let Some(refresh) = next_refresh
                 && refresh <= now
             {
-                self.publish_bias(now);
+                if !ran {
+                    self.publish_bias(now);
+                }
                 self.publish_stats(now);
-                next_refresh = Some(next_due(refresh, now, refresh_period));
+                self.notify_observers(now);
+                // The refresh keeps its own grid (250, 500, ...), however late it rode.
+                let mut next = refresh + refresh_period;
+                while next <= now {
+                    next += refresh_period;
+                }
+                next_refresh = Some(next);
             }
         }
         self.finish()
@@ -468,7 +506,11 @@ impl Scheduler {
         self.publish_symbols(now);
     }
 
-    fn run_due(&mut self, now: Instant) {
+    /// Runs every schema that is due by `now`, then publishes the combined bias and the
+    /// symbols once for the lot (the reactive layer and the planner see them at the same
+    /// instant either way). Returns whether anything ran.
+    fn run_due(&mut self, now: Instant) -> bool {
+        let mut last_started = None;
         while let Some(&Reverse((due, index, generation))) = self.heap.peek() {
             if due > now {
                 break;
@@ -485,9 +527,13 @@ impl Scheduler {
             let slot = &self.slots[index];
             let next = next_due(due, started, Duration::from_millis(slot.period_ms));
             self.heap.push(Reverse((next, index, generation)));
+            last_started = Some(started);
+        }
+        if let Some(started) = last_started {
             self.publish_bias(started);
             self.publish_symbols(started);
         }
+        last_started.is_some()
     }
 
     fn run_one(&mut self, index: usize, due: Instant, started: Instant) {
@@ -512,9 +558,13 @@ impl Scheduler {
         slot.run_count += 1;
         slot.busy_total += busy;
         slot.busy_max = slot.busy_max.max(busy);
+        let lateness_us =
+            u64::try_from(started.saturating_duration_since(due).as_micros()).unwrap_or(u64::MAX);
         if let Some(histogram) = slot.lateness_us.as_mut() {
-            let lateness_us = started.saturating_duration_since(due).as_micros();
-            histogram.saturating_record(u64::try_from(lateness_us).unwrap_or(u64::MAX));
+            histogram.saturating_record(lateness_us);
+        }
+        if let Some(histogram) = self.lateness_all_us.as_mut() {
+            histogram.saturating_record(lateness_us);
         }
     }
 
@@ -552,11 +602,25 @@ impl Scheduler {
             schemas: self.slots.iter().map(Slot::stats).collect(),
             config_errors: self.config_errors.clone(),
             stuck_escapes: self.blackboard.stuck_escapes,
+            lateness_p99_all: self.lateness_all_us.as_ref().map_or(Duration::ZERO, |h| {
+                Duration::from_micros(h.value_at_quantile(0.99))
+            }),
             at: self.stamp_of(now),
         }
     }
 
+    fn notify_observers(&mut self, now: Instant) {
+        let stamp = self.stamp_of(now);
+        for observer in &mut self.observers {
+            observer(stamp, &self.blackboard);
+        }
+    }
+
     fn publish_stats(&self, now: Instant) {
+        // Percentiles cost a walk over each histogram: skip them when nobody watches.
+        if self.stats_sender.receiver_count() == 0 {
+            return;
+        }
         self.stats_sender.send_replace(self.current_stats(now));
     }
 
@@ -578,6 +642,7 @@ impl Scheduler {
         }
         self.publish_bias(now);
         self.publish_symbols(now);
+        self.notify_observers(now);
         let stats = self.current_stats(now);
         self.stats_sender.send_replace(stats.clone());
         tracing::info!(

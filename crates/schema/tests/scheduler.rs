@@ -521,7 +521,11 @@ async fn drive_to(start_in_map: Pose2D, waypoints: Vec<Waypoint>) -> (MiddleSymb
     };
     let table = table(&[("wander", 0), ("stalled", 2000), ("goalpoint", 500)]);
     let mut rig = Rig::start(standard_schemas(), table, config, Some(true));
-    rig.goals.send_replace(GoalRequest { id: 1, waypoints });
+    rig.goals.send_replace(GoalRequest {
+        id: 1,
+        waypoints,
+        ..GoalRequest::default()
+    });
     let clock = RunClock::start();
     let arrived = tokio::time::timeout(
         secs(120),

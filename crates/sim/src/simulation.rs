@@ -151,6 +151,9 @@ pub struct SimConfig {
     pub odometry: OdometryErrorModel,
     pub battery: BatteryModel,
     pub contact: ContactModel,
+    /// The oracle of `--localize truth`: the odometry reports the true pose (relative to
+    /// the start), with no error at all, so that the mapping can be measured on its own.
+    pub perfect_odometry: bool,
 }
 
 impl SimConfig {
@@ -167,6 +170,7 @@ impl SimConfig {
             odometry: OdometryErrorModel::default(),
             battery: BatteryModel::default(),
             contact: ContactModel::default(),
+            perfect_odometry: false,
         }
     }
 
@@ -569,6 +573,13 @@ impl Simulation {
     /// wheelbase errors, then the odometry motion model's noise (rot1, trans, rot2 with
     /// each rotation half the step's turn, exact for an arc).
     fn update_odometry(&mut self, forward_m: f64, turn_rad: f64) {
+        if self.config.perfect_odometry {
+            self.odometry.pose_in_odom = self.config.start.relative(&self.pose);
+            self.odometry.distance_travelled_m += forward_m.abs();
+            self.measured_motion.0 += forward_m;
+            self.measured_motion.1 += turn_rad;
+            return;
+        }
         let half_base_m = self.config.profile.wheel_base_m / 2.0;
         let right_m = (forward_m + turn_rad * half_base_m) * self.bias.right_wheel_scale;
         let left_m = (forward_m - turn_rad * half_base_m) * self.bias.left_wheel_scale;

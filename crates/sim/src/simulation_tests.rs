@@ -539,3 +539,25 @@ async fn a_start_inside_a_wall_is_a_configuration_error() {
         "{result:?}"
     );
 }
+
+#[test]
+fn perfect_odometry_reports_the_true_pose_relative_to_the_start() {
+    let world = open_room(80.0, 0.1);
+    let start = Pose2D::new(40.0, 40.0, 0.3);
+    let mut config = SimConfig::new(3, start);
+    config.perfect_odometry = true;
+    let mut simulation = Simulation::new(world, config.clone()).unwrap();
+    let script = WanderScript::new(3, 120.0);
+    let period = config.tick_period();
+    let ticks = (120.0 / period.as_secs_f64()) as u32;
+    for tick in 0..=ticks {
+        let now = period * tick;
+        let (translate, rotate) = script.at(now.as_secs_f64());
+        simulation.step(Some(&command(translate, rotate, now)), now);
+    }
+    let truth = simulation.ground_truth();
+    assert!(truth.distance_m > 10.0, "the script must move the robot");
+    let believed = start.compose(&simulation.odometry().pose_in_odom);
+    assert!(believed.distance_to(&truth.pose) < 1e-9);
+    assert!(truth.pose.heading_difference(&believed).abs() < 1e-9);
+}

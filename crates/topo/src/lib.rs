@@ -21,12 +21,18 @@
 //!   it keeps the map in the blackboard's products and updates it at the pose estimate
 //!   over the grid the map schema of `mage-grid` keeps there; [`PathStats`] counts what
 //!   it did.
+//! - [`route`](Route): goals over the map. When the planner asks for a goal routed over
+//!   the map (`RouteRequest::OverMap` for a point or home, `RouteRequest::Node` for a
+//!   node), the path schema plans it with Dijkstra from the node nearest the robot with a
+//!   clear corridor to it, and writes the node positions as the goal's waypoints for the
+//!   goalpoint schema. A leg on which the robot makes no progress for 30 s is blocked
+//!   (a door closed since): its edge is marked and the route planned again.
 //!
 //! ## Where it sits
 //!
 //! ```text
 //!  EvidenceGrid ──is_clear_corridor──▶ TopoMap::update (path schema)
-//!                                        └──plan──▶ planner ──next node──▶ goal-point schema
+//!  planner ──goal over the map──▶ path schema ──plan──▶ waypoints ──▶ goalpoint schema
 //! ```
 //!
 //! ## The update rule
@@ -75,9 +81,11 @@
 
 mod draw;
 mod map;
+mod route;
 mod schema;
 
 pub use draw::{BASE_COLOUR, BLOCKED_EDGE_COLOUR, EDGE_COLOUR, NODE_COLOUR};
 pub use map::{CorridorQuery, TopoConfig, TopoEdge, TopoError, TopoMap, TopoNode, TopoUpdate};
 pub use petgraph::graph::{EdgeIndex, NodeIndex};
+pub use route::{Route, RouteConfig, RouteEvent};
 pub use schema::{PathSchema, PathStats};

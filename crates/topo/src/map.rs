@@ -19,6 +19,11 @@ impl CorridorQuery for EvidenceGrid {
     }
 }
 
+/// How far the robot can drive between two path-laying updates (one second at the
+/// Magellan Pro's 0.8 m/s, with a margin): a node inserted this close to the base is
+/// linked to it, since the robot just drove between them.
+pub const MAX_DRIVE_PER_UPDATE_M: f64 = 1.0;
+
 /// A node: a map-frame position the robot has been at.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct TopoNode {
@@ -189,16 +194,22 @@ impl TopoMap {
             x_m: position.0,
             y_m: position.1,
         });
+        // The string from the old base to the corner was clear when it was last traced.
+        // When there is no corner (the string caught within a node spacing of the base,
+        // as new evidence fills in a wall beside it) and the robot is within one update's
+        // drive of the base, that short drive links them. Either way the graph keeps the
+        // way the robot came. Only a jump (a robot moved far between two updates) leaves
+        // the node unlinked, to be linked up when the robot comes back into view.
+        let short_drive = self.graph[old_base].distance_to(robot) <= MAX_DRIVE_PER_UPDATE_M;
         let mut links = 0;
-        if corner_is_new {
-            // The string from the old base to the corner was clear when it was last traced.
+        if corner_is_new || short_drive {
             self.link(old_base, node);
             links += 1;
         }
         let others: Vec<NodeIndex> = self
             .graph
             .node_indices()
-            .filter(|other| *other != node && !(corner_is_new && *other == old_base))
+            .filter(|other| *other != node && *other != old_base)
             .collect();
         for other in others {
             if grid.is_clear_corridor(position, self.graph[other].position(), width_m) {
@@ -284,6 +295,12 @@ impl TopoMap {
     #[must_use]
     pub fn node(&self, node: NodeIndex) -> Option<TopoNode> {
         self.graph.node_weight(node).copied()
+    }
+
+    /// Every node can reach every other (blocked edges count: they are still corridors).
+    #[must_use]
+    pub fn is_connected(&self) -> bool {
+        petgraph::algo::connected_components(&self.graph) <= 1
     }
 
     #[must_use]

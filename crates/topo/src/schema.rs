@@ -4,6 +4,7 @@
 //! keeps there.
 
 use crate::map::{TopoConfig, TopoError, TopoMap, TopoUpdate};
+use crate::route::{self, Route, RouteConfig, RouteEvent};
 use mage_grid::EvidenceGrid;
 use mage_schema::{Schema, SchemaContext, names};
 
@@ -16,6 +17,11 @@ pub struct PathStats {
     pub runs_skipped: u64,
     pub nodes_inserted: u64,
     pub rebased: u64,
+    /// Goals routed over the map, legs found blocked (and planned around), and goals
+    /// found unreachable.
+    pub routes_planned: u64,
+    pub replans: u64,
+    pub unreachable: u64,
 }
 
 /// Lays the topological map as the robot explores.
@@ -26,6 +32,7 @@ pub struct PathStats {
 #[derive(Debug, Clone, Copy, Default)]
 pub struct PathSchema {
     config: TopoConfig,
+    route: RouteConfig,
 }
 
 impl PathSchema {
@@ -34,12 +41,21 @@ impl PathSchema {
     /// at run time for it).
     pub fn new(config: TopoConfig) -> Result<Self, TopoError> {
         TopoMap::new((0.0, 0.0), config)?;
-        Ok(Self { config })
+        Ok(Self {
+            config,
+            route: RouteConfig::default(),
+        })
     }
 
     #[must_use]
     pub fn config(&self) -> &TopoConfig {
         &self.config
+    }
+
+    /// The same schema with another rule for blocked legs.
+    #[must_use]
+    pub fn with_route_config(self, route: RouteConfig) -> Self {
+        Self { route, ..self }
     }
 }
 
@@ -70,13 +86,29 @@ impl Schema for PathSchema {
                         }
                     }
                 }
+                let mut following = products.remove::<Route>().unwrap_or_default();
                 if let Some(map) = products.get_mut::<TopoMap>() {
                     match map.update((pose.x_m, pose.y_m), &grid) {
                         TopoUpdate::Inserted { .. } => stats.nodes_inserted += 1,
                         TopoUpdate::Rebased { .. } => stats.rebased += 1,
                         TopoUpdate::Clear | TopoUpdate::Ignored => {}
                     }
+                    match route::step(
+                        &mut context.blackboard.goal,
+                        &mut following,
+                        map,
+                        &pose,
+                        &grid,
+                        &self.route,
+                        context.now,
+                    ) {
+                        RouteEvent::Planned => stats.routes_planned += 1,
+                        RouteEvent::Replanned => stats.replans += 1,
+                        RouteEvent::Unreachable => stats.unreachable += 1,
+                        RouteEvent::None => {}
+                    }
                 }
+                products.insert(following);
                 products.insert(grid);
             }
             (_, grid) => {

@@ -61,6 +61,11 @@ impl Schema for Goalpoint {
             return;
         };
         let goal = &mut context.blackboard.goal;
+        if !goal.planned {
+            // The path schema has not yet planned the route over the map.
+            context.withdraw_bias();
+            return;
+        }
         while let Some(waypoint) = goal.current().copied() {
             let distance_m = (waypoint.x_m - pose.x_m).hypot(waypoint.y_m - pose.y_m);
             if distance_m > self.tolerance_m {
@@ -127,6 +132,7 @@ mod tests {
         blackboard.goal = Goal::from_request(&GoalRequest {
             id: 1,
             waypoints: vec![Waypoint::new(0.0, 1.0)],
+            ..GoalRequest::default()
         });
         let state = state_at(Pose2D::identity());
         let mut slot = None;
@@ -146,6 +152,7 @@ mod tests {
         blackboard.goal = Goal::from_request(&GoalRequest {
             id: 2,
             waypoints: vec![Waypoint::new(0.1, 0.0), Waypoint::new(2.0, 0.0)],
+            ..GoalRequest::default()
         });
         let mut slot = None;
         let mut schema = Goalpoint::default();

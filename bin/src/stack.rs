@@ -1,0 +1,305 @@
+//! The three layers over whatever drivers feed the state: the middle layer's scheduler
+//! with every schema, the planner that drives it through the period table, and the
+//! reactive layer that alone commands the motors. `mage sim` puts them over the
+//! simulated base, `mage robot` over the rFlex and VC-C4 drivers; the layers cannot tell.
+
+use mage_grid::{GridConfig, GridError, MapSchema};
+use mage_planner::{
+    CurrentMode, Mission, PhaseRecord, Planner, PlannerConfig, PlannerError, PlannerLinks,
+};
+use mage_reactive::{ReactiveLayer, ReactiveParameters, ReactiveReport};
+use mage_robot::Stamp;
+use mage_robot::{MotionCommand, Pose2D, RobotProfile, RobotState, RunClock};
+use mage_schema::{
+    Blackboard, GoalRequest, MiddleSymbols, PeriodError, PeriodTable, Scheduler, SchedulerConfig,
+    SchedulerError, SchedulerLinks, SchedulerReport, SchedulerStats, Schema, Waypoint,
+};
+use mage_topo::{PathSchema, TopoConfig, TopoError};
+use std::time::Duration;
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+use tokio_util::sync::CancellationToken;
+
+/// How the layers are set up for one run.
+pub struct StackOptions {
+    pub mission: Mission,
+    /// Overrides of the period table (`--periods name=ms,...`).
+    pub periods: Option<String>,
+    pub reactive: ReactiveParameters,
+    /// The robot's pose in the map frame when the run starts (the odom frame's origin).
+    pub start_in_map: Pose2D,
+    /// Paced by the wall clock: the scheduler wakes precisely (see [`crate::PRECISE_WAKE`]).
+    pub realtime: bool,
+    pub grid: GridConfig,
+    pub topo: TopoConfig,
+    /// Schemas beyond the standard, map and path schemas (the landmark schemas).
+    pub extra_schemas: Vec<Box<dyn Schema>>,
+    /// Read-only taps on the blackboard for the viewer and the recorder.
+    pub observers: Vec<mage_schema::Observer>,
+}
+
+impl std::fmt::Debug for StackOptions {
+    fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        formatter
+            .debug_struct("StackOptions")
+            .field("mission", &self.mission)
+            .field("periods", &self.periods)
+            .field("start_in_map", &self.start_in_map)
+            .field("realtime", &self.realtime)
+            .finish_non_exhaustive()
+    }
+}
+
+impl StackOptions {
+    /// The paper's layers with default maps, for `mission`, starting at `start_in_map`.
+    #[must_use]
+    pub fn new(mission: Mission, start_in_map: Pose2D) -> Self {
+        Self {
+            mission,
+            periods: None,
+            reactive: ReactiveParameters::default(),
+            start_in_map,
+            realtime: false,
+            grid: GridConfig::default(),
+            topo: TopoConfig::default(),
+            extra_schemas: Vec::new(),
+            observers: Vec::new(),
+        }
+    }
+}
+
+/// The channels between the layers and the drivers.
+#[derive(Debug)]
+pub struct StackLinks {
+    /// The state the drivers publish.
+    pub state: watch::Receiver<RobotState>,
+    /// Where the reactive layer's motor commands go (the base driver reads them).
+    pub commands: watch::Sender<Option<MotionCommand>>,
+    pub clock: RunClock,
+    pub shutdown: CancellationToken,
+}
+
+/// Why the layers could not be set up, or failed.
+#[derive(Debug, thiserror::Error)]
+pub enum StackError {
+    #[error("--periods: {0}")]
+    Periods(#[from] PeriodError),
+    #[error("--mission: {0}")]
+    Planner(#[from] PlannerError),
+    #[error("the middle layer: {0}")]
+    Scheduler(#[from] SchedulerError),
+    #[error("the evidence grid: {0}")]
+    Grid(#[from] GridError),
+    #[error("the topological map: {0}")]
+    Topo(#[from] TopoError),
+    #[error("a layer's task panicked: {0}")]
+    TaskPanicked(String),
+}
+
+impl StackError {
+    /// True for errors caused by the user's input (exit code 2).
+    #[must_use]
+    pub fn is_bad_input(&self) -> bool {
+        matches!(self, Self::Periods(_) | Self::Planner(_))
+    }
+}
+
+/// The running layers and what can be watched of them.
+#[derive(Debug)]
+pub struct Stack {
+    pub symbols: watch::Receiver<MiddleSymbols>,
+    pub mode: watch::Receiver<CurrentMode>,
+    /// The period table as the planner writes it.
+    pub periods: watch::Receiver<PeriodTable>,
+    pub schema_stats: watch::Receiver<SchedulerStats>,
+    middle: JoinHandle<SchedulerReport>,
+    top: JoinHandle<Vec<PhaseRecord>>,
+    reactive: JoinHandle<ReactiveReport>,
+}
+
+/// What the layers hand back at the end.
+#[derive(Debug)]
+pub struct StackReport {
+    pub middle: SchedulerReport,
+    pub phases: Vec<PhaseRecord>,
+    pub reactive: ReactiveReport,
+}
+
+/// Every schema the layers run: the motor schemas, then `map` and `path`, then `extra`.
+///
+/// # Errors
+/// A grid or topological-map configuration that cannot work.
+pub fn all_schemas(
+    profile: &RobotProfile,
+    grid: GridConfig,
+    topo: TopoConfig,
+    extra: Vec<Box<dyn Schema>>,
+) -> Result<Vec<Box<dyn Schema>>, StackError> {
+    let mut schemas = mage_schema::standard_schemas();
+    schemas.push(Box::new(MapSchema::new(profile.clone(), grid)?));
+    schemas.push(Box::new(PathSchema::new(topo)?));
+    schemas.extend(extra);
+    Ok(schemas)
+}
+
+impl Stack {
+    /// Starts the three layers as tasks on the current runtime.
+    ///
+    /// # Errors
+    /// A bad `--periods` or a mission the schemas cannot carry out, or a bad map
+    /// configuration.
+    pub fn spawn(
+        profile: &RobotProfile,
+        options: StackOptions,
+        links: StackLinks,
+    ) -> Result<Self, StackError> {
+        let StackOptions {
+            mission,
+            periods,
+            reactive,
+            start_in_map,
+            realtime,
+            grid,
+            topo,
+            extra_schemas,
+            observers,
+        } = options;
+        let (bias_tx, bias_rx) = watch::channel(None);
+        let (periods_tx, periods_rx) = watch::channel(PeriodTable::new());
+        let (goals_tx, goals_rx) = watch::channel(GoalRequest::default());
+        let mut scheduler = Scheduler::new(
+            all_schemas(profile, grid, topo, extra_schemas)?,
+            SchedulerConfig {
+                start_in_map,
+                precise_wake: if realtime {
+                    crate::PRECISE_WAKE
+                } else {
+                    Duration::ZERO
+                },
+                ..SchedulerConfig::default()
+            },
+            SchedulerLinks {
+                state: links.state.clone(),
+                periods: periods_rx,
+                goals: goals_rx,
+                bias: bias_tx,
+                clock: links.clock,
+            },
+        )?;
+        for observer in observers {
+            scheduler.add_observer(observer);
+        }
+        let mut base_periods =
+            PeriodTable::paper_default().restricted_to(&scheduler.schema_names());
+        if let Some(spec) = &periods {
+            base_periods.apply_overrides(spec)?;
+        }
+        let symbols = scheduler.symbols();
+        let schema_stats = scheduler.stats();
+        let periods_seen = periods_tx.subscribe();
+        let planner = Planner::new(
+            mission,
+            PlannerConfig::new(base_periods, Waypoint::of_pose(&start_in_map)),
+            PlannerLinks {
+                periods: periods_tx,
+                goals: goals_tx,
+                symbols: symbols.clone(),
+                clock: links.clock,
+            },
+        )?;
+        let mode = planner.mode();
+        let reactive = tokio::spawn(mage_reactive::run(
+            links.state,
+            bias_rx,
+            links.commands,
+            links.clock,
+            ReactiveLayer::new(profile, reactive),
+            links.shutdown.clone(),
+        ));
+        let middle = tokio::spawn(scheduler.run(links.shutdown.clone()));
+        let top = tokio::spawn(planner.run(links.shutdown));
+        Ok(Self {
+            symbols,
+            mode,
+            periods: periods_seen,
+            schema_stats,
+            middle,
+            top,
+            reactive,
+        })
+    }
+
+    /// Waits for the layers to end (after the shutdown token is cancelled).
+    ///
+    /// # Errors
+    /// A layer's task panicked.
+    pub async fn join(self) -> Result<StackReport, StackError> {
+        let reactive = joined(self.reactive.await)?;
+        let middle = joined(self.middle.await)?;
+        let phases = joined(self.top.await)?;
+        Ok(StackReport {
+            middle,
+            phases,
+            reactive,
+        })
+    }
+}
+
+fn joined<T>(result: Result<T, tokio::task::JoinError>) -> Result<T, StackError> {
+    result.map_err(|error| StackError::TaskPanicked(error.to_string()))
+}
+
+/// The width of the topological map's corridors: the robot's diameter plus the margin
+/// the reactive layer keeps on each side. A string laid only as wide as the robot hugs
+/// every corner, and the reactive layer, which keeps its distance from walls, cannot then
+/// drive the legs it draws.
+#[must_use]
+pub fn corridor_width_m(profile: &RobotProfile) -> f64 {
+    2.0 * (profile.body_radius_m + CORRIDOR_MARGIN_M)
+}
+
+/// See [`corridor_width_m`].
+pub const CORRIDOR_MARGIN_M: f64 = 0.15;
+
+/// An observer that hands out the blackboard's map products at most once per `every`
+/// of run time, for the viewer: clones of the grid and the graph, shared by `Arc`.
+#[must_use]
+pub fn map_snapshots(
+    every: Duration,
+) -> (mage_schema::Observer, watch::Receiver<Option<MapSnapshot>>) {
+    let (sender, receiver) = watch::channel(None);
+    let mut last: Option<Stamp> = None;
+    let observer = move |now: Stamp, blackboard: &Blackboard| {
+        if last.is_some_and(|last| now < last + every) {
+            return;
+        }
+        last = Some(now);
+        let grid = blackboard
+            .products
+            .get::<mage_grid::EvidenceGrid>()
+            .cloned()
+            .map(std::sync::Arc::new);
+        let topo = blackboard
+            .products
+            .get::<mage_topo::TopoMap>()
+            .cloned()
+            .map(std::sync::Arc::new);
+        sender.send_replace(Some(MapSnapshot {
+            at: now,
+            grid,
+            topo,
+            route: blackboard.goal.waypoints.iter().copied().collect(),
+        }));
+    };
+    (Box::new(observer), receiver)
+}
+
+/// The maps as the middle layer held them at one instant.
+#[derive(Debug, Clone)]
+pub struct MapSnapshot {
+    pub at: Stamp,
+    pub grid: Option<std::sync::Arc<mage_grid::EvidenceGrid>>,
+    pub topo: Option<std::sync::Arc<mage_topo::TopoMap>>,
+    /// The waypoints the goal still has to pass (the planned path).
+    pub route: Vec<Waypoint>,
+}
