@@ -425,3 +425,23 @@ async fn the_controller_answers_and_streams_in_the_real_format() {
     assert!(count(|r| matches!(r, Report::Dio(dio) if dio.address == 0x41 && dio.data == 0)) >= 10);
     shutdown.cancel();
 }
+
+#[tokio::test(start_paused = true)]
+async fn the_same_seed_gives_the_same_run_through_the_bytes() {
+    let mut outcomes = Vec::new();
+    for _ in 0..2 {
+        let rig = Rig::start("magellan-pro", 11, ControllerOptions::default()).await;
+        rig.handle.faults.set_rates(FaultRates {
+            garbage: 0.01,
+            bad_checksum: 0.01,
+            truncation: 0.01,
+        });
+        rig.run_for(Duration::from_secs(60)).await;
+        let truth = rig.truth();
+        let link = rig.link();
+        rig.stop().await;
+        outcomes.push((truth.pose, truth.distance_m, link));
+    }
+    assert_eq!(outcomes[0], outcomes[1]);
+    assert!(outcomes[0].1 > 3.0);
+}
