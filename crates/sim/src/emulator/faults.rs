@@ -26,7 +26,7 @@ pub struct FaultCounters {
     pub bad_checksums: u64,
     pub truncations: u64,
     pub stalls: u64,
-    /// Frames never sent because the link was down.
+    /// Batches of output (one or more frames each) never sent because the link was down.
     pub frames_lost_to_drop: u64,
 }
 

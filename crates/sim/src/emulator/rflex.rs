@@ -109,6 +109,21 @@ impl RflexHandle {
 }
 
 /// The virtual controller, ready to serve one byte stream ([`RflexEmulator::serve`]).
+///
+/// What it sends, and when:
+/// - **odometry**: axis 0 then axis 1 every requested period (at least
+///   [`ControllerOptions::min_stream_period`]), positions from the simulation's drifting
+///   dead reckoning, as 32-bit counters that wrap;
+/// - **sonar**: one echo per report, one transducer per simulation tick (the ring period
+///   over the transducers: 31.25 ms on a Magellan Pro, which is its echo plus ping delay),
+///   `no_echo_raw` when nothing answers;
+/// - **IR**: every bank, at every reading of the simulated ring (every third tick, about
+///   10 Hz), as the raw bytes the profile's `coefficient / raw²` curve reads back;
+/// - **bumpers**: on every change and at the DIO period, in the profile's bit or address
+///   style; **status** and **joystick** replies when asked.
+///
+/// The base starts braked; brake release lets velocity commands drive it, and the
+/// watchdog stops it when they stop coming.
 #[derive(Debug)]
 pub struct RflexEmulator {
     profile: RflexProfile,
