@@ -115,6 +115,11 @@ fn a_short_run_leaves_its_files() {
         "run/summary.json",
         "run/trajectory.csv",
         "run/trajectory.png",
+        "run/map.png",
+        "run/map.yaml",
+        "run/map.pgm",
+        "run/topo.json",
+        "run/topo.png",
         "extra/summary.json",
     ] {
         assert!(dir.path().join(file).is_file(), "{file} exists");
@@ -134,6 +139,8 @@ fn a_short_run_leaves_its_files() {
         "contacts",
         "pose_error_m",
         "heading_error_rad",
+        "map",
+        "topo",
     ] {
         assert!(
             summary.get(key).is_some(),
@@ -186,4 +193,6 @@ fn a_bad_mission_or_period_table_is_bad_input() {
         &mage(&["--periods", "teleport=100"], dir.path()),
         "teleport",
     );
+    assert_bad_input(&mage(&["--mission", "goto:node:x"], dir.path()), "goto:node:x");
+    assert_bad_input(&mage(&["--localize", "guess"], dir.path()), "guess");
 }
