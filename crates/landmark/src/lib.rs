@@ -39,8 +39,25 @@
 //! - **The paper's angle formulas by default.** They treat pixel offsets as proportional
 //!   to angles; [`AngleModel::Pinhole`] inverts the exact camera, for comparison.
 //!
-//! Measured (release, `cargo test --release -p mage-landmark -- --ignored --nocapture
-//! bench_figures`, the shared two-core machine under load): see [`bench`].
+//! ## Measured
+//!
+//! Ranging on the simulator's frames (160 × 120, H = 0.45 m, tilt −25°, 45° wide;
+//! `cargo test -p mage-landmark --test rendered -- --ignored --nocapture`): on the
+//! optical axis the paper's equations range within 1.7 % out to 3 m; 14° off the axis
+//! they read 3.6–4.9 % short and their bearing is up to 0.041 rad off for near rings
+//! (the paper's α ignores how the tilt couples rows and columns), against under 1.1 %
+//! and 0.003 rad for [`AngleModel::Pinhole`]. The error in metres grows with distance
+//! (figure 16).
+//!
+//! Speed (release, `cargo run --release -p mage-landmark --example figures`, one core of
+//! the shared two-core machine under load, ±20 %):
+//!
+//! | figure | measured | target |
+//! |---|---|---|
+//! | `landmark.detect_160x120_us` | 11 µs | < 20 µs |
+//! | `landmark.detect_640x480_us` | 167 µs | < 300 µs |
+//! | simulated camera render, 160 × 120 | 29 µs | (5 frames per simulated second) |
+//! | simulated camera render, 640 × 480 | 272 µs | |
 //!
 //! ```
 //! use mage_landmark::{LocalizeMode, minimum_correction};

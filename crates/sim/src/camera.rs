@@ -78,7 +78,8 @@ pub struct CameraConfig {
     pub tele_horizontal_fov_rad: f64,
     /// Rings and distractors farther than this are not drawn. Default 6 m.
     pub max_view_m: f64,
-    /// The rings: flat annuli on the floor. Default outer radius 7.5 cm, inner 5 cm.
+    /// The rings: flat annuli on the floor. Default outer radius 8 cm, inner 4 cm (a
+    /// flat ring, easier to see end-on than a thin one).
     pub ring_outer_radius_m: f64,
     pub ring_inner_radius_m: f64,
     /// Width of a green cable distractor. Default 2 cm.
@@ -117,8 +118,8 @@ impl Default for CameraConfig {
             wide_horizontal_fov_rad: 45.0_f64.to_radians(),
             tele_horizontal_fov_rad: 1.97_f64.to_radians(),
             max_view_m: 6.0,
-            ring_outer_radius_m: 0.075,
-            ring_inner_radius_m: 0.05,
+            ring_outer_radius_m: 0.08,
+            ring_inner_radius_m: 0.04,
             distractor_width_m: 0.02,
             pixel_noise: 8,
             brightness_spread: 0.12,
@@ -327,14 +328,41 @@ impl View {
         ]
     }
 
-    /// Where a pixel's ray meets the floor, if it looks down.
-    fn floor_point(&self, column: usize, row: usize) -> Option<(f64, f64)> {
-        let (nx, ny) = self.normalised(column, row);
-        let ray = self.ray(nx, ny);
+    /// Where the ray through an image point (pixel units from the top-left corner, so
+    /// the first pixel's centre is (0.5, 0.5)) meets the floor, if it looks down.
+    fn floor_point(&self, x_px: f64, y_px: f64) -> Option<(f64, f64)> {
+        let half_w = self.width as f64 / 2.0;
+        let half_h = self.height as f64 / 2.0;
+        let ray = self.ray((x_px - half_w) / half_w, (half_h - y_px) / half_h);
         (ray[2] < -1e-9).then(|| {
             let t = self.height_m / -ray[2];
             (self.eye_x_m + t * ray[0], self.eye_y_m + t * ray[1])
         })
+    }
+
+    /// The fraction of a pixel's `samples` × `samples` sub-points whose floor point is
+    /// `inside`: thin and distant things blend into the floor instead of aliasing away.
+    fn coverage(
+        &self,
+        column: usize,
+        row: usize,
+        samples: usize,
+        inside: impl Fn(f64, f64) -> bool,
+    ) -> f64 {
+        let step = 1.0 / samples as f64;
+        let mut hits = 0usize;
+        for sub_row in 0..samples {
+            for sub_column in 0..samples {
+                let x_px = column as f64 + (sub_column as f64 + 0.5) * step;
+                let y_px = row as f64 + (sub_row as f64 + 0.5) * step;
+                if let Some((x_m, y_m)) = self.floor_point(x_px, y_px)
+                    && inside(x_m, y_m)
+                {
+                    hits += 1;
+                }
+            }
+        }
+        hits as f64 / (samples * samples) as f64
     }
 
     /// The (fractional) pixel coordinates of a floor point, if it is in front.
@@ -416,9 +444,8 @@ fn to_rgb(colour: [f64; 3], gain: f64) -> [i32; 3] {
     colour.map(|channel| (channel * gain).round().clamp(0.0, 255.0) as i32)
 }
 
-/// Renders one frame: the floor and walls as seen from `pose`, the `rings`, the world's
-/// distractors, speckles, noise and this frame's brightness. `frame_index` selects the
-/// frame's random draws: the same seed and index give the same image.
+/// Renders one frame (see [`CameraRenderer::render`]). Builds a renderer each call: for
+/// tests; a driver keeps one [`CameraRenderer`].
 #[must_use]
 pub fn render_frame(
     world: &World,
@@ -427,98 +454,203 @@ pub fn render_frame(
     rings: &[PlacedRing],
     frame_index: u64,
 ) -> (RgbImage, FrameContents) {
+    CameraRenderer::new(config.clone()).render(world, pose, rings, frame_index)
+}
+
+/// Bytes of pixel noise a renderer draws from; each row reads from its own random start.
+const NOISE_TABLE_BYTES: usize = 1 << 16;
+
+/// The camera's renderer: its configuration and a table of pixel noise drawn once from
+/// the seed, so that a frame's noise costs one add per byte.
+#[derive(Debug, Clone)]
+pub struct CameraRenderer {
+    config: CameraConfig,
+    /// Offsets in ±`pixel_noise`, as two's-complement bytes for a wrapping add.
+    noise: Vec<u8>,
+}
+
+impl CameraRenderer {
+    #[must_use]
+    pub fn new(config: CameraConfig) -> Self {
+        let amplitude = i32::from(config.pixel_noise.min(100));
+        let span = 2 * amplitude + 1;
+        let mut random = RowNoise(mix(config.seed ^ 0x0A15E));
+        let mut noise = Vec::with_capacity(NOISE_TABLE_BYTES + 8);
+        while noise.len() < NOISE_TABLE_BYTES {
+            let bits = random.next();
+            for byte in bits.to_le_bytes() {
+                let offset = ((i32::from(byte) * span) >> 8) - amplitude;
+                noise.push(offset as i8 as u8);
+            }
+        }
+        Self { config, noise }
+    }
+
+    #[must_use]
+    pub fn config(&self) -> &CameraConfig {
+        &self.config
+    }
+
+    /// Renders one frame: the floor and walls as seen from `pose`, the `rings`, the
+    /// world's distractors, speckles, noise and this frame's brightness. `frame_index`
+    /// selects the frame's random draws: the same seed and index give the same image.
+    #[must_use]
+    pub fn render(
+        &self,
+        world: &World,
+        pose: &CameraPose,
+        rings: &[PlacedRing],
+        frame_index: u64,
+    ) -> (RgbImage, FrameContents) {
+        render_with(self, world, pose, rings, frame_index)
+    }
+}
+
+fn render_with(
+    renderer: &CameraRenderer,
+    world: &World,
+    pose: &CameraPose,
+    rings: &[PlacedRing],
+    frame_index: u64,
+) -> (RgbImage, FrameContents) {
+    let config = &renderer.config;
     let view = View::new(config, pose);
     let (width, height) = (view.width, view.height);
     let frame_hash = mix(config.seed ^ mix(frame_index));
     let gain = 1.0 + config.brightness_spread * (2.0 * unit_interval(frame_hash) - 1.0);
     let mut contents = FrameContents::default();
 
-    // Per column: the horizontal direction of its central ray, its wall distance, and
-    // the horizontal size of its ray per unit forward length.
-    let mut wall_distance = vec![f64::INFINITY; width];
-    let mut side_tan = vec![0.0; width];
-    for column in 0..width {
+    // Per column: the wall distance along its central ray's horizontal direction, and
+    // the sideways part of its rays per unit forward.
+    let mut wall_distance = vec![50.0; width];
+    let mut side_sq = vec![0.0; width];
+    // Rays are cast every few columns and interpolated between: walls are smooth at
+    // this resolution, and a cast is half the cost of a frame otherwise.
+    const RAY_EVERY_COLUMNS: usize = 4;
+    let cast = |column: usize| -> f64 {
         let (nx, _) = view.normalised(column, 0);
         let ray = view.ray(nx, 0.0);
-        side_tan[column] = nx * view.tan_half_h;
-        let angle = ray[1].atan2(ray[0]);
-        wall_distance[column] = world
-            .cast_ray(view.eye_x_m, view.eye_y_m, angle, 50.0)
-            .map_or(50.0, |hit| hit.distance_m);
+        let length = (ray[0] * ray[0] + ray[1] * ray[1]).sqrt();
+        if length <= 1e-12 {
+            return 50.0;
+        }
+        world
+            .cast_ray_along(
+                view.eye_x_m,
+                view.eye_y_m,
+                ray[0] / length,
+                ray[1] / length,
+                50.0,
+            )
+            .map_or(50.0, |(distance, _)| distance)
+    };
+    let mut sampled = (0, cast(0));
+    for column in 0..width {
+        let (nx, _) = view.normalised(column, 0);
+        side_sq[column] = (nx * view.tan_half_h).powi(2);
+        if column == sampled.0 {
+            wall_distance[column] = sampled.1;
+            let next = (column + RAY_EVERY_COLUMNS).min(width - 1);
+            if next > column {
+                let (from, from_distance) = sampled;
+                let to_distance = cast(next);
+                for (offset, distance) in wall_distance[column + 1..next].iter_mut().enumerate() {
+                    let fraction = (offset + 1) as f64 / (next - from) as f64;
+                    *distance = from_distance + fraction * (to_distance - from_distance);
+                }
+                sampled = (next, to_distance);
+            }
+        }
     }
-    // Per row: the ray's downward and forward parts (independent of the column).
+    // Per row: the ray's length per unit drop to the floor (infinite at and above the
+    // horizon) and its forward part; a floor pixel's distance is
+    // `scale · √(forward² + side²)`.
     let sin_tilt = view.forward[2];
     let cos_tilt = view.up[2];
     let mut floor_scale = vec![f64::INFINITY; height];
-    for (row, scale) in floor_scale.iter_mut().enumerate() {
+    let mut forward_sq = vec![0.0; height];
+    for row in 0..height {
         let (_, ny) = view.normalised(0, row);
-        let down = -(sin_tilt + ny * view.tan_half_v * cos_tilt);
+        let lift = ny * view.tan_half_v;
+        let down = -(sin_tilt + lift * cos_tilt);
         if down > 1e-9 {
-            *scale = view.height_m / down;
+            floor_scale[row] = view.height_m / down;
         }
+        forward_sq[row] = (cos_tilt - lift * sin_tilt).powi(2);
     }
-    let forward_part = |row: usize| {
-        let (_, ny) = view.normalised(0, row);
-        cos_tilt - ny * view.tan_half_v * sin_tilt
-    };
-    // The first row (from the top) of each column that shows floor nearer than the wall.
-    let mut floor_from_row = vec![height; width];
-    for column in 0..width {
-        let mut row = height;
-        while row > 0 {
-            let candidate = row - 1;
-            let scale = floor_scale[candidate];
-            if !scale.is_finite() {
-                break;
+    // The first row (from the top) of each column whose floor is nearer than the wall:
+    // floor distance falls row by row downward, so a binary search finds it.
+    let floor_from_row: Vec<usize> = (0..width)
+        .map(|column| {
+            let wall_sq = wall_distance[column].powi(2);
+            let nearer = |row: usize| {
+                let scale = floor_scale[row];
+                scale.is_finite() && scale * scale * (forward_sq[row] + side_sq[column]) < wall_sq
+            };
+            let (mut low, mut high) = (0, height);
+            while low < high {
+                let middle = (low + high) / 2;
+                if nearer(middle) {
+                    high = middle;
+                } else {
+                    low = middle + 1;
+                }
             }
-            let forward = forward_part(candidate);
-            let distance = scale * forward.hypot(side_tan[column]);
-            if distance >= wall_distance[column] {
-                break;
-            }
-            row = candidate;
-        }
-        floor_from_row[column] = row;
-    }
-
-    // Base colours: the floor darkens with distance, walls with their distance.
-    let floor_colour: Vec<[i32; 3]> = (0..height)
-        .map(|row| {
-            let distance = floor_scale[row] * forward_part(row).abs();
-            let shade = 1.0 / (1.0 + 0.06 * distance.min(20.0));
-            to_rgb(FLOOR_RGB, gain * shade)
+            low
         })
         .collect();
-    let wall_colour: Vec<[i32; 3]> = wall_distance
-        .iter()
-        .map(|distance| to_rgb(WALL_RGB, gain / (1.0 + 0.05 * distance.min(20.0))))
+
+    // Base colours, kept within the noise's reach of 0 and 255 so a wrapping add of the
+    // noise never overflows: the floor darkens with distance, walls with theirs.
+    let margin = f64::from(config.pixel_noise.min(100));
+    let to_base = |colour: [f64; 3], gain: f64| -> [u8; 3] {
+        colour.map(|channel| (channel * gain).round().clamp(margin, 255.0 - margin) as u8)
+    };
+    let floor_colour: Vec<[u8; 3]> = (0..height)
+        .map(|row| {
+            let distance = floor_scale[row] * forward_sq[row].sqrt();
+            to_base(FLOOR_RGB, gain / (1.0 + 0.06 * distance.min(20.0)))
+        })
         .collect();
+    let wall_line: Vec<u8> = wall_distance
+        .iter()
+        .flat_map(|distance| to_base(WALL_RGB, gain / (1.0 + 0.05 * distance.min(20.0))))
+        .collect();
+    let all_floor_from = floor_from_row.iter().copied().max().unwrap_or(0);
+    let any_floor_from = floor_from_row.iter().copied().min().unwrap_or(0);
+
+    let row_bytes = width * 3;
+    let mut pixels = vec![0u8; row_bytes * height];
+    let noise_span = (renderer.noise.len() - row_bytes) as u64;
+    for (row, line) in pixels.chunks_exact_mut(row_bytes).enumerate() {
+        if row < any_floor_from {
+            line.copy_from_slice(&wall_line);
+        } else if row >= all_floor_from {
+            let floor = floor_colour[row];
+            for pixel in line.chunks_exact_mut(3) {
+                pixel.copy_from_slice(&floor);
+            }
+        } else {
+            let floor = floor_colour[row];
+            for (column, pixel) in line.chunks_exact_mut(3).enumerate() {
+                if row >= floor_from_row[column] {
+                    pixel.copy_from_slice(&floor);
+                } else {
+                    pixel.copy_from_slice(&wall_line[column * 3..column * 3 + 3]);
+                }
+            }
+        }
+        let start = (mix(frame_hash ^ (row as u64 + 1)) % noise_span) as usize;
+        for (value, offset) in line
+            .iter_mut()
+            .zip(&renderer.noise[start..start + row_bytes])
+        {
+            *value = value.wrapping_add(*offset);
+        }
+    }
 
     let noise = i32::from(config.pixel_noise);
     let span = 2 * noise + 1;
-    let mut pixels = vec![0u8; width * height * 3];
-    for (row, line) in pixels.chunks_exact_mut(width * 3).enumerate() {
-        let mut random = RowNoise(frame_hash ^ mix(row as u64 + 1));
-        let mut bits = 0u64;
-        for (column, pixel) in line.chunks_exact_mut(3).enumerate() {
-            if column % 2 == 0 {
-                bits = random.next();
-            } else {
-                bits >>= 24;
-            }
-            let base = if row >= floor_from_row[column] {
-                floor_colour[row]
-            } else {
-                wall_colour[column]
-            };
-            for (channel, value) in pixel.iter_mut().enumerate() {
-                let byte = ((bits >> (8 * channel)) & 0xFF) as i32;
-                let offset = ((byte * span) >> 8) - noise;
-                *value = (base[channel] + offset).clamp(0, 255) as u8;
-            }
-        }
-    }
-
     let paint = |pixels: &mut [u8], column: usize, row: usize, colour: [i32; 3], salt: u64| {
         let bits = mix(frame_hash ^ salt ^ ((row * width + column) as u64));
         let index = (row * width + column) * 3;
@@ -526,6 +658,15 @@ pub fn render_frame(
             let byte = ((bits >> (8 * channel)) & 0xFF) as i32;
             let offset = ((byte * span) >> 8) - noise;
             pixels[index + channel] = (colour[channel] + offset).clamp(0, 255) as u8;
+        }
+    };
+    // A partly covered pixel mixes the object's colour into what is already there.
+    let blend = |pixels: &mut [u8], column: usize, row: usize, colour: [i32; 3], coverage: f64| {
+        let index = (row * width + column) * 3;
+        for channel in 0..3 {
+            let old = f64::from(pixels[index + channel]);
+            let mixed = old + coverage * (f64::from(colour[channel]) - old);
+            pixels[index + channel] = mixed.round().clamp(0.0, 255.0) as u8;
         }
     };
     let visible = |column: usize, row: usize| row >= floor_from_row[column];
@@ -540,12 +681,9 @@ pub fn render_frame(
         let distance = dx.hypot(dy);
         let mut painted = 0;
         let in_range = distance <= config.max_view_m && distance > 1e-6;
-        let unoccluded = in_range
-            && world
-                .cast_ray(view.eye_x_m, view.eye_y_m, dy.atan2(dx), distance)
-                .is_none();
-        if unoccluded {
-            let outline: Vec<(f64, f64)> = (0..8)
+        // The cheap tests first: in front of the lens and inside the image.
+        let outline: Vec<(f64, f64)> = if in_range {
+            (0..8)
                 .filter_map(|step| {
                     let angle = f64::from(step) * std::f64::consts::FRAC_PI_4;
                     view.project(
@@ -553,22 +691,61 @@ pub fn render_frame(
                         ring.y_m + config.ring_outer_radius_m * angle.sin(),
                     )
                 })
-                .collect();
-            if outline.len() == 8
-                && let Some((x0, y0, x1, y1)) = view.pixel_box(&outline, 1.0)
-            {
-                for row in y0..=y1 {
-                    for column in x0..=x1 {
-                        if !visible(column, row) {
-                            continue;
-                        }
-                        if let Some((fx, fy)) = view.floor_point(column, row) {
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let pixel_box = if outline.len() == 8 {
+            view.pixel_box(&outline, 1.0)
+        } else {
+            None
+        };
+        let unoccluded = pixel_box.is_some()
+            && world
+                .cast_ray(view.eye_x_m, view.eye_y_m, dy.atan2(dx), distance)
+                .is_none();
+        if let (true, Some((x0, y0, x1, y1))) = (unoccluded, pixel_box) {
+            // The floor a pixel spans near the ring: pixels whose centre is farther than
+            // that from the annulus's edges are wholly in or out, and need no sampling.
+            let centre = view.project(ring.x_m, ring.y_m).unwrap_or((0.0, 0.0));
+            let footprint = [(1.0, 0.0), (0.0, 1.0)]
+                .iter()
+                .filter_map(|&(step_x, step_y)| {
+                    let here = view.floor_point(centre.0, centre.1)?;
+                    let there = view.floor_point(centre.0 + step_x, centre.1 + step_y)?;
+                    Some((here.0 - there.0).hypot(here.1 - there.1))
+                })
+                .fold(0.0_f64, f64::max);
+            let sure = footprint * 0.75;
+            for row in y0..=y1 {
+                for column in x0..=x1 {
+                    if !visible(column, row) {
+                        continue;
+                    }
+                    let Some((fx, fy)) = view.floor_point(column as f64 + 0.5, row as f64 + 0.5)
+                    else {
+                        continue;
+                    };
+                    let radius = (fx - ring.x_m).hypot(fy - ring.y_m);
+                    let covered = if radius > config.ring_outer_radius_m + sure
+                        || radius < config.ring_inner_radius_m - sure
+                    {
+                        0.0
+                    } else if radius < config.ring_outer_radius_m - sure
+                        && radius > config.ring_inner_radius_m + sure
+                    {
+                        1.0
+                    } else {
+                        view.coverage(column, row, 4, |fx, fy| {
                             let r_sq = (fx - ring.x_m).powi(2) + (fy - ring.y_m).powi(2);
-                            if (inner_sq..=outer_sq).contains(&r_sq) {
-                                paint(&mut pixels, column, row, ring_colour, 0x51);
-                                painted += 1;
-                            }
-                        }
+                            (inner_sq..=outer_sq).contains(&r_sq)
+                        })
+                    };
+                    if covered > 0.0 {
+                        blend(&mut pixels, column, row, ring_colour, covered);
+                    }
+                    if covered >= 0.5 {
+                        painted += 1;
                     }
                 }
             }
@@ -614,16 +791,16 @@ pub fn render_frame(
                 if !visible(column, row) {
                     continue;
                 }
-                let Some((fx, fy)) = view.floor_point(column, row) else {
-                    continue;
-                };
-                if (fx - view.eye_x_m).hypot(fy - view.eye_y_m) > config.max_view_m {
-                    continue;
+                let covered = view.coverage(column, row, 2, |fx, fy| {
+                    let t = (((fx - ax) * sx + (fy - ay) * sy) / length_sq).clamp(0.0, 1.0);
+                    let gap = (fx - ax - t * sx).hypot(fy - ay - t * sy);
+                    gap <= half_width
+                        && (fx - view.eye_x_m).hypot(fy - view.eye_y_m) <= config.max_view_m
+                });
+                if covered > 0.0 {
+                    blend(&mut pixels, column, row, cable_colour, covered);
                 }
-                let t = (((fx - ax) * sx + (fy - ay) * sy) / length_sq).clamp(0.0, 1.0);
-                let gap = (fx - ax - t * sx).hypot(fy - ay - t * sy);
-                if gap <= half_width {
-                    paint(&mut pixels, column, row, cable_colour, 0xCA);
+                if covered >= 0.5 {
                     contents.distractor_pixels += 1;
                 }
             }
@@ -842,6 +1019,7 @@ impl HeadDriver for SimHead {
             target: (start_pan, start_tilt, 0.0),
         };
         let mut rings = self.rings.borrow().clone();
+        let renderer = CameraRenderer::new(config.clone());
         let mut last_command: Option<HeadCommand> = None;
         let mut last_advance = link.clock.now();
         let mut frame_index = 0u64;
@@ -916,7 +1094,7 @@ impl HeadDriver for SimHead {
                         tilt_rad: head.tilt_rad,
                         zoom_ratio: head.zoom_ratio(&config),
                     };
-                    let (image, _) = render_frame(&self.world, &config, &pose, &rings, frame_index);
+                    let (image, _) = renderer.render(&self.world, &pose, &rings, frame_index);
                     frame_index += 1;
                     let state_now = head_state(&config, &head, now);
                     let frame = CameraFrame {
@@ -936,5 +1114,112 @@ impl HeadDriver for SimHead {
         let stopped = head_state(&config, &head, link.clock.now());
         link.state.send_modify(|state| state.head = Some(stopped));
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mage_robot::{RobotState, RunClock};
+    use tokio_util::sync::CancellationToken;
+
+    #[tokio::test(start_paused = true)]
+    async fn the_head_moves_at_its_speed_renders_frames_and_lays_rings_at_the_truth() {
+        let world = Arc::new(World::builtin("hicks").expect("built in"));
+        let truth_pose = Pose2D::new(5.0, 4.45, 0.0);
+        let (_truth_sender, truth) = watch::channel(GroundTruth {
+            pose: truth_pose,
+            ..GroundTruth::default()
+        });
+        let (head, channels) = SimHead::new(world, CameraConfig::default(), truth);
+        let (state_sender, state) = watch::channel(RobotState::default());
+        let (commands_sender, commands) = watch::channel(None);
+        let shutdown = CancellationToken::new();
+        let link = HeadLink {
+            state: state_sender,
+            commands,
+            clock: RunClock::start(),
+            shutdown: shutdown.clone(),
+        };
+        let task = tokio::spawn(head.run(link));
+        tokio::time::sleep(Duration::from_millis(1)).await;
+        let parked = state.borrow().head.expect("published at start");
+        assert!((parked.tilt_rad - (-25.0_f64).to_radians()).abs() < 1e-9);
+        assert!(state.borrow().head_link.connected);
+
+        // Beyond the range: clamped to +100°, reached at 90°/s.
+        commands_sender.send_replace(Some(HeadCommand {
+            pan_rad: 3.0,
+            tilt_rad: -0.4,
+            zoom_ratio: 1.0,
+            issued_at: Duration::ZERO,
+        }));
+        tokio::time::sleep(Duration::from_millis(500)).await;
+        let halfway = state.borrow().head.expect("head state");
+        assert!(halfway.moving);
+        let expected = 90.0_f64.to_radians() * 0.5;
+        assert!((halfway.pan_rad - expected).abs() < 0.16, "{halfway:?}");
+        tokio::time::sleep(Duration::from_millis(1000)).await;
+        let there = state.borrow().head.expect("head state");
+        assert!(!there.moving);
+        assert!((there.pan_rad - 100.0_f64.to_radians()).abs() < 1e-9);
+        assert!((there.tilt_rad + 0.4).abs() < 1e-9);
+        let frames = state.borrow().head_link.frames_ok;
+        assert!((7..=9).contains(&frames), "{frames} frames in 1.5 s");
+        let frame = state.borrow().camera.clone().expect("a frame");
+        assert_eq!((frame.image.width(), frame.image.height()), (160, 120));
+        assert_eq!(frame.head.pan_rad, there.pan_rad);
+
+        let believed = Pose2D::new(4.0, 4.0, 0.1);
+        channels
+            .drops
+            .send(RingDrop {
+                estimated_in_map: believed,
+                requested_at: Duration::ZERO,
+            })
+            .await
+            .expect("the dispenser listens");
+        tokio::time::sleep(Duration::from_millis(1)).await;
+        let rings = channels.rings.borrow().clone();
+        assert_eq!(rings.len(), 1);
+        assert_eq!(
+            (rings[0].x_m, rings[0].y_m),
+            (truth_pose.x_m, truth_pose.y_m)
+        );
+        assert_eq!(rings[0].estimated_in_map, Some(believed));
+
+        shutdown.cancel();
+        assert_eq!(task.await.expect("no panic"), Ok(()));
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_bad_configuration_is_refused_at_start() {
+        let world = Arc::new(World::builtin("hicks").expect("built in"));
+        let (_truth_sender, truth) = watch::channel(GroundTruth::default());
+        let config = CameraConfig {
+            ring_outer_radius_m: 0.01,
+            ..CameraConfig::default()
+        };
+        let (head, _channels) = SimHead::new(world, config, truth);
+        let (state_sender, _state) = watch::channel(RobotState::default());
+        let (_commands_sender, commands) = watch::channel(None);
+        let link = HeadLink {
+            state: state_sender,
+            commands,
+            clock: RunClock::start(),
+            shutdown: CancellationToken::new(),
+        };
+        let error = head.run(link).await.expect_err("refused");
+        assert!(error.to_string().contains("ring_outer_radius_m"), "{error}");
+    }
+
+    #[test]
+    fn fields_of_view_follow_the_zoom() {
+        let config = CameraConfig::default();
+        let (wide_h, wide_v) = config.fields_of_view_rad(1.0);
+        assert!((wide_h - 45.0_f64.to_radians()).abs() < 1e-12);
+        assert!(wide_v < wide_h);
+        let (tele_h, _) = config.fields_of_view_rad(config.max_zoom_ratio());
+        assert!((tele_h - 1.97_f64.to_radians()).abs() < 1e-9);
     }
 }
