@@ -95,7 +95,8 @@ impl RobotError {
             | Self::Mission(_)
             | Self::Port(_)
             | Self::PtzPort(_)
-            | Self::Camera(_) => true,
+            | Self::Camera(_)
+            | Self::Viz(_) => true,
             _ => false,
         }
     }
@@ -150,6 +151,11 @@ pub fn run_robot(options: &RobotOptions) -> Result<RobotReport, RobotError> {
         profile.link.baud = baud;
     }
     let mission = Mission::parse(&options.mission)?;
+    if options.viz != VizTarget::None && !cfg!(feature = "rerun") {
+        return Err(RobotError::Viz(
+            "this build has no Rerun support; build mage with its default features".to_owned(),
+        ));
+    }
     if options.camera.is_some() && !cfg!(feature = "v4l") {
         return Err(RobotError::Camera(
             "this build has no camera capture; build mage with `--features v4l`".to_owned(),
