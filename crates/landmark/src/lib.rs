@@ -49,6 +49,13 @@
 //! and 0.003 rad for [`AngleModel::Pinhole`]. The error in metres grows with distance
 //! (figure 16).
 //!
+//! The closed loop (`tests/closed_loop.rs`: simulated base and head, `lm` and `droplm`
+//! under the scheduler, a pilot driving the Hicks hallway back and forth for ten
+//! minutes, seeds 1–3; `-- --ignored print_final_errors`): final pose error with `off`
+//! 0.7–2.3 m; with every correcting mode 0.01–0.09 m (`const:0.3,0.1` 0.01–0.09,
+//! `growing` and `ekf` 0.01–0.04). This easy loop does not reproduce the paper's "0.5/0.5
+//! gets lost"; that needs the wandering runs of `mage experiment kalman`.
+//!
 //! Speed (release, `cargo run --release -p mage-landmark --example figures`, one core of
 //! the shared two-core machine under load, ±20 %):
 //!

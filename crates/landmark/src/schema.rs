@@ -105,8 +105,9 @@ pub struct CorrectionEvent {
     pub old_estimate: Pose2D,
     pub new_estimate: Pose2D,
     pub ring_distance_m: f64,
-    pub position_gain: f64,
-    pub heading_gain: f64,
+    /// The gains used; `None` for the EKF, whose gain is a matrix.
+    pub position_gain: Option<f64>,
+    pub heading_gain: Option<f64>,
     /// Time since the previous correction by any ring (paper figure 27).
     pub since_last_correction: Option<Duration>,
 }
@@ -524,7 +525,7 @@ impl LandmarkSchema {
         ring: &KnownRing,
         observation: &RingObservation,
         ekf_update: Option<&crate::ekf::EkfUpdate>,
-    ) -> (Pose2D, f64, f64) {
+    ) -> (Pose2D, Option<f64>, Option<f64>) {
         let target = minimum_correction(
             estimate,
             (ring.x_m, ring.y_m),
@@ -556,15 +557,15 @@ impl LandmarkSchema {
             LocalizeMode::Ekf => {
                 if let Some(update) = ekf_update {
                     self.filter.accept(update);
-                    return (update.corrected, f64::NAN, f64::NAN);
+                    return (update.corrected, None, None);
                 }
                 (0.0, 0.0)
             }
         };
         (
             blend(estimate, &target, position_gain, heading_gain),
-            position_gain,
-            heading_gain,
+            Some(position_gain),
+            Some(heading_gain),
         )
     }
 }
