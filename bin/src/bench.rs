@@ -278,38 +278,48 @@ pub fn grid_bytes_30m() -> anyhow::Result<f64> {
     Ok(grid.total_bytes() as f64)
 }
 
-/// Every figure of `mage bench`.
+/// The figures of `mage bench`, every group or only the group `only` names (`sim`,
+/// `schema`, `grid`, `rflex`, ...: the part of a figure's name before the dot).
 ///
 /// # Errors
 /// A benchmark could not run.
-pub fn all_figures() -> anyhow::Result<Figures> {
+pub fn all_figures(only: Option<&str>) -> anyhow::Result<Figures> {
+    let wanted = |group: &str| only.is_none_or(|only| only == group);
     let mut figures = Figures::new();
-    figures.insert("sim.rays_per_s".into(), rays_per_second(2_000_000)?);
-    figures.insert("sim.real_time_factor".into(), sim_real_time_factor(3)?);
-    figures.insert(
-        "schema.dispatch_overhead_us".into(),
-        schema_dispatch_overhead_us()?,
-    );
-    figures.insert(
-        "schema.realtime_late_ms_p99".into(),
-        schema_realtime_late_ms_p99(60)?,
-    );
-    let (optimized, reference) = grid_cell_updates_per_second()?;
-    figures.insert("grid.cell_updates_per_s".into(), optimized);
-    figures.insert("grid.reference_cell_updates_per_s".into(), reference);
-    figures.insert("grid.speedup".into(), optimized / reference);
-    figures.insert(
-        "grid.line_traces_per_s".into(),
-        grid_line_traces_per_second()?,
-    );
-    figures.insert("grid.bytes_30m".into(), grid_bytes_30m()?);
-    figures.insert(
-        "rflex.decode_mb_per_s".into(),
-        crate::bench_rflex::decode_mb_per_s()?,
-    );
-    figures.insert(
-        "rflex.sonar_to_command_us_p99".into(),
-        crate::bench_rflex::sonar_to_command_us_p99(20)?,
-    );
+    if wanted("sim") {
+        figures.insert("sim.rays_per_s".into(), rays_per_second(2_000_000)?);
+        figures.insert("sim.real_time_factor".into(), sim_real_time_factor(3)?);
+    }
+    if wanted("schema") {
+        figures.insert(
+            "schema.dispatch_overhead_us".into(),
+            schema_dispatch_overhead_us()?,
+        );
+        figures.insert(
+            "schema.realtime_late_ms_p99".into(),
+            schema_realtime_late_ms_p99(60)?,
+        );
+    }
+    if wanted("grid") {
+        let (optimized, reference) = grid_cell_updates_per_second()?;
+        figures.insert("grid.cell_updates_per_s".into(), optimized);
+        figures.insert("grid.reference_cell_updates_per_s".into(), reference);
+        figures.insert("grid.speedup".into(), optimized / reference);
+        figures.insert(
+            "grid.line_traces_per_s".into(),
+            grid_line_traces_per_second()?,
+        );
+        figures.insert("grid.bytes_30m".into(), grid_bytes_30m()?);
+    }
+    if wanted("rflex") {
+        figures.insert(
+            "rflex.decode_mb_per_s".into(),
+            crate::bench_rflex::decode_mb_per_s()?,
+        );
+        figures.insert(
+            "rflex.sonar_to_command_us_p99".into(),
+            crate::bench_rflex::sonar_to_command_us_p99(20)?,
+        );
+    }
     Ok(figures)
 }

@@ -38,6 +38,9 @@ enum Command {
         /// Print one JSON object of named figures.
         #[arg(long)]
         json: bool,
+        /// Only this group of figures (`sim`, `schema`, `grid`, `rflex`, ...).
+        #[arg(long, value_name = "GROUP")]
+        only: Option<String>,
     },
 }
 
@@ -154,7 +157,7 @@ fn main() -> ExitCode {
             }
             Ok(())
         }
-        Some(Command::Bench { json }) => bench(json),
+        Some(Command::Bench { json, only }) => bench(json, only.as_deref()),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
@@ -260,13 +263,22 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
     Ok(())
 }
 
-fn bench(json: bool) -> Result<(), Failure> {
+fn bench(json: bool, only: Option<&str>) -> Result<(), Failure> {
     if cfg!(debug_assertions) {
         eprintln!(
             "warning: this is a debug build; run `cargo run --release -- bench` for real figures"
         );
     }
-    let figures = mage_app::bench::all_figures()?;
+    let figures = mage_app::bench::all_figures(only)?;
+    if figures.is_empty() {
+        return Err(Failure {
+            code: 2,
+            error: anyhow::anyhow!(
+                "--only {}: no such group of figures",
+                only.unwrap_or_default()
+            ),
+        });
+    }
     if json {
         println!(
             "{}",

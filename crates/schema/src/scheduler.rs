@@ -352,6 +352,12 @@ impl Scheduler {
         let refresh_period = Duration::from_millis(self.config.refresh_period_ms);
         let mut next_refresh = (!refresh_period.is_zero()).then(|| started + refresh_period);
         let (mut periods_open, mut goals_open) = (true, true);
+        // The shutdown future and the timer live across the loop: registering a new
+        // waiter and a new timer entry at every wake is most of a wake's cost.
+        let cancelled = shutdown.cancelled();
+        tokio::pin!(cancelled);
+        let timer = tokio::time::sleep_until(started);
+        tokio::pin!(timer);
 
         loop {
             let next_run = self.heap.peek().map(|Reverse((due, _, _))| *due);
@@ -364,13 +370,26 @@ impl Scheduler {
                 (run, refresh) => run.or(refresh),
             };
             if wake_at.is_none_or(|at| at > Instant::now()) {
+                if let Some(at) = wake_at {
+                    // In real time, wake early and yield up to the due instant (see
+                    // `SchedulerConfig::precise_wake`).
+                    let early = at.checked_sub(self.config.precise_wake).unwrap_or(at);
+                    if timer.deadline() != early {
+                        timer.as_mut().reset(early);
+                    }
+                }
                 let wake = tokio::select! {
                     biased;
-                    () = shutdown.cancelled() => Wake::Shutdown,
+                    () = &mut cancelled => Wake::Shutdown,
                     changed = self.links.periods.changed(), if periods_open => Wake::Periods(changed.is_ok()),
                     changed = self.links.goals.changed(), if goals_open => Wake::Goals(changed.is_ok()),
-                    () = sleep_until_or_forever(wake_at, self.config.precise_wake) => Wake::Due,
+                    () = &mut timer, if wake_at.is_some() => Wake::Due,
                 };
+                if let (Wake::Due, Some(at)) = (&wake, wake_at) {
+                    while Instant::now() < at {
+                        tokio::task::yield_now().await;
+                    }
+                }
                 match wake {
                     Wake::Shutdown => break,
                     Wake::Periods(open) => {
@@ -658,19 +677,6 @@ impl Scheduler {
             stats,
             blackboard: self.blackboard,
         }
-    }
-}
-
-async fn sleep_until_or_forever(deadline: Option<Instant>, precise_wake: Duration) {
-    let Some(deadline) = deadline else {
-        return std::future::pending().await;
-    };
-    if precise_wake.is_zero() {
-        return tokio::time::sleep_until(deadline).await;
-    }
-    tokio::time::sleep_until(deadline.checked_sub(precise_wake).unwrap_or(deadline)).await;
-    while Instant::now() < deadline {
-        tokio::task::yield_now().await;
     }
 }
 
