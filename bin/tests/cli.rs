@@ -193,6 +193,9 @@ fn a_bad_mission_or_period_table_is_bad_input() {
         &mage(&["--periods", "teleport=100"], dir.path()),
         "teleport",
     );
-    assert_bad_input(&mage(&["--mission", "goto:node:x"], dir.path()), "goto:node:x");
+    assert_bad_input(
+        &mage(&["--mission", "goto:node:x"], dir.path()),
+        "goto:node:x",
+    );
     assert_bad_input(&mage(&["--localize", "guess"], dir.path()), "guess");
 }
