@@ -274,3 +274,15 @@ fn print_error_table() {
         }
     }
 }
+
+#[test]
+fn the_lab_names_its_green_cables_and_the_camera_sees_one() {
+    let world = World::builtin("lab").expect("built in");
+    assert_eq!(world.distractors().len(), 2);
+    let config = CameraConfig::default();
+    // In the central aisle, south of the cable to the pillar, looking north at it.
+    let pose = looking(Pose2D::new(4.9, 2.6, FRAC_PI_2), &config);
+    let (image, contents) = render_frame(&world, &config, &pose, &[], 0);
+    assert!(contents.distractor_pixels >= 5, "{contents:?}");
+    assert!(RingDetector::default().detect(&image).is_some());
+}

@@ -3,7 +3,7 @@
 //! east and y north; both maps have their origin at (0, 0).
 
 use crate::error::WorldError;
-use crate::world::{Cell, World};
+use crate::world::{Cell, Distractor, World};
 use mage_robot::Pose2D;
 use std::f64::consts::{FRAC_PI_2, PI};
 
@@ -14,7 +14,7 @@ pub(crate) const NAMES: &[(&str, &str)] = &[
     ),
     (
         "lab",
-        "a cluttered 10 x 8 m lab after Sproul: three rows of desks with chairs on thin legs, a pillar; 2 cm cells",
+        "a cluttered 10 x 8 m lab after Sproul: three rows of desks with chairs on thin legs, a pillar, two green cables on the floor; 2 cm cells",
     ),
 ];
 
@@ -155,7 +155,25 @@ fn lab() -> Result<World, WorldError> {
         }
     }
     canvas.post(5.0, 5.1, 0.2);
-    canvas.finish("lab", Pose2D::new(5.0, 1.5, FRAC_PI_2))
+    // The paper's green ethernet cables (section 3.9.1): one from the middle desks to
+    // the pillar across the central aisle, one along the west wall.
+    let cables = vec![
+        Distractor {
+            start_x_m: 4.2,
+            start_y_m: 3.8,
+            end_x_m: 4.85,
+            end_y_m: 4.95,
+        },
+        Distractor {
+            start_x_m: 0.2,
+            start_y_m: 2.0,
+            end_x_m: 0.2,
+            end_y_m: 6.0,
+        },
+    ];
+    canvas
+        .finish("lab", Pose2D::new(5.0, 1.5, FRAC_PI_2))
+        .map(|world| world.with_distractors(cables))
 }
 
 #[cfg(test)]
