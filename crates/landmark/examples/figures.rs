@@ -9,6 +9,10 @@ use mage_robot::Pose2D;
 use mage_sim::{CameraConfig, CameraPose, CameraRenderer, PlacedRing, World};
 
 fn render_us(width_px: u32, height_px: u32, frames: u64) -> f64 {
+    render_us_with(width_px, height_px, frames, true)
+}
+
+fn render_us_with(width_px: u32, height_px: u32, frames: u64, with_ring: bool) -> f64 {
     let world = World::builtin("hicks").expect("built in");
     let config = CameraConfig {
         width_px,
@@ -35,7 +39,8 @@ fn render_us(width_px: u32, height_px: u32, frames: u64) -> f64 {
     let mut bytes = 0usize;
     for frame in 0..frames {
         let pose = &poses[frame as usize % poses.len()];
-        bytes += renderer.render(&world, pose, &rings, frame).0.len();
+        let shown: &[PlacedRing] = if with_ring { &rings } else { &[] };
+        bytes += renderer.render(&world, pose, shown, frame).0.len();
     }
     std::hint::black_box(bytes);
     started.elapsed().as_secs_f64() * 1e6 / frames as f64
@@ -53,6 +58,10 @@ fn main() {
         render_us(640, 480, 300)
     );
     println!("(160 ray casts alone: {:.1} us)", rays_us(160, 5_000));
+    println!(
+        "(160 x 120 without the ring: {:.1} us)",
+        render_us_with(160, 120, 5_000, false)
+    );
 }
 
 /// What the renderer's per-column ray casts alone cost per frame.

@@ -63,8 +63,8 @@
 //! |---|---|---|
 //! | `landmark.detect_160x120_us` | 11 µs | < 20 µs |
 //! | `landmark.detect_640x480_us` | 167 µs | < 300 µs |
-//! | simulated camera render, 160 × 120 | 29 µs | (5 frames per simulated second) |
-//! | simulated camera render, 640 × 480 | 272 µs | |
+//! | simulated camera render, 160 × 120 | 18–25 µs | (5 frames per simulated second) |
+//! | simulated camera render, 640 × 480 | 170 µs | |
 //!
 //! ```
 //! use mage_landmark::{LocalizeMode, minimum_correction};

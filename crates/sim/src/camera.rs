@@ -604,7 +604,8 @@ fn render_with(
     // noise never overflows: the floor darkens with distance, walls with theirs.
     let margin = f64::from(config.pixel_noise.min(100));
     let to_base = |colour: [f64; 3], gain: f64| -> [u8; 3] {
-        colour.map(|channel| (channel * gain).round().clamp(margin, 255.0 - margin) as u8)
+        // Adding ½ and truncating rounds these non-negative values without a libm call.
+        colour.map(|channel| (channel * gain + 0.5).clamp(margin, 255.0 - margin) as u8)
     };
     let floor_colour: Vec<[u8; 3]> = (0..height)
         .map(|row| {
@@ -626,17 +627,20 @@ fn render_with(
         if row < any_floor_from {
             line.copy_from_slice(&wall_line);
         } else if row >= all_floor_from {
-            let floor = floor_colour[row];
-            for pixel in line.chunks_exact_mut(3) {
-                pixel.copy_from_slice(&floor);
-            }
+            fill_with_pattern(line, &floor_colour[row]);
         } else {
-            let floor = floor_colour[row];
-            for (column, pixel) in line.chunks_exact_mut(3).enumerate() {
+            // Walls everywhere, then the floor over each run of floor columns.
+            line.copy_from_slice(&wall_line);
+            let mut column = 0;
+            while column < width {
                 if row >= floor_from_row[column] {
-                    pixel.copy_from_slice(&floor);
+                    let run_start = column;
+                    while column < width && row >= floor_from_row[column] {
+                        column += 1;
+                    }
+                    fill_with_pattern(&mut line[run_start * 3..column * 3], &floor_colour[row]);
                 } else {
-                    pixel.copy_from_slice(&wall_line[column * 3..column * 3 + 3]);
+                    column += 1;
                 }
             }
         }
@@ -844,6 +848,22 @@ fn render_with(
     let image = RgbImage::from_raw(width as u32, height as u32, pixels)
         .unwrap_or_else(|| RgbImage::new(width as u32, height as u32));
     (image, contents)
+}
+
+/// Fills `line` with repeats of a pixel: a 16-pixel block built once, then copied in
+/// fixed-size chunks the compiler turns into vector moves.
+fn fill_with_pattern(line: &mut [u8], pixel: &[u8; 3]) {
+    let mut block = [0u8; 48];
+    for chunk in block.chunks_exact_mut(3) {
+        chunk.copy_from_slice(pixel);
+    }
+    let mut chunks = line.chunks_exact_mut(48);
+    for chunk in &mut chunks {
+        chunk.copy_from_slice(&block);
+    }
+    let rest = chunks.into_remainder();
+    let length = rest.len();
+    rest.copy_from_slice(&block[..length]);
 }
 
 fn gcd(mut a: usize, mut b: usize) -> usize {

@@ -18,7 +18,7 @@
 //!   parameters, with documented defaults.
 //! - [`SimHead`]: the camera head as a [`mage_robot::HeadDriver`]: VC-C4 pan, tilt and
 //!   zoom at the device's speeds, 160 × 120 frames rendered from the true pose at 5 Hz
-//!   ([`CameraRenderer`], about 30 µs a frame: floor, walls, the green rings hidden behind
+//!   ([`CameraRenderer`], about 25 µs a frame: floor, walls, the green rings hidden behind
 //!   walls, noise, brightness changes, speckles, the world's green [`Distractor`]s), and
 //!   the ring dispenser, which lays a ring at the robot's true centre on a
 //!   [`mage_robot::RingDrop`] and publishes where the rings truly are ([`PlacedRing`]).
