@@ -12,6 +12,8 @@
 //! - [`WorldChoice`]: a built-in world name or a ROS map_server YAML path.
 //! - [`output`]: the run directory (`summary.json`, `trajectory.csv`, `trajectory.png`).
 //! - [`mod@bench`]: the figures printed by `mage bench`.
+//! - [`record`] and [`replay`]: `--mcap` recordings of a run, and `mage replay`, which
+//!   feeds a recording back through the middle and top layers.
 //!
 //! ## Where it sits
 //!
@@ -28,6 +30,8 @@ pub mod bench;
 mod bench_rflex;
 pub mod emulate;
 pub mod output;
+pub mod record;
+pub mod replay;
 pub mod robot;
 mod sim_run;
 pub mod stack;
@@ -44,5 +48,6 @@ pub use sim_run::{
     WorldChoice, run_sim,
 };
 pub use summary::{
-    ErrorStats, MapSummary, PhaseSummary, ReturnHomeSummary, SchemaSummary, Summary, TopoSummary,
+    ErrorStats, LandmarkSummary, MapSummary, PhaseSummary, ReturnHomeSummary, SchemaSummary,
+    Summary, TopoSummary,
 };

@@ -31,6 +31,8 @@ enum Command {
     Robot(Box<mage_app::robot::RobotArgs>),
     /// Serve a virtual rFlex controller and VC-C4 on pseudo-terminals, until Ctrl-C.
     Emulate(Box<mage_app::emulate::EmulateArgs>),
+    /// Feed a `--mcap` recording back through the middle and top layers and summarise it.
+    Replay(Box<mage_app::replay::ReplayArgs>),
     /// List the worlds built into the binary.
     Worlds,
     /// Measure the hot paths and print the figures.
@@ -80,10 +82,15 @@ struct SimArgs {
     /// Override schema periods in milliseconds (0 turns a schema off), e.g. `stalled=0`.
     #[arg(long, value_name = "NAME=MS,...", allow_hyphen_values = true)]
     periods: Option<String>,
-    /// How the robot knows where it is: `off` (odometry alone) or `truth` (the
-    /// simulator's true pose, an oracle for measuring the mapping on its own).
-    #[arg(long, default_value = "off", value_name = "MODE", value_parser = parse_localize)]
+    /// How the robot knows where it is: `off` (odometry alone), `truth` (the
+    /// simulator's true pose, an oracle for measuring the mapping on its own), or a
+    /// landmark gain: `jump`, `const:KXY,KTHETA` (the default, the paper's 0.3/0.1),
+    /// `distance:NEAR..FAR`, `peraxis`, `growing`, `ekf`.
+    #[arg(long, default_value = "const:0.3,0.1", value_name = "MODE", value_parser = parse_localize)]
     localize: Localize,
+    /// Record every reading and decision to this MCAP file (opens in Foxglove; `mage replay`).
+    #[arg(long, value_name = "PATH")]
+    mcap: Option<PathBuf>,
 }
 
 fn parse_localize(text: &str) -> Result<Localize, String> {
@@ -151,6 +158,9 @@ fn main() -> ExitCode {
         Some(Command::Emulate(args)) => {
             mage_app::emulate::main(&args).map_err(|(code, error)| Failure { code, error })
         }
+        Some(Command::Replay(args)) => {
+            mage_app::replay::main(&args).map_err(|(code, error)| Failure { code, error })
+        }
         Some(Command::Worlds) => {
             for (name, description) in mage_sim::World::builtin_names() {
                 println!("{name:8} {description}");
@@ -178,6 +188,7 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
     options.mission = args.mission.clone();
     options.periods = args.periods.clone();
     options.localize = args.localize;
+    options.mcap.clone_from(&args.mcap);
     options.viz = match (&args.rrd, &args.connect) {
         (Some(path), _) => VizTarget::Save(path.clone()),
         (None, Some(url)) if url.is_empty() => VizTarget::Connect(None),

@@ -4,14 +4,18 @@
 
 use crate::stack::{Stack, StackError, StackLinks, StackOptions};
 use crate::summary::{
-    ErrorStats, MapSummary, PhaseSummary, ReturnHomeSummary, SchemaSummary, Summary, TopoSummary,
+    ErrorStats, LandmarkSummary, MapSummary, PhaseSummary, ReturnHomeSummary, SchemaSummary,
+    Summary, TopoSummary,
 };
 use mage_grid::{EvidenceGrid, GridConfig, TruthRaster};
 use mage_planner::{Mission, MissionError, PhaseRecord};
 use mage_reactive::ReactiveParameters;
-use mage_robot::{BaseDriver, BaseLink, DriverError, Pose2D, RobotProfile, RobotState, RunClock};
+use mage_robot::{
+    BaseDriver, BaseLink, DriverError, HeadDriver, HeadLink, Pose2D, RobotProfile, RobotState,
+    RunClock,
+};
 use mage_schema::{MiddleSymbols, SchedulerReport};
-use mage_sim::{GroundTruth, SimBase, SimConfig, World, WorldError};
+use mage_sim::{CameraConfig, GroundTruth, SimBase, SimConfig, SimHead, World, WorldError};
 use mage_topo::{TopoConfig, TopoMap};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -80,39 +84,13 @@ pub enum VizTarget {
     Connect(Option<String>),
 }
 
-/// How the robot knows where it is (`--localize`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum Localize {
-    /// Odometry alone.
-    #[default]
-    Off,
-    /// The oracle: the simulator's true pose is fed to the layers instead of odometry,
-    /// to measure the mapping on its own.
-    Truth,
-}
+/// How the robot knows where it is (`--localize`): `off`, `truth` (the simulator's
+/// true pose fed to the layers instead of odometry, an oracle for measuring the mapping
+/// on its own), or one of the landmark gains of `mage-landmark`.
+pub type Localize = mage_landmark::LocalizeMode;
 
-/// `--localize` names a mode the run does not know.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("--localize {given:?}: unknown mode; expected `off` or `truth`")]
-pub struct LocalizeError {
-    pub given: String,
-}
-
-impl Localize {
-    /// `off` or `truth`.
-    ///
-    /// # Errors
-    /// Any other text.
-    pub fn parse(text: &str) -> Result<Self, LocalizeError> {
-        match text {
-            "off" => Ok(Self::Off),
-            "truth" => Ok(Self::Truth),
-            other => Err(LocalizeError {
-                given: other.to_owned(),
-            }),
-        }
-    }
-}
+/// A `--localize` value that cannot be read.
+pub type LocalizeError = mage_landmark::LocalizeModeError;
 
 /// Everything that decides a simulated run.
 #[derive(Debug, Clone)]
@@ -136,6 +114,8 @@ pub struct SimRunOptions {
     pub localize: Localize,
     /// The evidence grid's size and resolution.
     pub grid: GridConfig,
+    /// Record the run to this MCAP file (`--mcap`, see [`crate::record`]).
+    pub mcap: Option<PathBuf>,
 }
 
 impl SimRunOptions {
@@ -153,8 +133,9 @@ impl SimRunOptions {
             periods: None,
             reactive: ReactiveParameters::default(),
             progress: false,
-            localize: Localize::Off,
+            localize: Localize::default(),
             grid: GridConfig::default(),
+            mcap: None,
         }
     }
 }
@@ -178,6 +159,12 @@ pub struct SimRunResult {
     pub grid: Option<EvidenceGrid>,
     /// The topological map the robot laid (none if the path schema never ran).
     pub topo: Option<TopoMap>,
+    /// The rings on the floor at the end, where they truly are.
+    pub rings: Vec<mage_sim::PlacedRing>,
+    /// What the landmark schemas did, with their logs of sightings and corrections.
+    pub landmark_stats: Option<mage_landmark::LandmarkStats>,
+    /// The rings where the robot believes it dropped them.
+    pub known_rings: Option<mage_landmark::KnownRings>,
 }
 
 /// Why a run could not start or went wrong.
@@ -205,6 +192,8 @@ pub enum RunError {
     Driver(#[from] DriverError),
     #[error("a task of the run panicked: {0}")]
     TaskPanicked(String),
+    #[error(transparent)]
+    Record(#[from] crate::record::RecordError),
     #[cfg(feature = "rerun")]
     #[error("rerun: {0}")]
     Viz(String),
@@ -256,7 +245,25 @@ pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
         truth,
         mut middle,
         phases,
+        rings,
     } = outcome;
+    let landmark_stats = middle
+        .blackboard
+        .products
+        .remove::<mage_landmark::LandmarkStats>();
+    let known_rings = middle
+        .blackboard
+        .products
+        .remove::<mage_landmark::KnownRings>();
+    let landmarks = landmark_stats.as_ref().map(|stats| LandmarkSummary {
+        dropped: stats.dropped,
+        sightings: stats.sightings,
+        accepted: stats.accepted,
+        rejected: stats.rejected,
+        corrections: stats.corrections,
+        mean_correction_m: stats.mean_correction_m(),
+        mean_correction_rad: stats.mean_correction_rad(),
+    });
     let grid = middle.blackboard.products.remove::<EvidenceGrid>();
     let topo_map = middle.blackboard.products.remove::<TopoMap>();
     let map = grid
@@ -308,6 +315,7 @@ pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
         map,
         topo,
         return_home,
+        landmarks,
     };
     Ok(SimRunResult {
         summary,
@@ -315,6 +323,9 @@ pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
         world,
         grid,
         topo: topo_map,
+        rings,
+        landmark_stats,
+        known_rings,
     })
 }
 
@@ -324,13 +335,15 @@ struct Outcome {
     truth: GroundTruth,
     middle: SchedulerReport,
     phases: Vec<PhaseRecord>,
+    /// The rings on the floor at the end, where they truly are.
+    rings: Vec<mage_sim::PlacedRing>,
 }
 
 fn milliseconds(duration: Duration) -> f64 {
     duration.as_secs_f64() * 1000.0
 }
 
-fn schema_summaries(report: &SchedulerReport) -> BTreeMap<String, SchemaSummary> {
+pub(crate) fn schema_summaries(report: &SchedulerReport) -> BTreeMap<String, SchemaSummary> {
     report
         .stats
         .schemas
@@ -385,6 +398,28 @@ async fn drive(
         stack_options.observers.push(observer);
         Some(receiver)
     };
+    let maps_recorded = crate::record::SimRecording::observe_maps(options, &mut stack_options);
+    let commands_seen = command_rx.clone();
+
+    let mut config = SimConfig::new(options.seed, start);
+    config.profile = profile.clone();
+    config.perfect_odometry = options.localize == Localize::Truth;
+    let (base, truth_rx) = SimBase::new(Arc::clone(world), config);
+    // The camera head and the ring dispenser, and the landmark schemas that use them.
+    let (head, head_channels) = SimHead::new(
+        Arc::clone(world),
+        CameraConfig {
+            seed: options.seed,
+            ..CameraConfig::default()
+        },
+        truth_rx.clone(),
+    );
+    let (head_command_tx, head_command_rx) = watch::channel(None);
+    stack_options.extra_schemas = crate::stack::landmark_schemas(
+        options.localize,
+        Some(head_command_tx),
+        Some(head_channels.drops.clone()),
+    );
     let stack = Stack::spawn(
         profile,
         stack_options,
@@ -396,16 +431,30 @@ async fn drive(
         },
     )?;
 
-    let mut config = SimConfig::new(options.seed, start);
-    config.profile = profile.clone();
-    config.perfect_odometry = options.localize == Localize::Truth;
-    let (base, truth_rx) = SimBase::new(Arc::clone(world), config);
+    let head_task = tokio::spawn(head.run(HeadLink {
+        state: state_tx.clone(),
+        commands: head_command_rx,
+        clock,
+        shutdown: shutdown.clone(),
+    }));
     let driver = tokio::spawn(base.run(BaseLink {
         state: state_tx,
         commands: command_rx,
         clock,
         shutdown: shutdown.clone(),
     }));
+    let recording = crate::record::SimRecording::start(
+        options,
+        profile,
+        start,
+        &stack,
+        &state_rx,
+        commands_seen,
+        &truth_rx,
+        maps_recorded,
+        clock,
+        &shutdown,
+    )?;
 
     #[cfg(feature = "rerun")]
     let viz = crate::viz::Viz::open(&options.viz, world, profile)?.map(|viz| {
@@ -433,26 +482,36 @@ async fn drive(
         options.progress,
     ));
     let trajectory = joined(sampler.await)?;
+    if let Some(recording) = &recording {
+        recording.samples(&trajectory);
+    }
     shutdown.cancel();
 
     let driver_result = joined(driver.await)?;
+    let head_result = joined(head_task.await)?;
     let layers = stack.join().await?;
+    if let Some(recording) = recording {
+        recording.join().await?;
+    }
     #[cfg(feature = "rerun")]
     if let Some(viz) = viz {
         joined(viz.await)?;
     }
     driver_result?;
+    head_result?;
     let truth = *truth_rx.borrow();
+    let rings = head_channels.rings.borrow().clone();
     Ok(Outcome {
         trajectory,
         truth,
         middle: layers.middle,
         phases: layers.phases,
+        rings,
     })
 }
 
 /// Scores the grid against the world on the world's own raster.
-fn map_summary(grid: &EvidenceGrid, world: &World, start: Pose2D) -> Option<MapSummary> {
+pub(crate) fn map_summary(grid: &EvidenceGrid, world: &World, start: Pose2D) -> Option<MapSummary> {
     let origin = world.origin();
     let resolution_m = world.resolution_m();
     let raster = TruthRaster {
@@ -485,7 +544,7 @@ fn map_summary(grid: &EvidenceGrid, world: &World, start: Pose2D) -> Option<MapS
 
 /// The last return-home phase: whether the planner saw it arrive, and how far from the
 /// start the robot truly was when it ended.
-fn return_home_summary(
+pub(crate) fn return_home_summary(
     phases: &[PhaseRecord],
     trajectory: &[TrajectorySample],
     start: Pose2D,

@@ -112,6 +112,8 @@ pub struct Stack {
     /// The period table as the planner writes it.
     pub periods: watch::Receiver<PeriodTable>,
     pub schema_stats: watch::Receiver<SchedulerStats>,
+    /// The combined bias the middle layer hands the reactive layer.
+    pub bias: watch::Receiver<Option<mage_robot::MotorBias>>,
     middle: JoinHandle<SchedulerReport>,
     top: JoinHandle<Vec<PhaseRecord>>,
     reactive: JoinHandle<ReactiveReport>,
@@ -165,6 +167,7 @@ impl Stack {
             observers,
         } = options;
         let (bias_tx, bias_rx) = watch::channel(None);
+        let bias_seen = bias_rx.clone();
         let (periods_tx, periods_rx) = watch::channel(PeriodTable::new());
         let (goals_tx, goals_rx) = watch::channel(GoalRequest::default());
         let mut scheduler = Scheduler::new(
@@ -223,6 +226,7 @@ impl Stack {
             mode,
             periods: periods_seen,
             schema_stats,
+            bias: bias_seen,
             middle,
             top,
             reactive,
@@ -248,6 +252,33 @@ impl Stack {
 fn joined<T>(result: Result<T, tokio::task::JoinError>) -> Result<T, StackError> {
     result.map_err(|error| StackError::TaskPanicked(error.to_string()))
 }
+
+/// The landmark schemas of paper 3.6.1–3.6.2 for a run localizing by `mode`: `lm`
+/// (sightings to corrections, steering the head through `head`), `droplm` (a ring every
+/// 3 m, through `dispenser`; without one it only warns) and `survey` (the head's sweep).
+#[must_use]
+pub fn landmark_schemas(
+    mode: mage_landmark::LocalizeMode,
+    head: Option<watch::Sender<Option<mage_robot::HeadCommand>>>,
+    dispenser: Option<tokio::sync::mpsc::Sender<mage_robot::RingDrop>>,
+) -> Vec<Box<dyn Schema>> {
+    let mut landmark =
+        mage_landmark::LandmarkSchema::new(mage_landmark::LandmarkConfig::default(), mode);
+    if let Some(head) = head {
+        landmark = landmark.with_head(head);
+    }
+    vec![
+        Box::new(landmark),
+        Box::new(mage_landmark::DropLandmarkSchema::new(
+            dispenser,
+            RING_SPACING_M,
+        )),
+        Box::new(mage_landmark::SurveySchema),
+    ]
+}
+
+/// `droplm` drops a ring when the nearest known one is farther than this (paper 3.6.2).
+pub const RING_SPACING_M: f64 = 3.0;
 
 /// The width of the topological map's corridors: the robot's diameter plus the margin
 /// the reactive layer keeps on each side. A string laid only as wide as the robot hugs

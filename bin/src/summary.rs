@@ -89,6 +89,24 @@ pub struct ReturnHomeSummary {
     pub seconds: f64,
 }
 
+/// What the landmark schemas did (`landmarks` in `summary.json`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct LandmarkSummary {
+    /// Rings dropped by `droplm`.
+    pub dropped: u64,
+    /// Ring sightings the camera made (one per frame with a ring in it).
+    pub sightings: u64,
+    /// Sightings within 1 m of a known ring (or through the EKF's gate).
+    pub accepted: u64,
+    /// Sightings too far from every known ring: false (a green cable), or the robot lost.
+    pub rejected: u64,
+    /// Corrections made to the pose estimate.
+    pub corrections: u64,
+    /// Mean size of a correction, in position and in heading.
+    pub mean_correction_m: f64,
+    pub mean_correction_rad: f64,
+}
+
 /// What a run did, for people and for scripts. `wall_seconds`, `real_time_factor` and the
 /// schemas' `busy_ms` are the only fields that differ between two runs with the same flags
 /// and seed: they measure this machine, not the run.
@@ -125,6 +143,9 @@ pub struct Summary {
     /// The last return-home phase of the mission, if it had one.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub return_home: Option<ReturnHomeSummary>,
+    /// The landmark schemas (absent when they never ran).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub landmarks: Option<LandmarkSummary>,
 }
 
 impl Summary {

@@ -3,6 +3,7 @@
 //! shared fixtures live in `support`.
 
 mod determinism;
+mod landmarks;
 mod layers;
 mod maps;
 mod support;

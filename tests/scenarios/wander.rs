@@ -2,7 +2,8 @@
 //! the hallways of `hicks`, never stuck for good in the cluttered `lab`, and odometry that
 //! drifts as the paper's did.
 
-use crate::support::{path_length_between, run};
+use crate::support::{options, path_length_between, run, run_with};
+use mage_app::Localize;
 use mage_robot::normalize_angle;
 
 #[test]
@@ -39,7 +40,10 @@ fn odometry_drift_lies_in_the_papers_range() {
     let mut finals = Vec::new();
     let mut signed_heading_drift = Vec::new();
     for seed in seeds {
-        let result = run("hicks", 5, seed);
+        // Odometry alone: the drift itself is measured, with no landmark correcting it.
+        let mut odometry_only = options("hicks", 5 * 60, seed);
+        odometry_only.localize = Localize::Off;
+        let result = run_with(&odometry_only);
         let last = result.trajectory.last().expect("samples");
         finals.push(result.summary.pose_error_m.final_value);
         signed_heading_drift.push(normalize_angle(

@@ -7,6 +7,10 @@ use mage_schema::{GoalRequest, MiddleSymbols, PeriodTable, RouteRequest, Waypoin
 use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
 
+/// How often the `survey` schema runs while the planner surveys: it only keeps the
+/// head in its sweep, so once a second is plenty.
+pub const SURVEY_HEAD_PERIOD_MS: u64 = 1000;
+
 /// How the planner turns modes into period tables.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PlannerConfig {
@@ -39,7 +43,8 @@ impl PlannerConfig {
     ///
     /// - explore: the base table with goalpoint off;
     /// - survey: the motion schemas (wander, stalled, goalpoint) off, `lm` at
-    ///   `survey_landmark_period_ms`, the rest as in the base;
+    ///   `survey_landmark_period_ms`, `survey` (the head's sweep) on, the rest as in the
+    ///   base;
     /// - goto, return-home: wander off, goalpoint on, the rest (boredom escapes included)
     ///   as in the base.
     #[must_use]
@@ -51,12 +56,16 @@ impl PlannerConfig {
             }
         };
         match mode {
-            Mode::Explore => set(names::GOALPOINT, 0),
+            Mode::Explore => {
+                set(names::GOALPOINT, 0);
+                set(names::SURVEY, 0);
+            }
             Mode::Survey => {
                 for name in names::MOTION {
                     set(name, 0);
                 }
                 set(names::LANDMARK, self.survey_landmark_period_ms);
+                set(names::SURVEY, SURVEY_HEAD_PERIOD_MS);
             }
             Mode::Goto(_) | Mode::GotoNode(_) | Mode::ReturnHome => {
                 let base_goalpoint_ms = self.base_periods.period_ms(names::GOALPOINT);
@@ -66,6 +75,7 @@ impl PlannerConfig {
                     self.goalpoint_period_ms
                 };
                 set(names::WANDER, 0);
+                set(names::SURVEY, 0);
                 set(names::GOALPOINT, goalpoint_ms);
             }
         }

@@ -20,6 +20,9 @@ pub mod names {
     pub const DROP_LANDMARK: &str = "droplm";
     /// Pushes the robot toward the current goal point (paper 3.6.2).
     pub const GOALPOINT: &str = "goalpoint";
+    /// Sweeps the camera head from side to side while the robot sits still (the
+    /// planner's survey mode, paper 3.4: "sit still and look for landmarks").
+    pub const SURVEY: &str = "survey";
 
     /// The schemas that post motor biases; the others only gather data.
     pub const MOTION: [&str; 3] = [WANDER, STALLED, GOALPOINT];
@@ -72,6 +75,7 @@ impl PeriodTable {
             (names::LANDMARK, 200),
             (names::DROP_LANDMARK, 2000),
             (names::GOALPOINT, 0),
+            (names::SURVEY, 0),
         ]
         .into_iter()
         .collect()

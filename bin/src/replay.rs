@@ -1,0 +1,850 @@
+//! `mage replay FILE.mcap`: a recording fed back through the middle and top layers.
+//!
+//! No simulator and no driver: a replay task publishes the recorded readings into the
+//! state vector at the instants they were recorded, under paused time, and the same
+//! [`Stack`] as `mage sim` runs over it. Within one instant the recorded readings go out
+//! in one publish, as the driver's did, and the scheduler (which yields once before a
+//! due run) sees them, as it saw the driver's. The measuring side samples the estimate
+//! every second against the recorded truth; the original run's own samples of the
+//! truth tell whether it read the state before or after that instant's publish, so the
+//! replay reads it the same way. A simulator recording replayed with its own settings
+//! gives the same map, topological map and pose errors as the run that made it.
+
+use crate::record::{Links, RunInfo, TruthSample, topics};
+use crate::stack::{Stack, StackError, StackLinks, StackOptions};
+use crate::summary::{ErrorStats, LandmarkSummary, PhaseSummary, Summary, TopoSummary};
+use crate::{Localize, TrajectorySample, VizTarget, WorldChoice};
+use mage_grid::EvidenceGrid;
+use mage_planner::{Mission, MissionError};
+use mage_robot::{
+    Battery, BumperReading, CameraFrame, HeadState, Odometry, Pose2D, RangeReading, RobotProfile,
+    RobotState, RunClock, Stamp,
+};
+use mage_schema::MiddleSymbols;
+use mage_sim::{GroundTruth, World};
+use mage_topo::{TopoConfig, TopoMap};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio::sync::watch;
+use tokio_util::sync::CancellationToken;
+
+/// Ring drops the replay's dispenser holds before it discards them.
+const RING_DROP_QUEUE: usize = 16;
+
+/// The measuring side's sample period (as in `mage sim`).
+const SAMPLE_PERIOD: Duration = Duration::from_secs(1);
+
+/// What `mage replay` takes.
+#[derive(Debug, Clone, Default)]
+pub struct ReplayOptions {
+    pub path: PathBuf,
+    /// Another localization than the recording's.
+    pub localize: Option<Localize>,
+    /// Other period overrides than the recording's.
+    pub periods: Option<String>,
+    /// Another mission than the recording's.
+    pub mission: Option<String>,
+    pub viz: VizTarget,
+}
+
+/// What a replay produced.
+#[derive(Debug)]
+pub struct ReplayResult {
+    pub summary: Summary,
+    /// The file ended early (a run that was killed): replayed up to where it ends.
+    pub truncated: bool,
+    pub grid: Option<EvidenceGrid>,
+    pub topo: Option<TopoMap>,
+    pub info: RunInfo,
+}
+
+/// Why a recording cannot be replayed.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error("{path}: {reason}")]
+    Read { path: PathBuf, reason: String },
+    #[error("{path}: not an MCAP file")]
+    NotMcap { path: PathBuf },
+    #[error("{path}: not a mage recording: no {topic} channel")]
+    Missing { path: PathBuf, topic: &'static str },
+    #[error("{path}: a {topic} message does not decode: {reason}")]
+    Decode {
+        path: PathBuf,
+        topic: String,
+        reason: String,
+    },
+    #[error("--localize {wanted}: {reason}")]
+    Localize { wanted: String, reason: String },
+    #[error("--mission: {0}")]
+    Mission(#[from] MissionError),
+    #[error(transparent)]
+    World(#[from] mage_sim::WorldError),
+    #[error(transparent)]
+    Stack(#[from] StackError),
+    #[error("cannot start the runtime: {0}")]
+    Runtime(#[source] std::io::Error),
+    #[error("a task of the replay panicked: {0}")]
+    TaskPanicked(String),
+    #[error("{0}")]
+    Viz(String),
+}
+
+impl ReplayError {
+    /// True for errors caused by the user's input (exit code 2).
+    #[must_use]
+    pub fn is_bad_input(&self) -> bool {
+        match self {
+            Self::Read { .. }
+            | Self::NotMcap { .. }
+            | Self::Missing { .. }
+            | Self::Decode { .. }
+            | Self::Localize { .. }
+            | Self::Mission(_)
+            | Self::World(_) => true,
+            Self::Stack(error) => error.is_bad_input(),
+            _ => false,
+        }
+    }
+}
+
+/// One reading or fact to publish.
+#[derive(Debug, Clone)]
+enum Update {
+    Sonar(RangeReading),
+    Ir(RangeReading),
+    Bumper(BumperReading),
+    Odometry(Odometry),
+    Battery(Battery),
+    Head(HeadState),
+    Camera(CameraFrame),
+    Links(Links),
+    Truth(GroundTruth),
+}
+
+/// Everything published at one instant.
+#[derive(Debug, Clone)]
+struct Moment {
+    at: Stamp,
+    updates: Vec<Update>,
+}
+
+/// A recording, decoded.
+#[derive(Debug)]
+pub struct Recording {
+    pub info: RunInfo,
+    moments: Vec<Moment>,
+    samples: Vec<TruthSample>,
+    /// The last instant the file holds.
+    pub last_at: Stamp,
+    pub truncated: bool,
+    pub message_count: usize,
+}
+
+impl Recording {
+    /// Reads and decodes `path`.
+    ///
+    /// # Errors
+    /// A file that cannot be read, is not MCAP, or is not a mage recording.
+    pub fn read(path: &std::path::Path) -> Result<Self, ReplayError> {
+        let bytes = std::fs::read(path).map_err(|error| ReplayError::Read {
+            path: path.to_owned(),
+            reason: error.to_string(),
+        })?;
+        Self::decode(path, &bytes)
+    }
+
+    fn decode(path: &std::path::Path, bytes: &[u8]) -> Result<Self, ReplayError> {
+        if !bytes.starts_with(mcap::MAGIC) {
+            return Err(ReplayError::NotMcap {
+                path: path.to_owned(),
+            });
+        }
+        let mut truncated = !bytes.ends_with(mcap::MAGIC) || mcap::read::footer(bytes).is_err();
+        let stream = mcap::MessageStream::new_with_options(
+            bytes,
+            mcap::read::Options::IgnoreEndMagic.into(),
+        )
+        .map_err(|_| ReplayError::NotMcap {
+            path: path.to_owned(),
+        })?;
+        let decode_error = |topic: &str, reason: String| ReplayError::Decode {
+            path: path.to_owned(),
+            topic: topic.to_owned(),
+            reason,
+        };
+        let mut info: Option<RunInfo> = None;
+        let mut messages: Vec<(u64, Update)> = Vec::new();
+        let mut samples = Vec::new();
+        let mut camera_head: Option<HeadState> = None;
+        let mut seen_sonar = false;
+        let mut seen_odometry = false;
+        let mut message_count = 0;
+        let mut last_at = 0u64;
+        for message in stream {
+            let message = match message {
+                Ok(message) => message,
+                Err(error) => {
+                    tracing::debug!(%error, "the recording ends early");
+                    truncated = true;
+                    break;
+                }
+            };
+            message_count += 1;
+            let topic = message.channel.topic.as_str();
+            let at = message.log_time;
+            last_at = last_at.max(at);
+            let data = &message.data;
+            macro_rules! parse {
+                () => {
+                    serde_json::from_slice(data)
+                        .map_err(|error| decode_error(topic, error.to_string()))?
+                };
+            }
+            match topic {
+                topics::RUN => info = Some(parse!()),
+                topics::SONAR => {
+                    seen_sonar = true;
+                    messages.push((at, Update::Sonar(parse!())));
+                }
+                topics::IR => messages.push((at, Update::Ir(parse!()))),
+                topics::BUMPER => messages.push((at, Update::Bumper(parse!()))),
+                topics::ODOMETRY => {
+                    seen_odometry = true;
+                    messages.push((at, Update::Odometry(parse!())));
+                }
+                topics::BATTERY => messages.push((at, Update::Battery(parse!()))),
+                topics::HEAD => messages.push((at, Update::Head(parse!()))),
+                topics::LINK => messages.push((at, Update::Links(parse!()))),
+                topics::TRUTH => messages.push((at, Update::Truth(parse!()))),
+                topics::SAMPLE => samples.push(parse!()),
+                topics::CAMERA_HEAD => camera_head = Some(parse!()),
+                topics::CAMERA_IMAGE => {
+                    let image: RawImage = parse!();
+                    let head = camera_head
+                        .take()
+                        .ok_or_else(|| decode_error(topic, "no /camera/head before it".into()))?;
+                    let pixels = crate::record::base64::decode(&image.data)
+                        .ok_or_else(|| decode_error(topic, "data is not base64".into()))?;
+                    let image = image::RgbImage::from_raw(image.width, image.height, pixels)
+                        .ok_or_else(|| {
+                            decode_error(topic, "data does not fill the image".into())
+                        })?;
+                    messages.push((
+                        at,
+                        Update::Camera(CameraFrame {
+                            image: Arc::new(image),
+                            head,
+                            stamp: head.stamp,
+                        }),
+                    ));
+                }
+                _ => {}
+            }
+        }
+        let missing = |topic| ReplayError::Missing {
+            path: path.to_owned(),
+            topic,
+        };
+        let info = info.ok_or_else(|| missing(topics::RUN))?;
+        if !seen_sonar {
+            return Err(missing(topics::SONAR));
+        }
+        if !seen_odometry {
+            return Err(missing(topics::ODOMETRY));
+        }
+        // The recorder writes in time order; a stable sort keeps the order within an instant.
+        messages.sort_by_key(|(at, _)| *at);
+        let mut moments: Vec<Moment> = Vec::new();
+        for (at, update) in messages {
+            let at = Duration::from_nanos(at);
+            match moments.last_mut() {
+                Some(moment) if moment.at == at => moment.updates.push(update),
+                _ => moments.push(Moment {
+                    at,
+                    updates: vec![update],
+                }),
+            }
+        }
+        Ok(Self {
+            info,
+            moments,
+            samples,
+            last_at: Duration::from_nanos(last_at),
+            truncated,
+            message_count,
+        })
+    }
+
+    /// The recording's localization (`off` if it names none this build knows).
+    #[must_use]
+    pub fn localize(&self) -> Localize {
+        Localize::parse(&self.info.localize).unwrap_or(Localize::Off)
+    }
+}
+
+/// The parts of a `foxglove.RawImage` replay reads.
+#[derive(Debug, serde::Deserialize)]
+struct RawImage {
+    width: u32,
+    height: u32,
+    data: String,
+}
+
+/// Replays `options.path` and summarises it as `mage sim` would.
+///
+/// # Errors
+/// A file that is not a mage recording (see [`ReplayError::is_bad_input`]), bad
+/// overrides, or a failure of the layers.
+pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> {
+    let mut recording = Recording::read(&options.path)?;
+    if recording.truncated {
+        tracing::warn!(
+            "{}: the file ends early (the run was killed?); replaying up to {:.1} s",
+            options.path.display(),
+            recording.last_at.as_secs_f64()
+        );
+    }
+    let recorded = recording.localize();
+    let localize = options.localize.unwrap_or(recorded);
+    if recorded == Localize::Truth && localize != Localize::Truth {
+        return Err(ReplayError::Localize {
+            wanted: localize.to_string(),
+            reason: "this recording's odometry is the simulator's truth; the raw odometry was never recorded".to_owned(),
+        });
+    }
+    if recorded != Localize::Truth && localize == Localize::Truth {
+        substitute_truth_for_odometry(&mut recording)?;
+    }
+    let mission_spec = options
+        .mission
+        .clone()
+        .unwrap_or_else(|| recording.info.mission.clone());
+    let mission = Mission::parse(&mission_spec)?;
+    let periods = options
+        .periods
+        .clone()
+        .or_else(|| recording.info.periods.clone());
+    let world = match &recording.info.world {
+        Some(label) => Some(Arc::new(WorldChoice::parse(label).load()?)),
+        None => None,
+    };
+    let [x_m, y_m, theta_rad] = recording.info.start;
+    let start = Pose2D::new(x_m, y_m, theta_rad);
+    let recorded_end = recording
+        .info
+        .duration_s
+        .map_or(recording.last_at, Duration::from_secs_f64);
+    let duration = if recording.truncated {
+        recorded_end.min(recording.last_at)
+    } else {
+        recorded_end
+    };
+    let profile = RobotProfile::magellan_pro();
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_time()
+        .start_paused(true)
+        .build()
+        .map_err(ReplayError::Runtime)?;
+    #[allow(
+        clippy::disallowed_methods,
+        reason = "wall time is measured, not used: it feeds only wall_seconds"
+    )]
+    let wall_start = std::time::Instant::now();
+    let setup = Setup {
+        mission,
+        periods,
+        start,
+        duration,
+        viz: options.viz.clone(),
+        world: world.clone(),
+        grid: recording.info.grid,
+        localize,
+    };
+    let (trajectory, mut report, truth) = runtime.block_on(drive(&profile, setup, &recording))?;
+    let wall_seconds = wall_start.elapsed().as_secs_f64();
+    let landmarks = report
+        .middle
+        .blackboard
+        .products
+        .remove::<mage_landmark::LandmarkStats>()
+        .map(|stats| LandmarkSummary {
+            dropped: stats.dropped,
+            sightings: stats.sightings,
+            accepted: stats.accepted,
+            rejected: stats.rejected,
+            corrections: stats.corrections,
+            mean_correction_m: stats.mean_correction_m(),
+            mean_correction_rad: stats.mean_correction_rad(),
+        });
+    let grid = report.middle.blackboard.products.remove::<EvidenceGrid>();
+    let topo_map = report.middle.blackboard.products.remove::<TopoMap>();
+    let map = match (&grid, &world) {
+        (Some(grid), Some(world)) => crate::sim_run::map_summary(grid, world, start),
+        _ => None,
+    };
+    let topo = topo_map.as_ref().map(|topo| TopoSummary {
+        nodes: topo.node_count(),
+        edges: topo.edge_count(),
+        connected: topo.is_connected(),
+    });
+    let return_home = crate::sim_run::return_home_summary(&report.phases, &trajectory, start);
+    let position_errors: Vec<f64> = trajectory
+        .iter()
+        .map(|sample| sample.estimate.distance_to(&sample.truth))
+        .collect();
+    let heading_errors: Vec<f64> = trajectory
+        .iter()
+        .map(|sample| sample.truth.heading_difference(&sample.estimate).abs())
+        .collect();
+    let sim_seconds = duration.as_secs_f64();
+    let summary = Summary {
+        world: recording
+            .info
+            .world
+            .clone()
+            .unwrap_or_else(|| "robot".to_owned()),
+        seed: recording.info.seed,
+        start: recording.info.start,
+        sim_seconds,
+        wall_seconds,
+        real_time_factor: if wall_seconds > 0.0 {
+            sim_seconds / wall_seconds
+        } else {
+            f64::INFINITY
+        },
+        distance_m: truth.map_or(0.0, |truth| truth.distance_m),
+        contacts: truth.map_or(0, |truth| truth.contacts),
+        pose_error_m: ErrorStats::of(&position_errors),
+        heading_error_rad: ErrorStats::of(&heading_errors),
+        schemas: crate::sim_run::schema_summaries(&report.middle),
+        stuck_escapes: report.middle.stats.stuck_escapes,
+        mission: report
+            .phases
+            .into_iter()
+            .map(|phase| PhaseSummary {
+                mode: phase.mode,
+                started_s: phase.started_s,
+                ended_s: phase.ended_s,
+                outcome: phase.outcome,
+            })
+            .collect(),
+        map,
+        topo,
+        return_home,
+        landmarks,
+    };
+    Ok(ReplayResult {
+        summary,
+        truncated: recording.truncated,
+        grid,
+        topo: topo_map,
+        info: recording.info,
+    })
+}
+
+/// `--localize truth` on a recording made without it: the odometry becomes the true pose
+/// relative to the start, as the simulator's perfect odometry is.
+fn substitute_truth_for_odometry(recording: &mut Recording) -> Result<(), ReplayError> {
+    let [x_m, y_m, theta_rad] = recording.info.start;
+    let start = Pose2D::new(x_m, y_m, theta_rad);
+    let mut truth: Option<GroundTruth> = None;
+    for moment in &mut recording.moments {
+        if let Some(now) = moment.updates.iter().rev().find_map(|update| match update {
+            Update::Truth(truth) => Some(*truth),
+            _ => None,
+        }) {
+            truth = Some(now);
+        }
+        for update in &mut moment.updates {
+            if let Update::Odometry(odometry) = update {
+                let Some(truth) = truth else {
+                    return Err(ReplayError::Localize {
+                        wanted: "truth".to_owned(),
+                        reason: format!("the recording has no {} channel", topics::TRUTH),
+                    });
+                };
+                odometry.pose_in_odom = start.relative(&truth.pose);
+            }
+        }
+    }
+    Ok(())
+}
+
+struct Setup {
+    mission: Mission,
+    periods: Option<String>,
+    start: Pose2D,
+    duration: Duration,
+    #[cfg_attr(not(feature = "rerun"), allow(dead_code))]
+    viz: VizTarget,
+    #[cfg_attr(not(feature = "rerun"), allow(dead_code))]
+    world: Option<Arc<World>>,
+    grid: mage_grid::GridConfig,
+    localize: Localize,
+}
+
+fn joined<T>(result: Result<T, tokio::task::JoinError>) -> Result<T, ReplayError> {
+    result.map_err(|error| ReplayError::TaskPanicked(error.to_string()))
+}
+
+async fn drive(
+    profile: &RobotProfile,
+    setup: Setup,
+    recording: &Recording,
+) -> Result<
+    (
+        Vec<TrajectorySample>,
+        crate::stack::StackReport,
+        Option<GroundTruth>,
+    ),
+    ReplayError,
+> {
+    let clock = RunClock::start();
+    let shutdown = CancellationToken::new();
+    let (state_tx, state_rx) = watch::channel(RobotState::for_profile(profile));
+    // The reactive layer still decides; nothing carries its commands out.
+    let (command_tx, _command_rx) = watch::channel(None);
+    let (truth_tx, truth_rx) = watch::channel(GroundTruth {
+        pose: setup.start,
+        ..GroundTruth::default()
+    });
+
+    let mut stack_options = StackOptions::new(setup.mission, setup.start);
+    stack_options.periods = setup.periods;
+    stack_options.grid = setup.grid;
+    stack_options.topo = TopoConfig {
+        corridor_width_m: crate::stack::corridor_width_m(profile),
+        ..TopoConfig::default()
+    };
+    // The landmark schemas as in `mage sim`: the head and the dispenser they command are
+    // the recording's, so their commands go nowhere (the head's moves and the rings'
+    // sightings are in the recorded frames).
+    let (head_command_tx, _head_command_rx) = watch::channel(None);
+    let (drops_tx, mut drops_rx) = tokio::sync::mpsc::channel(RING_DROP_QUEUE);
+    let dispenser = tokio::spawn(async move { while drops_rx.recv().await.is_some() {} });
+    stack_options.extra_schemas =
+        crate::stack::landmark_schemas(setup.localize, Some(head_command_tx), Some(drops_tx));
+    #[cfg(feature = "rerun")]
+    let maps_seen = if setup.viz == VizTarget::None {
+        None
+    } else {
+        let (observer, receiver) = crate::stack::map_snapshots(crate::viz::MAP_LOG_PERIOD);
+        stack_options.observers.push(observer);
+        Some(receiver)
+    };
+    let stack = Stack::spawn(
+        profile,
+        stack_options,
+        StackLinks {
+            state: state_rx.clone(),
+            commands: command_tx,
+            clock,
+            shutdown: shutdown.clone(),
+        },
+    )?;
+    let player = tokio::spawn(play(
+        recording.moments.clone(),
+        recording.samples.clone(),
+        state_tx,
+        truth_tx,
+        stack.symbols.clone(),
+        clock,
+        setup.duration,
+    ));
+
+    #[cfg(feature = "rerun")]
+    let viz = {
+        let world = match &setup.world {
+            Some(world) => Arc::clone(world),
+            None => Arc::new(blank_world().map_err(|error| ReplayError::Viz(error.to_string()))?),
+        };
+        crate::viz::Viz::open(&setup.viz, &world, profile)
+            .map_err(|error| ReplayError::Viz(error.to_string()))?
+            .map(|viz| {
+                tokio::spawn(viz.run(
+                    crate::viz::Sources {
+                        state: state_rx.clone(),
+                        truth: truth_rx.clone(),
+                        symbols: stack.symbols.clone(),
+                        mode: stack.mode.clone(),
+                        periods: stack.periods.clone(),
+                        schema_stats: stack.schema_stats.clone(),
+                        maps: maps_seen,
+                    },
+                    clock,
+                    shutdown.clone(),
+                ))
+            })
+    };
+
+    let trajectory = joined(player.await)?;
+    shutdown.cancel();
+    let layers = stack.join().await?;
+    dispenser.abort();
+    #[cfg(feature = "rerun")]
+    if let Some(viz) = viz {
+        joined(viz.await)?;
+    }
+    let has_truth = recording
+        .moments
+        .iter()
+        .any(|moment| moment.updates.iter().any(|u| matches!(u, Update::Truth(_))));
+    let truth = has_truth.then(|| *truth_rx.borrow());
+    Ok((trajectory, layers, truth))
+}
+
+/// The replay driver and the measuring side in one task: it publishes each moment at its
+/// instant and takes a sample every second, before or after that instant's publish as
+/// the original run's measuring side did.
+async fn play(
+    moments: Vec<Moment>,
+    samples: Vec<TruthSample>,
+    state: watch::Sender<RobotState>,
+    truth: watch::Sender<GroundTruth>,
+    symbols: watch::Receiver<MiddleSymbols>,
+    clock: RunClock,
+    duration: Duration,
+) -> Vec<TrajectorySample> {
+    let mut trajectory = Vec::with_capacity(duration.as_secs() as usize + 1);
+    let mut moments = moments.into_iter().peekable();
+    let mut recorded_samples = samples.into_iter().peekable();
+    let mut next_sample = SAMPLE_PERIOD;
+    loop {
+        let next_moment = moments.peek().map(|moment| moment.at);
+        let at = next_moment.map_or(next_sample, |moment| moment.min(next_sample));
+        if at > duration {
+            break;
+        }
+        tokio::time::sleep_until(clock.instant_of(at)).await;
+        let sampling = at == next_sample;
+        let publishing = next_moment == Some(at);
+        // The original sample: its truth is the truth before or after this publish.
+        let original = if sampling {
+            while recorded_samples
+                .peek()
+                .is_some_and(|sample| Duration::from_secs_f64(sample.sim_seconds) < at)
+            {
+                recorded_samples.next();
+            }
+            recorded_samples.next_if(|sample| Duration::from_secs_f64(sample.sim_seconds) == at)
+        } else {
+            None
+        };
+        let truth_before = *truth.borrow();
+        let moment = if publishing { moments.next() } else { None };
+        let truth_after = moment
+            .as_ref()
+            .and_then(|moment| {
+                moment.updates.iter().rev().find_map(|update| match update {
+                    Update::Truth(truth) => Some(*truth),
+                    _ => None,
+                })
+            })
+            .unwrap_or(truth_before);
+        let sample_first = original.is_some_and(|sample| {
+            sample.truth == truth_before.pose && sample.truth != truth_after.pose
+        });
+        let take_sample = |trajectory: &mut Vec<TrajectorySample>| {
+            let odometry = state.borrow().odometry;
+            let map_from_odom = symbols.borrow().map_from_odom;
+            let estimate = odometry.map_or(map_from_odom, |odometry| {
+                map_from_odom.compose(&odometry.pose_in_odom)
+            });
+            trajectory.push(TrajectorySample {
+                sim_seconds: at.as_secs_f64(),
+                truth: original.map_or(truth.borrow().pose, |sample| sample.truth),
+                estimate,
+            });
+        };
+        if sampling && sample_first {
+            take_sample(&mut trajectory);
+        }
+        if let Some(moment) = moment {
+            publish(&state, &truth, &moment);
+        }
+        if sampling && !sample_first {
+            take_sample(&mut trajectory);
+        }
+        if sampling {
+            if at >= duration {
+                break;
+            }
+            next_sample += SAMPLE_PERIOD;
+        }
+    }
+    trajectory
+}
+
+/// One instant's readings in one publish, as a driver sends them.
+fn publish(state: &watch::Sender<RobotState>, truth: &watch::Sender<GroundTruth>, moment: &Moment) {
+    let mut new_truth = None;
+    state.send_modify(|state| {
+        let mut published = false;
+        for update in &moment.updates {
+            match update {
+                Update::Sonar(reading) => state.set_sonar(*reading),
+                Update::Ir(reading) => state.set_ir(*reading),
+                Update::Bumper(reading) => state.set_bumper(*reading),
+                Update::Odometry(odometry) => {
+                    state.odometry = Some(*odometry);
+                    state.updated_at = state.updated_at.max(odometry.stamp);
+                }
+                Update::Battery(battery) => state.battery = Some(*battery),
+                Update::Head(head) => state.head = Some(*head),
+                Update::Camera(frame) => state.camera = Some(frame.clone()),
+                Update::Links(links) => {
+                    let frames_ok = state.base_link.frames_ok;
+                    state.base_link = links.base;
+                    state.base_link.frames_ok = frames_ok;
+                    state.head_link = links.head;
+                }
+                Update::Truth(truth) => {
+                    new_truth = Some(*truth);
+                    continue;
+                }
+            }
+            published = true;
+        }
+        if published {
+            state.base_link.frames_ok += 1;
+        }
+    });
+    if let Some(new_truth) = new_truth {
+        truth.send_replace(new_truth);
+    }
+}
+
+/// A 40 m square of free floor around the origin, for a viewer of a robot recording.
+#[cfg(feature = "rerun")]
+fn blank_world() -> Result<World, mage_sim::WorldError> {
+    const CELLS: usize = 400;
+    World::from_cells(
+        "blank",
+        0.1,
+        Pose2D::new(-20.0, -20.0, 0.0),
+        CELLS,
+        CELLS,
+        vec![mage_sim::Cell::Free; CELLS * CELLS],
+        Some(Pose2D::identity()),
+    )
+}
+
+/// `mage replay`'s flags.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ReplayArgs {
+    /// A recording made with `mage sim --mcap` or `mage robot --mcap`.
+    #[arg(value_name = "FILE.mcap")]
+    pub file: PathBuf,
+    /// Also write summary.json here.
+    #[arg(long, value_name = "PATH")]
+    pub summary_json: Option<PathBuf>,
+    /// Save a Rerun recording of the replay to this .rrd file.
+    #[arg(long, value_name = "PATH", conflicts_with = "connect")]
+    pub rrd: Option<PathBuf>,
+    /// Stream the replay to a running Rerun viewer (default rerun+http://127.0.0.1:9876/proxy).
+    #[arg(long, value_name = "URL", num_args = 0..=1, default_missing_value = "")]
+    pub connect: Option<String>,
+    /// Localize otherwise than the recorded run: `off` or `truth` (default: as recorded).
+    #[arg(long, value_name = "MODE", value_parser = parse_localize)]
+    pub localize: Option<Localize>,
+    /// Override schema periods in milliseconds (default: as recorded), e.g. `stalled=0`.
+    #[arg(long, value_name = "NAME=MS,...", allow_hyphen_values = true)]
+    pub periods: Option<String>,
+    /// Another mission than the recorded one.
+    #[arg(long, value_name = "SPEC")]
+    pub mission: Option<String>,
+}
+
+fn parse_localize(text: &str) -> Result<Localize, String> {
+    Localize::parse(text).map_err(|error| error.to_string())
+}
+
+/// `mage replay`: exit code 2 for a file that cannot be replayed or a bad override.
+///
+/// # Errors
+/// The exit code and the error to print.
+pub fn main(args: &ReplayArgs) -> Result<(), (u8, anyhow::Error)> {
+    let options = ReplayOptions {
+        path: args.file.clone(),
+        localize: args.localize,
+        periods: args.periods.clone(),
+        mission: args.mission.clone(),
+        viz: match (&args.rrd, &args.connect) {
+            (Some(path), _) => VizTarget::Save(path.clone()),
+            (None, Some(url)) if url.is_empty() => VizTarget::Connect(None),
+            (None, Some(url)) => VizTarget::Connect(Some(url.clone())),
+            (None, None) => VizTarget::None,
+        },
+    };
+    let result = run_replay(&options).map_err(|error| {
+        let code = if error.is_bad_input() { 2 } else { 1 };
+        (code, anyhow::anyhow!("{error}"))
+    })?;
+    if result.truncated {
+        eprintln!(
+            "warning: {} ends early; replayed its first {:.1} s",
+            args.file.display(),
+            result.summary.sim_seconds
+        );
+    }
+    if let Some(path) = &args.summary_json {
+        crate::output::write_summary(path, &result.summary)
+            .map_err(|error| (1, anyhow::anyhow!("writing --summary-json: {error}")))?;
+    }
+    let summary = &result.summary;
+    println!(
+        "mage replay: {} ({} recording, seed {}) for {:.0} s in {:.2} wall s, {:.0}x real time",
+        summary.world,
+        result.info.source,
+        summary.seed,
+        summary.sim_seconds,
+        summary.wall_seconds,
+        summary.real_time_factor
+    );
+    println!(
+        "  pose error final {:.2} m (rms {:.2}, max {:.2})",
+        summary.pose_error_m.final_value, summary.pose_error_m.rms, summary.pose_error_m.max
+    );
+    if let Some(map) = &summary.map {
+        println!(
+            "  map: coverage {:.2}, wall precision {:.2}, recall {:.2}, log loss {:.2} bits",
+            map.coverage, map.wall_precision, map.wall_recall, map.log_loss_bits
+        );
+    }
+    if let Some(topo) = &summary.topo {
+        println!(
+            "  topological map: {} nodes, {} edges",
+            topo.nodes, topo.edges
+        );
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_file_that_is_not_mcap_is_refused() {
+        let error = Recording::decode(std::path::Path::new("x.mcap"), b"hello world")
+            .expect_err("not MCAP");
+        assert!(matches!(error, ReplayError::NotMcap { .. }));
+        assert!(error.is_bad_input());
+    }
+
+    #[test]
+    fn an_mcap_file_without_the_run_channel_is_refused() {
+        let mut bytes = Vec::new();
+        {
+            let mut writer = mcap::Writer::new(std::io::Cursor::new(&mut bytes)).expect("writer");
+            writer.finish().expect("finish");
+        }
+        let error =
+            Recording::decode(std::path::Path::new("x.mcap"), &bytes).expect_err("no channels");
+        assert!(
+            matches!(error, ReplayError::Missing { topic, .. } if topic == topics::RUN),
+            "{error}"
+        );
+    }
+}
