@@ -29,6 +29,7 @@
 pub mod bench;
 mod bench_rflex;
 pub mod emulate;
+pub mod experiment;
 pub mod output;
 pub mod record;
 pub mod replay;

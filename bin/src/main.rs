@@ -33,6 +33,8 @@ enum Command {
     Emulate(Box<mage_app::emulate::EmulateArgs>),
     /// Feed a `--mcap` recording back through the middle and top layers and summarise it.
     Replay(Box<mage_app::replay::ReplayArgs>),
+    /// Reproduce one of the paper's experiments in the simulator (`kalman`: section 4).
+    Experiment(Box<mage_app::experiment::ExperimentArgs>),
     /// List the worlds built into the binary.
     Worlds,
     /// Measure the hot paths and print the figures.
@@ -160,6 +162,9 @@ fn main() -> ExitCode {
         }
         Some(Command::Replay(args)) => {
             mage_app::replay::main(&args).map_err(|(code, error)| Failure { code, error })
+        }
+        Some(Command::Experiment(args)) => {
+            mage_app::experiment::main(&args).map_err(|(code, error)| Failure { code, error })
         }
         Some(Command::Worlds) => {
             for (name, description) in mage_sim::World::builtin_names() {

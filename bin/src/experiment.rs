@@ -1,0 +1,1282 @@
+//! `mage experiment kalman`: the paper's section 4 reproduced in the simulator.
+//!
+//! Per world and seed it runs the paper's gain settings (K = 0; constant 0.3/0.1,
+//! 0.3/0.3, 0.5/0.3, 0.5/0.5; K rising 0.3→0.7 and falling 0.4→0.1 with the ring's
+//! distance) and ours (`peraxis`, `growing`, `ekf`), all on the same physical path: the
+//! wander never reads the estimate, so with one seed the robot drives the same floor in
+//! every setting and only the estimate (and the map built from it) differs.
+//!
+//! It writes, in the output folder:
+//! - `table.csv`, `table.md`: per setting (over all runs, and per world) the pose error
+//!   rms and max, the heading error rms, the map's wall precision and recall and the
+//!   number of corrections, as mean ± standard deviation over the runs; `table.md` also
+//!   has the mean correction by sighting number (the paper's Figure 29 in numbers);
+//! - the paper's figures as PNG: `fig11-odometry-error.png`,
+//!   `fig27-correction-vs-time.png`, `fig28-heading-correction.png`,
+//!   `fig29-correction-per-sighting.png`, and the map of each setting in `maps/` (seed 1
+//!   of `hicks`, or of the first world) with all of them side by side in `maps.png`
+//!   (Figures 19–26); also `pose-error.png`, the mean pose error over time per setting.
+//!
+//! The figures are drawn with `plotters` on its bitmap backend, with a font embedded in
+//! the binary: nothing on the machine is needed.
+
+use crate::sim_run::{Localize, RunError, SimRunOptions, WorldChoice, run_sim};
+use crate::summary::Summary;
+use clap::{Args, Subcommand};
+use mage_grid::EvidenceGrid;
+use mage_landmark::CorrectionEvent;
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use std::fmt::Write as _;
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// `mage experiment`: reproductions of the paper's experiments.
+#[derive(Debug, Args)]
+pub struct ExperimentArgs {
+    #[command(subcommand)]
+    pub experiment: Experiment,
+}
+
+/// Which experiment.
+#[derive(Debug, Subcommand)]
+pub enum Experiment {
+    /// The paper's section 4: the Kalman gain settings compared, with its figures.
+    Kalman(KalmanArgs),
+}
+
+/// The flags of `mage experiment kalman`.
+#[derive(Debug, Args, Clone)]
+pub struct KalmanArgs {
+    /// Folder for the tables and figures (default: runs/experiment-<UTC time>).
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Seeds per world and setting (seeds 1..=N).
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u64).range(1..))]
+    pub seeds: u64,
+    /// Simulated minutes per run.
+    #[arg(long, default_value_t = 20.0, value_parser = parse_positive_minutes, allow_hyphen_values = true)]
+    pub minutes: f64,
+    /// The worlds, comma-separated (built-in names or map_server YAML files).
+    #[arg(long, default_value = "hicks,lab", value_name = "A,B", value_parser = parse_worlds)]
+    pub worlds: WorldList,
+}
+
+/// The `--worlds` list.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct WorldList(pub Vec<WorldChoice>);
+
+fn parse_worlds(text: &str) -> Result<WorldList, String> {
+    let names: Vec<&str> = text.split(',').map(str::trim).collect();
+    if names.iter().any(|name| name.is_empty()) {
+        return Err(format!(
+            "expected world names separated by commas, got `{text}`"
+        ));
+    }
+    Ok(WorldList(
+        names.into_iter().map(WorldChoice::parse).collect(),
+    ))
+}
+
+fn parse_positive_minutes(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(minutes) if minutes.is_finite() && minutes > 0.0 => Ok(minutes),
+        _ => Err(format!(
+            "expected a positive number of minutes, got `{text}`"
+        )),
+    }
+}
+
+/// One gain setting of the experiment.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Setting {
+    /// How the paper (or we) call it.
+    pub label: &'static str,
+    pub localize: Localize,
+    /// The paper's figure of its map after three passes, if the paper ran it.
+    pub paper_figure: Option<u32>,
+}
+
+impl Setting {
+    /// The `--localize` spelling, e.g. `const:0.3,0.1`.
+    #[must_use]
+    pub fn name(&self) -> String {
+        self.localize.to_string()
+    }
+
+    /// A file-name-safe form of the name, e.g. `const-0.3-0.1`.
+    #[must_use]
+    pub fn slug(&self) -> String {
+        self.name().replace("..", "-").replace([':', ','], "-")
+    }
+}
+
+/// The settings, in the paper's order (Figures 20–26), then ours.
+#[must_use]
+pub fn kalman_settings() -> Vec<Setting> {
+    let constant = |position, heading| Localize::Constant { position, heading };
+    vec![
+        Setting {
+            label: "K = 0 (odometry alone)",
+            localize: Localize::Off,
+            paper_figure: Some(20),
+        },
+        Setting {
+            label: "Kxy 0.3, Kθ 0.1",
+            localize: constant(0.3, 0.1),
+            paper_figure: Some(21),
+        },
+        Setting {
+            label: "Kxy 0.3, Kθ 0.3",
+            localize: constant(0.3, 0.3),
+            paper_figure: Some(22),
+        },
+        Setting {
+            label: "Kxy 0.5, Kθ 0.3",
+            localize: constant(0.5, 0.3),
+            paper_figure: Some(23),
+        },
+        Setting {
+            label: "Kxy 0.5, Kθ 0.5",
+            localize: constant(0.5, 0.5),
+            paper_figure: Some(24),
+        },
+        Setting {
+            label: "K rising 0.3→0.7 with distance",
+            localize: Localize::Distance {
+                near: 0.3,
+                far: 0.7,
+            },
+            paper_figure: Some(25),
+        },
+        Setting {
+            label: "K falling 0.4→0.1 with distance",
+            localize: Localize::Distance {
+                near: 0.4,
+                far: 0.1,
+            },
+            paper_figure: Some(26),
+        },
+        Setting {
+            label: "ours: per-axis K",
+            localize: Localize::PerAxis,
+            paper_figure: None,
+        },
+        Setting {
+            label: "ours: growing P, K = P/(P+R)",
+            localize: Localize::Growing,
+            paper_figure: None,
+        },
+        Setting {
+            label: "ours: full EKF",
+            localize: Localize::Ekf,
+            paper_figure: None,
+        },
+    ]
+}
+
+/// The setting whose corrections Figures 27–29 show: the falling gain, as the paper's
+/// Figure 28 says of its own data.
+const FIGURE_SETTING: Localize = Localize::Distance {
+    near: 0.4,
+    far: 0.1,
+};
+
+/// The settings whose mean correction per sighting Figure 29 draws as lines.
+const FIGURE_29_LINES: [Localize; 4] = [
+    Localize::Constant {
+        position: 0.3,
+        heading: 0.1,
+    },
+    FIGURE_SETTING,
+    Localize::Growing,
+    Localize::Ekf,
+];
+
+/// What decides an experiment.
+#[derive(Debug, Clone)]
+pub struct KalmanPlan {
+    pub worlds: Vec<WorldChoice>,
+    /// Seeds 1..=seeds.
+    pub seeds: u64,
+    pub duration: Duration,
+    pub settings: Vec<Setting>,
+}
+
+/// One run's measurements, kept for the tables and figures.
+#[derive(Debug, Clone)]
+pub struct RunRecord {
+    pub world: String,
+    pub seed: u64,
+    /// Index into [`KalmanPlan::settings`].
+    pub setting: usize,
+    pub summary: Summary,
+    /// Every simulated second: the time, the position error and the signed heading error
+    /// (estimate − truth).
+    pub errors: Vec<ErrorSample>,
+    pub corrections: Vec<CorrectionEvent>,
+}
+
+/// The estimate's error at one moment.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ErrorSample {
+    pub sim_seconds: f64,
+    pub position_m: f64,
+    pub heading_rad: f64,
+}
+
+/// All runs of an experiment, and the maps of the first seed in the map world.
+#[derive(Debug, Clone)]
+pub struct KalmanResults {
+    pub plan: KalmanPlan,
+    pub runs: Vec<RunRecord>,
+    /// The world whose maps are kept (`hicks` if it ran, else the first).
+    pub map_world: String,
+    /// Per setting index, the grid of seed 1 in the map world.
+    pub maps: Vec<(usize, EvidenceGrid)>,
+}
+
+/// Why an experiment failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ExperimentError {
+    #[error("{world} seed {seed} {setting}: {source}")]
+    Run {
+        world: String,
+        seed: u64,
+        setting: String,
+        #[source]
+        source: Box<RunError>,
+    },
+    #[error(transparent)]
+    World(#[from] mage_sim::WorldError),
+    #[error("cannot write {path}: {reason}")]
+    Write { path: PathBuf, reason: String },
+    #[error("the embedded font does not load")]
+    Font,
+}
+
+impl ExperimentError {
+    /// True for errors caused by the user's input (exit code 2).
+    #[must_use]
+    pub fn is_bad_input(&self) -> bool {
+        match self {
+            Self::World(_) => true,
+            Self::Run { source, .. } => source.is_bad_input(),
+            Self::Write { .. } | Self::Font => false,
+        }
+    }
+}
+
+fn write_failed(path: &Path, reason: impl std::fmt::Display) -> ExperimentError {
+    ExperimentError::Write {
+        path: path.to_path_buf(),
+        reason: reason.to_string(),
+    }
+}
+
+/// Runs every world × seed × setting, one after another on this thread.
+///
+/// # Errors
+/// A world that does not load (checked before anything runs), or a run that fails.
+pub fn run_kalman(plan: &KalmanPlan, progress: bool) -> Result<KalmanResults, ExperimentError> {
+    for world in &plan.worlds {
+        world.load()?;
+    }
+    let map_world = plan
+        .worlds
+        .iter()
+        .map(WorldChoice::label)
+        .find(|label| label == "hicks")
+        .or_else(|| plan.worlds.first().map(WorldChoice::label))
+        .unwrap_or_default();
+    let total = plan.worlds.len() as u64 * plan.seeds * plan.settings.len() as u64;
+    let bar = if progress {
+        let bar = indicatif::ProgressBar::new(total);
+        if let Ok(style) = indicatif::ProgressStyle::with_template(
+            "{spinner} run {pos}/{len} [{bar:40}] eta {eta}  {msg}",
+        ) {
+            bar.set_style(style.progress_chars("=> "));
+        }
+        bar
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    let mut runs = Vec::new();
+    let mut maps = Vec::new();
+    for world in &plan.worlds {
+        for seed in 1..=plan.seeds {
+            for (index, setting) in plan.settings.iter().enumerate() {
+                bar.set_message(format!("{} seed {seed} {}", world.label(), setting.name()));
+                let mut options = SimRunOptions::new(world.clone());
+                options.seed = seed;
+                options.duration = plan.duration;
+                options.localize = setting.localize;
+                let result = run_sim(&options).map_err(|source| ExperimentError::Run {
+                    world: world.label(),
+                    seed,
+                    setting: setting.name(),
+                    source: Box::new(source),
+                })?;
+                let errors = result
+                    .trajectory
+                    .iter()
+                    .map(|sample| ErrorSample {
+                        sim_seconds: sample.sim_seconds,
+                        position_m: sample.truth.distance_to(&sample.estimate),
+                        heading_rad: sample.truth.heading_difference(&sample.estimate),
+                    })
+                    .collect();
+                let corrections = result
+                    .landmark_stats
+                    .map(|stats| stats.correction_log)
+                    .unwrap_or_default();
+                if seed == 1
+                    && world.label() == map_world
+                    && let Some(grid) = result.grid
+                {
+                    maps.push((index, grid));
+                }
+                runs.push(RunRecord {
+                    world: world.label(),
+                    seed,
+                    setting: index,
+                    summary: result.summary,
+                    errors,
+                    corrections,
+                });
+                bar.inc(1);
+            }
+        }
+    }
+    bar.finish_and_clear();
+    Ok(KalmanResults {
+        plan: plan.clone(),
+        runs,
+        map_world,
+        maps,
+    })
+}
+
+/// Mean and standard deviation over runs (NaN for no values).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Spread {
+    pub mean: f64,
+    pub sd: f64,
+}
+
+impl Spread {
+    fn of(values: &[f64]) -> Self {
+        if values.is_empty() {
+            return Self {
+                mean: f64::NAN,
+                sd: f64::NAN,
+            };
+        }
+        let count = values.len() as f64;
+        let mean = values.iter().sum::<f64>() / count;
+        let variance = values
+            .iter()
+            .map(|value| (value - mean).powi(2))
+            .sum::<f64>()
+            / count;
+        Self {
+            mean,
+            sd: variance.sqrt(),
+        }
+    }
+
+    fn markdown(self, decimals: usize) -> String {
+        if self.mean.is_nan() {
+            "–".to_owned()
+        } else {
+            format!("{:.*} ± {:.*}", decimals, self.mean, decimals, self.sd)
+        }
+    }
+}
+
+/// One row of `table.csv`: a setting over the runs of one world, or of all (`all`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct TableRow {
+    pub setting: usize,
+    pub world: String,
+    pub runs: usize,
+    pub pose_rms_m: Spread,
+    pub pose_max_m: Spread,
+    pub heading_rms_rad: Spread,
+    pub wall_precision: Spread,
+    pub wall_recall: Spread,
+    pub corrections: Spread,
+}
+
+/// The rows: per setting over all worlds (only when there are several), then per world.
+#[must_use]
+pub fn table_rows(results: &KalmanResults) -> Vec<TableRow> {
+    let worlds: Vec<String> = results.plan.worlds.iter().map(WorldChoice::label).collect();
+    let mut groups: Vec<Option<&str>> = Vec::new();
+    if worlds.len() > 1 {
+        groups.push(None);
+    }
+    groups.extend(worlds.iter().map(|world| Some(world.as_str())));
+    let mut rows = Vec::new();
+    for group in groups {
+        for setting in 0..results.plan.settings.len() {
+            let runs: Vec<&RunRecord> = results
+                .runs
+                .iter()
+                .filter(|run| {
+                    run.setting == setting && group.is_none_or(|world| run.world == world)
+                })
+                .collect();
+            let spread = |value: &dyn Fn(&Summary) -> Option<f64>| {
+                Spread::of(
+                    &runs
+                        .iter()
+                        .filter_map(|run| value(&run.summary))
+                        .collect::<Vec<_>>(),
+                )
+            };
+            rows.push(TableRow {
+                setting,
+                world: group.unwrap_or("all").to_owned(),
+                runs: runs.len(),
+                pose_rms_m: spread(&|summary| Some(summary.pose_error_m.rms)),
+                pose_max_m: spread(&|summary| Some(summary.pose_error_m.max)),
+                heading_rms_rad: spread(&|summary| Some(summary.heading_error_rad.rms)),
+                wall_precision: spread(&|summary| summary.map.map(|map| map.wall_precision)),
+                wall_recall: spread(&|summary| summary.map.map(|map| map.wall_recall)),
+                corrections: spread(&|summary| {
+                    Some(
+                        summary
+                            .landmarks
+                            .map_or(0.0, |landmarks| landmarks.corrections as f64),
+                    )
+                }),
+            });
+        }
+    }
+    rows
+}
+
+/// `table.csv`: one line per row of [`table_rows`].
+#[must_use]
+pub fn table_csv(results: &KalmanResults, rows: &[TableRow]) -> String {
+    let mut text = String::from(
+        "setting,localize,paper_figure,world,runs,pose_rms_m,pose_rms_sd_m,pose_max_m,pose_max_sd_m,\
+         heading_rms_rad,heading_rms_sd_rad,wall_precision,wall_precision_sd,wall_recall,wall_recall_sd,\
+         corrections,corrections_sd\n",
+    );
+    for row in rows {
+        let setting = &results.plan.settings[row.setting];
+        let _ = write!(
+            text,
+            "\"{}\",{},{},{},{}",
+            setting.label,
+            setting.name().replace(',', ";"),
+            setting
+                .paper_figure
+                .map_or(String::new(), |figure| figure.to_string()),
+            row.world,
+            row.runs
+        );
+        for spread in [
+            row.pose_rms_m,
+            row.pose_max_m,
+            row.heading_rms_rad,
+            row.wall_precision,
+            row.wall_recall,
+            row.corrections,
+        ] {
+            let _ = write!(text, ",{:.4},{:.4}", spread.mean, spread.sd);
+        }
+        text.push('\n');
+    }
+    text
+}
+
+/// The sighting-number buckets of the correction table: first, second, ... sightings.
+const SIGHTING_BUCKETS: [(u32, u32, &str); 6] = [
+    (0, 0, "1st"),
+    (1, 1, "2nd"),
+    (2, 2, "3rd"),
+    (3, 4, "4th–5th"),
+    (5, 9, "6th–10th"),
+    (10, u32::MAX, "11th+"),
+];
+
+/// `table.md`: the table for people, and the mean correction by sighting number.
+#[must_use]
+pub fn table_markdown(results: &KalmanResults, rows: &[TableRow]) -> String {
+    let plan = &results.plan;
+    let worlds: Vec<String> = plan.worlds.iter().map(WorldChoice::label).collect();
+    let mut text = format!(
+        "# The paper's experiment (section 4): Kalman gain settings\n\n\
+         Worlds {}, seeds 1..={}, {:.0} simulated minutes per run, explore mission. \
+         Each cell: mean ± standard deviation over the runs. Pose error: the estimate's \
+         distance from the truth, sampled every second; wall precision and recall: the \
+         evidence grid against the true walls (10 cm tolerance); corrections: per run.\n",
+        worlds.join(", "),
+        plan.seeds,
+        plan.duration.as_secs_f64() / 60.0
+    );
+    let mut current_world = None;
+    for row in rows {
+        if current_world.as_deref() != Some(row.world.as_str()) {
+            current_world = Some(row.world.clone());
+            let title = if row.world == "all" {
+                "All worlds".to_owned()
+            } else {
+                format!("World `{}`", row.world)
+            };
+            let _ = write!(
+                text,
+                "\n## {title}\n\n\
+                 | setting | `--localize` | paper | runs | pose rms (m) | pose max (m) | heading rms (rad) | wall precision | wall recall | corrections |\n\
+                 |---|---|---|---|---|---|---|---|---|---|\n"
+            );
+        }
+        let setting = &plan.settings[row.setting];
+        let _ = writeln!(
+            text,
+            "| {} | `{}` | {} | {} | {} | {} | {} | {} | {} | {} |",
+            setting.label,
+            setting.name(),
+            setting
+                .paper_figure
+                .map_or("–".to_owned(), |figure| format!("Fig. {figure}")),
+            row.runs,
+            row.pose_rms_m.markdown(3),
+            row.pose_max_m.markdown(3),
+            row.heading_rms_rad.markdown(3),
+            row.wall_precision.markdown(3),
+            row.wall_recall.markdown(3),
+            row.corrections.markdown(0),
+        );
+    }
+    text.push_str(
+        "\n## Correction size by sighting number (Figure 29)\n\n\
+         Mean position correction in millimetres (count) by how many times the ring had \
+         corrected the estimate before, over all runs.\n\n| setting |",
+    );
+    for (_, _, name) in SIGHTING_BUCKETS {
+        let _ = write!(text, " {name} |");
+    }
+    text.push_str("\n|---|");
+    text.push_str(&"---|".repeat(SIGHTING_BUCKETS.len()));
+    text.push('\n');
+    for (index, setting) in plan.settings.iter().enumerate() {
+        if !setting.localize.corrects() {
+            continue;
+        }
+        let _ = write!(text, "| `{}` |", setting.name());
+        for (low, high, _) in SIGHTING_BUCKETS {
+            let sizes: Vec<f64> = corrections_of(results, index)
+                .filter(|event| (low..=high).contains(&event.ring_use))
+                .map(|event| event.size().0 * 1000.0)
+                .collect();
+            if sizes.is_empty() {
+                text.push_str(" – |");
+            } else {
+                let mean = sizes.iter().sum::<f64>() / sizes.len() as f64;
+                let _ = write!(text, " {mean:.0} ({}) |", sizes.len());
+            }
+        }
+        text.push('\n');
+    }
+    text
+}
+
+fn corrections_of(
+    results: &KalmanResults,
+    setting: usize,
+) -> impl Iterator<Item = &CorrectionEvent> {
+    results
+        .runs
+        .iter()
+        .filter(move |run| run.setting == setting)
+        .flat_map(|run| run.corrections.iter())
+}
+
+fn setting_index(results: &KalmanResults, localize: Localize) -> Option<usize> {
+    results
+        .plan
+        .settings
+        .iter()
+        .position(|setting| setting.localize == localize)
+}
+
+/// Writes the tables and the figures into `dir`.
+///
+/// # Errors
+/// The first file that could not be written.
+pub fn write_kalman(dir: &Path, results: &KalmanResults) -> Result<(), ExperimentError> {
+    fs::create_dir_all(dir).map_err(|error| write_failed(dir, error))?;
+    let rows = table_rows(results);
+    for (name, text) in [
+        ("table.csv", table_csv(results, &rows)),
+        ("table.md", table_markdown(results, &rows)),
+    ] {
+        let path = dir.join(name);
+        fs::write(&path, text).map_err(|error| write_failed(&path, error))?;
+    }
+    register_font()?;
+    plot_odometry_error(&dir.join("fig11-odometry-error.png"), results)?;
+    plot_pose_error(&dir.join("pose-error.png"), results)?;
+    plot_correction_against_time(&dir.join("fig27-correction-vs-time.png"), results)?;
+    plot_heading_total(&dir.join("fig28-heading-correction.png"), results)?;
+    plot_correction_per_sighting(&dir.join("fig29-correction-per-sighting.png"), results)?;
+    write_maps(dir, results)
+}
+
+// ------------------------------------------------------------------------------------
+// Figures
+
+const FONT: &str = "sans-serif";
+const FIGURE_SIZE: (u32, u32) = (1000, 600);
+
+fn register_font() -> Result<(), ExperimentError> {
+    static REGISTERED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    let ok = *REGISTERED.get_or_init(|| {
+        plotters::style::register_font(FONT, FontStyle::Normal, dejavu::sans::regular()).is_ok()
+    });
+    if ok {
+        Ok(())
+    } else {
+        Err(ExperimentError::Font)
+    }
+}
+
+type DrawResult = Result<(), Box<dyn std::error::Error>>;
+
+/// Draws on a white canvas of `size` and saves it as PNG at `path`.
+fn draw_png(
+    path: &Path,
+    size: (u32, u32),
+    draw: impl FnOnce(&DrawingArea<BitMapBackend<'_>, Shift>) -> DrawResult,
+) -> Result<(), ExperimentError> {
+    let mut pixels = vec![255_u8; size.0 as usize * size.1 as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut pixels, size).into_drawing_area();
+        root.fill(&WHITE)
+            .map_err(|error| write_failed(path, error))?;
+        draw(&root).map_err(|error| write_failed(path, error))?;
+        root.present().map_err(|error| write_failed(path, error))?;
+    }
+    let picture = image::RgbImage::from_raw(size.0, size.1, pixels)
+        .ok_or_else(|| write_failed(path, "the canvas has the wrong size"))?;
+    picture
+        .save_with_format(path, image::ImageFormat::Png)
+        .map_err(|error| write_failed(path, error))
+}
+
+fn colour(index: usize) -> RGBColor {
+    // Palette99 starts with well-separated hues.
+    let RGBAColor(red, green, blue, _) = Palette99::pick(index).to_rgba();
+    RGBColor(red, green, blue)
+}
+
+/// The top of an axis: a little above the largest value, never zero.
+fn axis_top(values: impl Iterator<Item = f64>) -> f64 {
+    let largest = values.filter(|value| value.is_finite()).fold(0.0, f64::max);
+    if largest > 0.0 { largest * 1.08 } else { 1.0 }
+}
+
+/// Figure 11: the odometry error over time without localization, per world and seed.
+fn plot_odometry_error(path: &Path, results: &KalmanResults) -> Result<(), ExperimentError> {
+    let off_runs: Vec<&RunRecord> = results
+        .runs
+        .iter()
+        .filter(|run| results.plan.settings[run.setting].localize == Localize::Off)
+        .collect();
+    let minutes = results.plan.duration.as_secs_f64() / 60.0;
+    let top_m = axis_top(
+        off_runs
+            .iter()
+            .flat_map(|run| run.errors.iter().map(|e| e.position_m)),
+    );
+    let top_deg = axis_top(
+        off_runs
+            .iter()
+            .flat_map(|run| run.errors.iter().map(|e| e.heading_rad.to_degrees().abs())),
+    );
+    draw_png(path, (FIGURE_SIZE.0, 800), |root| {
+        let (upper, lower) = root.split_vertically(400);
+        let mut chart = ChartBuilder::on(&upper)
+            .caption(
+                "Figure 11: odometry error without localization (K = 0)",
+                (FONT, 22),
+            )
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0.0..minutes, 0.0..top_m)?;
+        chart
+            .configure_mesh()
+            .x_desc("simulated minutes")
+            .y_desc("position error (m)")
+            .label_style((FONT, 14))
+            .draw()?;
+        for (index, run) in off_runs.iter().enumerate() {
+            let style = ShapeStyle::from(&colour(index)).stroke_width(2);
+            chart
+                .draw_series(LineSeries::new(
+                    run.errors
+                        .iter()
+                        .map(|e| (e.sim_seconds / 60.0, e.position_m)),
+                    style,
+                ))?
+                .label(format!("{} seed {}", run.world, run.seed))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
+            .label_font((FONT, 14))
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .draw()?;
+        let mut chart = ChartBuilder::on(&lower)
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0.0..minutes, -top_deg..top_deg)?;
+        chart
+            .configure_mesh()
+            .x_desc("simulated minutes")
+            .y_desc("heading error (degrees)")
+            .label_style((FONT, 14))
+            .draw()?;
+        for (index, run) in off_runs.iter().enumerate() {
+            chart.draw_series(LineSeries::new(
+                run.errors
+                    .iter()
+                    .map(|e| (e.sim_seconds / 60.0, e.heading_rad.to_degrees())),
+                ShapeStyle::from(&colour(index)).stroke_width(2),
+            ))?;
+        }
+        Ok(())
+    })
+}
+
+/// The mean position error over time of each setting, over all runs.
+fn plot_pose_error(path: &Path, results: &KalmanResults) -> Result<(), ExperimentError> {
+    let minutes = results.plan.duration.as_secs_f64() / 60.0;
+    let mut curves = Vec::new();
+    for (index, setting) in results.plan.settings.iter().enumerate() {
+        let runs: Vec<&RunRecord> = results
+            .runs
+            .iter()
+            .filter(|run| run.setting == index)
+            .collect();
+        let length = runs.iter().map(|run| run.errors.len()).min().unwrap_or(0);
+        let curve: Vec<(f64, f64)> = (0..length)
+            .map(|sample| {
+                let mean = runs
+                    .iter()
+                    .map(|run| run.errors[sample].position_m)
+                    .sum::<f64>()
+                    / runs.len() as f64;
+                (runs[0].errors[sample].sim_seconds / 60.0, mean)
+            })
+            .collect();
+        curves.push((setting.name(), curve));
+    }
+    let top = axis_top(
+        curves
+            .iter()
+            .flat_map(|(_, curve)| curve.iter().map(|p| p.1)),
+    );
+    draw_png(path, FIGURE_SIZE, |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption(
+                format!(
+                    "Mean position error over time per setting ({} runs each)",
+                    results.plan.worlds.len() as u64 * results.plan.seeds
+                ),
+                (FONT, 22),
+            )
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0.0..minutes, 0.0..top)?;
+        chart
+            .configure_mesh()
+            .x_desc("simulated minutes")
+            .y_desc("position error (m)")
+            .label_style((FONT, 14))
+            .draw()?;
+        for (index, (name, curve)) in curves.iter().enumerate() {
+            let style = ShapeStyle::from(&colour(index)).stroke_width(2);
+            chart
+                .draw_series(LineSeries::new(curve.iter().copied(), style))?
+                .label(name.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
+            .label_font((FONT, 14))
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .draw()?;
+        Ok(())
+    })
+}
+
+/// Pearson's correlation of two series (NaN for fewer than two points or no spread).
+fn correlation(points: &[(f64, f64)]) -> f64 {
+    let count = points.len() as f64;
+    if points.len() < 2 {
+        return f64::NAN;
+    }
+    let mean_x = points.iter().map(|p| p.0).sum::<f64>() / count;
+    let mean_y = points.iter().map(|p| p.1).sum::<f64>() / count;
+    let covariance: f64 = points.iter().map(|p| (p.0 - mean_x) * (p.1 - mean_y)).sum();
+    let spread_x: f64 = points.iter().map(|p| (p.0 - mean_x).powi(2)).sum();
+    let spread_y: f64 = points.iter().map(|p| (p.1 - mean_y).powi(2)).sum();
+    covariance / (spread_x * spread_y).sqrt()
+}
+
+/// Figure 27: the correction's size against the time since the previous correction.
+fn plot_correction_against_time(
+    path: &Path,
+    results: &KalmanResults,
+) -> Result<(), ExperimentError> {
+    let points: Vec<(f64, f64)> = setting_index(results, FIGURE_SETTING)
+        .map(|index| {
+            corrections_of(results, index)
+                .filter_map(|event| {
+                    event
+                        .since_last_correction
+                        .map(|since| (since.as_secs_f64(), event.size().0 * 1000.0))
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    let right = axis_top(points.iter().map(|p| p.0)).max(2.0);
+    let top = axis_top(points.iter().map(|p| p.1));
+    let r = correlation(&points);
+    draw_png(path, FIGURE_SIZE, |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption(
+                format!(
+                    "Figure 27: correction against time since the last ({FIGURE_SETTING}, {} corrections, r = {r:.2})",
+                    points.len()
+                ),
+                (FONT, 20),
+            )
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d((0.5..right).log_scale(), 0.0..top)?;
+        chart
+            .configure_mesh()
+            .x_desc("seconds since the previous correction (log scale)")
+            .y_desc("position correction (mm)")
+            .label_style((FONT, 14))
+            .draw()?;
+        chart.draw_series(
+            points
+                .iter()
+                .map(|&(x, y)| Circle::new((x.max(0.5), y), 3, colour(0).mix(0.6).filled())),
+        )?;
+        Ok(())
+    })
+}
+
+/// Figure 28: the running total of the heading correction over one run, with the first
+/// correction by each ring marked.
+fn plot_heading_total(path: &Path, results: &KalmanResults) -> Result<(), ExperimentError> {
+    let run = setting_index(results, FIGURE_SETTING).and_then(|index| {
+        results
+            .runs
+            .iter()
+            .find(|run| run.setting == index && run.world == results.map_world && run.seed == 1)
+    });
+    let mut total_deg = 0.0;
+    let mut curve = vec![(0.0, 0.0)];
+    let mut firsts = Vec::new();
+    for event in run
+        .map(|run| run.corrections.as_slice())
+        .unwrap_or_default()
+    {
+        total_deg += event.size().1.to_degrees();
+        let minute = event.stamp.as_secs_f64() / 60.0;
+        curve.push((minute, total_deg));
+        if event.ring_use == 0 {
+            firsts.push((minute, total_deg, event.ring));
+        }
+    }
+    let minutes = results.plan.duration.as_secs_f64() / 60.0;
+    curve.push((minutes, total_deg));
+    let extent = axis_top(curve.iter().map(|p| p.1.abs())).max(0.5);
+    let title = run.map_or_else(
+        || "Figure 28: no run of the falling gain".to_owned(),
+        |run| {
+            format!(
+                "Figure 28: running total of heading correction ({FIGURE_SETTING}, {} seed {})",
+                run.world, run.seed
+            )
+        },
+    );
+    draw_png(path, FIGURE_SIZE, |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption(title, (FONT, 20))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0.0..minutes, -extent..extent)?;
+        chart
+            .configure_mesh()
+            .x_desc("simulated minutes")
+            .y_desc("total heading correction (degrees)")
+            .label_style((FONT, 14))
+            .draw()?;
+        // A step curve: the total changes only at a correction.
+        let mut steps = Vec::with_capacity(curve.len() * 2);
+        for pair in curve.windows(2) {
+            steps.push(pair[0]);
+            steps.push((pair[1].0, pair[0].1));
+        }
+        steps.extend(curve.last());
+        chart.draw_series(LineSeries::new(
+            steps,
+            ShapeStyle::from(&colour(0)).stroke_width(2),
+        ))?;
+        for &(minute, total, ring) in &firsts {
+            chart.draw_series(std::iter::once(Circle::new(
+                (minute, total),
+                5,
+                RED.filled(),
+            )))?;
+            chart.draw_series(std::iter::once(Text::new(
+                format!("ring {ring}"),
+                (minute, total + extent * 0.05),
+                (FONT, 14),
+            )))?;
+        }
+        Ok(())
+    })
+}
+
+/// Figure 29: the correction's size by sighting number (how many corrections the ring
+/// had given before, plus one): every correction of the figure setting as a dot, and the
+/// mean per sighting number of several settings as lines.
+fn plot_correction_per_sighting(
+    path: &Path,
+    results: &KalmanResults,
+) -> Result<(), ExperimentError> {
+    let dots: Vec<(u32, f64)> = setting_index(results, FIGURE_SETTING)
+        .map(|index| {
+            corrections_of(results, index)
+                .map(|event| (event.ring_use + 1, event.size().0 * 1000.0))
+                .collect()
+        })
+        .unwrap_or_default();
+    let mut lines = Vec::new();
+    for localize in FIGURE_29_LINES {
+        let Some(index) = setting_index(results, localize) else {
+            continue;
+        };
+        let mut sums: Vec<(f64, usize)> = Vec::new();
+        for event in corrections_of(results, index) {
+            let slot = event.ring_use as usize;
+            if sums.len() <= slot {
+                sums.resize(slot + 1, (0.0, 0));
+            }
+            sums[slot].0 += event.size().0 * 1000.0;
+            sums[slot].1 += 1;
+        }
+        // Only sighting numbers seen often enough for a mean to say something.
+        let means: Vec<(u32, f64)> = sums
+            .iter()
+            .enumerate()
+            .take_while(|(_, (_, count))| *count >= 3)
+            .map(|(slot, (sum, count))| (slot as u32 + 1, sum / *count as f64))
+            .collect();
+        lines.push((localize.to_string(), means));
+    }
+    let right = lines
+        .iter()
+        .flat_map(|(_, means)| means.iter().map(|p| p.0))
+        .max()
+        .unwrap_or(1)
+        .max(2);
+    let visible = || dots.iter().filter(|dot| dot.0 <= right);
+    let top = axis_top(
+        visible().map(|dot| dot.1).chain(
+            lines
+                .iter()
+                .flat_map(|(_, means)| means.iter().map(|p| p.1)),
+        ),
+    );
+    draw_png(path, FIGURE_SIZE, |root| {
+        let mut chart = ChartBuilder::on(root)
+            .caption(
+                format!("Figure 29: correction per sighting of a ring (dots: {FIGURE_SETTING})"),
+                (FONT, 20),
+            )
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0.5..f64::from(right) + 0.5, 0.0..top)?;
+        chart
+            .configure_mesh()
+            .x_desc("sighting number (corrections by the same ring so far + 1)")
+            .y_desc("position correction (mm)")
+            .label_style((FONT, 14))
+            .draw()?;
+        chart
+            .draw_series(visible().map(|&(x, y)| {
+                Circle::new((f64::from(x), y), 2, RGBColor(150, 150, 150).filled())
+            }))?;
+        for (index, (name, means)) in lines.iter().enumerate() {
+            let style = ShapeStyle::from(&colour(index)).stroke_width(3);
+            chart
+                .draw_series(LineSeries::new(
+                    means.iter().map(|&(x, y)| (f64::from(x), y)),
+                    style,
+                ))?
+                .label(format!("mean, {name}"))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::UpperRight)
+            .label_font((FONT, 14))
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .draw()?;
+        Ok(())
+    })
+}
+
+/// Figures 19–26: each setting's map as the grid's own PNG in `maps/`, and all of them
+/// side by side, captioned, in `maps.png`.
+fn write_maps(dir: &Path, results: &KalmanResults) -> Result<(), ExperimentError> {
+    let maps_dir = dir.join("maps");
+    fs::create_dir_all(&maps_dir).map_err(|error| write_failed(&maps_dir, error))?;
+    let mut tiles = Vec::new();
+    for (index, grid) in &results.maps {
+        let setting = &results.plan.settings[*index];
+        let name = match setting.paper_figure {
+            Some(figure) => format!("fig{figure}-{}.png", setting.slug()),
+            None => format!("ours-{}.png", setting.slug()),
+        };
+        let path = maps_dir.join(name);
+        grid.write_png(&path)
+            .map_err(|error| write_failed(&path, error))?;
+        tiles.push((
+            setting,
+            image::DynamicImage::ImageLuma8(grid.to_image()).to_rgb8(),
+        ));
+    }
+    if tiles.is_empty() {
+        return Ok(());
+    }
+    const COLUMNS: u32 = 5;
+    const CAPTION_PX: u32 = 30;
+    let tile_width = tiles
+        .iter()
+        .map(|(_, tile)| tile.width())
+        .max()
+        .unwrap_or(1);
+    let tile_height = tiles
+        .iter()
+        .map(|(_, tile)| tile.height())
+        .max()
+        .unwrap_or(1);
+    // Scale small grids up so that captions fit and walls show.
+    let scale = (300 / tile_width.max(1)).clamp(1, 4);
+    let (cell_width, cell_height) = (
+        tile_width * scale + 10,
+        tile_height * scale + CAPTION_PX + 10,
+    );
+    let rows = (tiles.len() as u32).div_ceil(COLUMNS);
+    let size = (
+        cell_width * COLUMNS.min(tiles.len() as u32),
+        cell_height * rows + 40,
+    );
+    let path = dir.join("maps.png");
+    draw_png(&path, size, |root| {
+        root.draw(&Text::new(
+            format!(
+                "Figures 19–26: the map of each setting ({} seed 1, {:.0} minutes; black = free, white = occupied, grey = unknown)",
+                results.map_world,
+                results.plan.duration.as_secs_f64() / 60.0
+            ),
+            (10, 10),
+            (FONT, 18),
+        ))?;
+        for (slot, (setting, tile)) in tiles.iter().enumerate() {
+            let column = slot as u32 % COLUMNS;
+            let row = slot as u32 / COLUMNS;
+            let left = (column * cell_width + 5) as i32;
+            let top = (row * cell_height + 40) as i32;
+            let figure = setting
+                .paper_figure
+                .map_or_else(|| "ours".to_owned(), |figure| format!("Fig. {figure}"));
+            root.draw(&Text::new(
+                format!("{figure}: {}", setting.name()),
+                (left, top + 4),
+                (FONT, 16),
+            ))?;
+            let image_top = top + CAPTION_PX as i32;
+            for (x, y, pixel) in tile.enumerate_pixels() {
+                let [red, green, blue] = pixel.0;
+                for dy in 0..scale {
+                    for dx in 0..scale {
+                        root.draw_pixel(
+                            (
+                                left + (x * scale + dx) as i32,
+                                image_top + (y * scale + dy) as i32,
+                            ),
+                            &RGBColor(red, green, blue),
+                        )?;
+                    }
+                }
+            }
+        }
+        Ok(())
+    })
+}
+
+// ------------------------------------------------------------------------------------
+// The command
+
+/// `mage experiment ...`: returns the exit code and the error on failure.
+///
+/// # Errors
+/// Bad input (code 2) or a failed run or write (code 1).
+pub fn main(args: &ExperimentArgs) -> Result<(), (u8, anyhow::Error)> {
+    match &args.experiment {
+        Experiment::Kalman(kalman) => kalman_main(kalman),
+    }
+}
+
+fn kalman_main(args: &KalmanArgs) -> Result<(), (u8, anyhow::Error)> {
+    let fail = |error: ExperimentError| {
+        let code = if error.is_bad_input() { 2 } else { 1 };
+        (code, anyhow::anyhow!("{error}"))
+    };
+    let plan = KalmanPlan {
+        worlds: args.worlds.0.clone(),
+        seeds: args.seeds,
+        duration: Duration::from_secs_f64(args.minutes * 60.0),
+        settings: kalman_settings(),
+    };
+    let out = match &args.out {
+        Some(dir) => dir.clone(),
+        None => default_out_dir(),
+    };
+    let results = run_kalman(&plan, true).map_err(fail)?;
+    write_kalman(&out, &results).map_err(fail)?;
+    let rows = table_rows(&results);
+    println!(
+        "mage experiment kalman: {} runs ({} world(s) × {} seed(s) × {} settings, {:.0} simulated minutes each)",
+        results.runs.len(),
+        plan.worlds.len(),
+        plan.seeds,
+        plan.settings.len(),
+        args.minutes
+    );
+    let first_group = rows.first().map(|row| row.world.clone());
+    for row in rows
+        .iter()
+        .filter(|row| Some(&row.world) == first_group.as_ref())
+    {
+        println!(
+            "  {:22} pose rms {:.3} m (max {:.3}), heading rms {:.3} rad, walls {:.2}/{:.2}, {:.0} corrections",
+            plan.settings[row.setting].name(),
+            row.pose_rms_m.mean,
+            row.pose_max_m.mean,
+            row.heading_rms_rad.mean,
+            row.wall_precision.mean,
+            row.wall_recall.mean,
+            row.corrections.mean
+        );
+    }
+    println!("  tables and figures in {}", out.display());
+    Ok(())
+}
+
+/// `runs/experiment-<UTC time>`.
+fn default_out_dir() -> PathBuf {
+    let stamped = crate::output::timestamped_run_dir(Path::new("runs"), unix_seconds_now());
+    let stem = stamped
+        .file_name()
+        .map(|name| name.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    Path::new("runs").join(format!("experiment-{stem}"))
+}
+
+#[allow(
+    clippy::disallowed_methods,
+    reason = "the output folder is named by the wall clock; no run sees it"
+)]
+fn unix_seconds_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |elapsed| elapsed.as_secs())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn settings_are_the_papers_then_ours_and_print_as_localize_flags() {
+        let settings = kalman_settings();
+        let names: Vec<String> = settings.iter().map(Setting::name).collect();
+        assert_eq!(
+            names,
+            [
+                "off",
+                "const:0.3,0.1",
+                "const:0.3,0.3",
+                "const:0.5,0.3",
+                "const:0.5,0.5",
+                "distance:0.3..0.7",
+                "distance:0.4..0.1",
+                "peraxis",
+                "growing",
+                "ekf"
+            ]
+        );
+        for setting in &settings {
+            assert_eq!(Localize::parse(&setting.name()), Ok(setting.localize));
+        }
+        assert_eq!(settings[5].slug(), "distance-0.3-0.7");
+        assert!(setting_index_in(&settings, FIGURE_SETTING).is_some());
+    }
+
+    fn setting_index_in(settings: &[Setting], localize: Localize) -> Option<usize> {
+        settings.iter().position(|s| s.localize == localize)
+    }
+
+    #[test]
+    fn spread_and_correlation() {
+        let spread = Spread::of(&[1.0, 3.0]);
+        assert_eq!((spread.mean, spread.sd), (2.0, 1.0));
+        assert!(Spread::of(&[]).mean.is_nan());
+        assert_eq!(Spread::of(&[]).markdown(2), "–");
+        assert!((correlation(&[(0.0, 1.0), (1.0, 3.0), (2.0, 5.0)]) - 1.0).abs() < 1e-12);
+        assert!((correlation(&[(0.0, 5.0), (1.0, 3.0), (2.0, 1.0)]) + 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn world_lists_and_minutes_are_checked() {
+        assert_eq!(
+            parse_worlds("hicks, lab").unwrap(),
+            WorldList(vec![
+                WorldChoice::Builtin("hicks".into()),
+                WorldChoice::Builtin("lab".into())
+            ])
+        );
+        assert!(parse_worlds("hicks,,lab").is_err());
+        assert!(parse_positive_minutes("0").is_err());
+        assert!(parse_positive_minutes("-1").is_err());
+        assert!(parse_positive_minutes("nan").is_err());
+        assert_eq!(parse_positive_minutes("2.5"), Ok(2.5));
+    }
+}
