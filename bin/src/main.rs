@@ -77,6 +77,9 @@ struct SimArgs {
     /// Stream to a running Rerun viewer (default rerun+http://127.0.0.1:9876/proxy).
     #[arg(long, value_name = "URL", num_args = 0..=1, default_missing_value = "")]
     connect: Option<String>,
+    /// Start the `rerun` viewer found on PATH and stream to it.
+    #[arg(long, conflicts_with_all = ["rrd", "connect"])]
+    spawn: bool,
     /// The planner's mission: phases with lengths (s, m) or end conditions, e.g.
     /// `explore:10m,survey:1m,explore:4m`, `goto:X,Y`, `return-home`.
     #[arg(long, default_value = "explore", value_name = "SPEC")]
@@ -195,6 +198,7 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
     options.localize = args.localize;
     options.mcap.clone_from(&args.mcap);
     options.viz = match (&args.rrd, &args.connect) {
+        _ if args.spawn => VizTarget::Spawn,
         (Some(path), _) => VizTarget::Save(path.clone()),
         (None, Some(url)) if url.is_empty() => VizTarget::Connect(None),
         (None, Some(url)) => VizTarget::Connect(Some(url.clone())),

@@ -34,6 +34,8 @@ pub struct RobotOptions {
     pub periods: Option<String>,
     /// Stop after this long; `None` runs until Ctrl-C or SIGTERM.
     pub duration: Option<Duration>,
+    /// Record the run to this MCAP file (`--mcap`, see [`crate::record`]).
+    pub mcap: Option<std::path::PathBuf>,
 }
 
 impl RobotOptions {
@@ -50,6 +52,7 @@ impl RobotOptions {
             mission: "explore".to_owned(),
             periods: None,
             duration: None,
+            mcap: None,
         }
     }
 }
@@ -76,6 +79,8 @@ pub enum RobotError {
     Driver(DriverError),
     #[error("cannot start the runtime: {0}")]
     Runtime(#[source] std::io::Error),
+    #[error(transparent)]
+    Record(crate::record::RecordError),
     #[error("cannot watch for Ctrl-C: {0}")]
     Signal(#[source] std::io::Error),
     #[error("the viewer: {0}")]
@@ -178,6 +183,7 @@ async fn drive(
     let shutdown = CancellationToken::new();
     let (state_tx, state_rx) = watch::channel(RobotState::for_profile(&robot));
     let (command_tx, command_rx) = watch::channel(None);
+    let commands_seen = command_rx.clone();
     // Nothing aims the head until the landmark schemas do; the sender stays open so that
     // the head driver holds its position rather than ending.
     let (_head_tx, head_rx) = watch::channel(None);
@@ -238,6 +244,10 @@ async fn drive(
     let mut stack_options = StackOptions::new(mission, Pose2D::identity());
     stack_options.periods = options.periods.clone();
     stack_options.realtime = true;
+    let observed = options
+        .mcap
+        .as_ref()
+        .map(|_| crate::record::SimRecording::observe(&mut stack_options));
     let stack = Stack::spawn(
         &robot,
         stack_options,
@@ -257,6 +267,31 @@ async fn drive(
         }
     };
 
+    let recording = match (&options.mcap, observed) {
+        (Some(path), Some(observed)) => {
+            let started = crate::record::SimRecording::start_robot(
+                path,
+                options,
+                &robot,
+                &stack,
+                &state_rx,
+                commands_seen,
+                observed,
+                clock,
+                &shutdown,
+            );
+            match started {
+                Ok(recording) => Some(recording),
+                Err(error) => {
+                    shutdown.cancel();
+                    let _ = driver.await;
+                    let _ = stack.join().await;
+                    return Err(RobotError::Record(error));
+                }
+            }
+        }
+        _ => None,
+    };
     #[cfg(feature = "rerun")]
     let viz = open_viz(options, &robot, &stack, &state_rx, clock, &shutdown)?;
 
@@ -287,6 +322,11 @@ async fn drive(
         tracing::warn!(%error, "camera capture ended");
     }
     stack.join().await?;
+    if let Some(recording) = recording
+        && let Err(error) = recording.join().await
+    {
+        tracing::error!(%error, "the recording could not be finished");
+    }
     #[cfg(feature = "rerun")]
     if let Some(viz) = viz {
         let _ = viz.await;
@@ -370,6 +410,8 @@ fn open_viz(
             periods: stack.periods.clone(),
             schema_stats: stack.schema_stats.clone(),
             maps: None,
+            rings: None,
+            landmarks: None,
         },
         clock,
         shutdown.clone(),
@@ -412,6 +454,9 @@ pub struct RobotArgs {
     /// Save a Rerun recording to this .rrd file.
     #[arg(long, value_name = "PATH", conflicts_with = "connect")]
     pub rrd: Option<std::path::PathBuf>,
+    /// Record every reading and decision to this MCAP file (`mage replay` reads it).
+    #[arg(long, value_name = "PATH")]
+    pub mcap: Option<std::path::PathBuf>,
     /// Stream to a running Rerun viewer (default rerun+http://127.0.0.1:9876/proxy).
     #[arg(long, value_name = "URL", num_args = 0..=1, default_missing_value = "")]
     pub connect: Option<String>,
@@ -452,6 +497,7 @@ pub fn main(args: &RobotArgs) -> Result<(), (u8, anyhow::Error)> {
     options.mission = args.mission.clone();
     options.periods = args.periods.clone();
     options.duration = duration;
+    options.mcap.clone_from(&args.mcap);
     options.viz_world = args.world.as_deref().map(crate::WorldChoice::parse);
     options.viz = match (&args.rrd, &args.connect) {
         (Some(path), _) => VizTarget::Save(path.clone()),

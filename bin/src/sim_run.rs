@@ -82,6 +82,8 @@ pub enum VizTarget {
     Save(PathBuf),
     /// Stream to a running viewer (`None`: the default local address).
     Connect(Option<String>),
+    /// Start the `rerun` viewer found on PATH and stream to it (`--spawn`).
+    Spawn,
 }
 
 /// How the robot knows where it is (`--localize`): `off`, `truth` (the simulator's
@@ -391,12 +393,14 @@ async fn drive(
         ..TopoConfig::default()
     };
     #[cfg(feature = "rerun")]
-    let maps_seen = if options.viz == VizTarget::None {
-        None
+    let (maps_seen, landmarks_seen) = if options.viz == VizTarget::None {
+        (None, None)
     } else {
-        let (observer, receiver) = crate::stack::map_snapshots(crate::viz::MAP_LOG_PERIOD);
+        let (observer, maps) = crate::stack::map_snapshots(crate::viz::MAP_LOG_PERIOD);
         stack_options.observers.push(observer);
-        Some(receiver)
+        let (observer, landmarks) = crate::stack::landmark_events(1024);
+        stack_options.observers.push(observer);
+        (Some(maps), Some(landmarks))
     };
     let maps_recorded = crate::record::SimRecording::observe_maps(options, &mut stack_options);
     let commands_seen = command_rx.clone();
@@ -467,6 +471,8 @@ async fn drive(
                 periods: stack.periods.clone(),
                 schema_stats: stack.schema_stats.clone(),
                 maps: maps_seen,
+                rings: Some(head_channels.rings.clone()),
+                landmarks: landmarks_seen,
             },
             clock,
             shutdown.clone(),

@@ -334,3 +334,66 @@ pub struct MapSnapshot {
     /// The waypoints the goal still has to pass (the planned path).
     pub route: Vec<Waypoint>,
 }
+
+/// What the landmark schemas did since the last look, for the viewer.
+#[derive(Debug, Clone, Default)]
+pub struct LandmarkEvents {
+    /// Where the robot believes its rings are (sent whole when it changes).
+    pub known: Option<Vec<(f64, f64)>>,
+    pub sightings: Vec<mage_landmark::SightingRecord>,
+    pub corrections: Vec<mage_landmark::CorrectionEvent>,
+}
+
+/// An observer that hands the viewer each new sighting and correction of the landmark
+/// schemas, at every refresh, through a bounded channel of `capacity` batches (a batch
+/// the viewer has no room for is dropped and counted, never waited for).
+#[must_use]
+pub fn landmark_events(
+    capacity: usize,
+) -> (
+    mage_schema::Observer,
+    tokio::sync::mpsc::Receiver<LandmarkEvents>,
+) {
+    let (sender, receiver) = tokio::sync::mpsc::channel(capacity.max(1));
+    let (mut sightings_seen, mut corrections_seen, mut known_seen) = (0usize, 0usize, 0usize);
+    let mut batches_dropped = 0u64;
+    let observer = move |_now: Stamp, blackboard: &Blackboard| {
+        let Some(stats) = blackboard.products.get::<mage_landmark::LandmarkStats>() else {
+            return;
+        };
+        let known = blackboard
+            .products
+            .get::<mage_landmark::KnownRings>()
+            .map_or(&[][..], |known| known.rings.as_slice());
+        let events = LandmarkEvents {
+            known: (known.len() != known_seen)
+                .then(|| known.iter().map(|ring| (ring.x_m, ring.y_m)).collect()),
+            sightings: stats
+                .sighting_log
+                .get(sightings_seen..)
+                .unwrap_or_default()
+                .to_vec(),
+            corrections: stats
+                .correction_log
+                .get(corrections_seen..)
+                .unwrap_or_default()
+                .to_vec(),
+        };
+        if events.known.is_none() && events.sightings.is_empty() && events.corrections.is_empty() {
+            return;
+        }
+        known_seen = known.len();
+        sightings_seen = stats.sighting_log.len();
+        corrections_seen = stats.correction_log.len();
+        if sender.try_send(events).is_err() {
+            batches_dropped += 1;
+            if batches_dropped.is_power_of_two() {
+                tracing::warn!(
+                    batches_dropped,
+                    "the viewer falls behind the landmark events"
+                );
+            }
+        }
+    };
+    (Box::new(observer), receiver)
+}

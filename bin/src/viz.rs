@@ -17,7 +17,18 @@
 //! - `world/grid`: the evidence grid as the robot builds it, a `GridMap` with ROS values
 //!   (0 free … 100 occupied, 255 unknown), every [`MAP_LOG_PERIOD`];
 //! - `world/topo/nodes`, `world/topo/edges` (blocked edges red), `world/topo/base`: the
-//!   topological map over the floor plan; `world/topo/path`: the goal's planned route.
+//!   topological map over the floor plan; `world/topo/path`: the goal's planned route;
+//! - `world/rings/true` (where the rings lie), `world/rings/known` (where the robot
+//!   believes it dropped them), `world/rings/sightings` (each sighting's perceived
+//!   position: green accepted, red rejected);
+//! - `world/corrections`: each correction as an arrow from the old estimate to the new;
+//! - `camera/image` (every [`CAMERA_LOG_PERIOD`]) with `camera/image/blob`, the detected
+//!   ring's centroid;
+//! - `plots/heading_error`, `plots/correction_m`, `plots/schema_lateness/<schema>` (each
+//!   schema's p99 lateness, ms).
+//!
+//! A default blueprint lays out the map in 3D beside the camera, the plots and the
+//! planner's log, so a first look needs no arranging.
 //!
 //! The timeline is `sim_time`, in seconds of the run's clock.
 
@@ -36,6 +47,9 @@ const TIMELINE: &str = "sim_time";
 const TRAIL_PERIOD: Duration = Duration::from_secs(1);
 /// The grid and the graph are logged whole (a 30 m grid is 360 000 cells), so seldom.
 pub const MAP_LOG_PERIOD: Duration = Duration::from_secs(2);
+/// A camera frame is 57 kB at 160 × 120; the camera takes five a second, the view
+/// shows one.
+pub const CAMERA_LOG_PERIOD: Duration = Duration::from_secs(1);
 
 /// The channels the view reads.
 pub struct Sources {
@@ -47,6 +61,10 @@ pub struct Sources {
     pub schema_stats: watch::Receiver<SchedulerStats>,
     /// The middle layer's maps, when a run logs them.
     pub maps: Option<watch::Receiver<Option<MapSnapshot>>>,
+    /// The rings where they truly lie (the simulator's dispenser).
+    pub rings: Option<watch::Receiver<Vec<mage_sim::PlacedRing>>>,
+    /// The landmark schemas' sightings and corrections.
+    pub landmarks: Option<tokio::sync::mpsc::Receiver<crate::stack::LandmarkEvents>>,
 }
 
 pub struct Viz {
@@ -61,14 +79,23 @@ impl Viz {
         world: &World,
         profile: &RobotProfile,
     ) -> Result<Option<Self>, RunError> {
-        let builder = rerun::RecordingStreamBuilder::new("mage");
+        let builder =
+            rerun::RecordingStreamBuilder::new("mage").with_default_blueprint(default_blueprint());
+        let viz_error = |error: rerun::RecordingStreamError| RunError::Viz(error.to_string());
         let stream = match target {
             VizTarget::None => return Ok(None),
-            VizTarget::Save(path) => builder.save(path),
-            VizTarget::Connect(None) => builder.connect_grpc(),
-            VizTarget::Connect(Some(url)) => builder.connect_grpc_opts(url.clone()),
-        }
-        .map_err(|error| RunError::Viz(error.to_string()))?;
+            VizTarget::Save(path) => builder.save(path).map_err(viz_error)?,
+            VizTarget::Connect(None) => builder.connect_grpc().map_err(viz_error)?,
+            VizTarget::Connect(Some(url)) => {
+                builder.connect_grpc_opts(url.clone()).map_err(viz_error)?
+            }
+            VizTarget::Spawn => builder.spawn().map_err(|error| {
+                RunError::Viz(format!(
+                    "--spawn: could not start the `rerun` viewer ({error}); install it with \
+                     `pip install rerun-sdk==0.36.3`, or save with --rrd PATH instead"
+                ))
+            })?,
+        };
         let viz = Self {
             stream,
             profile: profile.clone(),
@@ -119,6 +146,11 @@ impl Viz {
         let mut truth_trail: Vec<[f32; 3]> = Vec::new();
         let mut odometry_trail: Vec<[f32; 3]> = Vec::new();
         let mut next_trail = Duration::ZERO;
+        let mut next_camera = Duration::ZERO;
+        let mut last_sighting: Option<mage_landmark::SightingRecord> = None;
+        if let Some(rings) = sources.rings.as_mut() {
+            rings.mark_changed();
+        }
         sources.mode.mark_changed();
         sources.periods.mark_changed();
         loop {
@@ -148,6 +180,26 @@ impl Viz {
             self.log_pose("world/robot/truth", &truth_now.pose, [0, 160, 0]);
             self.log_pose("world/robot/odometry", &odometry_in_map, [200, 40, 40]);
             self.log_pose("world/robot/estimate", &estimate, [40, 90, 220]);
+            if let Some(rings) = sources.rings.as_mut()
+                && rings.has_changed().unwrap_or(false)
+            {
+                let rings = rings.borrow_and_update().clone();
+                self.log_true_rings(&rings);
+            }
+            if let Some(landmarks) = sources.landmarks.as_mut() {
+                while let Ok(events) = landmarks.try_recv() {
+                    if let Some(sighting) = events.sightings.last() {
+                        last_sighting = Some(*sighting);
+                    }
+                    self.log_landmarks(&events);
+                }
+            }
+            if now >= next_camera
+                && let Some(frame) = &snapshot.camera
+            {
+                next_camera = now + CAMERA_LOG_PERIOD;
+                self.log_camera(frame, last_sighting.as_ref());
+            }
             if let Some(maps) = sources.maps.as_mut()
                 && maps.has_changed().unwrap_or(false)
             {
@@ -204,11 +256,19 @@ impl Viz {
                     "plots/pose_error",
                     &rerun::Scalars::single(estimate.distance_to(&truth_now.pose)),
                 ));
+                Self::warn_on_error(self.stream.log(
+                    "plots/heading_error",
+                    &rerun::Scalars::single(truth_now.pose.heading_difference(&estimate).abs()),
+                ));
                 let stats = sources.schema_stats.borrow().clone();
                 for schema in &stats.schemas {
                     Self::warn_on_error(self.stream.log(
                         format!("plots/schema_runs/{}", schema.name),
                         &rerun::Scalars::single(schema.run_count as f64),
+                    ));
+                    Self::warn_on_error(self.stream.log(
+                        format!("plots/schema_lateness/{}", schema.name),
+                        &rerun::Scalars::single(schema.lateness_p99.as_secs_f64() * 1000.0),
                     ));
                 }
             }
@@ -216,6 +276,126 @@ impl Viz {
         if let Err(error) = self.stream.flush_with_timeout(Duration::from_secs(5)) {
             tracing::warn!("rerun: could not flush the recording: {error}");
         }
+    }
+
+    fn log_true_rings(&self, rings: &[mage_sim::PlacedRing]) {
+        let points: Vec<[f32; 3]> = rings
+            .iter()
+            .map(|ring| [ring.x_m as f32, ring.y_m as f32, 0.01])
+            .collect();
+        Self::warn_on_error(
+            self.stream.log(
+                "world/rings/true",
+                &rerun::Points3D::new(points)
+                    .with_radii([0.08])
+                    .with_colors([rerun::Color::from_rgb(0, 200, 60)]),
+            ),
+        );
+    }
+
+    fn log_landmarks(&self, events: &crate::stack::LandmarkEvents) {
+        if let Some(known) = &events.known {
+            let points: Vec<[f32; 3]> = known
+                .iter()
+                .map(|(x_m, y_m)| [*x_m as f32, *y_m as f32, 0.02])
+                .collect();
+            Self::warn_on_error(
+                self.stream.log(
+                    "world/rings/known",
+                    &rerun::Points3D::new(points)
+                        .with_radii([0.06])
+                        .with_colors([rerun::Color::from_rgb(120, 255, 160)]),
+                ),
+            );
+        }
+        if !events.sightings.is_empty() {
+            let (points, colours): (Vec<[f32; 3]>, Vec<rerun::Color>) = events
+                .sightings
+                .iter()
+                .map(|sighting| {
+                    let colour = if sighting.outcome == mage_landmark::SightingOutcome::Rejected {
+                        rerun::Color::from_rgb(230, 30, 30)
+                    } else {
+                        rerun::Color::from_rgb(30, 200, 30)
+                    };
+                    (
+                        [
+                            sighting.perceived_x_m as f32,
+                            sighting.perceived_y_m as f32,
+                            0.03,
+                        ],
+                        colour,
+                    )
+                })
+                .unzip();
+            Self::warn_on_error(
+                self.stream.log(
+                    "world/rings/sightings",
+                    &rerun::Points3D::new(points)
+                        .with_radii([0.03])
+                        .with_colors(colours),
+                ),
+            );
+        }
+        if !events.corrections.is_empty() {
+            let origins: Vec<[f32; 3]> = events
+                .corrections
+                .iter()
+                .map(|correction| point(&correction.old_estimate))
+                .collect();
+            let vectors: Vec<[f32; 3]> = events
+                .corrections
+                .iter()
+                .map(|correction| {
+                    [
+                        (correction.new_estimate.x_m - correction.old_estimate.x_m) as f32,
+                        (correction.new_estimate.y_m - correction.old_estimate.y_m) as f32,
+                        0.0,
+                    ]
+                })
+                .collect();
+            Self::warn_on_error(
+                self.stream.log(
+                    "world/corrections",
+                    &rerun::Arrows3D::from_vectors(vectors)
+                        .with_origins(origins)
+                        .with_colors([rerun::Color::from_rgb(255, 0, 255)]),
+                ),
+            );
+            for correction in &events.corrections {
+                Self::warn_on_error(self.stream.log(
+                    "plots/correction_m",
+                    &rerun::Scalars::single(correction.size().0),
+                ));
+            }
+        }
+    }
+
+    fn log_camera(
+        &self,
+        frame: &mage_robot::CameraFrame,
+        last_sighting: Option<&mage_landmark::SightingRecord>,
+    ) {
+        let (width, height) = frame.image.dimensions();
+        Self::warn_on_error(self.stream.log(
+            "camera/image",
+            &rerun::Image::from_rgb24(frame.image.as_raw().clone(), [width, height]),
+        ));
+        // The blob of this very frame, if the landmark schema saw a ring in it.
+        let blob: Vec<[f32; 2]> = last_sighting
+            .filter(|sighting| sighting.frame_stamp == frame.stamp)
+            .map(|sighting| [sighting.centroid_x_px as f32, sighting.centroid_y_px as f32])
+            .into_iter()
+            .collect();
+        let radius = last_sighting.map_or(1.0, |sighting| (sighting.pixel_count as f32).sqrt());
+        Self::warn_on_error(
+            self.stream.log(
+                "camera/image/blob",
+                &rerun::Points2D::new(blob)
+                    .with_radii([radius])
+                    .with_colors([rerun::Color::from_rgb(255, 0, 255)]),
+            ),
+        );
     }
 
     fn log_maps(&self, maps: &MapSnapshot) {
@@ -402,6 +582,37 @@ impl Viz {
             ),
         );
     }
+}
+
+/// The layout a first-time user sees: the map in 3D on the left; the camera, the plots
+/// and the planner's log on the right.
+fn default_blueprint() -> rerun::blueprint::Blueprint {
+    use rerun::blueprint::{
+        Blueprint, Horizontal, Spatial2DView, Spatial3DView, TextLogView, TimeSeriesView, Vertical,
+    };
+    Blueprint::new(
+        Horizontal::new([
+            Spatial3DView::new("map").with_origin("world").into(),
+            Vertical::new([
+                Spatial2DView::new("camera").with_origin("camera").into(),
+                TimeSeriesView::new("pose error")
+                    .with_origin("plots")
+                    .with_contents([
+                        "plots/pose_error",
+                        "plots/heading_error",
+                        "plots/correction_m",
+                    ])
+                    .into(),
+                TimeSeriesView::new("schema lateness (ms)")
+                    .with_origin("plots/schema_lateness")
+                    .into(),
+                TextLogView::new("planner").with_origin("planner").into(),
+            ])
+            .with_row_shares([3.0, 2.0, 2.0, 1.0])
+            .into(),
+        ])
+        .with_column_shares([3.0, 2.0]),
+    )
 }
 
 fn point(pose: &Pose2D) -> [f32; 3] {
