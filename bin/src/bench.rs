@@ -42,17 +42,33 @@ pub fn rays_per_second(rays: usize) -> Result<f64, mage_sim::WorldError> {
     Ok(rays as f64 / seconds)
 }
 
-/// The whole loop's real-time factor: simulator, reactive layer and bookkeeping, ten
-/// simulated minutes in `hicks`, best of `repeats` runs.
+/// The bare loop's real-time factor: simulator, reactive layer, wander and boredom, with
+/// the map, path and landmark schemas off; ten simulated minutes in `hicks`, best of
+/// `repeats` runs.
 ///
 /// # Errors
 /// The run failed.
 pub fn sim_real_time_factor(repeats: usize) -> Result<f64, crate::RunError> {
+    real_time_factor(repeats, Some("map=0,path=0,lm=0,droplm=0"))
+}
+
+/// The full stack's real-time factor: the simulated base and camera, the mapping,
+/// path-laying and landmark schemas, localization with the paper's gains, the planner;
+/// ten simulated minutes in `hicks`, best of `repeats` runs.
+///
+/// # Errors
+/// The run failed.
+pub fn stack_real_time_factor(repeats: usize) -> Result<f64, crate::RunError> {
+    real_time_factor(repeats, None)
+}
+
+fn real_time_factor(repeats: usize, periods: Option<&str>) -> Result<f64, crate::RunError> {
     let mut best: f64 = 0.0;
     for repeat in 0..repeats.max(1) {
         let mut options = SimRunOptions::new(WorldChoice::Builtin("hicks".into()));
         options.duration = Duration::from_secs(600);
         options.seed = 1 + repeat as u64;
+        options.periods = periods.map(str::to_owned);
         best = best.max(run_sim(&options)?.summary.real_time_factor);
     }
     Ok(best)
@@ -310,6 +326,19 @@ pub fn all_figures(only: Option<&str>) -> anyhow::Result<Figures> {
             grid_line_traces_per_second()?,
         );
         figures.insert("grid.bytes_30m".into(), grid_bytes_30m()?);
+    }
+    if wanted("stack") {
+        figures.insert("stack.real_time_factor".into(), stack_real_time_factor(3)?);
+    }
+    if wanted("landmark") {
+        figures.insert(
+            "landmark.detect_160x120_us".into(),
+            mage_landmark::bench::detect_160x120_us(),
+        );
+        figures.insert(
+            "landmark.detect_640x480_us".into(),
+            mage_landmark::bench::detect_640x480_us(),
+        );
     }
     if wanted("rflex") {
         figures.insert(
