@@ -64,6 +64,9 @@ pub mod topics {
     pub const LOG: &str = "/planner/log";
     pub const GRID: &str = "/map/grid";
     pub const TOPO: &str = "/map/topo";
+    pub const SIGHTINGS: &str = "/landmark/sightings";
+    pub const CORRECTIONS: &str = "/landmark/corrections";
+    pub const KNOWN_RINGS: &str = "/landmark/known";
 }
 
 /// Every channel of a recording: (topic, schema name).
@@ -92,6 +95,9 @@ pub const TOPICS: &[(&str, &str)] = &[
     (topics::LOG, "foxglove.Log"),
     (topics::GRID, "foxglove.Grid"),
     (topics::TOPO, "mage.TopoMap"),
+    (topics::SIGHTINGS, "mage.Sighting"),
+    (topics::CORRECTIONS, "mage.Correction"),
+    (topics::KNOWN_RINGS, "mage.KnownRings"),
 ];
 
 /// What decides a run, recorded first (`/mage/run`) so that replay can rebuild the layers
@@ -185,6 +191,8 @@ pub struct Sources {
     pub periods: watch::Receiver<PeriodTable>,
     pub maps: Option<watch::Receiver<Option<MapSnapshot>>>,
     pub truth: Option<watch::Receiver<GroundTruth>>,
+    /// The landmark schemas' sightings and corrections (see [`crate::stack::landmark_events`]).
+    pub landmarks: Option<mpsc::Receiver<crate::stack::LandmarkEvents>>,
     /// The measuring side's samples, sent once when a simulated run ends.
     pub samples: Option<watch::Receiver<Vec<TruthSample>>>,
 }
@@ -360,10 +368,19 @@ impl Recorder {
                     mark(sources.samples.as_mut());
                     false
                 }
+                Some(events) = recv_or_pending(sources.landmarks.as_mut()) => {
+                    self.record_landmarks(&events, clock.now());
+                    false
+                }
             };
             self.take_changes(&mut sources, &mut seen, clock.now());
             if cancelled {
                 break;
+            }
+        }
+        if let Some(landmarks) = sources.landmarks.as_mut() {
+            while let Ok(events) = landmarks.try_recv() {
+                self.record_landmarks(&events, clock.now());
             }
         }
         // The scheduler's last snapshot of the maps comes as it stops, after the token.
@@ -494,6 +511,40 @@ impl Recorder {
             if let Some(snapshot) = snapshot {
                 self.record_maps(&snapshot);
             }
+        }
+    }
+
+    fn record_landmarks(&mut self, events: &crate::stack::LandmarkEvents, now: Stamp) {
+        if let Some(known) = &events.known {
+            self.send(topics::KNOWN_RINGS, now, &json!({ "rings_m": known }));
+        }
+        for sighting in &events.sightings {
+            let message = json!({
+                "frame_stamp": sighting.frame_stamp,
+                "pixel_count": sighting.pixel_count,
+                "centroid_px": [sighting.centroid_x_px, sighting.centroid_y_px],
+                "range_m": sighting.range_m,
+                "bearing_rad": sighting.bearing_rad,
+                "estimate": sighting.estimate,
+                "perceived_m": [sighting.perceived_x_m, sighting.perceived_y_m],
+                "matched_ring": sighting.matched_ring,
+                "match_distance_m": sighting.match_distance_m,
+            });
+            self.send(topics::SIGHTINGS, now, &message);
+        }
+        for correction in &events.corrections {
+            let message = json!({
+                "stamp": correction.stamp,
+                "ring": correction.ring,
+                "ring_use": correction.ring_use,
+                "old_estimate": correction.old_estimate,
+                "new_estimate": correction.new_estimate,
+                "ring_distance_m": correction.ring_distance_m,
+                "position_gain": correction.position_gain,
+                "heading_gain": correction.heading_gain,
+                "since_last_correction_s": correction.since_last_correction.map(|since| since.as_secs_f64()),
+            });
+            self.send(topics::CORRECTIONS, now, &message);
         }
     }
 
@@ -675,6 +726,16 @@ impl Recorder {
     }
 }
 
+/// What the recorder taps of the middle layer's blackboard (see [`SimRecording::observe_maps`]).
+#[derive(Debug)]
+pub struct Observed {
+    pub maps: watch::Receiver<Option<MapSnapshot>>,
+    pub landmarks: mpsc::Receiver<crate::stack::LandmarkEvents>,
+}
+
+/// Batches of landmark events the recorder's queue holds (one per scheduler refresh).
+const LANDMARK_BATCHES: usize = 4096;
+
 /// The recording of a simulated run, as `mage sim --mcap` wires it: see
 /// [`SimRecording::observe_maps`], [`SimRecording::start`], [`SimRecording::samples`]
 /// and [`SimRecording::join`], in that order.
@@ -689,11 +750,69 @@ impl SimRecording {
     pub fn observe_maps(
         options: &crate::SimRunOptions,
         stack_options: &mut crate::stack::StackOptions,
-    ) -> Option<watch::Receiver<Option<MapSnapshot>>> {
+    ) -> Option<Observed> {
         options.mcap.as_ref()?;
-        let (observer, receiver) = crate::stack::map_snapshots(MAP_RECORD_PERIOD);
+        Some(Self::observe(stack_options))
+    }
+
+    /// The taps on the blackboard a recording needs, added to `stack_options`.
+    pub fn observe(stack_options: &mut crate::stack::StackOptions) -> Observed {
+        let (observer, maps) = crate::stack::map_snapshots(MAP_RECORD_PERIOD);
         stack_options.observers.push(observer);
-        Some(receiver)
+        let (observer, landmarks) = crate::stack::landmark_events(LANDMARK_BATCHES);
+        stack_options.observers.push(observer);
+        Observed { maps, landmarks }
+    }
+
+    /// `mage robot --mcap`: records the real drivers' readings (no truth). Ctrl-C is the
+    /// robot's own shutdown sequence, which ends the recording through `shutdown`.
+    ///
+    /// # Errors
+    /// The file cannot be created.
+    #[allow(
+        clippy::too_many_arguments,
+        reason = "one call in the run's wiring hands over every channel it watches"
+    )]
+    pub fn start_robot(
+        path: &Path,
+        options: &crate::robot::RobotOptions,
+        profile: &RobotProfile,
+        stack: &crate::stack::Stack,
+        state: &watch::Receiver<RobotState>,
+        commands: watch::Receiver<Option<MotionCommand>>,
+        observed: Observed,
+        clock: RunClock,
+        shutdown: &CancellationToken,
+    ) -> Result<Self, RecordError> {
+        let info = RunInfo {
+            source: "robot".to_owned(),
+            world: None,
+            start: [0.0, 0.0, 0.0],
+            seed: 0,
+            duration_s: options.duration.map(|duration| duration.as_secs_f64()),
+            mission: options.mission.clone(),
+            periods: options.periods.clone(),
+            localize: "off".to_owned(),
+            realtime: true,
+            grid: mage_grid::GridConfig::default(),
+            mage_version: env!("CARGO_PKG_VERSION").to_owned(),
+        };
+        let recorder = Recorder::create(path, &info, profile, false)?;
+        let (samples, _) = watch::channel(Vec::new());
+        let sources = Sources {
+            state: state.clone(),
+            commands,
+            bias: Some(stack.bias.clone()),
+            symbols: stack.symbols.clone(),
+            mode: stack.mode.clone(),
+            periods: stack.periods.clone(),
+            maps: Some(observed.maps),
+            truth: None,
+            landmarks: Some(observed.landmarks),
+            samples: None,
+        };
+        let task = tokio::spawn(recorder.run(sources, clock, shutdown.clone()));
+        Ok(Self { task, samples })
     }
 
     /// Opens the file and starts recording (nothing when the run does not record).
@@ -712,7 +831,7 @@ impl SimRecording {
         state: &watch::Receiver<RobotState>,
         commands: watch::Receiver<Option<MotionCommand>>,
         truth: &watch::Receiver<GroundTruth>,
-        maps: Option<watch::Receiver<Option<MapSnapshot>>>,
+        observed: Option<Observed>,
         clock: RunClock,
         shutdown: &CancellationToken,
     ) -> Result<Option<Self>, RecordError> {
@@ -741,8 +860,9 @@ impl SimRecording {
             symbols: stack.symbols.clone(),
             mode: stack.mode.clone(),
             periods: stack.periods.clone(),
-            maps,
+            maps: observed.as_ref().map(|observed| observed.maps.clone()),
             truth: Some(truth.clone()),
+            landmarks: observed.map(|observed| observed.landmarks),
             samples: Some(samples_rx),
         };
         let task = tokio::spawn(recorder.run(sources, clock, shutdown.clone()));
@@ -822,6 +942,13 @@ fn put(slots: &mut Vec<Option<Stamp>>, index: usize, stamp: Stamp) {
 fn mark<T>(receiver: Option<&mut watch::Receiver<T>>) {
     if let Some(receiver) = receiver {
         receiver.mark_changed();
+    }
+}
+
+async fn recv_or_pending<T>(receiver: Option<&mut mpsc::Receiver<T>>) -> Option<T> {
+    match receiver {
+        Some(receiver) => receiver.recv().await,
+        None => std::future::pending().await,
     }
 }
 
@@ -1062,6 +1189,31 @@ pub fn schema_definition(name: &str) -> Value {
                 "edges": { "type": "array", "items": { "type": "array" } },
                 "route": { "type": "array", "items": { "type": "array", "items": number } },
             }),
+        ),
+        "mage.Sighting" => object(
+            name,
+            json!({
+                "frame_stamp": stamp, "pixel_count": integer,
+                "centroid_px": { "type": "array", "items": number },
+                "range_m": number, "bearing_rad": number, "estimate": pose2d,
+                "perceived_m": { "type": "array", "items": number },
+                "matched_ring": { "type": ["integer", "null"] },
+                "match_distance_m": { "type": ["number", "null"] },
+            }),
+        ),
+        "mage.Correction" => object(
+            name,
+            json!({
+                "stamp": stamp, "ring": integer, "ring_use": integer,
+                "old_estimate": pose2d, "new_estimate": pose2d, "ring_distance_m": number,
+                "position_gain": { "type": ["number", "null"] },
+                "heading_gain": { "type": ["number", "null"] },
+                "since_last_correction_s": { "type": ["number", "null"] },
+            }),
+        ),
+        "mage.KnownRings" => object(
+            name,
+            json!({ "rings_m": { "type": "array", "items": { "type": "array", "items": number } } }),
         ),
         "foxglove.PoseInFrame" => object(
             name,

@@ -526,12 +526,14 @@ async fn drive(
     stack_options.extra_schemas =
         crate::stack::landmark_schemas(setup.localize, Some(head_command_tx), Some(drops_tx));
     #[cfg(feature = "rerun")]
-    let maps_seen = if setup.viz == VizTarget::None {
-        None
+    let (maps_seen, landmarks_seen) = if setup.viz == VizTarget::None {
+        (None, None)
     } else {
-        let (observer, receiver) = crate::stack::map_snapshots(crate::viz::MAP_LOG_PERIOD);
+        let (observer, maps) = crate::stack::map_snapshots(crate::viz::MAP_LOG_PERIOD);
         stack_options.observers.push(observer);
-        Some(receiver)
+        let (observer, landmarks) = crate::stack::landmark_events(1024);
+        stack_options.observers.push(observer);
+        (Some(maps), Some(landmarks))
     };
     let stack = Stack::spawn(
         profile,
@@ -571,6 +573,10 @@ async fn drive(
                         periods: stack.periods.clone(),
                         schema_stats: stack.schema_stats.clone(),
                         maps: maps_seen,
+                        // Where the rings truly lie is the simulator's; a recording has
+                        // only what the camera saw.
+                        rings: None,
+                        landmarks: landmarks_seen,
                     },
                     clock,
                     shutdown.clone(),
