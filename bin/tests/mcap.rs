@@ -1,0 +1,296 @@
+//! `--mcap` recordings and `mage replay`: the file read back with the mcap crate, replay
+//! to an equal summary, a run killed mid-way, and files that cannot be replayed.
+
+use mage_app::record::{TOPICS, topics};
+use mage_app::replay::{ReplayOptions, run_replay};
+use mage_app::{Localize, SimRunOptions, WorldChoice, run_sim};
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+/// The simulated base's tick: one sonar firing (0.5 s ring over 16 transducers).
+const TICK_S: f64 = 0.031_25;
+
+/// Every message of a recording up to where it can be read: topic, log time in ns, JSON.
+fn messages(path: &Path) -> Vec<(String, u64, serde_json::Value)> {
+    let bytes = std::fs::read(path).expect("the recording exists");
+    mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
+        .expect("an MCAP file")
+        .map_while(Result::ok)
+        .map(|message| {
+            let json = serde_json::from_slice(&message.data).unwrap_or_else(|error| {
+                panic!("a {} message is not JSON: {error}", message.channel.topic)
+            });
+            (message.channel.topic.clone(), message.log_time, json)
+        })
+        .collect()
+}
+
+fn counts(messages: &[(String, u64, serde_json::Value)]) -> BTreeMap<String, usize> {
+    let mut counts = BTreeMap::new();
+    for (topic, _, _) in messages {
+        *counts.entry(topic.clone()).or_insert(0) += 1;
+    }
+    counts
+}
+
+fn options(seed: u64, seconds: u64, localize: Localize, mcap: &Path) -> SimRunOptions {
+    let mut options = SimRunOptions::new(WorldChoice::parse("hicks"));
+    options.seed = seed;
+    options.duration = Duration::from_secs(seconds);
+    options.localize = localize;
+    options.mcap = Some(mcap.to_owned());
+    options
+}
+
+#[test]
+fn a_recording_reads_back_with_its_channels_schemas_and_every_message() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let path = dir.path().join("run.mcap");
+    let seconds = 40;
+    let run = run_sim(&options(2, seconds, Localize::Off, &path)).expect("the run");
+
+    // A finished file: the summary lists every channel with its schema.
+    let bytes = std::fs::read(&path).expect("the recording");
+    let summary = mcap::Summary::read(&bytes)
+        .expect("a readable summary")
+        .expect("a finished file has a summary");
+    for (topic, schema_name) in TOPICS {
+        let channel = summary
+            .channels
+            .values()
+            .find(|channel| channel.topic == *topic)
+            .unwrap_or_else(|| panic!("no channel {topic}"));
+        assert_eq!(channel.message_encoding, "json", "{topic}");
+        let schema = channel.schema.as_ref().expect("every channel has a schema");
+        assert_eq!(schema.name, *schema_name, "{topic}");
+        assert_eq!(schema.encoding, "jsonschema", "{topic}");
+        let definition: serde_json::Value =
+            serde_json::from_slice(&schema.data).expect("the schema is JSON");
+        assert_eq!(definition["title"], *schema_name);
+    }
+    assert!(summary.chunk_indexes.len() > 1, "chunked");
+    assert!(
+        summary
+            .chunk_indexes
+            .iter()
+            .all(|chunk| chunk.compression == "zstd"),
+        "compressed"
+    );
+
+    let all = messages(&path);
+    // Written as they happen, in log-time order; only the measuring side's samples come
+    // at the end, stamped with their own instants.
+    let live: Vec<u64> = all
+        .iter()
+        .filter(|(topic, _, _)| topic != topics::SAMPLE)
+        .map(|(_, at, _)| *at)
+        .collect();
+    assert!(
+        live.windows(2).all(|pair| pair[0] <= pair[1]),
+        "messages in log-time order"
+    );
+    let counts = counts(&all);
+    let count = |topic: &str| counts.get(topic).copied().unwrap_or(0);
+    // One sonar firing per tick, each recorded once; the truth moves every tick too.
+    let ticks = (seconds as f64 / TICK_S).round() as usize + 1;
+    assert!(
+        count(topics::SONAR).abs_diff(ticks) <= 1,
+        "{} sonar readings for {ticks} ticks",
+        count(topics::SONAR)
+    );
+    assert_eq!(count(topics::SONAR_SCAN), count(topics::SONAR));
+    assert!(count(topics::TRUTH).abs_diff(ticks) <= 1);
+    // Odometry, IR and bumpers come every third tick.
+    assert!(count(topics::ODOMETRY).abs_diff(ticks.div_ceil(3)) <= 1);
+    assert_eq!(count(topics::ODOMETRY_POSE), count(topics::ODOMETRY));
+    assert_eq!(count(topics::BUMPER) % 16, 0);
+    // A camera frame every 200 ms, each with the head's state.
+    assert!(count(topics::CAMERA_IMAGE).abs_diff(seconds as usize * 5) <= 2);
+    assert_eq!(count(topics::CAMERA_HEAD), count(topics::CAMERA_IMAGE));
+    // The measuring side's samples, one a second.
+    assert_eq!(count(topics::SAMPLE), run.trajectory.len());
+    // The landmark schemas' sightings and corrections, each once.
+    let landmarks = run.summary.landmarks.expect("the landmark schemas ran");
+    assert_eq!(count(topics::SIGHTINGS) as u64, landmarks.sightings);
+    assert_eq!(count(topics::CORRECTIONS) as u64, landmarks.corrections);
+    // The planner's first phase, the grid every 5 s (and as the run ends).
+    assert!(count(topics::MODE) >= 1 && count(topics::PERIODS) >= 1);
+    assert!(count(topics::LOG) >= count(topics::MODE) + count(topics::PERIODS));
+    assert!((seconds as usize / 5..=seconds as usize / 5 + 2).contains(&count(topics::GRID)));
+    assert_eq!(count(topics::TOPO), count(topics::GRID));
+    assert!(count(topics::COMMAND) > ticks / 2);
+    assert!(count(topics::BIAS) > 0);
+
+    // The sonar readings: distinct stamps, each recorded at its own instant.
+    for (topic, log_time, json) in &all {
+        if topic == topics::SONAR {
+            let stamp_ns = json["stamp"]["secs"].as_u64().expect("secs") * 1_000_000_000
+                + json["stamp"]["nanos"].as_u64().expect("nanos");
+            assert_eq!(stamp_ns, *log_time);
+        }
+    }
+    // The grid decodes to one cell per byte.
+    let (_, _, grid) = all
+        .iter()
+        .rev()
+        .find(|(topic, _, _)| topic == topics::GRID)
+        .expect("a grid");
+    let data =
+        mage_app::record::base64::decode(grid["data"].as_str().expect("data")).expect("base64");
+    let columns = grid["column_count"].as_u64().expect("columns") as usize;
+    assert_eq!(data.len() % columns, 0);
+    let run_info = all
+        .iter()
+        .find(|(topic, _, _)| topic == topics::RUN)
+        .expect("the run's settings");
+    assert_eq!(run_info.2["seed"], 2);
+    assert_eq!(run_info.2["world"], "hicks");
+}
+
+#[test]
+fn a_recorded_run_replays_to_the_same_maps_and_pose_errors() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    for seed in [1, 4] {
+        for localize in [Localize::Off, Localize::Truth] {
+            let path = dir.path().join(format!("run-{seed}-{localize}.mcap"));
+            let run = run_sim(&options(seed, 60, localize, &path)).expect("the run");
+            let replay = run_replay(&ReplayOptions {
+                path: path.clone(),
+                ..ReplayOptions::default()
+            })
+            .expect("the replay");
+            let (original, replayed) = (&run.summary, &replay.summary);
+            let case = format!("seed {seed}, --localize {localize}");
+            assert!(!replay.truncated, "{case}");
+            assert!(original.map.is_some(), "{case}");
+            assert_eq!(replayed.map, original.map, "{case}");
+            assert_eq!(replayed.topo, original.topo, "{case}");
+            assert_eq!(replayed.landmarks, original.landmarks, "{case}");
+            assert_eq!(replayed.pose_error_m, original.pose_error_m, "{case}");
+            assert_eq!(
+                replayed.heading_error_rad, original.heading_error_rad,
+                "{case}"
+            );
+            assert_eq!(replayed.stuck_escapes, original.stuck_escapes, "{case}");
+            assert_eq!(replayed.mission, original.mission, "{case}");
+            for (name, schema) in &original.schemas {
+                assert_eq!(replayed.schemas[name].runs, schema.runs, "{case}: {name}");
+            }
+            let cells = |grid: &Option<mage_grid::EvidenceGrid>| {
+                grid.as_ref().map(|grid| grid.log_odds_units().to_vec())
+            };
+            assert_eq!(
+                cells(&replay.grid),
+                cells(&run.grid),
+                "{case}: the very same grid"
+            );
+        }
+    }
+}
+
+#[test]
+fn replay_with_other_settings_runs_them() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let path = dir.path().join("run.mcap");
+    let run = run_sim(&options(3, 30, Localize::Off, &path)).expect("the run");
+    let replay = run_replay(&ReplayOptions {
+        path,
+        periods: Some("map=0".to_owned()),
+        ..ReplayOptions::default()
+    })
+    .expect("the replay");
+    assert!(run.summary.map.is_some());
+    assert_eq!(replay.summary.schemas["map"].runs, 0);
+    assert!(replay.summary.map.is_none(), "no map schema, no map");
+}
+
+/// A real-time run killed with SIGKILL keeps all but about its last second.
+#[test]
+#[allow(
+    clippy::disallowed_methods,
+    reason = "the child runs in real time; the test waits on the wall clock, outside any runtime"
+)]
+fn a_killed_run_leaves_a_readable_file_up_to_about_a_second_before_the_kill() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let path = dir.path().join("killed.mcap");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_mage"))
+        .args(["sim", "--realtime", "--minutes", "1", "--mcap"])
+        .arg(&path)
+        .arg("--out")
+        .arg(dir.path().join("run"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("mage starts");
+    std::thread::sleep(Duration::from_secs(3));
+    // Child::kill is SIGKILL on Unix: no chance to close the file.
+    child.kill().expect("kill");
+    child.wait().expect("reaped");
+
+    let all = messages(&path);
+    let last_s = all.iter().map(|(_, at, _)| *at).max().unwrap_or(0) as f64 * 1e-9;
+    // The run started some way into the 3 s (the process's start-up); what it recorded
+    // until a second before the kill is in the file.
+    assert!(
+        (1.0..=3.5).contains(&last_s),
+        "the file reads back to {last_s:.2} s of a run killed after 3 s of wall time"
+    );
+    assert!(all.iter().any(|(topic, _, _)| topic == topics::RUN));
+
+    let replay = run_replay(&ReplayOptions {
+        path: path.clone(),
+        ..ReplayOptions::default()
+    })
+    .expect("a truncated file replays");
+    assert!(replay.truncated);
+    assert!(replay.summary.sim_seconds <= last_s + 1e-9);
+    assert!(replay.summary.sim_seconds >= last_s - 0.1);
+
+    let output = Command::new(env!("CARGO_BIN_EXE_mage"))
+        .arg("replay")
+        .arg(&path)
+        .output()
+        .expect("mage replay runs");
+    assert!(output.status.success(), "{output:?}");
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("ends early"), "{stderr}");
+}
+
+#[test]
+fn files_that_cannot_be_replayed_exit_2_with_one_line() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let text = dir.path().join("notes.mcap");
+    std::fs::write(&text, "not a recording\n").expect("write");
+    let empty_mcap = dir.path().join("empty.mcap");
+    {
+        let file = std::fs::File::create(&empty_mcap).expect("create");
+        let mut writer = mcap::Writer::new(std::io::BufWriter::new(file)).expect("writer");
+        writer.finish().expect("finish");
+    }
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &mcap::MAGIC[..5]).expect("write");
+    let missing = dir.path().join("missing.mcap");
+    for (path, says) in [
+        (&text, "not an MCAP file"),
+        (&empty_mcap, "/mage/run"),
+        (&cut, "not an MCAP file"),
+        (&missing, "missing.mcap"),
+    ] {
+        let output = Command::new(env!("CARGO_BIN_EXE_mage"))
+            .arg("replay")
+            .arg(path)
+            .output()
+            .expect("mage replay runs");
+        assert_eq!(
+            output.status.code(),
+            Some(2),
+            "{}: {output:?}",
+            path.display()
+        );
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+        assert!(stderr.contains(says), "{stderr}");
+    }
+}
