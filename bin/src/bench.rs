@@ -340,6 +340,9 @@ pub fn all_figures(only: Option<&str>) -> anyhow::Result<Figures> {
             mage_landmark::bench::detect_640x480_us(),
         );
     }
+    if wanted("record") {
+        figures.extend(crate::bench_record::record_figures(1)?);
+    }
     if wanted("rflex") {
         figures.insert(
             "rflex.decode_mb_per_s".into(),

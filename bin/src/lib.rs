@@ -28,6 +28,7 @@
 
 pub mod bench;
 mod bench_rflex;
+mod bench_record;
 pub mod emulate;
 pub mod experiment;
 pub mod output;
