@@ -11,6 +11,7 @@
 //!   rms and max, the heading error rms, the map's wall precision and recall and the
 //!   number of corrections, as mean ± standard deviation over the runs; `table.md` also
 //!   has the mean correction by sighting number (the paper's Figure 29 in numbers);
+//! - `runs.csv`: the same measurements for each run;
 //! - the paper's figures as PNG: `fig11-odometry-error.png`,
 //!   `fig27-correction-vs-time.png`, `fig28-heading-correction.png`,
 //!   `fig29-correction-per-sighting.png`, and the map of each setting in `maps/` (seed 1
@@ -193,6 +194,10 @@ const FIGURE_29_LINES: [Localize; 4] = [
     Localize::Growing,
     Localize::Ekf,
 ];
+
+/// How many sightings of a ring Figure 29 shows: the shrinking happens in the first few;
+/// `table.md` has the rest in buckets.
+const FIGURE_29_SIGHTINGS: u32 = 20;
 
 /// What decides an experiment.
 #[derive(Debug, Clone)]
@@ -458,7 +463,8 @@ pub fn table_rows(results: &KalmanResults) -> Vec<TableRow> {
     rows
 }
 
-/// `table.csv`: one line per row of [`table_rows`].
+/// `table.csv`: one line per row of [`table_rows`]. No field holds a comma (the label's
+/// and the `--localize` spelling's become `;`), so a plain split reads it.
 #[must_use]
 pub fn table_csv(results: &KalmanResults, rows: &[TableRow]) -> String {
     let mut text = String::from(
@@ -470,8 +476,8 @@ pub fn table_csv(results: &KalmanResults, rows: &[TableRow]) -> String {
         let setting = &results.plan.settings[row.setting];
         let _ = write!(
             text,
-            "\"{}\",{},{},{},{}",
-            setting.label,
+            "{},{},{},{},{}",
+            setting.label.replace(',', ";"),
             setting.name().replace(',', ";"),
             setting
                 .paper_figure
@@ -490,6 +496,38 @@ pub fn table_csv(results: &KalmanResults, rows: &[TableRow]) -> String {
             let _ = write!(text, ",{:.4},{:.4}", spread.mean, spread.sd);
         }
         text.push('\n');
+    }
+    text
+}
+
+/// `runs.csv`: one line per run, to find the run behind a mean.
+#[must_use]
+pub fn runs_csv(results: &KalmanResults) -> String {
+    let mut text = String::from(
+        "world,seed,localize,pose_rms_m,pose_max_m,pose_final_m,heading_rms_rad,wall_precision,\
+         wall_recall,rings_dropped,sightings,rejected,corrections\n",
+    );
+    for run in &results.runs {
+        let summary = &run.summary;
+        let map = summary.map.unwrap_or_default();
+        let landmarks = summary.landmarks.unwrap_or_default();
+        let _ = writeln!(
+            text,
+            "{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{},{},{},{}",
+            run.world,
+            run.seed,
+            results.plan.settings[run.setting].name().replace(',', ";"),
+            summary.pose_error_m.rms,
+            summary.pose_error_m.max,
+            summary.pose_error_m.final_value,
+            summary.heading_error_rad.rms,
+            map.wall_precision,
+            map.wall_recall,
+            landmarks.dropped,
+            landmarks.sightings,
+            landmarks.rejected,
+            landmarks.corrections
+        );
     }
     text
 }
@@ -615,6 +653,7 @@ pub fn write_kalman(dir: &Path, results: &KalmanResults) -> Result<(), Experimen
     for (name, text) in [
         ("table.csv", table_csv(results, &rows)),
         ("table.md", table_markdown(results, &rows)),
+        ("runs.csv", runs_csv(results)),
     ] {
         let path = dir.join(name);
         fs::write(&path, text).map_err(|error| write_failed(&path, error))?;
@@ -670,9 +709,23 @@ fn draw_png(
 }
 
 fn colour(index: usize) -> RGBColor {
-    // Palette99 starts with well-separated hues.
-    let RGBAColor(red, green, blue, _) = Palette99::pick(index).to_rgba();
-    RGBColor(red, green, blue)
+    // Ten well-separated hues (one per setting), then plotters' palette.
+    const DISTINCT: [RGBColor; 10] = [
+        RGBColor(31, 119, 180),
+        RGBColor(255, 127, 14),
+        RGBColor(44, 160, 44),
+        RGBColor(214, 39, 40),
+        RGBColor(148, 103, 189),
+        RGBColor(140, 86, 75),
+        RGBColor(227, 119, 194),
+        RGBColor(127, 127, 127),
+        RGBColor(188, 189, 34),
+        RGBColor(23, 190, 207),
+    ];
+    DISTINCT.get(index).copied().unwrap_or_else(|| {
+        let RGBAColor(red, green, blue, _) = Palette99::pick(index).to_rgba();
+        RGBColor(red, green, blue)
+    })
 }
 
 /// The top of an axis: a little above the largest value, never zero.
@@ -758,67 +811,77 @@ fn plot_odometry_error(path: &Path, results: &KalmanResults) -> Result<(), Exper
     })
 }
 
-/// The mean position error over time of each setting, over all runs.
+/// The mean position error over time of each setting, one panel per world.
 fn plot_pose_error(path: &Path, results: &KalmanResults) -> Result<(), ExperimentError> {
     let minutes = results.plan.duration.as_secs_f64() / 60.0;
-    let mut curves = Vec::new();
-    for (index, setting) in results.plan.settings.iter().enumerate() {
-        let runs: Vec<&RunRecord> = results
-            .runs
-            .iter()
-            .filter(|run| run.setting == index)
-            .collect();
-        let length = runs.iter().map(|run| run.errors.len()).min().unwrap_or(0);
-        let curve: Vec<(f64, f64)> = (0..length)
-            .map(|sample| {
-                let mean = runs
-                    .iter()
-                    .map(|run| run.errors[sample].position_m)
-                    .sum::<f64>()
-                    / runs.len() as f64;
-                (runs[0].errors[sample].sim_seconds / 60.0, mean)
-            })
-            .collect();
-        curves.push((setting.name(), curve));
-    }
-    let top = axis_top(
-        curves
-            .iter()
-            .flat_map(|(_, curve)| curve.iter().map(|p| p.1)),
-    );
-    draw_png(path, FIGURE_SIZE, |root| {
-        let mut chart = ChartBuilder::on(root)
-            .caption(
-                format!(
-                    "Mean position error over time per setting ({} runs each)",
-                    results.plan.worlds.len() as u64 * results.plan.seeds
-                ),
-                (FONT, 22),
-            )
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(60)
-            .build_cartesian_2d(0.0..minutes, 0.0..top)?;
-        chart
-            .configure_mesh()
-            .x_desc("simulated minutes")
-            .y_desc("position error (m)")
-            .label_style((FONT, 14))
-            .draw()?;
-        for (index, (name, curve)) in curves.iter().enumerate() {
-            let style = ShapeStyle::from(&colour(index)).stroke_width(2);
-            chart
-                .draw_series(LineSeries::new(curve.iter().copied(), style))?
-                .label(name.clone())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
+    let worlds: Vec<String> = results.plan.worlds.iter().map(WorldChoice::label).collect();
+    let mut panels = Vec::new();
+    for world in &worlds {
+        let mut curves = Vec::new();
+        for (index, setting) in results.plan.settings.iter().enumerate() {
+            let runs: Vec<&RunRecord> = results
+                .runs
+                .iter()
+                .filter(|run| run.setting == index && &run.world == world)
+                .collect();
+            let length = runs.iter().map(|run| run.errors.len()).min().unwrap_or(0);
+            let curve: Vec<(f64, f64)> = (0..length)
+                .map(|sample| {
+                    let mean = runs
+                        .iter()
+                        .map(|run| run.errors[sample].position_m)
+                        .sum::<f64>()
+                        / runs.len() as f64;
+                    (runs[0].errors[sample].sim_seconds / 60.0, mean)
+                })
+                .collect();
+            curves.push((setting.name(), curve));
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .label_font((FONT, 14))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()?;
+        let top = axis_top(
+            curves
+                .iter()
+                .flat_map(|(_, curve)| curve.iter().map(|p| p.1)),
+        );
+        panels.push((world.clone(), top, curves));
+    }
+    let panel_height = 500;
+    let height = panel_height * panels.len().max(1) as u32;
+    draw_png(path, (FIGURE_SIZE.0, height), |root| {
+        let areas = root.split_evenly((panels.len().max(1), 1));
+        for (area, (world, top, curves)) in areas.iter().zip(&panels) {
+            let mut chart = ChartBuilder::on(area)
+                .caption(
+                    format!(
+                        "Mean position error over time per setting, {world} ({} seeds)",
+                        results.plan.seeds
+                    ),
+                    (FONT, 22),
+                )
+                .margin(12)
+                .x_label_area_size(40)
+                .y_label_area_size(60)
+                .build_cartesian_2d(0.0..minutes, 0.0..*top)?;
+            chart
+                .configure_mesh()
+                .x_desc("simulated minutes")
+                .y_desc("position error (m)")
+                .label_style((FONT, 14))
+                .draw()?;
+            for (index, (name, curve)) in curves.iter().enumerate() {
+                let style = ShapeStyle::from(&colour(index)).stroke_width(2);
+                chart
+                    .draw_series(LineSeries::new(curve.iter().copied(), style))?
+                    .label(name.clone())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
+            }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::UpperLeft)
+                .label_font((FONT, 14))
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .draw()?;
+        }
         Ok(())
     })
 }
@@ -1001,19 +1064,21 @@ fn plot_correction_per_sighting(
         .flat_map(|(_, means)| means.iter().map(|p| p.0))
         .max()
         .unwrap_or(1)
-        .max(2);
+        .clamp(2, FIGURE_29_SIGHTINGS);
     let visible = || dots.iter().filter(|dot| dot.0 <= right);
     let top = axis_top(
         visible().map(|dot| dot.1).chain(
             lines
                 .iter()
-                .flat_map(|(_, means)| means.iter().map(|p| p.1)),
+                .flat_map(|(_, means)| means.iter().filter(|p| p.0 <= right).map(|p| p.1)),
         ),
     );
     draw_png(path, FIGURE_SIZE, |root| {
         let mut chart = ChartBuilder::on(root)
             .caption(
-                format!("Figure 29: correction per sighting of a ring (dots: {FIGURE_SETTING})"),
+                format!(
+                    "Figure 29: correction by sighting of a ring, first {right} (dots: {FIGURE_SETTING})"
+                ),
                 (FONT, 20),
             )
             .margin(12)
@@ -1034,7 +1099,10 @@ fn plot_correction_per_sighting(
             let style = ShapeStyle::from(&colour(index)).stroke_width(3);
             chart
                 .draw_series(LineSeries::new(
-                    means.iter().map(|&(x, y)| (f64::from(x), y)),
+                    means
+                        .iter()
+                        .filter(|mean| mean.0 <= right)
+                        .map(|&(x, y)| (f64::from(x), y)),
                     style,
                 ))?
                 .label(format!("mean, {name}"))
@@ -1066,14 +1134,20 @@ fn write_maps(dir: &Path, results: &KalmanResults) -> Result<(), ExperimentError
         let path = maps_dir.join(name);
         grid.write_png(&path)
             .map_err(|error| write_failed(&path, error))?;
-        tiles.push((
-            setting,
-            image::DynamicImage::ImageLuma8(grid.to_image()).to_rgb8(),
-        ));
+        tiles.push((setting, grid.to_image()));
     }
-    if tiles.is_empty() {
+    let Some(bounds) = observed_bounds(tiles.iter().map(|(_, tile)| tile)) else {
         return Ok(());
-    }
+    };
+    // The side by side view shows only what some setting observed, with a margin.
+    let tiles: Vec<(&Setting, image::RgbImage)> = tiles
+        .iter()
+        .map(|(setting, tile)| {
+            let (left, top, width, height) = bounds;
+            let cropped = image::imageops::crop_imm(tile, left, top, width, height).to_image();
+            (*setting, image::DynamicImage::ImageLuma8(cropped).to_rgb8())
+        })
+        .collect();
     const COLUMNS: u32 = 5;
     const CAPTION_PX: u32 = 30;
     let tile_width = tiles
@@ -1087,7 +1161,7 @@ fn write_maps(dir: &Path, results: &KalmanResults) -> Result<(), ExperimentError
         .max()
         .unwrap_or(1);
     // Scale small grids up so that captions fit and walls show.
-    let scale = (300 / tile_width.max(1)).clamp(1, 4);
+    let scale = (400 / tile_width.max(1)).clamp(1, 4);
     let (cell_width, cell_height) = (
         tile_width * scale + 10,
         tile_height * scale + CAPTION_PX + 10,
@@ -1139,6 +1213,35 @@ fn write_maps(dir: &Path, results: &KalmanResults) -> Result<(), ExperimentError
         }
         Ok(())
     })
+}
+
+/// The box (left, top, width, height) around every pixel that is not unknown (128) in
+/// any of `tiles`, grown by a margin and kept inside the smallest tile; `None` if there
+/// are no tiles.
+fn observed_bounds<'a>(
+    tiles: impl Iterator<Item = &'a image::GrayImage>,
+) -> Option<(u32, u32, u32, u32)> {
+    const MARGIN_PX: u32 = 10;
+    let mut limits: Option<(u32, u32)> = None;
+    let mut found: Option<(u32, u32, u32, u32)> = None;
+    for tile in tiles {
+        let (width, height) = tile.dimensions();
+        limits = Some(limits.map_or((width, height), |(w, h)| (w.min(width), h.min(height))));
+        for (x, y, pixel) in tile.enumerate_pixels() {
+            if pixel.0[0] != 128 {
+                found = Some(found.map_or((x, y, x, y), |(x0, y0, x1, y1)| {
+                    (x0.min(x), y0.min(y), x1.max(x), y1.max(y))
+                }));
+            }
+        }
+    }
+    let (width, height) = limits.filter(|&(width, height)| width > 0 && height > 0)?;
+    let (x0, y0, x1, y1) = found.unwrap_or((0, 0, width - 1, height - 1));
+    let left = x0.saturating_sub(MARGIN_PX);
+    let top = y0.saturating_sub(MARGIN_PX);
+    let right = (x1 + MARGIN_PX).min(width - 1);
+    let bottom = (y1 + MARGIN_PX).min(height - 1);
+    Some((left, top, right - left + 1, bottom - top + 1))
 }
 
 // ------------------------------------------------------------------------------------
