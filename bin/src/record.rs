@@ -35,6 +35,11 @@ pub const MAP_RECORD_PERIOD: Duration = Duration::from_secs(5);
 /// The writer closes the open chunk at least this often (wall time).
 const FLUSH_PERIOD: Duration = Duration::from_millis(500);
 
+/// The recorder hands messages to the writer once this many bytes or this much run time
+/// have gathered (in a real-time run, well inside the writer's flush period).
+const BATCH_BYTES: usize = 256 * 1024;
+const BATCH_PERIOD: Duration = Duration::from_millis(100);
+
 /// A chunk is also closed when it grows this large.
 const CHUNK_SIZE_BYTES: u64 = 1 << 20;
 
@@ -73,8 +78,8 @@ pub mod topics {
 pub const TOPICS: &[(&str, &str)] = &[
     (topics::RUN, "mage.RunInfo"),
     (topics::SONAR, "mage.RangeReading"),
-    (topics::IR, "mage.RangeReading"),
-    (topics::BUMPER, "mage.BumperReading"),
+    (topics::IR, "mage.RangeReadings"),
+    (topics::BUMPER, "mage.BumperReadings"),
     (topics::ODOMETRY, "mage.Odometry"),
     (topics::BATTERY, "mage.Battery"),
     (topics::HEAD, "mage.HeadState"),
@@ -143,6 +148,12 @@ pub fn truth_samples(trajectory: &[crate::TrajectorySample]) -> Vec<TruthSample>
         .collect()
 }
 
+/// The readings of a ring that reported together (`/robot/ir`, `/robot/bumper`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Readings<T> {
+    pub readings: Vec<T>,
+}
+
 /// The links of the drivers (`/robot/link`), recorded when anything but the frame counter
 /// changes.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -198,10 +209,21 @@ pub struct Sources {
 }
 
 /// One message for the writer thread.
+#[derive(Debug)]
 struct ToWriter {
     channel: u16,
     log_time_ns: u64,
-    data: Vec<u8>,
+    /// Where the message lies in its batch's bytes.
+    start: usize,
+    end: usize,
+}
+
+/// Messages handed to the writer together, their JSON in one buffer (one allocation
+/// per batch, not per message).
+#[derive(Debug, Default)]
+struct Batch {
+    bytes: Vec<u8>,
+    messages: Vec<ToWriter>,
 }
 
 /// An open recording: the writer thread and the way to it.
@@ -211,7 +233,11 @@ pub struct Recorder {
         clippy::disallowed_types,
         reason = "the recorder must neither make the run wait (the layers' timing would change) nor drop a reading (replay needs them all); the writer keeps up, so the queue stays short"
     )]
-    sender: mpsc::UnboundedSender<ToWriter>,
+    sender: mpsc::UnboundedSender<Batch>,
+    /// Messages not yet handed to the writer: they go in batches, since every hand-over
+    /// wakes the writer thread.
+    batch: Batch,
+    batch_since: Option<Stamp>,
     channels: BTreeMap<&'static str, u16>,
     counts: MessageCounts,
     writer: std::thread::JoinHandle<Result<(), String>>,
@@ -275,6 +301,8 @@ impl Recorder {
             .map_err(|error| create_error(error.to_string()))?;
         let mut recorder = Self {
             sender,
+            batch: Batch::default(),
+            batch_since: None,
             channels,
             counts: MessageCounts::new(),
             writer,
@@ -285,23 +313,64 @@ impl Recorder {
     }
 
     fn send(&mut self, topic: &'static str, at: Stamp, message: &impl Serialize) {
+        self.send_with_data(topic, at, message, None);
+    }
+
+    /// Sends `message`, with `data` (if any) as its base64 `data` field: written straight
+    /// into the batch, so that an image or a grid is not escaped character by character.
+    fn send_with_data(
+        &mut self,
+        topic: &'static str,
+        at: Stamp,
+        message: &impl Serialize,
+        data: Option<&[u8]>,
+    ) {
         let Some(&channel) = self.channels.get(topic) else {
             return;
         };
-        let data = match serde_json::to_vec(message) {
-            Ok(data) => data,
-            Err(error) => {
-                tracing::warn!(topic, %error, "mcap: a message could not be encoded");
-                return;
+        let bytes = &mut self.batch.bytes;
+        let start = bytes.len();
+        let encoded = match data {
+            None => serde_json::to_writer(&mut *bytes, message),
+            Some(data) => {
+                bytes.extend_from_slice(br#"{"data":""#);
+                base64::encode_into(data, bytes);
+                bytes.extend_from_slice(b"\",");
+                let rest = bytes.len();
+                let encoded = serde_json::to_writer(&mut *bytes, message);
+                // The rest of the object, without its opening brace.
+                if bytes.get(rest) == Some(&b'{') {
+                    bytes.remove(rest);
+                }
+                encoded
             }
         };
+        if let Err(error) = encoded {
+            tracing::warn!(topic, %error, "mcap: a message could not be encoded");
+            bytes.truncate(start);
+            return;
+        }
+        let end = bytes.len();
         *self.counts.entry(topic.to_owned()).or_insert(0) += 1;
-        // A closed writer has already reported its error; the run goes on without it.
-        let _ = self.sender.send(ToWriter {
+        self.batch.messages.push(ToWriter {
             channel,
             log_time_ns: u64::try_from(at.as_nanos()).unwrap_or(u64::MAX),
-            data,
+            start,
+            end,
         });
+        let since = *self.batch_since.get_or_insert(at);
+        if end >= BATCH_BYTES || at.saturating_sub(since) >= BATCH_PERIOD {
+            self.hand_over();
+        }
+    }
+
+    fn hand_over(&mut self) {
+        if self.batch.messages.is_empty() {
+            return;
+        }
+        self.batch_since = None;
+        // A closed writer has already reported its error; the run goes on without it.
+        let _ = self.sender.send(std::mem::take(&mut self.batch));
     }
 
     /// Records the original run's samples of the truth (see [`TruthSample`]).
@@ -399,7 +468,8 @@ impl Recorder {
     ///
     /// # Errors
     /// Writing the file failed.
-    pub fn finish(self) -> Result<MessageCounts, RecordError> {
+    pub fn finish(mut self) -> Result<MessageCounts, RecordError> {
+        self.hand_over();
         let Self {
             sender,
             writer,
@@ -563,21 +633,30 @@ impl Recorder {
             let scan = self.sonar_scan(state, now);
             self.send(topics::SONAR_SCAN, now, &scan);
         }
+        // The IR ring and the bumpers report together: one message per publish.
+        let mut ir = Vec::new();
         for (index, reading) in state.ir.iter().enumerate() {
             if let Some(reading) = reading
                 && seen.ir.get(index).copied().flatten() != Some(reading.stamp)
             {
                 put(&mut seen.ir, index, reading.stamp);
-                self.send(topics::IR, now, reading);
+                ir.push(*reading);
             }
         }
+        if !ir.is_empty() {
+            self.send(topics::IR, now, &Readings { readings: ir });
+        }
+        let mut bumpers = Vec::new();
         for (index, reading) in state.bumpers.iter().enumerate() {
             if let Some(reading) = reading
                 && seen.bumpers.get(index).copied().flatten() != Some(reading.stamp)
             {
                 put(&mut seen.bumpers, index, reading.stamp);
-                self.send(topics::BUMPER, now, reading);
+                bumpers.push(*reading);
             }
+        }
+        if !bumpers.is_empty() {
+            self.send(topics::BUMPER, now, &Readings { readings: bumpers });
         }
         if let Some(odometry) = state.odometry
             && seen.odometry != Some(odometry.stamp)
@@ -614,10 +693,9 @@ impl Recorder {
                 "height": image.height(),
                 "encoding": "rgb8",
                 "step": image.width() * 3,
-                "data": base64::encode(image.as_raw()),
             });
             self.send(topics::CAMERA_HEAD, now, &frame.head);
-            self.send(topics::CAMERA_IMAGE, now, &message);
+            self.send_with_data(topics::CAMERA_IMAGE, now, &message, Some(image.as_raw()));
         }
         let links = Links {
             base: LinkHealth {
@@ -644,7 +722,7 @@ impl Recorder {
 
     /// The ring as a Foxglove laser scan from the body's centre: the transducers sit on a
     /// ring facing outwards, evenly spaced.
-    fn sonar_scan(&self, state: &RobotState, now: Stamp) -> Value {
+    fn sonar_scan(&self, state: &RobotState, now: Stamp) -> LaserScan<'static> {
         let transducers = &self.profile.sonar;
         let ranges: Vec<f64> = state
             .sonar
@@ -666,15 +744,15 @@ impl Recorder {
         } else {
             end_angle
         };
-        json!({
-            "timestamp": timestamp(now),
-            "frame_id": "base_link",
-            "pose": pose_json(&Pose2D::identity()),
-            "start_angle": start_angle,
-            "end_angle": end_angle,
-            "ranges": ranges,
-            "intensities": [],
-        })
+        LaserScan {
+            timestamp: foxglove_time(now),
+            frame_id: "base_link",
+            pose: foxglove_pose(&Pose2D::identity()),
+            start_angle,
+            end_angle,
+            ranges,
+            intensities: [],
+        }
     }
 
     fn record_maps(&mut self, snapshot: &MapSnapshot) {
@@ -696,9 +774,8 @@ impl Recorder {
                 "cell_stride": 1,
                 // INT8 (2): log-odds in the grid's own units (see mage_grid).
                 "fields": [{ "name": "log_odds", "offset": 0, "type": 2 }],
-                "data": base64::encode(&bytes),
             });
-            self.send(topics::GRID, at, &message);
+            self.send_with_data(topics::GRID, at, &message, Some(&bytes));
         }
         if let Some(topo) = &snapshot.topo {
             let graph = topo.graph();
@@ -966,22 +1043,29 @@ async fn changed_or_pending<T>(
 /// [`FLUSH_PERIOD`], the summary written when the channel closes.
 async fn write_loop(
     mut writer: mcap::Writer<BufWriter<std::fs::File>>,
-    mut receiver: mpsc::UnboundedReceiver<ToWriter>,
+    mut receiver: mpsc::UnboundedReceiver<Batch>,
     exit_on_interrupt: bool,
 ) -> Result<(), String> {
     let mut sequences: BTreeMap<u16, u32> = BTreeMap::new();
-    let mut write = |writer: &mut mcap::Writer<_>, message: ToWriter| {
-        let sequence = sequences.entry(message.channel).or_insert(0);
-        *sequence += 1;
-        let header = mcap::records::MessageHeader {
-            channel_id: message.channel,
-            sequence: *sequence,
-            log_time: message.log_time_ns,
-            publish_time: message.log_time_ns,
-        };
-        writer
-            .write_to_known_channel(&header, &message.data)
-            .map_err(|error| error.to_string())
+    let mut write = |writer: &mut mcap::Writer<_>, batch: Batch| -> Result<(), String> {
+        for message in &batch.messages {
+            let sequence = sequences.entry(message.channel).or_insert(0);
+            *sequence += 1;
+            let header = mcap::records::MessageHeader {
+                channel_id: message.channel,
+                sequence: *sequence,
+                log_time: message.log_time_ns,
+                publish_time: message.log_time_ns,
+            };
+            let data = batch
+                .bytes
+                .get(message.start..message.end)
+                .unwrap_or_default();
+            writer
+                .write_to_known_channel(&header, data)
+                .map_err(|error| error.to_string())?;
+        }
+        Ok(())
     };
     let mut flush = tokio::time::interval(FLUSH_PERIOD);
     flush.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -998,8 +1082,8 @@ async fn write_loop(
             biased;
             () = &mut interrupt => {
                 // Take what the run already handed over, then close the file.
-                while let Ok(message) = receiver.try_recv() {
-                    write(&mut writer, message)?;
+                while let Ok(batch) = receiver.try_recv() {
+                    write(&mut writer, batch)?;
                 }
                 let code = match writer.finish() {
                     Ok(_) => 130,
@@ -1017,9 +1101,9 @@ async fn write_loop(
                     unflushed = false;
                 }
             }
-            message = receiver.recv() => match message {
-                Some(message) => {
-                    write(&mut writer, message)?;
+            batch = receiver.recv() => match batch {
+                Some(batch) => {
+                    write(&mut writer, batch)?;
                     unflushed = true;
                 }
                 None => break,
@@ -1035,16 +1119,87 @@ fn timestamp(at: Stamp) -> Value {
     json!({ "sec": at.as_secs(), "nsec": at.subsec_nanos() })
 }
 
-fn pose_json(pose: &Pose2D) -> Value {
-    let half = pose.theta_rad / 2.0;
-    json!({
-        "position": { "x": pose.x_m, "y": pose.y_m, "z": 0.0 },
-        "orientation": { "x": 0.0, "y": 0.0, "z": half.sin(), "w": half.cos() },
-    })
+/// Foxglove's `Time`, `Vector3`, `Quaternion`, `Pose` and `PoseInFrame`, typed: the
+/// per-tick messages are encoded without building a JSON tree.
+#[derive(Serialize)]
+struct FoxgloveTime {
+    sec: u64,
+    nsec: u32,
 }
 
-fn pose_in_frame(at: Stamp, frame: &str, pose: &Pose2D) -> Value {
-    json!({ "timestamp": timestamp(at), "frame_id": frame, "pose": pose_json(pose) })
+#[derive(Serialize)]
+struct Vector3 {
+    x: f64,
+    y: f64,
+    z: f64,
+}
+
+#[derive(Serialize)]
+struct Quaternion {
+    x: f64,
+    y: f64,
+    z: f64,
+    w: f64,
+}
+
+#[derive(Serialize)]
+struct FoxglovePose {
+    position: Vector3,
+    orientation: Quaternion,
+}
+
+#[derive(Serialize)]
+struct PoseInFrame<'a> {
+    timestamp: FoxgloveTime,
+    frame_id: &'a str,
+    pose: FoxglovePose,
+}
+
+#[derive(Serialize)]
+struct LaserScan<'a> {
+    timestamp: FoxgloveTime,
+    frame_id: &'a str,
+    pose: FoxglovePose,
+    start_angle: f64,
+    end_angle: f64,
+    ranges: Vec<f64>,
+    intensities: [f64; 0],
+}
+
+fn foxglove_time(at: Stamp) -> FoxgloveTime {
+    FoxgloveTime {
+        sec: at.as_secs(),
+        nsec: at.subsec_nanos(),
+    }
+}
+
+fn foxglove_pose(pose: &Pose2D) -> FoxglovePose {
+    let half = pose.theta_rad / 2.0;
+    FoxglovePose {
+        position: Vector3 {
+            x: pose.x_m,
+            y: pose.y_m,
+            z: 0.0,
+        },
+        orientation: Quaternion {
+            x: 0.0,
+            y: 0.0,
+            z: half.sin(),
+            w: half.cos(),
+        },
+    }
+}
+
+fn pose_json(pose: &Pose2D) -> Value {
+    serde_json::to_value(foxglove_pose(pose)).unwrap_or_default()
+}
+
+fn pose_in_frame<'a>(at: Stamp, frame: &'a str, pose: &Pose2D) -> PoseInFrame<'a> {
+    PoseInFrame {
+        timestamp: foxglove_time(at),
+        frame_id: frame,
+        pose: foxglove_pose(pose),
+    }
 }
 
 fn frame_transform(at: Stamp, parent: &str, child: &str, pose: &Pose2D) -> Value {
@@ -1132,6 +1287,20 @@ pub fn schema_definition(name: &str) -> Value {
                 "localize": string, "realtime": boolean, "grid": { "type": "object" },
                 "mage_version": string,
             }),
+        ),
+        "mage.RangeReadings" => object(
+            name,
+            json!({ "readings": { "type": "array", "items": {
+                "type": "object",
+                "properties": { "index": integer, "range_m": { "type": ["number", "null"] }, "stamp": stamp },
+            } } }),
+        ),
+        "mage.BumperReadings" => object(
+            name,
+            json!({ "readings": { "type": "array", "items": {
+                "type": "object",
+                "properties": { "index": integer, "pressed": boolean, "stamp": stamp },
+            } } }),
         ),
         "mage.RangeReading" => object(
             name,
@@ -1273,21 +1442,30 @@ pub mod base64 {
 
     #[must_use]
     pub fn encode(bytes: &[u8]) -> String {
-        let mut text = String::with_capacity(bytes.len().div_ceil(3) * 4);
-        for chunk in bytes.chunks(3) {
-            let b = [
-                chunk[0],
-                chunk.get(1).copied().unwrap_or(0),
-                chunk.get(2).copied().unwrap_or(0),
-            ];
-            let n = (u32::from(b[0]) << 16) | (u32::from(b[1]) << 8) | u32::from(b[2]);
-            let sextet = |shift: u32| char::from(ALPHABET[((n >> shift) & 63) as usize]);
-            text.push(sextet(18));
-            text.push(sextet(12));
-            text.push(if chunk.len() > 1 { sextet(6) } else { '=' });
-            text.push(if chunk.len() > 2 { sextet(0) } else { '=' });
+        let mut text = Vec::with_capacity(bytes.len().div_ceil(3) * 4);
+        encode_into(bytes, &mut text);
+        // Only ASCII letters, digits, `+`, `/` and `=` were written.
+        String::from_utf8(text).unwrap_or_default()
+    }
+
+    /// Appends the base64 of `bytes` to `text`.
+    pub fn encode_into(bytes: &[u8], text: &mut Vec<u8>) {
+        text.reserve(bytes.len().div_ceil(3) * 4);
+        let sextet = |n: u32, shift: u32| ALPHABET[((n >> shift) & 63) as usize];
+        let mut chunks = bytes.chunks_exact(3);
+        for chunk in &mut chunks {
+            let n = (u32::from(chunk[0]) << 16) | (u32::from(chunk[1]) << 8) | u32::from(chunk[2]);
+            text.extend_from_slice(&[sextet(n, 18), sextet(n, 12), sextet(n, 6), sextet(n, 0)]);
         }
-        text
+        let rest = chunks.remainder();
+        if !rest.is_empty() {
+            let second = rest.get(1).copied().unwrap_or(0);
+            let n = (u32::from(rest[0]) << 16) | (u32::from(second) << 8);
+            text.push(sextet(n, 18));
+            text.push(sextet(n, 12));
+            text.push(if rest.len() > 1 { sextet(n, 6) } else { b'=' });
+            text.push(b'=');
+        }
     }
 
     /// `None` for text that is not base64.

@@ -10,7 +10,7 @@
 //! replay reads it the same way. A simulator recording replayed with its own settings
 //! gives the same map, topological map and pose errors as the run that made it.
 
-use crate::record::{Links, RunInfo, TruthSample, topics};
+use crate::record::{Links, Readings, RunInfo, TruthSample, topics};
 use crate::stack::{Stack, StackError, StackLinks, StackOptions};
 use crate::summary::{ErrorStats, LandmarkSummary, PhaseSummary, Summary, TopoSummary};
 use crate::{Localize, TrajectorySample, VizTarget, WorldChoice};
@@ -207,8 +207,19 @@ impl Recording {
                     seen_sonar = true;
                     messages.push((at, Update::Sonar(parse!())));
                 }
-                topics::IR => messages.push((at, Update::Ir(parse!()))),
-                topics::BUMPER => messages.push((at, Update::Bumper(parse!()))),
+                topics::IR => {
+                    let ir: Readings<RangeReading> = parse!();
+                    messages.extend(ir.readings.into_iter().map(|r| (at, Update::Ir(r))));
+                }
+                topics::BUMPER => {
+                    let bumpers: Readings<BumperReading> = parse!();
+                    messages.extend(
+                        bumpers
+                            .readings
+                            .into_iter()
+                            .map(|r| (at, Update::Bumper(r))),
+                    );
+                }
                 topics::ODOMETRY => {
                     seen_odometry = true;
                     messages.push((at, Update::Odometry(parse!())));
@@ -335,11 +346,8 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
         .info
         .duration_s
         .map_or(recording.last_at, Duration::from_secs_f64);
-    let duration = if recording.truncated {
-        recorded_end.min(recording.last_at)
-    } else {
-        recorded_end
-    };
+    // A run cut short (killed, or Ctrl-C) is replayed up to where its file ends.
+    let duration = recorded_end.min(recording.last_at);
     let profile = RobotProfile::magellan_pro();
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_time()

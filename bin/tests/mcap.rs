@@ -105,7 +105,18 @@ fn a_recording_reads_back_with_its_channels_schemas_and_every_message() {
     // Odometry, IR and bumpers come every third tick.
     assert!(count(topics::ODOMETRY).abs_diff(ticks.div_ceil(3)) <= 1);
     assert_eq!(count(topics::ODOMETRY_POSE), count(topics::ODOMETRY));
-    assert_eq!(count(topics::BUMPER) % 16, 0);
+    // The IR ring and the bumpers in one message per publish (16 readings each).
+    assert_eq!(count(topics::IR), count(topics::ODOMETRY));
+    assert_eq!(count(topics::BUMPER), count(topics::ODOMETRY));
+    for (topic, _, json) in &all {
+        if topic == topics::IR || topic == topics::BUMPER {
+            assert_eq!(
+                json["readings"].as_array().map(Vec::len),
+                Some(16),
+                "{topic}"
+            );
+        }
+    }
     // A camera frame every 200 ms, each with the head's state.
     assert!(count(topics::CAMERA_IMAGE).abs_diff(seconds as usize * 5) <= 2);
     assert_eq!(count(topics::CAMERA_HEAD), count(topics::CAMERA_IMAGE));
@@ -256,6 +267,53 @@ fn a_killed_run_leaves_a_readable_file_up_to_about_a_second_before_the_kill() {
     assert!(output.status.success(), "{output:?}");
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert!(stderr.contains("ends early"), "{stderr}");
+}
+
+/// Ctrl-C (SIGINT) in `mage sim --mcap` closes the file with its summary before exiting.
+#[test]
+#[allow(
+    clippy::disallowed_methods,
+    reason = "the child runs in real time; the test waits on the wall clock, outside any runtime"
+)]
+fn ctrl_c_closes_the_recording_properly() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let path = dir.path().join("interrupted.mcap");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_mage"))
+        .args(["sim", "--realtime", "--minutes", "1", "--mcap"])
+        .arg(&path)
+        .arg("--out")
+        .arg(dir.path().join("run"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("mage starts");
+    std::thread::sleep(Duration::from_secs(2));
+    let status = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .expect("kill runs");
+    assert!(status.success());
+    let exit = child.wait().expect("reaped");
+    assert_eq!(exit.code(), Some(130), "{exit:?}");
+    let bytes = std::fs::read(&path).expect("the recording");
+    assert!(
+        bytes.ends_with(mcap::MAGIC),
+        "a finished file ends with the magic"
+    );
+    let summary = mcap::Summary::read(&bytes)
+        .expect("a readable summary")
+        .expect("a finished file has a summary");
+    assert!(summary.stats.is_some_and(|stats| stats.message_count > 100));
+    let replay = run_replay(&ReplayOptions {
+        path,
+        ..ReplayOptions::default()
+    })
+    .expect("the replay");
+    assert!(!replay.truncated);
+    assert!(
+        replay.summary.sim_seconds < 10.0,
+        "replayed up to where the interrupted run ended, not its planned minute"
+    );
 }
 
 #[test]
