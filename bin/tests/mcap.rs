@@ -316,6 +316,70 @@ fn ctrl_c_closes_the_recording_properly() {
     );
 }
 
+/// `mage robot --mcap` on the emulated rFlex controller: the real driver's readings are
+/// recorded, with no truth, and the recording replays.
+#[test]
+#[allow(
+    clippy::disallowed_methods,
+    reason = "the emulator and the robot run in real time; the test waits on the wall clock"
+)]
+fn a_robot_run_is_recorded_and_replays() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let port = dir.path().join("rflex");
+    let path = dir.path().join("robot.mcap");
+    let mut emulator = Command::new(env!("CARGO_BIN_EXE_mage"))
+        .args(["emulate", "--world", "hicks", "--link-rflex"])
+        .arg(&port)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("mage emulate starts");
+    for _ in 0..100 {
+        if port.exists() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let output = Command::new(env!("CARGO_BIN_EXE_mage"))
+        .args(["robot", "--minutes", "0.1", "--port"])
+        .arg(&port)
+        .arg("--mcap")
+        .arg(&path)
+        .output()
+        .expect("mage robot runs");
+    let _ = emulator.kill();
+    let _ = emulator.wait();
+    assert!(output.status.success(), "{output:?}");
+
+    let all = messages(&path);
+    let counts = counts(&all);
+    let run = all
+        .iter()
+        .find(|(topic, _, _)| topic == topics::RUN)
+        .expect("the run's settings");
+    assert_eq!(run.2["source"], "robot");
+    assert!(
+        counts.get(topics::SONAR).copied().unwrap_or(0) > 20,
+        "{counts:?}"
+    );
+    assert!(
+        counts.get(topics::ODOMETRY).copied().unwrap_or(0) > 20,
+        "{counts:?}"
+    );
+    assert!(!counts.contains_key(topics::TRUTH), "no truth on the robot");
+    let replay = run_replay(&ReplayOptions {
+        path,
+        ..ReplayOptions::default()
+    })
+    .expect("a robot recording replays");
+    assert!(replay.summary.sim_seconds > 3.0);
+    assert!(
+        replay.summary.map.is_none(),
+        "no world to score the map against"
+    );
+    assert!(replay.summary.topo.is_some());
+}
+
 #[test]
 fn files_that_cannot_be_replayed_exit_2_with_one_line() {
     let dir = tempfile::tempdir().expect("a temporary directory");
