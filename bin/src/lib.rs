@@ -27,8 +27,8 @@
 //! The ground truth flows only to the measuring side, never to a layer.
 
 pub mod bench;
-mod bench_rflex;
 mod bench_record;
+mod bench_rflex;
 pub mod emulate;
 pub mod experiment;
 pub mod output;
