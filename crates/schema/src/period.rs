@@ -232,7 +232,10 @@ mod tests {
         assert_eq!(table.period_ms("droplm"), 2000);
         assert_eq!(table.period_ms("goalpoint"), 0);
         assert!(table.contains("goalpoint"));
-        assert_eq!(table.names().count(), 7);
+        // The head's sweep of survey mode: off until the planner surveys.
+        assert_eq!(table.period_ms("survey"), 0);
+        assert!(table.contains("survey"));
+        assert_eq!(table.names().count(), 8);
     }
 
     #[test]
@@ -249,7 +252,7 @@ mod tests {
         );
         assert_eq!(
             PeriodTable::paper_default().unknown_names(&["wander", "stalled", "goalpoint"]),
-            ["droplm", "lm", "map", "path"]
+            ["droplm", "lm", "map", "path", "survey"]
                 .map(|name| PeriodError::UnknownSchema { name: name.into() })
                 .to_vec()
         );
