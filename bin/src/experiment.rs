@@ -50,7 +50,7 @@ pub enum Experiment {
 /// The flags of `mage experiment kalman`.
 #[derive(Debug, Args, Clone)]
 pub struct KalmanArgs {
-    /// Folder for the tables and figures (default: runs/experiment-<UTC time>).
+    /// Folder for the tables and figures (default: `runs/experiment-<UTC time>`).
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
     /// Seeds per world and setting (seeds 1..=N).
