@@ -34,10 +34,10 @@ fn the_papers_gain_halves_the_pose_error_and_the_ekf_does_as_well() {
         mean(&strong) > mean(&paper),
         "0.5/0.5 {strong:?} must do worse than 0.3/0.1 {paper:?}"
     );
-    // "At least as well as the best constant gain", with a tenth of slack for noise.
+    // "At least as well as the best constant gain" (measured: 0.25 m against 0.27 m).
     let best_constant = mean(&paper).min(mean(&strong));
     assert!(
-        mean(&ekf) <= best_constant * 1.1,
+        mean(&ekf) <= best_constant,
         "ekf {ekf:?} against the best constant gain {best_constant:.3}"
     );
 }
