@@ -12,7 +12,7 @@
 
 use crate::record::{Links, Readings, RunInfo, TruthSample, topics};
 use crate::stack::{Stack, StackError, StackLinks, StackOptions};
-use crate::summary::{ErrorStats, LandmarkSummary, PhaseSummary, Summary, TopoSummary};
+use crate::summary::{LandmarkSummary, PhaseSummary, Summary, TopoSummary};
 use crate::{Localize, TrajectorySample, VizTarget, WorldChoice};
 use mage_grid::EvidenceGrid;
 use mage_planner::{Mission, MissionError};
@@ -397,14 +397,7 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
         connected: topo.is_connected(),
     });
     let return_home = crate::sim_run::return_home_summary(&report.phases, &trajectory, start);
-    let position_errors: Vec<f64> = trajectory
-        .iter()
-        .map(|sample| sample.estimate.distance_to(&sample.truth))
-        .collect();
-    let heading_errors: Vec<f64> = trajectory
-        .iter()
-        .map(|sample| sample.truth.heading_difference(&sample.estimate).abs())
-        .collect();
+    let (pose_error_m, heading_error_rad) = crate::sim_run::pose_errors(&trajectory);
     let sim_seconds = duration.as_secs_f64();
     let summary = Summary {
         world: recording
@@ -423,20 +416,11 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
         },
         distance_m: truth.map_or(0.0, |truth| truth.distance_m),
         contacts: truth.map_or(0, |truth| truth.contacts),
-        pose_error_m: ErrorStats::of(&position_errors),
-        heading_error_rad: ErrorStats::of(&heading_errors),
+        pose_error_m,
+        heading_error_rad,
         schemas: crate::sim_run::schema_summaries(&report.middle),
         stuck_escapes: report.middle.stats.stuck_escapes,
-        mission: report
-            .phases
-            .into_iter()
-            .map(|phase| PhaseSummary {
-                mode: phase.mode,
-                started_s: phase.started_s,
-                ended_s: phase.ended_s,
-                outcome: phase.outcome,
-            })
-            .collect(),
+        mission: report.phases.into_iter().map(PhaseSummary::from).collect(),
         map,
         topo,
         return_home,

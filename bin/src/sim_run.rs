@@ -280,14 +280,7 @@ pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
     let wall_seconds = wall_start.elapsed().as_secs_f64();
 
     let sim_seconds = options.duration.as_secs_f64();
-    let position_errors: Vec<f64> = trajectory
-        .iter()
-        .map(|sample| sample.estimate.distance_to(&sample.truth))
-        .collect();
-    let heading_errors: Vec<f64> = trajectory
-        .iter()
-        .map(|sample| sample.truth.heading_difference(&sample.estimate).abs())
-        .collect();
+    let (pose_error_m, heading_error_rad) = pose_errors(&trajectory);
     let summary = Summary {
         world: options.world.label(),
         seed: options.seed,
@@ -301,19 +294,11 @@ pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
         },
         distance_m: truth.distance_m,
         contacts: truth.contacts,
-        pose_error_m: ErrorStats::of(&position_errors),
-        heading_error_rad: ErrorStats::of(&heading_errors),
+        pose_error_m,
+        heading_error_rad,
         schemas: schema_summaries(&middle),
         stuck_escapes: middle.stats.stuck_escapes,
-        mission: phases
-            .into_iter()
-            .map(|phase| PhaseSummary {
-                mode: phase.mode,
-                started_s: phase.started_s,
-                ended_s: phase.ended_s,
-                outcome: phase.outcome,
-            })
-            .collect(),
+        mission: phases.into_iter().map(PhaseSummary::from).collect(),
         map,
         topo,
         return_home,
@@ -329,6 +314,19 @@ pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
         landmark_stats,
         known_rings,
     })
+}
+
+/// The estimate's position and heading errors against the truth over a trajectory.
+pub(crate) fn pose_errors(trajectory: &[TrajectorySample]) -> (ErrorStats, ErrorStats) {
+    let position: Vec<f64> = trajectory
+        .iter()
+        .map(|sample| sample.estimate.distance_to(&sample.truth))
+        .collect();
+    let heading: Vec<f64> = trajectory
+        .iter()
+        .map(|sample| sample.truth.heading_difference(&sample.estimate).abs())
+        .collect();
+    (ErrorStats::of(&position), ErrorStats::of(&heading))
 }
 
 /// What the tasks of a run hand back.

@@ -53,6 +53,17 @@ pub struct PhaseSummary {
     pub outcome: String,
 }
 
+impl From<mage_planner::PhaseRecord> for PhaseSummary {
+    fn from(phase: mage_planner::PhaseRecord) -> Self {
+        Self {
+            mode: phase.mode,
+            started_s: phase.started_s,
+            ended_s: phase.ended_s,
+            outcome: phase.outcome,
+        }
+    }
+}
+
 /// The evidence grid against the world's ground truth (`map` in `summary.json`).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct MapSummary {

@@ -238,9 +238,10 @@ fn a_named_distractor_is_drawn_green_and_long() {
     assert!(blob.max_row - blob.min_row >= 4, "{blob:?}");
 }
 
+/// Prints the error table quoted in the crate's documentation (`--nocapture` shows it),
+/// and holds both angle models to the bound: within 10 % out to 2 m.
 #[test]
-#[ignore = "prints the error table quoted in the crate's documentation"]
-fn print_error_table() {
+fn the_error_table_stays_within_ten_percent_to_two_metres() {
     let (world, robot) = hallway();
     let config = CameraConfig::default();
     let pose = looking(robot, &config);
@@ -270,6 +271,16 @@ fn print_error_table() {
                     range_spread,
                     bearing_error
                 );
+                if distance <= 2.0 {
+                    assert!(
+                        !seen.is_empty(),
+                        "{model:?} {side_rad} {distance}: never seen"
+                    );
+                    assert!(
+                        (range_error / true_range).abs() < 0.10,
+                        "{model:?} side {side_rad} rad, {distance} m: {range_error:+.3} m"
+                    );
+                }
             }
         }
     }
