@@ -151,20 +151,30 @@ fn run_paper_table(
 }
 
 /// The scheduler's wall time per schema run under paused time: its own dispatch cost
-/// (the idle schemas do nothing), over an hour of the paper's table.
+/// (the idle schemas do nothing), over ten hours of the paper's table: the median of
+/// [`DISPATCH_SAMPLES`] such runs.
 ///
 /// # Errors
 /// The runtime could not start.
 pub fn schema_dispatch_overhead_us() -> anyhow::Result<f64> {
-    let (report, wall) = run_paper_table(true, Duration::from_secs(3600))?;
-    let runs: u64 = report
-        .stats
-        .schemas
-        .iter()
-        .map(|stats| stats.run_count)
-        .sum();
-    Ok(wall.as_secs_f64() * 1e6 / runs.max(1) as f64)
+    let mut samples = Vec::with_capacity(DISPATCH_SAMPLES);
+    for _ in 0..DISPATCH_SAMPLES {
+        let (report, wall) = run_paper_table(true, Duration::from_secs(10 * 3600))?;
+        let runs: u64 = report
+            .stats
+            .schemas
+            .iter()
+            .map(|stats| stats.run_count)
+            .sum();
+        samples.push(wall.as_secs_f64() * 1e6 / runs.max(1) as f64);
+    }
+    samples.sort_by(f64::total_cmp);
+    Ok(samples[DISPATCH_SAMPLES / 2])
 }
+
+/// The dispatch figure is the median of this many ten-hour runs (each about a third of
+/// a second), so that one run disturbed by the rest of the machine does not decide it.
+const DISPATCH_SAMPLES: usize = 5;
 
 /// The 99th percentile of lateness over all runs of the paper's six schemas at their
 /// periods, in real time, with the other core kept busy by a spinning thread.
@@ -190,6 +200,16 @@ pub fn schema_realtime_late_ms_p99(seconds: u64) -> anyhow::Result<f64> {
         anyhow::bail!("the load thread panicked");
     }
     let (report, _) = result?;
+    for schema in &report.stats.schemas {
+        tracing::info!(
+            schema = schema.name,
+            runs = schema.run_count,
+            late_p50_ms = schema.lateness_p50.as_secs_f64() * 1e3,
+            late_p99_ms = schema.lateness_p99.as_secs_f64() * 1e3,
+            late_max_ms = schema.lateness_max.as_secs_f64() * 1e3,
+            "real-time lateness"
+        );
+    }
     Ok(report.stats.lateness_p99_all.as_secs_f64() * 1000.0)
 }
 
@@ -295,26 +315,37 @@ pub fn grid_bytes_30m() -> anyhow::Result<f64> {
 }
 
 /// The figures of `mage bench`, every group or only the group `only` names (`sim`,
-/// `schema`, `grid`, `rflex`, ...: the part of a figure's name before the dot).
+/// `schema`, `grid`, `rflex`, ...: the part of a figure's name before the dot). The
+/// schema group's two figures can also be asked for one at a time by their full name
+/// (`schema.dispatch_overhead_us`), since the second takes a minute of real time.
 ///
 /// # Errors
 /// A benchmark could not run.
 pub fn all_figures(only: Option<&str>) -> anyhow::Result<Figures> {
-    let wanted = |group: &str| only.is_none_or(|only| only == group);
+    let wanted = |group: &str| {
+        only.is_none_or(|only| {
+            only == group || only.split_once('.').is_some_and(|(g, _)| g == group)
+        })
+    };
+    let figure = |name: &str| only.is_none_or(|only| !only.contains('.') || only == name);
     let mut figures = Figures::new();
     if wanted("sim") {
         figures.insert("sim.rays_per_s".into(), rays_per_second(2_000_000)?);
         figures.insert("sim.real_time_factor".into(), sim_real_time_factor(3)?);
     }
     if wanted("schema") {
-        figures.insert(
-            "schema.dispatch_overhead_us".into(),
-            schema_dispatch_overhead_us()?,
-        );
-        figures.insert(
-            "schema.realtime_late_ms_p99".into(),
-            schema_realtime_late_ms_p99(60)?,
-        );
+        if figure("schema.dispatch_overhead_us") {
+            figures.insert(
+                "schema.dispatch_overhead_us".into(),
+                schema_dispatch_overhead_us()?,
+            );
+        }
+        if figure("schema.realtime_late_ms_p99") {
+            figures.insert(
+                "schema.realtime_late_ms_p99".into(),
+                schema_realtime_late_ms_p99(60)?,
+            );
+        }
     }
     if wanted("grid") {
         let (optimized, reference) = grid_cell_updates_per_second()?;

@@ -294,7 +294,7 @@ fn bench(json: bool, only: Option<&str>) -> Result<(), Failure> {
         return Err(Failure {
             code: 2,
             error: anyhow::anyhow!(
-                "--only {}: no such group of figures",
+                "--only {}: no such group or figure",
                 only.unwrap_or_default()
             ),
         });

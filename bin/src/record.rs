@@ -35,10 +35,15 @@ pub const MAP_RECORD_PERIOD: Duration = Duration::from_secs(5);
 /// The writer closes the open chunk at least this often (wall time).
 const FLUSH_PERIOD: Duration = Duration::from_millis(500);
 
-/// The recorder hands messages to the writer once this many bytes or this much run time
-/// have gathered (in a real-time run, well inside the writer's flush period).
-const BATCH_BYTES: usize = 256 * 1024;
+/// The recorder hands messages to the writer once this many bytes or this much wall time
+/// have gathered. Wall time, not run time: in a real-time run the two agree, and a batch
+/// is well inside the writer's flush period; under paused time a batch of run time passes
+/// in microseconds, and handing over that often (each hand-over wakes the writer thread)
+/// cost the run more than the encoding.
+const BATCH_BYTES: usize = 1 << 20;
 const BATCH_PERIOD: Duration = Duration::from_millis(100);
+/// The wall clock is read once per this many messages.
+const BATCH_CLOCK_EVERY: usize = 32;
 
 /// A chunk is also closed when it grows this large.
 const CHUNK_SIZE_BYTES: u64 = 1 << 20;
@@ -216,6 +221,59 @@ struct ToWriter {
     /// Where the message lies in its batch's bytes.
     start: usize,
     end: usize,
+    /// The binary `data` field, encoded by the writer thread in front of the rest of the
+    /// object: base64 of a camera frame costs more than the rest of a run's recording,
+    /// so the run's own thread only hands over a reference.
+    data: Option<Payload>,
+}
+
+/// A binary field, as the run made it, to be turned into base64 by the writer thread.
+#[derive(Debug)]
+enum Payload {
+    /// A camera frame's pixels, `rgb8`.
+    Image(std::sync::Arc<image::RgbImage>),
+    /// The evidence grid's log-odds, one signed byte per cell (`INT8`).
+    Grid(std::sync::Arc<mage_grid::EvidenceGrid>),
+}
+
+impl Payload {
+    /// Writes `{"data":"<base64>",` and then `rest`, a JSON object, without its brace.
+    fn write_object(&self, rest: &[u8], out: &mut Vec<u8>) {
+        use base64::Engine as _;
+        let engine = &base64::engine::general_purpose::STANDARD;
+        out.clear();
+        out.extend_from_slice(br#"{"data":""#);
+        let mut encode = |bytes: &[u8]| {
+            let start = out.len();
+            out.resize(
+                start + base64::encoded_len(bytes.len(), true).unwrap_or(0),
+                0,
+            );
+            let written = engine
+                .encode_slice(bytes, &mut out[start..])
+                .unwrap_or_default();
+            out.truncate(start + written);
+        };
+        match self {
+            Self::Image(image) => encode(image.as_raw()),
+            Self::Grid(grid) => {
+                let cells: Vec<u8> = grid
+                    .log_odds_units()
+                    .iter()
+                    .map(|&units| units.to_le_bytes()[0])
+                    .collect();
+                encode(&cells);
+            }
+        }
+        out.push(b'"');
+        match rest.split_first() {
+            Some((b'{', fields)) if fields != b"}" => {
+                out.push(b',');
+                out.extend_from_slice(fields);
+            }
+            _ => out.push(b'}'),
+        }
+    }
 }
 
 /// Messages handed to the writer together, their JSON in one buffer (one allocation
@@ -237,7 +295,7 @@ pub struct Recorder {
     /// Messages not yet handed to the writer: they go in batches, since every hand-over
     /// wakes the writer thread.
     batch: Batch,
-    batch_since: Option<Stamp>,
+    batch_since: Option<std::time::Instant>,
     channels: BTreeMap<&'static str, u16>,
     counts: MessageCounts,
     writer: std::thread::JoinHandle<Result<(), String>>,
@@ -316,36 +374,21 @@ impl Recorder {
         self.send_with_data(topic, at, message, None);
     }
 
-    /// Sends `message`, with `data` (if any) as its base64 `data` field: written straight
-    /// into the batch, so that an image or a grid is not escaped character by character.
+    /// Sends `message`, with `data` (if any) as its base64 `data` field, which the writer
+    /// thread encodes (see [`Payload`]).
     fn send_with_data(
         &mut self,
         topic: &'static str,
         at: Stamp,
         message: &impl Serialize,
-        data: Option<&[u8]>,
+        data: Option<Payload>,
     ) {
         let Some(&channel) = self.channels.get(topic) else {
             return;
         };
         let bytes = &mut self.batch.bytes;
         let start = bytes.len();
-        let encoded = match data {
-            None => serde_json::to_writer(&mut *bytes, message),
-            Some(data) => {
-                bytes.extend_from_slice(br#"{"data":""#);
-                base64::encode_into(data, bytes);
-                bytes.extend_from_slice(b"\",");
-                let rest = bytes.len();
-                let encoded = serde_json::to_writer(&mut *bytes, message);
-                // The rest of the object, without its opening brace.
-                if bytes.get(rest) == Some(&b'{') {
-                    bytes.remove(rest);
-                }
-                encoded
-            }
-        };
-        if let Err(error) = encoded {
+        if let Err(error) = serde_json::to_writer(&mut *bytes, message) {
             tracing::warn!(topic, %error, "mcap: a message could not be encoded");
             bytes.truncate(start);
             return;
@@ -357,11 +400,24 @@ impl Recorder {
             log_time_ns: u64::try_from(at.as_nanos()).unwrap_or(u64::MAX),
             start,
             end,
+            data,
         });
-        let since = *self.batch_since.get_or_insert(at);
-        if end >= BATCH_BYTES || at.saturating_sub(since) >= BATCH_PERIOD {
+        let count = self.batch.messages.len();
+        if end >= BATCH_BYTES || (count % BATCH_CLOCK_EVERY == 1 && self.batch_is_old()) {
             self.hand_over();
         }
+    }
+
+    /// Whether the open batch has gathered for longer than [`BATCH_PERIOD`] of wall time
+    /// (the clock starts with the batch's first look at it).
+    #[allow(
+        clippy::disallowed_methods,
+        reason = "batching is a matter of wall time: how long a killed run's last messages wait"
+    )]
+    fn batch_is_old(&mut self) -> bool {
+        let now = std::time::Instant::now();
+        let since = *self.batch_since.get_or_insert(now);
+        now.saturating_duration_since(since) >= BATCH_PERIOD
     }
 
     fn hand_over(&mut self) {
@@ -695,7 +751,12 @@ impl Recorder {
                 "step": image.width() * 3,
             });
             self.send(topics::CAMERA_HEAD, now, &frame.head);
-            self.send_with_data(topics::CAMERA_IMAGE, now, &message, Some(image.as_raw()));
+            self.send_with_data(
+                topics::CAMERA_IMAGE,
+                now,
+                &message,
+                Some(Payload::Image(std::sync::Arc::clone(image))),
+            );
         }
         let links = Links {
             base: LinkHealth {
@@ -759,11 +820,6 @@ impl Recorder {
         let at = snapshot.at;
         if let Some(grid) = &snapshot.grid {
             let geometry = grid.geometry();
-            let bytes: Vec<u8> = grid
-                .log_odds_units()
-                .iter()
-                .map(|&units| units.to_le_bytes()[0])
-                .collect();
             let message = json!({
                 "timestamp": timestamp(at),
                 "frame_id": "map",
@@ -775,7 +831,12 @@ impl Recorder {
                 // INT8 (2): log-odds in the grid's own units (see mage_grid).
                 "fields": [{ "name": "log_odds", "offset": 0, "type": 2 }],
             });
-            self.send_with_data(topics::GRID, at, &message, Some(&bytes));
+            self.send_with_data(
+                topics::GRID,
+                at,
+                &message,
+                Some(Payload::Grid(std::sync::Arc::clone(grid))),
+            );
         }
         if let Some(topo) = &snapshot.topo {
             let graph = topo.graph();
@@ -1047,6 +1108,7 @@ async fn write_loop(
     exit_on_interrupt: bool,
 ) -> Result<(), String> {
     let mut sequences: BTreeMap<u16, u32> = BTreeMap::new();
+    let mut with_data = Vec::new();
     let mut write = |writer: &mut mcap::Writer<_>, batch: Batch| -> Result<(), String> {
         for message in &batch.messages {
             let sequence = sequences.entry(message.channel).or_insert(0);
@@ -1057,10 +1119,17 @@ async fn write_loop(
                 log_time: message.log_time_ns,
                 publish_time: message.log_time_ns,
             };
-            let data = batch
+            let json = batch
                 .bytes
                 .get(message.start..message.end)
                 .unwrap_or_default();
+            let data = match &message.data {
+                None => json,
+                Some(payload) => {
+                    payload.write_object(json, &mut with_data);
+                    &with_data
+                }
+            };
             writer
                 .write_to_known_channel(&header, data)
                 .map_err(|error| error.to_string())?;
@@ -1436,94 +1505,29 @@ pub fn schema_definition(name: &str) -> Value {
     }
 }
 
-/// Standard base64 (RFC 4648, with padding), for the binary fields of Foxglove's JSON.
-pub mod base64 {
-    const ALPHABET: &[u8; 64] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
-
-    #[must_use]
-    pub fn encode(bytes: &[u8]) -> String {
-        let mut text = Vec::with_capacity(bytes.len().div_ceil(3) * 4);
-        encode_into(bytes, &mut text);
-        // Only ASCII letters, digits, `+`, `/` and `=` were written.
-        String::from_utf8(text).unwrap_or_default()
-    }
-
-    /// Appends the base64 of `bytes` to `text`.
-    pub fn encode_into(bytes: &[u8], text: &mut Vec<u8>) {
-        text.reserve(bytes.len().div_ceil(3) * 4);
-        let sextet = |n: u32, shift: u32| ALPHABET[((n >> shift) & 63) as usize];
-        let mut chunks = bytes.chunks_exact(3);
-        for chunk in &mut chunks {
-            let n = (u32::from(chunk[0]) << 16) | (u32::from(chunk[1]) << 8) | u32::from(chunk[2]);
-            text.extend_from_slice(&[sextet(n, 18), sextet(n, 12), sextet(n, 6), sextet(n, 0)]);
-        }
-        let rest = chunks.remainder();
-        if !rest.is_empty() {
-            let second = rest.get(1).copied().unwrap_or(0);
-            let n = (u32::from(rest[0]) << 16) | (u32::from(second) << 8);
-            text.push(sextet(n, 18));
-            text.push(sextet(n, 12));
-            text.push(if rest.len() > 1 { sextet(n, 6) } else { b'=' });
-            text.push(b'=');
-        }
-    }
-
-    /// `None` for text that is not base64.
-    #[must_use]
-    pub fn decode(text: &str) -> Option<Vec<u8>> {
-        let text = text.as_bytes();
-        if !text.len().is_multiple_of(4) {
-            return None;
-        }
-        let mut table = [u8::MAX; 256];
-        for (position, &letter) in (0u8..).zip(ALPHABET.iter()) {
-            table[usize::from(letter)] = position;
-        }
-        let value = |symbol: u8| -> Option<u32> {
-            let sextet = table[usize::from(symbol)];
-            (sextet != u8::MAX).then_some(u32::from(sextet))
-        };
-        let mut bytes = Vec::with_capacity(text.len() / 4 * 3);
-        for quad in text.chunks(4) {
-            let padding = quad
-                .iter()
-                .rev()
-                .take_while(|&&symbol| symbol == b'=')
-                .count();
-            if padding > 2 {
-                return None;
-            }
-            let mut n = 0u32;
-            for (position, &symbol) in quad.iter().enumerate() {
-                let sextet = if position >= 4 - padding {
-                    0
-                } else {
-                    value(symbol)?
-                };
-                n = (n << 6) | sextet;
-            }
-            let decoded = n.to_be_bytes();
-            bytes.extend_from_slice(&decoded[1..4 - padding]);
-        }
-        Some(bytes)
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn base64_round_trips_every_length() {
-        assert_eq!(base64::encode(b"foobar"), "Zm9vYmFy");
-        assert_eq!(base64::encode(b"fo"), "Zm8=");
-        assert_eq!(base64::encode(b"f"), "Zg==");
-        for length in 0..40 {
-            let bytes: Vec<u8> = (0..length).map(|i| (i * 37 + 11) as u8).collect();
-            assert_eq!(base64::decode(&base64::encode(&bytes)), Some(bytes));
-        }
-        assert_eq!(base64::decode("Zm9"), None);
-        assert_eq!(base64::decode("Z!9v"), None);
+    fn a_payload_goes_in_front_of_the_rest_of_its_object() {
+        use base64::Engine as _;
+        let pixels: Vec<u8> = (0..2 * 3 * 3).map(|i| (i * 37 + 11) as u8).collect();
+        let image = image::RgbImage::from_raw(2, 3, pixels.clone()).expect("2×3 rgb");
+        let payload = Payload::Image(std::sync::Arc::new(image));
+        let mut out = Vec::new();
+        payload.write_object(br#"{"width":2,"height":3}"#, &mut out);
+        let message: Value = serde_json::from_slice(&out).expect("JSON");
+        assert_eq!(message["width"], 2);
+        assert_eq!(message["height"], 3);
+        let data = base64::engine::general_purpose::STANDARD
+            .decode(message["data"].as_str().expect("a string"))
+            .expect("base64");
+        assert_eq!(data, pixels);
+        // An object with no other field.
+        payload.write_object(b"{}", &mut out);
+        let alone: Value = serde_json::from_slice(&out).expect("JSON");
+        assert_eq!(alone.as_object().map(serde_json::Map::len), Some(1));
     }
 
     #[test]

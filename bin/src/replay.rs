@@ -14,6 +14,7 @@ use crate::record::{Links, Readings, RunInfo, TruthSample, topics};
 use crate::stack::{Stack, StackError, StackLinks, StackOptions};
 use crate::summary::{LandmarkSummary, PhaseSummary, Summary, TopoSummary};
 use crate::{Localize, TrajectorySample, VizTarget, WorldChoice};
+use base64::Engine as _;
 use mage_grid::EvidenceGrid;
 use mage_planner::{Mission, MissionError};
 use mage_robot::{
@@ -235,8 +236,9 @@ impl Recording {
                     let head = camera_head
                         .take()
                         .ok_or_else(|| decode_error(topic, "no /camera/head before it".into()))?;
-                    let pixels = crate::record::base64::decode(&image.data)
-                        .ok_or_else(|| decode_error(topic, "data is not base64".into()))?;
+                    let pixels = base64::engine::general_purpose::STANDARD
+                        .decode(&image.data)
+                        .map_err(|error| decode_error(topic, format!("data: {error}")))?;
                     let image = image::RgbImage::from_raw(image.width, image.height, pixels)
                         .ok_or_else(|| {
                             decode_error(topic, "data does not fill the image".into())

@@ -1,6 +1,7 @@
 //! `--mcap` recordings and `mage replay`: the file read back with the mcap crate, replay
 //! to an equal summary, a run killed mid-way, and files that cannot be replayed.
 
+use base64::Engine as _;
 use mage_app::record::{TOPICS, topics};
 use mage_app::replay::{ReplayOptions, run_replay};
 use mage_app::{Localize, SimRunOptions, WorldChoice, run_sim};
@@ -148,8 +149,9 @@ fn a_recording_reads_back_with_its_channels_schemas_and_every_message() {
         .rev()
         .find(|(topic, _, _)| topic == topics::GRID)
         .expect("a grid");
-    let data =
-        mage_app::record::base64::decode(grid["data"].as_str().expect("data")).expect("base64");
+    let data = base64::engine::general_purpose::STANDARD
+        .decode(grid["data"].as_str().expect("data"))
+        .expect("base64");
     let columns = grid["column_count"].as_u64().expect("columns") as usize;
     assert_eq!(data.len() % columns, 0);
     let run_info = all

@@ -8,6 +8,10 @@ use hdrhistogram::Histogram;
 use mage_robot::{MotorBias, Pose2D, RobotState, RunClock, Stamp};
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll, Waker};
 use std::time::Duration;
 use tokio::sync::watch;
 use tokio::time::Instant;
@@ -198,9 +202,94 @@ impl Slot {
 /// Why the scheduler's wait ended.
 enum Wake {
     Shutdown,
-    Periods(bool),
-    Goals(bool),
+    /// The table changed (`true`) or its sender is gone; with the receiver, to wait again.
+    Periods(bool, watch::Receiver<PeriodTable>),
+    Goals(bool, watch::Receiver<GoalRequest>),
     Due,
+}
+
+/// A wait for the next change on a `watch` channel that owns its receiver and hands it
+/// back, so that it can live across many wakes of the scheduler's loop.
+type NextChange<T> = Pin<Box<dyn Future<Output = (bool, watch::Receiver<T>)> + Send>>;
+
+fn next_change<T: Send + Sync + 'static>(mut receiver: watch::Receiver<T>) -> NextChange<T> {
+    Box::pin(async move {
+        let open = receiver.changed().await.is_ok();
+        (open, receiver)
+    })
+}
+
+/// `tokio::task::yield_now`, but deaf to other wakes of the task while it yields.
+///
+/// `yield_now` hands the task's waker to the runtime, which wakes it once every task
+/// already woken, and every task those wake in turn, has run: that is what lets the
+/// writers of this instant go first. But any other wake of the task in the meantime
+/// (the watches above, registered across the loop, fire when the planner writes) would
+/// end the yield early, before the writer's chain has finished. This yield hands the
+/// runtime a waker of its own and ends only when that one fires.
+struct YieldOnce {
+    signal: Arc<YieldSignal>,
+}
+
+#[derive(Default)]
+struct YieldSignal {
+    fired: AtomicBool,
+    task: Mutex<Option<Waker>>,
+}
+
+impl std::task::Wake for YieldSignal {
+    fn wake(self: Arc<Self>) {
+        self.wake_by_ref();
+    }
+
+    fn wake_by_ref(self: &Arc<Self>) {
+        self.fired.store(true, Ordering::Release);
+        let task = self
+            .task
+            .lock()
+            .map(|mut task| task.take())
+            .unwrap_or_default();
+        if let Some(task) = task {
+            task.wake();
+        }
+    }
+}
+
+impl YieldOnce {
+    fn new() -> Self {
+        Self {
+            signal: Arc::new(YieldSignal::default()),
+        }
+    }
+
+    async fn yield_now(&self) {
+        self.signal.fired.store(false, Ordering::Release);
+        let waker = Waker::from(Arc::clone(&self.signal));
+        let mut inner = std::pin::pin!(tokio::task::yield_now());
+        let mut handed_over = false;
+        std::future::poll_fn(|context| {
+            if handed_over && !self.signal.fired.load(Ordering::Acquire) {
+                // Woken by something else: keep waiting, but wake the task's newest waker.
+                if let Ok(mut task) = self.signal.task.lock()
+                    && !task
+                        .as_ref()
+                        .is_some_and(|task| task.will_wake(context.waker()))
+                {
+                    *task = Some(context.waker().clone());
+                }
+                return Poll::Pending;
+            }
+            if !handed_over {
+                if let Ok(mut task) = self.signal.task.lock() {
+                    *task = Some(context.waker().clone());
+                }
+                handed_over = true;
+            }
+            // The first poll hands the runtime our waker; the poll after it fired ends.
+            inner.as_mut().poll(&mut Context::from_waker(&waker))
+        })
+        .await;
+    }
 }
 
 /// Runs the middle layer's schemas, each at its period from the [`PeriodTable`], all in
@@ -358,6 +447,11 @@ impl Scheduler {
         tokio::pin!(cancelled);
         let timer = tokio::time::sleep_until(started);
         tokio::pin!(timer);
+        // Likewise the waits for a new table or goal: each watches a clone of the
+        // receiver and is made anew only when it fires, not at every wake.
+        let mut periods_change = next_change(self.links.periods.clone());
+        let mut goals_change = next_change(self.links.goals.clone());
+        let same_instant_yield = YieldOnce::new();
 
         loop {
             let next_run = self.heap.peek().map(|Reverse((due, _, _))| *due);
@@ -381,26 +475,36 @@ impl Scheduler {
                 let wake = tokio::select! {
                     biased;
                     () = &mut cancelled => Wake::Shutdown,
-                    changed = self.links.periods.changed(), if periods_open => Wake::Periods(changed.is_ok()),
-                    changed = self.links.goals.changed(), if goals_open => Wake::Goals(changed.is_ok()),
+                    (open, receiver) = &mut periods_change, if periods_open => {
+                        Wake::Periods(open, receiver)
+                    }
+                    (open, receiver) = &mut goals_change, if goals_open => {
+                        Wake::Goals(open, receiver)
+                    }
                     () = &mut timer, if wake_at.is_some() => Wake::Due,
                 };
-                if let (Wake::Due, Some(at)) = (&wake, wake_at) {
+                if let (Wake::Due, Some(at)) = (&wake, wake_at)
+                    && !self.config.precise_wake.is_zero()
+                {
                     while Instant::now() < at {
                         tokio::task::yield_now().await;
                     }
                 }
                 match wake {
                     Wake::Shutdown => break,
-                    Wake::Periods(open) => {
+                    Wake::Periods(open, receiver) => {
                         periods_open = open;
+                        periods_change = next_change(receiver);
+                        // The watch sees every write, also those already taken on a
+                        // run's wake; only a new one is taken.
                         if open {
                             self.take_table(Instant::now());
                         }
                         continue;
                     }
-                    Wake::Goals(open) => {
+                    Wake::Goals(open, receiver) => {
                         goals_open = open;
+                        goals_change = next_change(receiver);
                         if open {
                             self.take_goal(Instant::now());
                         }
@@ -408,7 +512,7 @@ impl Scheduler {
                     }
                     // Writers woken at this same instant (the planner at a phase
                     // boundary) go first, so that what they write applies now.
-                    Wake::Due => tokio::task::yield_now().await,
+                    Wake::Due => same_instant_yield.yield_now().await,
                 }
             }
             if shutdown.is_cancelled() {
@@ -419,14 +523,20 @@ impl Scheduler {
                 match self.links.periods.has_changed() {
                     Ok(true) => self.take_table(now),
                     Ok(false) => {}
-                    Err(_) => periods_open = false,
+                    Err(_) => {
+                        self.take_table(now);
+                        periods_open = false;
+                    }
                 }
             }
             if goals_open {
                 match self.links.goals.has_changed() {
                     Ok(true) => self.take_goal(now),
                     Ok(false) => {}
-                    Err(_) => goals_open = false,
+                    Err(_) => {
+                        self.take_goal(now);
+                        goals_open = false;
+                    }
                 }
             }
             let ran = self.run_due(now);
@@ -449,15 +559,30 @@ impl Scheduler {
         self.finish()
     }
 
+    /// Applies the table if it is one this scheduler has not seen. A writer that writes
+    /// and then drops its sender (the planner at the end of a mission) leaves a last
+    /// table that must still be taken, which `has_changed` (an error once the channel is
+    /// closed) would not tell.
     fn take_table(&mut self, now: Instant) {
-        let table = self.links.periods.borrow_and_update().clone();
-        self.apply_table(&table, now);
+        let table = {
+            let latest = self.links.periods.borrow_and_update();
+            latest.has_changed().then(|| latest.clone())
+        };
+        if let Some(table) = table {
+            self.apply_table(&table, now);
+        }
     }
 
+    /// Applies the goal if it is one this scheduler has not seen (see [`Self::take_table`]).
     fn take_goal(&mut self, now: Instant) {
-        let request = self.links.goals.borrow_and_update().clone();
-        self.apply_goal(&request);
-        self.publish_symbols(now);
+        let request = {
+            let latest = self.links.goals.borrow_and_update();
+            latest.has_changed().then(|| latest.clone())
+        };
+        if let Some(request) = request {
+            self.apply_goal(&request);
+            self.publish_symbols(now);
+        }
     }
 
     fn stamp_of(&self, instant: Instant) -> Stamp {
@@ -530,6 +655,9 @@ impl Scheduler {
     /// instant either way). Returns whether anything ran.
     fn run_due(&mut self, now: Instant) -> bool {
         let mut last_started = None;
+        // One reading of the wall clock per run: the end of one run is the start of the
+        // next (`busy` then includes the few nanoseconds of the heap between them).
+        let mut busy_clock = BusyClock::start();
         while let Some(&Reverse((due, index, generation))) = self.heap.peek() {
             if due > now {
                 break;
@@ -541,8 +669,15 @@ impl Scheduler {
             if slot.generation != generation || slot.period_ms == 0 {
                 continue;
             }
-            let started = Instant::now();
-            self.run_one(index, due, started);
+            // Under paused time the clock stands still while schemas run, so the first
+            // run of a wake starts at `now` without asking the clock again; in real time
+            // each run starts when the one before it ends.
+            let started = if self.config.precise_wake.is_zero() && last_started.is_none() {
+                now
+            } else {
+                Instant::now()
+            };
+            self.run_one(index, due, started, &mut busy_clock);
             let slot = &self.slots[index];
             let next = next_due(due, started, Duration::from_millis(slot.period_ms));
             self.heap.push(Reverse((next, index, generation)));
@@ -555,7 +690,13 @@ impl Scheduler {
         last_started.is_some()
     }
 
-    fn run_one(&mut self, index: usize, due: Instant, started: Instant) {
+    fn run_one(
+        &mut self,
+        index: usize,
+        due: Instant,
+        started: Instant,
+        busy_clock: &mut BusyClock,
+    ) {
         let stamp = self.stamp_of(started);
         let slot = &mut self.slots[index];
         let bias_before = slot.bias;
@@ -567,7 +708,8 @@ impl Scheduler {
             &mut self.blackboard,
             &mut slot.bias,
         );
-        let busy = measure_busy(|| slot.schema.run(&mut context));
+        slot.schema.run(&mut context);
+        let busy = busy_clock.lap();
         drop(state);
         if slot.bias.is_some() && slot.bias != bias_before {
             self.bias_sequence += 1;
@@ -680,16 +822,26 @@ impl Scheduler {
     }
 }
 
-/// The CPU cost of one schema run. This is the one place in the library that reads the
-/// wall clock: under paused time the run's clock stands still while a schema computes.
+/// Measures the CPU cost of schema runs. This is the one place in the library that reads
+/// the wall clock: under paused time the run's clock stands still while a schema computes.
+struct BusyClock(std::time::Instant);
+
 #[allow(
     clippy::disallowed_methods,
     reason = "measures the CPU cost of a schema run, not the run's time"
 )]
-fn measure_busy(run: impl FnOnce()) -> Duration {
-    let begun = std::time::Instant::now();
-    run();
-    begun.elapsed()
+impl BusyClock {
+    fn start() -> Self {
+        Self(std::time::Instant::now())
+    }
+
+    /// The time since the last lap (or the start).
+    fn lap(&mut self) -> Duration {
+        let now = std::time::Instant::now();
+        let lap = now.saturating_duration_since(self.0);
+        self.0 = now;
+        lap
+    }
 }
 
 #[cfg(test)]
