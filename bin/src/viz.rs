@@ -4,10 +4,12 @@
 //! Entity tree (in the `map` frame, z up, metres):
 //! - `world/floorplan`: the simulator's floor plan, a `GridMap` (static);
 //! - `world/robot/truth`, `world/robot/odometry`: the true and the odometry pose (the
-//!   body as a point of its radius, the heading as an arrow), with `…/trail` line strips;
+//!   body as a point of its radius, the heading as an arrow), every [`POSE_LOG_PERIOD`],
+//!   with `…/trail` line strips;
 //! - `world/robot/sonar/<k>`: each sonar cone as it fires (the cone's edges and its arc
-//!   at the echo range, or at the maximum range, dimmed, for no echo);
-//! - `world/robot/bumpers`: the pressed bumper panels;
+//!   at the echo range, or at the maximum range, dimmed, for no echo), each at its firing
+//!   time, sent in columns every [`SONAR_SEND_PERIOD`];
+//! - `world/robot/bumpers`: the pressed bumper panels, when they change;
 //! - `planner/mode`: the planner's mode as coloured lanes over time (`StateChange`), and
 //!   `planner/log` a line at each change;
 //! - `planner/periods/<schema>`: each schema's period as lanes ("1000 ms", "off");
@@ -45,8 +47,15 @@ use tokio_util::sync::CancellationToken;
 const TIMELINE: &str = "sim_time";
 /// Trails are re-logged whole, so not at every tick.
 const TRAIL_PERIOD: Duration = Duration::from_secs(1);
-/// The grid and the graph are logged whole (a 30 m grid is 360 000 cells), so seldom.
-pub const MAP_LOG_PERIOD: Duration = Duration::from_secs(2);
+/// The robot's poses are logged this often rather than at each of the base's 32 ticks a
+/// second: a log call costs more than the tick it would draw.
+pub const POSE_LOG_PERIOD: Duration = Duration::from_millis(200);
+/// Sonar cones are gathered and sent this often, each at its own firing time, as one
+/// column per transducer (`send_columns`) instead of one log call per cone.
+pub const SONAR_SEND_PERIOD: Duration = Duration::from_secs(1);
+/// The grid and the graph are logged whole (a 30 m grid is 360 000 cells), so seldom:
+/// at the pace the MCAP recording keeps them ([`crate::record::MAP_RECORD_PERIOD`]).
+pub const MAP_LOG_PERIOD: Duration = Duration::from_secs(5);
 /// A camera frame is 57 kB at 160 × 120; the camera takes five a second, the view
 /// shows one.
 pub const CAMERA_LOG_PERIOD: Duration = Duration::from_secs(1);
@@ -147,6 +156,10 @@ impl Viz {
         let mut odometry_trail: Vec<[f32; 3]> = Vec::new();
         let mut next_trail = Duration::ZERO;
         let mut next_camera = Duration::ZERO;
+        let mut next_pose = Duration::ZERO;
+        let mut next_sonar_send = SONAR_SEND_PERIOD;
+        let mut cones = SonarCones::new(self.profile.sonar.len());
+        let mut bumpers_pressed: Option<Vec<[f32; 3]>> = None;
         let mut last_sighting: Option<mage_landmark::SightingRecord> = None;
         if let Some(rings) = sources.rings.as_mut() {
             rings.mark_changed();
@@ -177,9 +190,12 @@ impl Viz {
                             map_from_odom.compose(&odometry.pose_in_odom),
                         )
                     });
-            self.log_pose("world/robot/truth", &truth_now.pose, [0, 160, 0]);
-            self.log_pose("world/robot/odometry", &odometry_in_map, [200, 40, 40]);
-            self.log_pose("world/robot/estimate", &estimate, [40, 90, 220]);
+            if now >= next_pose {
+                next_pose = now + POSE_LOG_PERIOD;
+                self.log_pose("world/robot/truth", &truth_now.pose, [0, 160, 0]);
+                self.log_pose("world/robot/odometry", &odometry_in_map, [200, 40, 40]);
+                self.log_pose("world/robot/estimate", &estimate, [40, 90, 220]);
+            }
             if let Some(rings) = sources.rings.as_mut()
                 && rings.has_changed().unwrap_or(false)
             {
@@ -208,8 +224,12 @@ impl Viz {
                     self.log_maps(&maps);
                 }
             }
-            self.log_sonar(&snapshot, &truth_now.pose, &mut last_sonar);
-            self.log_bumpers(&snapshot, &truth_now.pose);
+            self.gather_sonar(&snapshot, &truth_now.pose, &mut last_sonar, now, &mut cones);
+            if now >= next_sonar_send {
+                next_sonar_send = now + SONAR_SEND_PERIOD;
+                self.send_sonar(&mut cones);
+            }
+            self.log_bumpers(&snapshot, &truth_now.pose, &mut bumpers_pressed);
             if sources.mode.has_changed().unwrap_or(false) {
                 let mode = sources.mode.borrow_and_update().clone();
                 Self::warn_on_error(self.stream.log(
@@ -273,6 +293,7 @@ impl Viz {
                 }
             }
         }
+        self.send_sonar(&mut cones);
         if let Err(error) = self.stream.flush_with_timeout(Duration::from_secs(5)) {
             tracing::warn!("rerun: could not flush the recording: {error}");
         }
@@ -402,18 +423,21 @@ impl Viz {
         if let Some(grid) = &maps.grid {
             let geometry = grid.geometry();
             let scale = mage_grid::LOG_ODDS_UNITS_PER_NAT;
-            // ROS occupancy values; row 0 of the grid is its bottom row, as GridMap wants.
+            // ROS occupancy values, by table: a cell holds one of 256 log-odds.
+            let mut ros_value = [0u8; 256];
+            for (slot, units) in ros_value.iter_mut().zip(i8::MIN..=i8::MAX) {
+                *slot = if units == 0 {
+                    255
+                } else {
+                    let probability = 1.0 / (1.0 + (-f64::from(units) / scale).exp());
+                    (probability * 100.0).round() as u8
+                };
+            }
+            // Row 0 of the grid is its bottom row, as GridMap wants.
             let cells: Vec<u8> = grid
                 .log_odds_units()
                 .iter()
-                .map(|&units| {
-                    if units == 0 {
-                        255
-                    } else {
-                        let probability = 1.0 / (1.0 + (-f64::from(units) / scale).exp());
-                        (probability * 100.0).round() as u8
-                    }
-                })
+                .map(|&units| ros_value[(i16::from(units) - i16::from(i8::MIN)) as usize])
                 .collect();
             let map = rerun::GridMap::new(
                 cells,
@@ -515,9 +539,16 @@ impl Viz {
         );
     }
 
-    /// The cones that fired since the last look, drawn at the true pose (the sensors sit
-    /// on the real robot).
-    fn log_sonar(&self, state: &RobotState, pose: &Pose2D, last_seen: &mut [Stamp]) {
+    /// Gathers the cones that fired since the last look, drawn at the true pose (the
+    /// sensors sit on the real robot), to be sent by [`Self::send_sonar`].
+    fn gather_sonar(
+        &self,
+        state: &RobotState,
+        pose: &Pose2D,
+        last_seen: &mut [Stamp],
+        now: Stamp,
+        cones: &mut SonarCones,
+    ) {
         let half_cone = self.profile.sonar_spec.cone_rad / 2.0;
         for reading in state.sonar.iter().flatten() {
             let Some(seen) = last_seen.get_mut(reading.index) else {
@@ -527,7 +558,10 @@ impl Viz {
                 continue;
             }
             *seen = reading.stamp;
-            let Some(transducer) = self.profile.sonar.get(reading.index) else {
+            let (Some(transducer), Some(column)) = (
+                self.profile.sonar.get(reading.index),
+                cones.by_transducer.get_mut(reading.index),
+            ) else {
                 continue;
             };
             let sensor = pose.compose(&transducer.as_pose());
@@ -551,14 +585,42 @@ impl Viz {
                 ]);
             }
             outline.push(point(&sensor));
-            Self::warn_on_error(self.stream.log(
-                format!("world/robot/sonar/{}", reading.index),
-                &rerun::LineStrips3D::new([outline]).with_colors([colour]),
-            ));
+            column.times_s.push(now.as_secs_f64());
+            column.outlines.push(outline);
+            column.colours.push(colour);
         }
     }
 
-    fn log_bumpers(&self, state: &RobotState, pose: &Pose2D) {
+    /// Sends the gathered cones: per transducer one column, each cone at its own time.
+    fn send_sonar(&self, cones: &mut SonarCones) {
+        for (index, column) in cones.by_transducer.iter_mut().enumerate() {
+            if column.times_s.is_empty() {
+                continue;
+            }
+            let times =
+                rerun::TimeColumn::new_duration_secs(TIMELINE, std::mem::take(&mut column.times_s));
+            let columns = rerun::LineStrips3D::update_fields()
+                .with_strips(std::mem::take(&mut column.outlines))
+                .with_colors(std::mem::take(&mut column.colours))
+                .columns_of_unit_batches();
+            match columns {
+                Ok(columns) => Self::warn_on_error(self.stream.send_columns(
+                    format!("world/robot/sonar/{index}"),
+                    [times],
+                    columns,
+                )),
+                Err(error) => tracing::warn!("rerun: sonar cones not sent: {error}"),
+            }
+        }
+    }
+
+    /// The pressed bumpers, logged when they change.
+    fn log_bumpers(
+        &self,
+        state: &RobotState,
+        pose: &Pose2D,
+        last_pressed: &mut Option<Vec<[f32; 3]>>,
+    ) {
         let pressed: Vec<[f32; 3]> = state
             .bumpers
             .iter()
@@ -573,6 +635,14 @@ impl Viz {
                 [x_m as f32, y_m as f32, 0.0]
             })
             .collect();
+        // Positions move with the robot; what changes the picture is which are pressed.
+        if last_pressed
+            .as_ref()
+            .is_some_and(|last| last.is_empty() && pressed.is_empty())
+        {
+            return;
+        }
+        *last_pressed = Some(pressed.clone());
         Self::warn_on_error(
             self.stream.log(
                 "world/robot/bumpers",
@@ -613,6 +683,26 @@ fn default_blueprint() -> rerun::blueprint::Blueprint {
         ])
         .with_column_shares([3.0, 2.0]),
     )
+}
+
+/// Sonar cones gathered since the last send, per transducer.
+struct SonarCones {
+    by_transducer: Vec<ConeColumn>,
+}
+
+#[derive(Default)]
+struct ConeColumn {
+    times_s: Vec<f64>,
+    outlines: Vec<Vec<[f32; 3]>>,
+    colours: Vec<rerun::Color>,
+}
+
+impl SonarCones {
+    fn new(transducers: usize) -> Self {
+        Self {
+            by_transducer: (0..transducers).map(|_| ConeColumn::default()).collect(),
+        }
+    }
 }
 
 fn point(pose: &Pose2D) -> [f32; 3] {
