@@ -152,7 +152,7 @@ fn run_paper_table(
 
 /// The scheduler's wall time per schema run under paused time: its own dispatch cost
 /// (the idle schemas do nothing), over ten hours of the paper's table: the median of
-/// [`DISPATCH_SAMPLES`] such runs.
+/// five such runs.
 ///
 /// # Errors
 /// The runtime could not start.
