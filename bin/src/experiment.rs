@@ -27,6 +27,7 @@ use clap::{Args, Subcommand};
 use mage_grid::EvidenceGrid;
 use mage_landmark::CorrectionEvent;
 use plotters::coord::Shift;
+use plotters::coord::ranged1d::ValueFormatter;
 use plotters::prelude::*;
 use std::fmt::Write as _;
 use std::fs;
@@ -728,6 +729,44 @@ fn colour(index: usize) -> RGBColor {
     })
 }
 
+/// The grid and the axis titles, in every figure's style.
+fn draw_mesh<X, Y>(
+    chart: &mut ChartContext<'_, BitMapBackend<'_>, Cartesian2d<X, Y>>,
+    x_desc: &str,
+    y_desc: &str,
+) -> DrawResult
+where
+    X: Ranged + ValueFormatter<X::ValueType>,
+    Y: Ranged + ValueFormatter<Y::ValueType>,
+{
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .label_style((FONT, 14))
+        .draw()?;
+    Ok(())
+}
+
+/// The series' legend at `position`, in every figure's style.
+fn draw_legend<'a, X, Y>(
+    chart: &mut ChartContext<'a, BitMapBackend<'a>, Cartesian2d<X, Y>>,
+    position: SeriesLabelPosition,
+) -> DrawResult
+where
+    X: Ranged,
+    Y: Ranged,
+{
+    chart
+        .configure_series_labels()
+        .position(position)
+        .label_font((FONT, 14))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()?;
+    Ok(())
+}
+
 /// The top of an axis: a little above the largest value, never zero.
 fn axis_top(values: impl Iterator<Item = f64>) -> f64 {
     let largest = values.filter(|value| value.is_finite()).fold(0.0, f64::max);
@@ -763,12 +802,7 @@ fn plot_odometry_error(path: &Path, results: &KalmanResults) -> Result<(), Exper
             .x_label_area_size(40)
             .y_label_area_size(60)
             .build_cartesian_2d(0.0..minutes, 0.0..top_m)?;
-        chart
-            .configure_mesh()
-            .x_desc("simulated minutes")
-            .y_desc("position error (m)")
-            .label_style((FONT, 14))
-            .draw()?;
+        draw_mesh(&mut chart, "simulated minutes", "position error (m)")?;
         for (index, run) in off_runs.iter().enumerate() {
             let style = ShapeStyle::from(&colour(index)).stroke_width(2);
             chart
@@ -781,24 +815,13 @@ fn plot_odometry_error(path: &Path, results: &KalmanResults) -> Result<(), Exper
                 .label(format!("{} seed {}", run.world, run.seed))
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperLeft)
-            .label_font((FONT, 14))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()?;
+        draw_legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
         let mut chart = ChartBuilder::on(&lower)
             .margin(12)
             .x_label_area_size(40)
             .y_label_area_size(60)
             .build_cartesian_2d(0.0..minutes, -top_deg..top_deg)?;
-        chart
-            .configure_mesh()
-            .x_desc("simulated minutes")
-            .y_desc("heading error (degrees)")
-            .label_style((FONT, 14))
-            .draw()?;
+        draw_mesh(&mut chart, "simulated minutes", "heading error (degrees)")?;
         for (index, run) in off_runs.iter().enumerate() {
             chart.draw_series(LineSeries::new(
                 run.errors
@@ -861,12 +884,7 @@ fn plot_pose_error(path: &Path, results: &KalmanResults) -> Result<(), Experimen
                 .x_label_area_size(40)
                 .y_label_area_size(60)
                 .build_cartesian_2d(0.0..minutes, 0.0..*top)?;
-            chart
-                .configure_mesh()
-                .x_desc("simulated minutes")
-                .y_desc("position error (m)")
-                .label_style((FONT, 14))
-                .draw()?;
+            draw_mesh(&mut chart, "simulated minutes", "position error (m)")?;
             for (index, (name, curve)) in curves.iter().enumerate() {
                 let style = ShapeStyle::from(&colour(index)).stroke_width(2);
                 chart
@@ -874,13 +892,7 @@ fn plot_pose_error(path: &Path, results: &KalmanResults) -> Result<(), Experimen
                     .label(name.clone())
                     .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
             }
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::UpperLeft)
-                .label_font((FONT, 14))
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .draw()?;
+            draw_legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
         }
         Ok(())
     })
@@ -932,12 +944,11 @@ fn plot_correction_against_time(
             .x_label_area_size(40)
             .y_label_area_size(60)
             .build_cartesian_2d((0.5..right).log_scale(), 0.0..top)?;
-        chart
-            .configure_mesh()
-            .x_desc("seconds since the previous correction (log scale)")
-            .y_desc("position correction (mm)")
-            .label_style((FONT, 14))
-            .draw()?;
+        draw_mesh(
+            &mut chart,
+            "seconds since the previous correction (log scale)",
+            "position correction (mm)",
+        )?;
         chart.draw_series(
             points
                 .iter()
@@ -989,12 +1000,11 @@ fn plot_heading_total(path: &Path, results: &KalmanResults) -> Result<(), Experi
             .x_label_area_size(40)
             .y_label_area_size(60)
             .build_cartesian_2d(0.0..minutes, -extent..extent)?;
-        chart
-            .configure_mesh()
-            .x_desc("simulated minutes")
-            .y_desc("total heading correction (degrees)")
-            .label_style((FONT, 14))
-            .draw()?;
+        draw_mesh(
+            &mut chart,
+            "simulated minutes",
+            "total heading correction (degrees)",
+        )?;
         // A step curve: the total changes only at a correction.
         let mut steps = Vec::with_capacity(curve.len() * 2);
         for pair in curve.windows(2) {
@@ -1085,12 +1095,11 @@ fn plot_correction_per_sighting(
             .x_label_area_size(40)
             .y_label_area_size(60)
             .build_cartesian_2d(0.5..f64::from(right) + 0.5, 0.0..top)?;
-        chart
-            .configure_mesh()
-            .x_desc("sighting number (corrections by the same ring so far + 1)")
-            .y_desc("position correction (mm)")
-            .label_style((FONT, 14))
-            .draw()?;
+        draw_mesh(
+            &mut chart,
+            "sighting number (corrections by the same ring so far + 1)",
+            "position correction (mm)",
+        )?;
         chart
             .draw_series(visible().map(|&(x, y)| {
                 Circle::new((f64::from(x), y), 2, RGBColor(150, 150, 150).filled())
@@ -1108,13 +1117,7 @@ fn plot_correction_per_sighting(
                 .label(format!("mean, {name}"))
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], style));
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .label_font((FONT, 14))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()?;
+        draw_legend(&mut chart, SeriesLabelPosition::UpperRight)?;
         Ok(())
     })
 }

@@ -197,13 +197,7 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
     options.periods = args.periods.clone();
     options.localize = args.localize;
     options.mcap.clone_from(&args.mcap);
-    options.viz = match (&args.rrd, &args.connect) {
-        _ if args.spawn => VizTarget::Spawn,
-        (Some(path), _) => VizTarget::Save(path.clone()),
-        (None, Some(url)) if url.is_empty() => VizTarget::Connect(None),
-        (None, Some(url)) => VizTarget::Connect(Some(url.clone())),
-        (None, None) => VizTarget::None,
-    };
+    options.viz = VizTarget::from_flags(args.rrd.as_ref(), args.connect.as_ref(), args.spawn);
     let out_dir = match &args.out {
         Some(dir) => dir.clone(),
         None => output::timestamped_run_dir(&PathBuf::from("runs"), unix_seconds_now()),
@@ -243,24 +237,7 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
             );
         }
     }
-    if let Some(map) = &summary.map {
-        println!(
-            "  map: coverage {:.2}, wall precision {:.2}, recall {:.2}, log loss {:.2} bits",
-            map.coverage, map.wall_precision, map.wall_recall, map.log_loss_bits
-        );
-    }
-    if let Some(topo) = &summary.topo {
-        println!(
-            "  topological map: {} nodes, {} edges{}",
-            topo.nodes,
-            topo.edges,
-            if topo.connected {
-                ", connected"
-            } else {
-                ", NOT connected"
-            }
-        );
-    }
+    summary.print_maps();
     if let Some(home) = &summary.return_home {
         println!(
             "  return home: {} after {:.0} s, {:.2} m from the start",

@@ -676,41 +676,21 @@ impl Recorder {
 
     fn record_state(&mut self, state: &RobotState, seen: &mut Seen, now: Stamp) {
         let mut sonar_fired = false;
-        for (index, reading) in state.sonar.iter().enumerate() {
-            if let Some(reading) = reading
-                && seen.sonar.get(index).copied().flatten() != Some(reading.stamp)
-            {
-                put(&mut seen.sonar, index, reading.stamp);
-                self.send(topics::SONAR, now, reading);
-                sonar_fired = true;
-            }
+        for reading in fresh_readings(&state.sonar, &mut seen.sonar, |reading| reading.stamp) {
+            self.send(topics::SONAR, now, &reading);
+            sonar_fired = true;
         }
         if sonar_fired {
             let scan = self.sonar_scan(state, now);
             self.send(topics::SONAR_SCAN, now, &scan);
         }
         // The IR ring and the bumpers report together: one message per publish.
-        let mut ir = Vec::new();
-        for (index, reading) in state.ir.iter().enumerate() {
-            if let Some(reading) = reading
-                && seen.ir.get(index).copied().flatten() != Some(reading.stamp)
-            {
-                put(&mut seen.ir, index, reading.stamp);
-                ir.push(*reading);
-            }
-        }
+        let ir: Vec<_> = fresh_readings(&state.ir, &mut seen.ir, |reading| reading.stamp).collect();
         if !ir.is_empty() {
             self.send(topics::IR, now, &Readings { readings: ir });
         }
-        let mut bumpers = Vec::new();
-        for (index, reading) in state.bumpers.iter().enumerate() {
-            if let Some(reading) = reading
-                && seen.bumpers.get(index).copied().flatten() != Some(reading.stamp)
-            {
-                put(&mut seen.bumpers, index, reading.stamp);
-                bumpers.push(*reading);
-            }
-        }
+        let bumpers: Vec<_> =
+            fresh_readings(&state.bumpers, &mut seen.bumpers, |reading| reading.stamp).collect();
         if !bumpers.is_empty() {
             self.send(topics::BUMPER, now, &Readings { readings: bumpers });
         }
@@ -1070,11 +1050,27 @@ impl Seen {
     }
 }
 
-fn put(slots: &mut Vec<Option<Stamp>>, index: usize, stamp: Stamp) {
-    if index >= slots.len() {
-        slots.resize(index + 1, None);
+/// The readings of `slots` with a stamp other than the one last seen at their index, which
+/// becomes theirs: each reading is recorded once.
+fn fresh_readings<'a, T: Copy>(
+    slots: &'a [Option<T>],
+    seen: &'a mut Vec<Option<Stamp>>,
+    stamp: impl Fn(&T) -> Stamp + 'a,
+) -> impl Iterator<Item = T> + 'a {
+    if seen.len() < slots.len() {
+        seen.resize(slots.len(), None);
     }
-    slots[index] = Some(stamp);
+    slots
+        .iter()
+        .zip(seen.iter_mut())
+        .filter_map(move |(reading, seen)| {
+            let reading = (*reading)?;
+            let stamp = stamp(&reading);
+            (*seen != Some(stamp)).then(|| {
+                *seen = Some(stamp);
+                reading
+            })
+        })
 }
 
 fn mark<T>(receiver: Option<&mut watch::Receiver<T>>) {

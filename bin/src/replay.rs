@@ -23,7 +23,7 @@ use mage_robot::{
 };
 use mage_schema::MiddleSymbols;
 use mage_sim::{GroundTruth, World};
-use mage_topo::{TopoConfig, TopoMap};
+use mage_topo::TopoMap;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
@@ -504,13 +504,9 @@ async fn drive(
         ..GroundTruth::default()
     });
 
-    let mut stack_options = StackOptions::new(setup.mission, setup.start);
+    let mut stack_options = StackOptions::new(profile, setup.mission, setup.start);
     stack_options.periods = setup.periods;
     stack_options.grid = setup.grid;
-    stack_options.topo = TopoConfig {
-        corridor_width_m: crate::stack::corridor_width_m(profile),
-        ..TopoConfig::default()
-    };
     // The landmark schemas as in `mage sim`: the head and the dispenser they command are
     // the recording's, so their commands go nowhere (the head's moves and the rings'
     // sightings are in the recorded frames).
@@ -520,15 +516,7 @@ async fn drive(
     stack_options.extra_schemas =
         crate::stack::landmark_schemas(setup.localize, Some(head_command_tx), Some(drops_tx));
     #[cfg(feature = "rerun")]
-    let (maps_seen, landmarks_seen) = if setup.viz == VizTarget::None {
-        (None, None)
-    } else {
-        let (observer, maps) = crate::stack::map_snapshots(crate::viz::MAP_LOG_PERIOD);
-        stack_options.observers.push(observer);
-        let (observer, landmarks) = crate::stack::landmark_events(1024);
-        stack_options.observers.push(observer);
-        (Some(maps), Some(landmarks))
-    };
+    let (maps_seen, landmarks_seen) = crate::viz::observe(&setup.viz, &mut stack_options);
     let stack = Stack::spawn(
         profile,
         stack_options,
@@ -553,7 +541,9 @@ async fn drive(
     let viz = {
         let world = match &setup.world {
             Some(world) => Arc::clone(world),
-            None => Arc::new(blank_world().map_err(|error| ReplayError::Viz(error.to_string()))?),
+            None => Arc::new(
+                crate::viz::blank_floor().map_err(|error| ReplayError::Viz(error.to_string()))?,
+            ),
         };
         crate::viz::Viz::open(&setup.viz, &world, profile)
             .map_err(|error| ReplayError::Viz(error.to_string()))?
@@ -715,21 +705,6 @@ fn publish(state: &watch::Sender<RobotState>, truth: &watch::Sender<GroundTruth>
     }
 }
 
-/// A 40 m square of free floor around the origin, for a viewer of a robot recording.
-#[cfg(feature = "rerun")]
-fn blank_world() -> Result<World, mage_sim::WorldError> {
-    const CELLS: usize = 400;
-    World::from_cells(
-        "blank",
-        0.1,
-        Pose2D::new(-20.0, -20.0, 0.0),
-        CELLS,
-        CELLS,
-        vec![mage_sim::Cell::Free; CELLS * CELLS],
-        Some(Pose2D::identity()),
-    )
-}
-
 /// `mage replay`'s flags.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ReplayArgs {
@@ -770,12 +745,7 @@ pub fn main(args: &ReplayArgs) -> Result<(), (u8, anyhow::Error)> {
         localize: args.localize,
         periods: args.periods.clone(),
         mission: args.mission.clone(),
-        viz: match (&args.rrd, &args.connect) {
-            (Some(path), _) => VizTarget::Save(path.clone()),
-            (None, Some(url)) if url.is_empty() => VizTarget::Connect(None),
-            (None, Some(url)) => VizTarget::Connect(Some(url.clone())),
-            (None, None) => VizTarget::None,
-        },
+        viz: VizTarget::from_flags(args.rrd.as_ref(), args.connect.as_ref(), false),
     };
     let result = run_replay(&options).map_err(|error| {
         let code = if error.is_bad_input() { 2 } else { 1 };
@@ -806,18 +776,7 @@ pub fn main(args: &ReplayArgs) -> Result<(), (u8, anyhow::Error)> {
         "  pose error final {:.2} m (rms {:.2}, max {:.2})",
         summary.pose_error_m.final_value, summary.pose_error_m.rms, summary.pose_error_m.max
     );
-    if let Some(map) = &summary.map {
-        println!(
-            "  map: coverage {:.2}, wall precision {:.2}, recall {:.2}, log loss {:.2} bits",
-            map.coverage, map.wall_precision, map.wall_recall, map.log_loss_bits
-        );
-    }
-    if let Some(topo) = &summary.topo {
-        println!(
-            "  topological map: {} nodes, {} edges",
-            topo.nodes, topo.edges
-        );
-    }
+    summary.print_maps();
     Ok(())
 }
 

@@ -241,7 +241,7 @@ async fn drive(
         ))
     });
 
-    let mut stack_options = StackOptions::new(mission, Pose2D::identity());
+    let mut stack_options = StackOptions::new(&robot, mission, Pose2D::identity());
     stack_options.periods = options.periods.clone();
     stack_options.realtime = true;
     let observed = options
@@ -368,7 +368,7 @@ fn open_viz(
         Some(choice) => choice
             .load()
             .map_err(|error| RobotError::Viz(error.to_string()))?,
-        None => blank_floor().map_err(|error| RobotError::Viz(error.to_string()))?,
+        None => crate::viz::blank_floor().map_err(|error| RobotError::Viz(error.to_string()))?,
     };
     let Some(viz) = crate::viz::Viz::open(&options.viz, &world, robot)
         .map_err(|error| RobotError::Viz(error.to_string()))?
@@ -416,21 +416,6 @@ fn open_viz(
         clock,
         shutdown.clone(),
     ))))
-}
-
-/// A 40 m square of free floor around the start, for a viewer without a floor plan.
-#[cfg(feature = "rerun")]
-fn blank_floor() -> Result<mage_sim::World, mage_sim::WorldError> {
-    const CELLS: usize = 400;
-    mage_sim::World::from_cells(
-        "blank",
-        0.1,
-        Pose2D::new(-20.0, -20.0, 0.0),
-        CELLS,
-        CELLS,
-        vec![mage_sim::Cell::Free; CELLS * CELLS],
-        Some(Pose2D::identity()),
-    )
 }
 
 /// `mage robot`'s flags.
@@ -499,12 +484,7 @@ pub fn main(args: &RobotArgs) -> Result<(), (u8, anyhow::Error)> {
     options.duration = duration;
     options.mcap.clone_from(&args.mcap);
     options.viz_world = args.world.as_deref().map(crate::WorldChoice::parse);
-    options.viz = match (&args.rrd, &args.connect) {
-        (Some(path), _) => VizTarget::Save(path.clone()),
-        (None, Some(url)) if url.is_empty() => VizTarget::Connect(None),
-        (None, Some(url)) => VizTarget::Connect(Some(url.clone())),
-        (None, None) => VizTarget::None,
-    };
+    options.viz = VizTarget::from_flags(args.rrd.as_ref(), args.connect.as_ref(), false);
     let report = run_robot(&options).map_err(|error| {
         let code = if error.is_bad_input() { 2 } else { 1 };
         (code, anyhow::anyhow!("{error}"))

@@ -16,7 +16,7 @@ use mage_robot::{
 };
 use mage_schema::{MiddleSymbols, SchedulerReport};
 use mage_sim::{CameraConfig, GroundTruth, SimBase, SimConfig, SimHead, World, WorldError};
-use mage_topo::{TopoConfig, TopoMap};
+use mage_topo::TopoMap;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -84,6 +84,21 @@ pub enum VizTarget {
     Connect(Option<String>),
     /// Start the `rerun` viewer found on PATH and stream to it (`--spawn`).
     Spawn,
+}
+
+impl VizTarget {
+    /// The target the `--rrd PATH`, `--connect [URL]` (an empty URL: the default address)
+    /// and `--spawn` flags ask for; `--spawn` wins, then `--rrd`.
+    #[must_use]
+    pub fn from_flags(rrd: Option<&PathBuf>, connect: Option<&String>, spawn: bool) -> Self {
+        match (rrd, connect) {
+            _ if spawn => Self::Spawn,
+            (Some(path), _) => Self::Save(path.clone()),
+            (None, Some(url)) if url.is_empty() => Self::Connect(None),
+            (None, Some(url)) => Self::Connect(Some(url.clone())),
+            (None, None) => Self::None,
+        }
+    }
 }
 
 /// How the robot knows where it is (`--localize`): `off`, `truth` (the simulator's
@@ -381,25 +396,13 @@ async fn drive(
     let (state_tx, state_rx) = watch::channel(RobotState::for_profile(profile));
     let (command_tx, command_rx) = watch::channel(None);
 
-    let mut stack_options = StackOptions::new(mission, start);
+    let mut stack_options = StackOptions::new(profile, mission, start);
     stack_options.periods.clone_from(&options.periods);
     stack_options.reactive = options.reactive;
     stack_options.realtime = options.realtime;
     stack_options.grid = options.grid;
-    stack_options.topo = TopoConfig {
-        corridor_width_m: crate::stack::corridor_width_m(profile),
-        ..TopoConfig::default()
-    };
     #[cfg(feature = "rerun")]
-    let (maps_seen, landmarks_seen) = if options.viz == VizTarget::None {
-        (None, None)
-    } else {
-        let (observer, maps) = crate::stack::map_snapshots(crate::viz::MAP_LOG_PERIOD);
-        stack_options.observers.push(observer);
-        let (observer, landmarks) = crate::stack::landmark_events(1024);
-        stack_options.observers.push(observer);
-        (Some(maps), Some(landmarks))
-    };
+    let (maps_seen, landmarks_seen) = crate::viz::observe(&options.viz, &mut stack_options);
     let maps_recorded = crate::record::SimRecording::observe_maps(options, &mut stack_options);
     let commands_seen = command_rx.clone();
 

@@ -51,9 +51,10 @@ impl std::fmt::Debug for StackOptions {
 }
 
 impl StackOptions {
-    /// The paper's layers with default maps, for `mission`, starting at `start_in_map`.
+    /// The paper's layers with default maps, for `mission`, starting at `start_in_map`;
+    /// the topological map's corridors as wide as `profile`'s robot needs ([`corridor_width_m`]).
     #[must_use]
-    pub fn new(mission: Mission, start_in_map: Pose2D) -> Self {
+    pub fn new(profile: &RobotProfile, mission: Mission, start_in_map: Pose2D) -> Self {
         Self {
             mission,
             periods: None,
@@ -61,7 +62,10 @@ impl StackOptions {
             start_in_map,
             realtime: false,
             grid: GridConfig::default(),
-            topo: TopoConfig::default(),
+            topo: TopoConfig {
+                corridor_width_m: corridor_width_m(profile),
+                ..TopoConfig::default()
+            },
             extra_schemas: Vec::new(),
             observers: Vec::new(),
         }

@@ -160,6 +160,29 @@ pub struct Summary {
 }
 
 impl Summary {
+    /// Prints the maps' lines of a run's report (`mage sim` and `mage replay` alike): the
+    /// grid's scores against the world and the topological map's size.
+    pub fn print_maps(&self) {
+        if let Some(map) = &self.map {
+            println!(
+                "  map: coverage {:.2}, wall precision {:.2}, recall {:.2}, log loss {:.2} bits",
+                map.coverage, map.wall_precision, map.wall_recall, map.log_loss_bits
+            );
+        }
+        if let Some(topo) = &self.topo {
+            println!(
+                "  topological map: {} nodes, {} edges{}",
+                topo.nodes,
+                topo.edges,
+                if topo.connected {
+                    ", connected"
+                } else {
+                    ", NOT connected"
+                }
+            );
+        }
+    }
+
     /// The same summary with the machine-measured fields zeroed, for comparing two runs.
     #[must_use]
     pub fn without_wall_time(&self) -> Self {

@@ -685,6 +685,47 @@ fn default_blueprint() -> rerun::blueprint::Blueprint {
     )
 }
 
+/// Batches of landmark events the viewer's queue holds (one per scheduler refresh).
+const LANDMARK_BATCHES: usize = 1024;
+
+/// The taps on the middle layer a view needs, added to `stack_options` before the stack
+/// is spawned: the map snapshots and the landmark events, for [`Sources`]. None when
+/// nothing is viewed.
+pub fn observe(
+    target: &VizTarget,
+    stack_options: &mut crate::stack::StackOptions,
+) -> (
+    Option<watch::Receiver<Option<MapSnapshot>>>,
+    Option<tokio::sync::mpsc::Receiver<crate::stack::LandmarkEvents>>,
+) {
+    if *target == VizTarget::None {
+        return (None, None);
+    }
+    let (observer, maps) = crate::stack::map_snapshots(MAP_LOG_PERIOD);
+    stack_options.observers.push(observer);
+    let (observer, landmarks) = crate::stack::landmark_events(LANDMARK_BATCHES);
+    stack_options.observers.push(observer);
+    (Some(maps), Some(landmarks))
+}
+
+/// A 40 m square of free floor around the origin: the floor plan of a view without one
+/// (the robot's own runs, and replays of them).
+///
+/// # Errors
+/// None in practice; the world's own checks, for a size that is a constant.
+pub fn blank_floor() -> Result<World, mage_sim::WorldError> {
+    const CELLS: usize = 400;
+    World::from_cells(
+        "blank",
+        0.1,
+        Pose2D::new(-20.0, -20.0, 0.0),
+        CELLS,
+        CELLS,
+        vec![mage_sim::Cell::Free; CELLS * CELLS],
+        Some(Pose2D::identity()),
+    )
+}
+
 /// Sonar cones gathered since the last send, per transducer.
 struct SonarCones {
     by_transducer: Vec<ConeColumn>,

@@ -219,6 +219,19 @@ fn replay_with_other_settings_runs_them() {
     assert!(replay.summary.map.is_none(), "no map schema, no map");
 }
 
+/// `mage sim --realtime --mcap path` for a minute, its run directory in `dir`, quiet.
+fn spawn_realtime_recording(path: &Path, dir: &Path) -> std::process::Child {
+    Command::new(env!("CARGO_BIN_EXE_mage"))
+        .args(["sim", "--realtime", "--minutes", "1", "--mcap"])
+        .arg(path)
+        .arg("--out")
+        .arg(dir.join("run"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("mage starts")
+}
+
 /// A real-time run killed with SIGKILL keeps all but about its last second.
 #[test]
 #[allow(
@@ -228,15 +241,7 @@ fn replay_with_other_settings_runs_them() {
 fn a_killed_run_leaves_a_readable_file_up_to_about_a_second_before_the_kill() {
     let dir = tempfile::tempdir().expect("a temporary directory");
     let path = dir.path().join("killed.mcap");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_mage"))
-        .args(["sim", "--realtime", "--minutes", "1", "--mcap"])
-        .arg(&path)
-        .arg("--out")
-        .arg(dir.path().join("run"))
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("mage starts");
+    let mut child = spawn_realtime_recording(&path, dir.path());
     std::thread::sleep(Duration::from_secs(3));
     // Child::kill is SIGKILL on Unix: no chance to close the file.
     child.kill().expect("kill");
@@ -280,15 +285,7 @@ fn a_killed_run_leaves_a_readable_file_up_to_about_a_second_before_the_kill() {
 fn ctrl_c_closes_the_recording_properly() {
     let dir = tempfile::tempdir().expect("a temporary directory");
     let path = dir.path().join("interrupted.mcap");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_mage"))
-        .args(["sim", "--realtime", "--minutes", "1", "--mcap"])
-        .arg(&path)
-        .arg("--out")
-        .arg(dir.path().join("run"))
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("mage starts");
+    let mut child = spawn_realtime_recording(&path, dir.path());
     std::thread::sleep(Duration::from_secs(2));
     let status = Command::new("kill")
         .args(["-INT", &child.id().to_string()])
