@@ -28,6 +28,11 @@ pub fn record_figures(repeats: usize) -> anyhow::Result<Vec<(String, f64)>> {
     let (mut plain, mut mcap, mut rrd, mut replay) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
     for _ in 0..repeats.max(1) {
         plain = plain.max(run(None, VizTarget::None)?);
+        // The last repeat's recording goes first: the kernel frees an overwritten file's
+        // pages as it is truncated, which is no cost of recording.
+        if mcap_path.exists() {
+            std::fs::remove_file(&mcap_path)?;
+        }
         mcap = mcap.max(run(Some(mcap_path.clone()), VizTarget::None)?);
         if cfg!(feature = "rerun") {
             rrd = rrd.max(run(None, VizTarget::Save(rrd_path.clone()))?);

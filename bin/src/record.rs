@@ -1,16 +1,26 @@
 //! `--mcap PATH`: an MCAP recording of every raw input and every decision of a run.
 //!
 //! The recorder is one task on the run's runtime that watches the channels between the
-//! layers and turns each change into a JSON message, and one writer thread that owns the
-//! file: the run never waits on the disk. The writer closes a chunk at least once a
+//! layers and turns each change into a message, and one writer thread that owns the
+//! file: the run never waits on the disk, and never pays for encoding or compression,
+//! which the writer does (see [`wire`]). The writer closes a chunk at least once a
 //! second of wall time, so a run killed without warning keeps all but its last second;
 //! the end of the run (and Ctrl-C in `mage sim`) finishes the file with its summary.
 //!
 //! Log time is the run's clock (simulated time under `mage sim`), in nanoseconds. The
 //! readings are recorded once each, by stamp, so that [`crate::replay`] can publish the
 //! same state vector at the same instants. Channels with a Foxglove well-known schema
-//! (`foxglove.*`, JSON) open in Foxglove without plugins; the rest carry `mage.*` JSON
+//! (`foxglove.*`: JSON, but protobuf for the camera and the grid, whose bytes JSON could
+//! only carry as base64) open in Foxglove without plugins; the rest carry `mage.*` JSON
 //! schemas of their own. [`TOPICS`] lists them all.
+
+mod schemas;
+mod wakes;
+mod wire;
+
+pub use schemas::schema_definition;
+pub use wire::Encoding;
+use wire::{Batch, Body, JsonBody, Outgoing, foxglove_pose, foxglove_time, pose_in_frame};
 
 use crate::stack::MapSnapshot;
 use mage_grid::GridConfig;
@@ -23,7 +33,6 @@ use mage_sim::GroundTruth;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 use std::collections::BTreeMap;
-use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 use tokio::sync::{mpsc, watch};
@@ -32,21 +41,40 @@ use tokio_util::sync::CancellationToken;
 /// How often grid and topological-map snapshots are recorded, in run time.
 pub const MAP_RECORD_PERIOD: Duration = Duration::from_secs(5);
 
-/// The writer closes the open chunk at least this often (wall time).
-const FLUSH_PERIOD: Duration = Duration::from_millis(500);
-
-/// The recorder hands messages to the writer once this many bytes or this much wall time
-/// have gathered. Wall time, not run time: in a real-time run the two agree, and a batch
-/// is well inside the writer's flush period; under paused time a batch of run time passes
-/// in microseconds, and handing over that often (each hand-over wakes the writer thread)
-/// cost the run more than the encoding.
-const BATCH_BYTES: usize = 1 << 20;
+/// The recorder hands messages to the writer once this many have gathered or this much
+/// wall time has passed. Wall time, not run time: in a real-time run the two agree, and a
+/// batch is well inside the writer's flush period; under paused time a batch of run time
+/// passes in microseconds, and handing over that often (each hand-over wakes the writer
+/// thread) would cost the run more than the recording.
+const BATCH_MESSAGES: usize = 1024;
 const BATCH_PERIOD: Duration = Duration::from_millis(100);
+/// Emptied batches the writer hands back for reuse, at most.
+const SPARE_BATCHES: usize = 4;
 /// The wall clock is read once per this many messages.
 const BATCH_CLOCK_EVERY: usize = 32;
 
 /// A chunk is also closed when it grows this large.
 const CHUNK_SIZE_BYTES: u64 = 1 << 20;
+
+/// The chunks' zstd level: the one the MCAP reference writer (C++) calls `Fast`. At the
+/// usual level 1, compressing the camera's noisy pixels (they shrink by a fifth) cost a
+/// simulated run more than all of its other recording together; at a fast level zstd
+/// stores them as they are and still packs the JSON channels to a seventh and the grid
+/// to a thirtieth.
+const ZSTD_LEVEL: i32 = -3;
+
+/// How the recording is written: zstd chunks of [`CHUNK_SIZE_BYTES`] at [`ZSTD_LEVEL`].
+fn write_options() -> mcap::WriteOptions {
+    mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        // The mcap crate takes the level as a `u32` and hands it to zstd as an `i32`, so a
+        // fast (negative) level is spelled by its bits; a test checks that it still reaches
+        // zstd as one.
+        .compression_level(ZSTD_LEVEL.cast_unsigned())
+        .chunk_size(Some(CHUNK_SIZE_BYTES))
+        .profile("")
+        .library(concat!("mage ", env!("CARGO_PKG_VERSION")))
+}
 
 /// The recorded channels: topic, schema name, and whether replay needs it.
 pub mod topics {
@@ -79,35 +107,51 @@ pub mod topics {
     pub const KNOWN_RINGS: &str = "/landmark/known";
 }
 
-/// Every channel of a recording: (topic, schema name).
-pub const TOPICS: &[(&str, &str)] = &[
-    (topics::RUN, "mage.RunInfo"),
-    (topics::SONAR, "mage.RangeReading"),
-    (topics::IR, "mage.RangeReadings"),
-    (topics::BUMPER, "mage.BumperReadings"),
-    (topics::ODOMETRY, "mage.Odometry"),
-    (topics::BATTERY, "mage.Battery"),
-    (topics::HEAD, "mage.HeadState"),
-    (topics::LINK, "mage.Links"),
-    (topics::CAMERA_IMAGE, "foxglove.RawImage"),
-    (topics::CAMERA_HEAD, "mage.HeadState"),
-    (topics::SONAR_SCAN, "foxglove.LaserScan"),
-    (topics::ODOMETRY_POSE, "foxglove.PoseInFrame"),
-    (topics::ESTIMATE_POSE, "foxglove.PoseInFrame"),
-    (topics::MAP_FROM_ODOM, "foxglove.FrameTransform"),
-    (topics::TRUTH, "mage.GroundTruth"),
-    (topics::TRUTH_POSE, "foxglove.PoseInFrame"),
-    (topics::SAMPLE, "mage.TruthSample"),
-    (topics::COMMAND, "mage.MotionCommand"),
-    (topics::BIAS, "mage.MotorBias"),
-    (topics::PERIODS, "mage.PeriodTable"),
-    (topics::MODE, "mage.PlannerMode"),
-    (topics::LOG, "foxglove.Log"),
-    (topics::GRID, "foxglove.Grid"),
-    (topics::TOPO, "mage.TopoMap"),
-    (topics::SIGHTINGS, "mage.Sighting"),
-    (topics::CORRECTIONS, "mage.Correction"),
-    (topics::KNOWN_RINGS, "mage.KnownRings"),
+/// Every channel of a recording: (topic, schema name, encoding).
+pub const TOPICS: &[(&str, &str, Encoding)] = &[
+    (topics::RUN, "mage.RunInfo", Encoding::Json),
+    (topics::SONAR, "mage.RangeReading", Encoding::Json),
+    (topics::IR, "mage.RangeReadings", Encoding::Json),
+    (topics::BUMPER, "mage.BumperReadings", Encoding::Json),
+    (topics::ODOMETRY, "mage.Odometry", Encoding::Json),
+    (topics::BATTERY, "mage.Battery", Encoding::Json),
+    (topics::HEAD, "mage.HeadState", Encoding::Json),
+    (topics::LINK, "mage.Links", Encoding::Json),
+    (
+        topics::CAMERA_IMAGE,
+        "foxglove.RawImage",
+        Encoding::Protobuf,
+    ),
+    (topics::CAMERA_HEAD, "mage.HeadState", Encoding::Json),
+    (topics::SONAR_SCAN, "foxglove.LaserScan", Encoding::Json),
+    (
+        topics::ODOMETRY_POSE,
+        "foxglove.PoseInFrame",
+        Encoding::Json,
+    ),
+    (
+        topics::ESTIMATE_POSE,
+        "foxglove.PoseInFrame",
+        Encoding::Json,
+    ),
+    (
+        topics::MAP_FROM_ODOM,
+        "foxglove.FrameTransform",
+        Encoding::Json,
+    ),
+    (topics::TRUTH, "mage.GroundTruth", Encoding::Json),
+    (topics::TRUTH_POSE, "foxglove.PoseInFrame", Encoding::Json),
+    (topics::SAMPLE, "mage.TruthSample", Encoding::Json),
+    (topics::COMMAND, "mage.MotionCommand", Encoding::Json),
+    (topics::BIAS, "mage.MotorBias", Encoding::Json),
+    (topics::PERIODS, "mage.PeriodTable", Encoding::Json),
+    (topics::MODE, "mage.PlannerMode", Encoding::Json),
+    (topics::LOG, "foxglove.Log", Encoding::Json),
+    (topics::GRID, "foxglove.Grid", Encoding::Protobuf),
+    (topics::TOPO, "mage.TopoMap", Encoding::Json),
+    (topics::SIGHTINGS, "mage.Sighting", Encoding::Json),
+    (topics::CORRECTIONS, "mage.Correction", Encoding::Json),
+    (topics::KNOWN_RINGS, "mage.KnownRings", Encoding::Json),
 ];
 
 /// What decides a run, recorded first (`/mage/run`) so that replay can rebuild the layers
@@ -213,93 +257,34 @@ pub struct Sources {
     pub samples: Option<watch::Receiver<Vec<TruthSample>>>,
 }
 
-/// One message for the writer thread.
-#[derive(Debug)]
-struct ToWriter {
-    channel: u16,
-    log_time_ns: u64,
-    /// Where the message lies in its batch's bytes.
-    start: usize,
-    end: usize,
-    /// The binary `data` field, encoded by the writer thread in front of the rest of the
-    /// object: base64 of a camera frame costs more than the rest of a run's recording,
-    /// so the run's own thread only hands over a reference.
-    data: Option<Payload>,
-}
-
-/// A binary field, as the run made it, to be turned into base64 by the writer thread.
-#[derive(Debug)]
-enum Payload {
-    /// A camera frame's pixels, `rgb8`.
-    Image(std::sync::Arc<image::RgbImage>),
-    /// The evidence grid's log-odds, one signed byte per cell (`INT8`).
-    Grid(std::sync::Arc<mage_grid::EvidenceGrid>),
-}
-
-impl Payload {
-    /// Writes `{"data":"<base64>",` and then `rest`, a JSON object, without its brace.
-    fn write_object(&self, rest: &[u8], out: &mut Vec<u8>) {
-        use base64::Engine as _;
-        let engine = &base64::engine::general_purpose::STANDARD;
-        out.clear();
-        out.extend_from_slice(br#"{"data":""#);
-        let mut encode = |bytes: &[u8]| {
-            let start = out.len();
-            out.resize(
-                start + base64::encoded_len(bytes.len(), true).unwrap_or(0),
-                0,
-            );
-            let written = engine
-                .encode_slice(bytes, &mut out[start..])
-                .unwrap_or_default();
-            out.truncate(start + written);
-        };
-        match self {
-            Self::Image(image) => encode(image.as_raw()),
-            Self::Grid(grid) => {
-                let cells: Vec<u8> = grid
-                    .log_odds_units()
-                    .iter()
-                    .map(|&units| units.to_le_bytes()[0])
-                    .collect();
-                encode(&cells);
-            }
-        }
-        out.push(b'"');
-        match rest.split_first() {
-            Some((b'{', fields)) if fields != b"}" => {
-                out.push(b',');
-                out.extend_from_slice(fields);
-            }
-            _ => out.push(b'}'),
-        }
-    }
-}
-
-/// Messages handed to the writer together, their JSON in one buffer (one allocation
-/// per batch, not per message).
-#[derive(Debug, Default)]
-struct Batch {
-    bytes: Vec<u8>,
-    messages: Vec<ToWriter>,
-}
-
 /// An open recording: the writer thread and the way to it.
-#[derive(Debug)]
 pub struct Recorder {
     #[allow(
         clippy::disallowed_types,
         reason = "the recorder must neither make the run wait (the layers' timing would change) nor drop a reading (replay needs them all); the writer keeps up, so the queue stays short"
     )]
     sender: mpsc::UnboundedSender<Batch>,
+    /// Batches the writer has emptied, to fill again without allocating.
+    spare: mpsc::Receiver<Batch>,
     /// Messages not yet handed to the writer: they go in batches, since every hand-over
     /// wakes the writer thread.
     batch: Batch,
     batch_since: Option<std::time::Instant>,
     channels: BTreeMap<&'static str, u16>,
-    counts: MessageCounts,
+    /// Messages sent, by channel id.
+    counts: Vec<u64>,
     writer: std::thread::JoinHandle<Result<(), String>>,
     profile: RobotProfile,
+}
+
+impl std::fmt::Debug for Recorder {
+    fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        formatter
+            .debug_struct("Recorder")
+            .field("channels", &self.channels.len())
+            .field("unsent", &self.batch.len())
+            .finish_non_exhaustive()
+    }
 }
 
 impl Recorder {
@@ -321,89 +306,97 @@ impl Recorder {
             reason,
         };
         let file = std::fs::File::create(path).map_err(|error| create_error(error.to_string()))?;
-        let mut writer = mcap::WriteOptions::new()
-            .compression(Some(mcap::Compression::Zstd))
-            .compression_level(1)
-            .chunk_size(Some(CHUNK_SIZE_BYTES))
-            .profile("")
-            .library(concat!("mage ", env!("CARGO_PKG_VERSION")))
-            .create(BufWriter::new(file))
+        let mut writer = write_options()
+            .create(std::io::BufWriter::new(file))
             .map_err(|error| create_error(error.to_string()))?;
         let mut channels = BTreeMap::new();
         let mut schema_ids: BTreeMap<&str, u16> = BTreeMap::new();
-        for &(topic, schema_name) in TOPICS {
+        for &(topic, schema_name, encoding) in TOPICS {
             let schema_id = match schema_ids.get(schema_name) {
                 Some(&id) => id,
                 None => {
-                    let definition = schema_definition(schema_name).to_string();
+                    let (schema_encoding, data) = wire::schema_record(schema_name, encoding);
                     let id = writer
-                        .add_schema(schema_name, "jsonschema", definition.as_bytes())
+                        .add_schema(schema_name, &schema_encoding, &data)
                         .map_err(|error| create_error(error.to_string()))?;
                     schema_ids.insert(schema_name, id);
                     id
                 }
             };
             let channel = writer
-                .add_channel(schema_id, topic, "json", &BTreeMap::new())
+                .add_channel(
+                    schema_id,
+                    topic,
+                    encoding.message_encoding(),
+                    &BTreeMap::new(),
+                )
                 .map_err(|error| create_error(error.to_string()))?;
             channels.insert(topic, channel);
         }
         let (sender, receiver) = mpsc::unbounded_channel();
+        let (spare_sender, spare) = mpsc::channel(SPARE_BATCHES);
         let runtime = tokio::runtime::Builder::new_current_thread()
             .enable_all()
             .build()
             .map_err(|error| create_error(error.to_string()))?;
         let writer = std::thread::Builder::new()
             .name("mcap-writer".to_owned())
-            .spawn(move || runtime.block_on(write_loop(writer, receiver, exit_on_interrupt)))
+            .spawn(move || {
+                runtime.block_on(wire::write_loop(
+                    writer,
+                    receiver,
+                    spare_sender,
+                    exit_on_interrupt,
+                ))
+            })
             .map_err(|error| create_error(error.to_string()))?;
+        let channel_count = channels.values().map(|&id| usize::from(id) + 1).max();
         let mut recorder = Self {
             sender,
-            batch: Batch::default(),
+            spare,
+            batch: Batch::with_capacity(BATCH_MESSAGES),
             batch_since: None,
             channels,
-            counts: MessageCounts::new(),
+            counts: vec![0; channel_count.unwrap_or(0)],
             writer,
             profile: profile.clone(),
         };
-        recorder.send(topics::RUN, Duration::ZERO, info);
+        let info = info.clone();
+        recorder.send_later(topics::RUN, Duration::ZERO, move |out| {
+            serde_json::to_writer(out, &info)
+        });
         Ok(recorder)
     }
 
-    fn send(&mut self, topic: &'static str, at: Stamp, message: &impl Serialize) {
-        self.send_with_data(topic, at, message, None);
+    /// Sends one of the per-tick messages, which the writer serializes.
+    fn send(&mut self, topic: &'static str, at: Stamp, message: JsonBody) {
+        self.send_body(topic, at, Body::Json(message));
     }
 
-    /// Sends `message`, with `data` (if any) as its base64 `data` field, which the writer
-    /// thread encodes (see [`Payload`]).
-    fn send_with_data(
+    /// Sends a rare message whose JSON `write` builds on the writer thread.
+    fn send_later(
         &mut self,
         topic: &'static str,
         at: Stamp,
-        message: &impl Serialize,
-        data: Option<Payload>,
+        write: impl FnOnce(&mut Vec<u8>) -> serde_json::Result<()> + Send + 'static,
     ) {
+        self.send_body(topic, at, Body::Later(Box::new(write)));
+    }
+
+    fn send_body(&mut self, topic: &'static str, at: Stamp, body: Body) {
         let Some(&channel) = self.channels.get(topic) else {
             return;
         };
-        let bytes = &mut self.batch.bytes;
-        let start = bytes.len();
-        if let Err(error) = serde_json::to_writer(&mut *bytes, message) {
-            tracing::warn!(topic, %error, "mcap: a message could not be encoded");
-            bytes.truncate(start);
-            return;
+        if let Some(count) = self.counts.get_mut(usize::from(channel)) {
+            *count += 1;
         }
-        let end = bytes.len();
-        *self.counts.entry(topic.to_owned()).or_insert(0) += 1;
-        self.batch.messages.push(ToWriter {
+        self.batch.push(Outgoing {
             channel,
             log_time_ns: u64::try_from(at.as_nanos()).unwrap_or(u64::MAX),
-            start,
-            end,
-            data,
+            body,
         });
-        let count = self.batch.messages.len();
-        if end >= BATCH_BYTES || (count % BATCH_CLOCK_EVERY == 1 && self.batch_is_old()) {
+        let count = self.batch.len();
+        if count >= BATCH_MESSAGES || (count % BATCH_CLOCK_EVERY == 1 && self.batch_is_old()) {
             self.hand_over();
         }
     }
@@ -421,12 +414,16 @@ impl Recorder {
     }
 
     fn hand_over(&mut self) {
-        if self.batch.messages.is_empty() {
+        if self.batch.is_empty() {
             return;
         }
         self.batch_since = None;
+        let next = self
+            .spare
+            .try_recv()
+            .unwrap_or_else(|_| Batch::with_capacity(BATCH_MESSAGES));
         // A closed writer has already reported its error; the run goes on without it.
-        let _ = self.sender.send(std::mem::take(&mut self.batch));
+        let _ = self.sender.send(std::mem::replace(&mut self.batch, next));
     }
 
     /// Records the original run's samples of the truth (see [`TruthSample`]).
@@ -435,7 +432,7 @@ impl Recorder {
             self.send(
                 topics::SAMPLE,
                 Duration::from_secs_f64(sample.sim_seconds),
-                sample,
+                JsonBody::Sample(*sample),
             );
         }
     }
@@ -451,61 +448,29 @@ impl Recorder {
         shutdown: CancellationToken,
     ) -> Result<MessageCounts, RecordError> {
         let mut seen = Seen::new(&sources.state.borrow());
+        let mut wakes = {
+            use wakes::ChangeWait;
+            let mut others = vec![
+                ChangeWait::boxed(&sources.commands),
+                ChangeWait::boxed(&sources.symbols),
+                ChangeWait::boxed(&sources.mode),
+                ChangeWait::boxed(&sources.periods),
+            ];
+            others.extend(sources.bias.as_ref().map(ChangeWait::boxed));
+            others.extend(sources.maps.as_ref().map(ChangeWait::boxed));
+            others.extend(sources.truth.as_ref().map(ChangeWait::boxed));
+            others.extend(sources.samples.as_ref().map(ChangeWait::boxed));
+            wakes::Wakes::new(&shutdown, &sources.state, others, sources.landmarks.take())
+        };
         loop {
-            // `changed()` marks the version it reports as seen; the change is put back so
-            // that `take_changes`, which asks every channel, takes it with the others.
-            let cancelled = tokio::select! {
-                biased;
-                () = shutdown.cancelled() => true,
-                changed = sources.state.changed() => {
-                    sources.state.mark_changed();
-                    changed.is_err()
-                }
-                Ok(()) = sources.commands.changed() => {
-                    sources.commands.mark_changed();
-                    false
-                }
-                Ok(()) = changed_or_pending(sources.bias.as_mut()) => {
-                    mark(sources.bias.as_mut());
-                    false
-                }
-                Ok(()) = sources.symbols.changed() => {
-                    sources.symbols.mark_changed();
-                    false
-                }
-                Ok(()) = sources.mode.changed() => {
-                    sources.mode.mark_changed();
-                    false
-                }
-                Ok(()) = sources.periods.changed() => {
-                    sources.periods.mark_changed();
-                    false
-                }
-                Ok(()) = changed_or_pending(sources.maps.as_mut()) => {
-                    mark(sources.maps.as_mut());
-                    false
-                }
-                Ok(()) = changed_or_pending(sources.truth.as_mut()) => {
-                    mark(sources.truth.as_mut());
-                    false
-                }
-                Ok(()) = changed_or_pending(sources.samples.as_mut()) => {
-                    mark(sources.samples.as_mut());
-                    false
-                }
-                Some(events) = recv_or_pending(sources.landmarks.as_mut()) => {
-                    self.record_landmarks(&events, clock.now());
-                    false
-                }
-            };
+            let woke = std::future::poll_fn(|context| wakes.poll(context)).await;
             self.take_changes(&mut sources, &mut seen, clock.now());
-            if cancelled {
-                break;
+            let now = clock.now();
+            for events in wakes.landmarks() {
+                self.record_landmarks(&events, now);
             }
-        }
-        if let Some(landmarks) = sources.landmarks.as_mut() {
-            while let Ok(events) = landmarks.try_recv() {
-                self.record_landmarks(&events, clock.now());
+            if woke == wakes::Woke::Shutdown {
+                break;
             }
         }
         // The scheduler's last snapshot of the maps comes as it stops, after the token.
@@ -530,9 +495,18 @@ impl Recorder {
             sender,
             writer,
             counts,
+            channels,
             ..
         } = self;
         drop(sender);
+        let counts = channels
+            .iter()
+            .map(|(&topic, &channel)| {
+                let count = counts.get(usize::from(channel)).copied().unwrap_or(0);
+                (topic.to_owned(), count)
+            })
+            .filter(|&(_, count)| count > 0)
+            .collect();
         match writer.join() {
             Ok(Ok(())) => Ok(counts),
             Ok(Err(error)) => Err(RecordError::Write(error)),
@@ -542,7 +516,9 @@ impl Recorder {
 
     fn take_changes(&mut self, sources: &mut Sources, seen: &mut Seen, now: Stamp) {
         if sources.state.has_changed().unwrap_or(false) || seen.first {
-            let state = sources.state.borrow_and_update().clone();
+            // Read in place: the watch's lock is held only while the messages are made,
+            // with no await, and a copy of the state per change would cost the run more.
+            let state = sources.state.borrow_and_update();
             self.record_state(&state, seen, now);
             seen.first = false;
         }
@@ -550,17 +526,14 @@ impl Recorder {
             && truth.has_changed().unwrap_or(false)
         {
             let truth = *truth.borrow_and_update();
-            self.send(topics::TRUTH, now, &truth);
-            self.send(
-                topics::TRUTH_POSE,
-                now,
-                &pose_in_frame(now, "map", &truth.pose),
-            );
+            self.send(topics::TRUTH, now, JsonBody::Truth(truth));
+            let pose = pose_in_frame(now, "map", &truth.pose);
+            self.send(topics::TRUTH_POSE, now, JsonBody::Pose(pose));
         }
         if sources.commands.has_changed().unwrap_or(false) {
             let command = *sources.commands.borrow_and_update();
             if let Some(command) = command {
-                self.send(topics::COMMAND, now, &command);
+                self.send(topics::COMMAND, now, JsonBody::Command(command));
             }
         }
         if let Some(bias) = sources.bias.as_mut()
@@ -571,7 +544,7 @@ impl Recorder {
                 && seen.bias != Some(bias)
             {
                 seen.bias = Some(bias);
-                self.send(topics::BIAS, now, &bias);
+                self.send(topics::BIAS, now, JsonBody::Bias(bias));
             }
         }
         if sources.symbols.has_changed().unwrap_or(false) {
@@ -580,49 +553,48 @@ impl Recorder {
                 && seen.estimate != Some(estimate)
             {
                 seen.estimate = Some(estimate);
-                self.send(
-                    topics::ESTIMATE_POSE,
-                    now,
-                    &pose_in_frame(now, "map", &estimate),
-                );
+                let pose = pose_in_frame(now, "map", &estimate);
+                self.send(topics::ESTIMATE_POSE, now, JsonBody::Pose(pose));
             }
             if seen.map_from_odom != Some(symbols.map_from_odom) {
                 seen.map_from_odom = Some(symbols.map_from_odom);
-                self.send(
-                    topics::MAP_FROM_ODOM,
-                    now,
-                    &frame_transform(now, "map", "odom", &symbols.map_from_odom),
-                );
+                let map_from_odom = symbols.map_from_odom;
+                self.send_later(topics::MAP_FROM_ODOM, now, move |out| {
+                    serde_json::to_writer(out, &frame_transform(now, "map", "odom", &map_from_odom))
+                });
             }
         }
         if sources.mode.has_changed().unwrap_or(false) {
             let mode = sources.mode.borrow_and_update().clone();
-            let message = PlannerMode {
-                phase_number: mode.phase_number,
-                mode: mode.mode.clone(),
-                since: mode.since,
-            };
-            self.send(topics::MODE, now, &message);
             let text = match mode.phase_number {
                 Some(number) => format!("phase {number}: {}", mode.mode),
                 None => format!("planner {}", mode.mode),
             };
-            self.send(topics::LOG, now, &log_message(now, &text));
+            let message = PlannerMode {
+                phase_number: mode.phase_number,
+                mode: mode.mode,
+                since: mode.since,
+            };
+            self.send_later(topics::MODE, now, move |out| {
+                serde_json::to_writer(out, &message)
+            });
+            self.send_log(now, text);
         }
         if sources.periods.has_changed().unwrap_or(false) {
             let table = sources.periods.borrow_and_update().clone();
-            let periods: BTreeMap<&str, u64> = table.iter().collect();
-            self.send(topics::PERIODS, now, &json!({ "periods_ms": periods }));
+            let periods: BTreeMap<String, u64> = table
+                .iter()
+                .map(|(name, period_ms)| (name.to_owned(), period_ms))
+                .collect();
             let text = periods
                 .iter()
                 .map(|(name, period_ms)| format!("{name}={period_ms}"))
                 .collect::<Vec<_>>()
                 .join(",");
-            self.send(
-                topics::LOG,
-                now,
-                &log_message(now, &format!("periods {text}")),
-            );
+            self.send_later(topics::PERIODS, now, move |out| {
+                serde_json::to_writer(out, &json!({ "periods_ms": periods }))
+            });
+            self.send_log(now, format!("periods {text}"));
         }
         if let Some(samples) = sources.samples.as_mut()
             && samples.has_changed().unwrap_or(false)
@@ -640,103 +612,107 @@ impl Recorder {
         }
     }
 
+    /// A line of the planner's log (`foxglove.Log`).
+    fn send_log(&mut self, at: Stamp, text: String) {
+        self.send_later(topics::LOG, at, move |out| {
+            serde_json::to_writer(out, &log_message(at, &text))
+        });
+    }
+
     fn record_landmarks(&mut self, events: &crate::stack::LandmarkEvents, now: Stamp) {
         if let Some(known) = &events.known {
-            self.send(topics::KNOWN_RINGS, now, &json!({ "rings_m": known }));
+            let known = known.clone();
+            self.send_later(topics::KNOWN_RINGS, now, move |out| {
+                serde_json::to_writer(out, &json!({ "rings_m": known }))
+            });
         }
         for sighting in &events.sightings {
-            let message = json!({
-                "frame_stamp": sighting.frame_stamp,
-                "pixel_count": sighting.pixel_count,
-                "centroid_px": [sighting.centroid_x_px, sighting.centroid_y_px],
-                "range_m": sighting.range_m,
-                "bearing_rad": sighting.bearing_rad,
-                "estimate": sighting.estimate,
-                "perceived_m": [sighting.perceived_x_m, sighting.perceived_y_m],
-                "matched_ring": sighting.matched_ring,
-                "match_distance_m": sighting.match_distance_m,
+            let sighting = *sighting;
+            self.send_later(topics::SIGHTINGS, now, move |out| {
+                let message = json!({
+                    "frame_stamp": sighting.frame_stamp,
+                    "pixel_count": sighting.pixel_count,
+                    "centroid_px": [sighting.centroid_x_px, sighting.centroid_y_px],
+                    "range_m": sighting.range_m,
+                    "bearing_rad": sighting.bearing_rad,
+                    "estimate": sighting.estimate,
+                    "perceived_m": [sighting.perceived_x_m, sighting.perceived_y_m],
+                    "matched_ring": sighting.matched_ring,
+                    "match_distance_m": sighting.match_distance_m,
+                });
+                serde_json::to_writer(out, &message)
             });
-            self.send(topics::SIGHTINGS, now, &message);
         }
         for correction in &events.corrections {
-            let message = json!({
-                "stamp": correction.stamp,
-                "ring": correction.ring,
-                "ring_use": correction.ring_use,
-                "old_estimate": correction.old_estimate,
-                "new_estimate": correction.new_estimate,
-                "ring_distance_m": correction.ring_distance_m,
-                "position_gain": correction.position_gain,
-                "heading_gain": correction.heading_gain,
-                "since_last_correction_s": correction.since_last_correction.map(|since| since.as_secs_f64()),
+            let correction = *correction;
+            self.send_later(topics::CORRECTIONS, now, move |out| {
+                let message = json!({
+                    "stamp": correction.stamp,
+                    "ring": correction.ring,
+                    "ring_use": correction.ring_use,
+                    "old_estimate": correction.old_estimate,
+                    "new_estimate": correction.new_estimate,
+                    "ring_distance_m": correction.ring_distance_m,
+                    "position_gain": correction.position_gain,
+                    "heading_gain": correction.heading_gain,
+                    "since_last_correction_s": correction.since_last_correction.map(|since| since.as_secs_f64()),
+                });
+                serde_json::to_writer(out, &message)
             });
-            self.send(topics::CORRECTIONS, now, &message);
         }
     }
 
     fn record_state(&mut self, state: &RobotState, seen: &mut Seen, now: Stamp) {
         let mut sonar_fired = false;
         for reading in fresh_readings(&state.sonar, &mut seen.sonar, |reading| reading.stamp) {
-            self.send(topics::SONAR, now, &reading);
+            self.send(topics::SONAR, now, JsonBody::Range(reading));
             sonar_fired = true;
         }
         if sonar_fired {
             let scan = self.sonar_scan(state, now);
-            self.send(topics::SONAR_SCAN, now, &scan);
+            self.send(topics::SONAR_SCAN, now, JsonBody::Scan(scan));
         }
         // The IR ring and the bumpers report together: one message per publish.
         let ir: Vec<_> = fresh_readings(&state.ir, &mut seen.ir, |reading| reading.stamp).collect();
         if !ir.is_empty() {
-            self.send(topics::IR, now, &Readings { readings: ir });
+            self.send(topics::IR, now, JsonBody::Ranges(Readings { readings: ir }));
         }
         let bumpers: Vec<_> =
             fresh_readings(&state.bumpers, &mut seen.bumpers, |reading| reading.stamp).collect();
         if !bumpers.is_empty() {
-            self.send(topics::BUMPER, now, &Readings { readings: bumpers });
+            let readings = Readings { readings: bumpers };
+            self.send(topics::BUMPER, now, JsonBody::Bumpers(readings));
         }
         if let Some(odometry) = state.odometry
             && seen.odometry != Some(odometry.stamp)
         {
             seen.odometry = Some(odometry.stamp);
-            self.send(topics::ODOMETRY, now, &odometry);
-            self.send(
-                topics::ODOMETRY_POSE,
-                now,
-                &pose_in_frame(now, "odom", &odometry.pose_in_odom),
-            );
+            self.send(topics::ODOMETRY, now, JsonBody::Odometry(odometry));
+            let pose = pose_in_frame(now, "odom", &odometry.pose_in_odom);
+            self.send(topics::ODOMETRY_POSE, now, JsonBody::Pose(pose));
         }
         if let Some(battery) = state.battery
             && seen.battery != Some(battery.stamp)
         {
             seen.battery = Some(battery.stamp);
-            self.send(topics::BATTERY, now, &battery);
+            self.send(topics::BATTERY, now, JsonBody::Battery(battery));
         }
         if let Some(head) = state.head
             && seen.head != Some(head.stamp)
         {
             seen.head = Some(head.stamp);
-            self.send(topics::HEAD, now, &head);
+            self.send(topics::HEAD, now, JsonBody::Head(head));
         }
         if let Some(frame) = &state.camera
             && seen.camera != Some(frame.stamp)
         {
             seen.camera = Some(frame.stamp);
-            let image = &frame.image;
-            let message = json!({
-                "timestamp": timestamp(frame.stamp),
-                "frame_id": "camera",
-                "width": image.width(),
-                "height": image.height(),
-                "encoding": "rgb8",
-                "step": image.width() * 3,
-            });
-            self.send(topics::CAMERA_HEAD, now, &frame.head);
-            self.send_with_data(
-                topics::CAMERA_IMAGE,
-                now,
-                &message,
-                Some(Payload::Image(std::sync::Arc::clone(image))),
-            );
+            self.send(topics::CAMERA_HEAD, now, JsonBody::Head(frame.head));
+            let image = Body::Image {
+                stamp: frame.stamp,
+                image: std::sync::Arc::clone(&frame.image),
+            };
+            self.send_body(topics::CAMERA_IMAGE, now, image);
         }
         let links = Links {
             base: LinkHealth {
@@ -750,20 +726,17 @@ impl Recorder {
         };
         if seen.links != Some(links) {
             seen.links = Some(links);
-            self.send(
-                topics::LINK,
-                now,
-                &Links {
-                    base: state.base_link,
-                    head: state.head_link,
-                },
-            );
+            let links = Links {
+                base: state.base_link,
+                head: state.head_link,
+            };
+            self.send(topics::LINK, now, JsonBody::Links(links));
         }
     }
 
     /// The ring as a Foxglove laser scan from the body's centre: the transducers sit on a
     /// ring facing outwards, evenly spaced.
-    fn sonar_scan(&self, state: &RobotState, now: Stamp) -> LaserScan<'static> {
+    fn sonar_scan(&self, state: &RobotState, now: Stamp) -> wire::LaserScan {
         let transducers = &self.profile.sonar;
         let ranges: Vec<f64> = state
             .sonar
@@ -785,7 +758,7 @@ impl Recorder {
         } else {
             end_angle
         };
-        LaserScan {
+        wire::LaserScan {
             timestamp: foxglove_time(now),
             frame_id: "base_link",
             pose: foxglove_pose(&Pose2D::identity()),
@@ -799,24 +772,11 @@ impl Recorder {
     fn record_maps(&mut self, snapshot: &MapSnapshot) {
         let at = snapshot.at;
         if let Some(grid) = &snapshot.grid {
-            let geometry = grid.geometry();
-            let message = json!({
-                "timestamp": timestamp(at),
-                "frame_id": "map",
-                "pose": pose_json(&Pose2D::new(geometry.origin_x_m, geometry.origin_y_m, 0.0)),
-                "column_count": geometry.width_cells,
-                "cell_size": { "x": geometry.resolution_m, "y": geometry.resolution_m },
-                "row_stride": geometry.width_cells,
-                "cell_stride": 1,
-                // INT8 (2): log-odds in the grid's own units (see mage_grid).
-                "fields": [{ "name": "log_odds", "offset": 0, "type": 2 }],
-            });
-            self.send_with_data(
-                topics::GRID,
+            let grid = Body::Grid {
                 at,
-                &message,
-                Some(Payload::Grid(std::sync::Arc::clone(grid))),
-            );
+                grid: std::sync::Arc::clone(grid),
+            };
+            self.send_body(topics::GRID, at, grid);
         }
         if let Some(topo) = &snapshot.topo {
             let graph = topo.graph();
@@ -839,7 +799,9 @@ impl Recorder {
                     .map(|waypoint| [waypoint.x_m, waypoint.y_m])
                     .collect(),
             };
-            self.send(topics::TOPO, at, &message);
+            self.send_later(topics::TOPO, at, move |out| {
+                serde_json::to_writer(out, &message)
+            });
         }
     }
 }
@@ -1073,198 +1035,9 @@ fn fresh_readings<'a, T: Copy>(
         })
 }
 
-fn mark<T>(receiver: Option<&mut watch::Receiver<T>>) {
-    if let Some(receiver) = receiver {
-        receiver.mark_changed();
-    }
-}
-
-async fn recv_or_pending<T>(receiver: Option<&mut mpsc::Receiver<T>>) -> Option<T> {
-    match receiver {
-        Some(receiver) => receiver.recv().await,
-        None => std::future::pending().await,
-    }
-}
-
-async fn changed_or_pending<T>(
-    receiver: Option<&mut watch::Receiver<T>>,
-) -> Result<(), watch::error::RecvError> {
-    match receiver {
-        Some(receiver) => receiver.changed().await,
-        None => std::future::pending().await,
-    }
-}
-
-/// The writer thread's loop, on a small runtime of its own (wall time, and a signal
-/// driver the run's runtime may lack): messages in, a chunk closed at least every
-/// [`FLUSH_PERIOD`], the summary written when the channel closes.
-async fn write_loop(
-    mut writer: mcap::Writer<BufWriter<std::fs::File>>,
-    mut receiver: mpsc::UnboundedReceiver<Batch>,
-    exit_on_interrupt: bool,
-) -> Result<(), String> {
-    let mut sequences: BTreeMap<u16, u32> = BTreeMap::new();
-    let mut with_data = Vec::new();
-    let mut write = |writer: &mut mcap::Writer<_>, batch: Batch| -> Result<(), String> {
-        for message in &batch.messages {
-            let sequence = sequences.entry(message.channel).or_insert(0);
-            *sequence += 1;
-            let header = mcap::records::MessageHeader {
-                channel_id: message.channel,
-                sequence: *sequence,
-                log_time: message.log_time_ns,
-                publish_time: message.log_time_ns,
-            };
-            let json = batch
-                .bytes
-                .get(message.start..message.end)
-                .unwrap_or_default();
-            let data = match &message.data {
-                None => json,
-                Some(payload) => {
-                    payload.write_object(json, &mut with_data);
-                    &with_data
-                }
-            };
-            writer
-                .write_to_known_channel(&header, data)
-                .map_err(|error| error.to_string())?;
-        }
-        Ok(())
-    };
-    let mut flush = tokio::time::interval(FLUSH_PERIOD);
-    flush.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let interrupt = async {
-        if exit_on_interrupt && tokio::signal::ctrl_c().await.is_ok() {
-            return;
-        }
-        std::future::pending::<()>().await;
-    };
-    tokio::pin!(interrupt);
-    let mut unflushed = false;
-    loop {
-        tokio::select! {
-            biased;
-            () = &mut interrupt => {
-                // Take what the run already handed over, then close the file.
-                while let Ok(batch) = receiver.try_recv() {
-                    write(&mut writer, batch)?;
-                }
-                let code = match writer.finish() {
-                    Ok(_) => 130,
-                    Err(error) => {
-                        eprintln!("error: --mcap: finishing the recording failed: {error}");
-                        1
-                    }
-                };
-                eprintln!("interrupted: the recording is closed");
-                std::process::exit(code);
-            }
-            _ = flush.tick() => {
-                if unflushed {
-                    writer.flush().map_err(|error| error.to_string())?;
-                    unflushed = false;
-                }
-            }
-            batch = receiver.recv() => match batch {
-                Some(batch) => {
-                    write(&mut writer, batch)?;
-                    unflushed = true;
-                }
-                None => break,
-            },
-        }
-    }
-    writer.finish().map_err(|error| error.to_string())?;
-    Ok(())
-}
-
 /// A Foxglove `Time`.
 fn timestamp(at: Stamp) -> Value {
     json!({ "sec": at.as_secs(), "nsec": at.subsec_nanos() })
-}
-
-/// Foxglove's `Time`, `Vector3`, `Quaternion`, `Pose` and `PoseInFrame`, typed: the
-/// per-tick messages are encoded without building a JSON tree.
-#[derive(Serialize)]
-struct FoxgloveTime {
-    sec: u64,
-    nsec: u32,
-}
-
-#[derive(Serialize)]
-struct Vector3 {
-    x: f64,
-    y: f64,
-    z: f64,
-}
-
-#[derive(Serialize)]
-struct Quaternion {
-    x: f64,
-    y: f64,
-    z: f64,
-    w: f64,
-}
-
-#[derive(Serialize)]
-struct FoxglovePose {
-    position: Vector3,
-    orientation: Quaternion,
-}
-
-#[derive(Serialize)]
-struct PoseInFrame<'a> {
-    timestamp: FoxgloveTime,
-    frame_id: &'a str,
-    pose: FoxglovePose,
-}
-
-#[derive(Serialize)]
-struct LaserScan<'a> {
-    timestamp: FoxgloveTime,
-    frame_id: &'a str,
-    pose: FoxglovePose,
-    start_angle: f64,
-    end_angle: f64,
-    ranges: Vec<f64>,
-    intensities: [f64; 0],
-}
-
-fn foxglove_time(at: Stamp) -> FoxgloveTime {
-    FoxgloveTime {
-        sec: at.as_secs(),
-        nsec: at.subsec_nanos(),
-    }
-}
-
-fn foxglove_pose(pose: &Pose2D) -> FoxglovePose {
-    let half = pose.theta_rad / 2.0;
-    FoxglovePose {
-        position: Vector3 {
-            x: pose.x_m,
-            y: pose.y_m,
-            z: 0.0,
-        },
-        orientation: Quaternion {
-            x: 0.0,
-            y: 0.0,
-            z: half.sin(),
-            w: half.cos(),
-        },
-    }
-}
-
-fn pose_json(pose: &Pose2D) -> Value {
-    serde_json::to_value(foxglove_pose(pose)).unwrap_or_default()
-}
-
-fn pose_in_frame<'a>(at: Stamp, frame: &'a str, pose: &Pose2D) -> PoseInFrame<'a> {
-    PoseInFrame {
-        timestamp: foxglove_time(at),
-        frame_id: frame,
-        pose: foxglove_pose(pose),
-    }
 }
 
 fn frame_transform(at: Stamp, parent: &str, child: &str, pose: &Pose2D) -> Value {
@@ -1290,247 +1063,56 @@ fn log_message(at: Stamp, text: &str) -> Value {
     })
 }
 
-/// The JSON Schema of each schema name in [`TOPICS`].
-#[must_use]
-pub fn schema_definition(name: &str) -> Value {
-    let number = json!({ "type": "number" });
-    let integer = json!({ "type": "integer" });
-    let string = json!({ "type": "string" });
-    let boolean = json!({ "type": "boolean" });
-    let stamp = json!({
-        "type": "object",
-        "description": "run time since start",
-        "properties": { "secs": integer, "nanos": integer },
-    });
-    let time = json!({
-        "type": "object", "title": "time",
-        "properties": { "sec": integer, "nsec": integer },
-    });
-    let vector3 = json!({
-        "type": "object",
-        "properties": { "x": number, "y": number, "z": number },
-    });
-    let quaternion = json!({
-        "type": "object",
-        "properties": { "x": number, "y": number, "z": number, "w": number },
-    });
-    let pose = json!({
-        "type": "object",
-        "properties": { "position": vector3, "orientation": quaternion },
-    });
-    let pose2d = json!({
-        "type": "object",
-        "properties": { "x_m": number, "y_m": number, "theta_rad": number },
-    });
-    let velocity = json!({
-        "type": "object",
-        "properties": { "translate_m_per_s": number, "rotate_rad_per_s": number },
-    });
-    let link = json!({
-        "type": "object",
-        "properties": {
-            "connected": boolean, "stale": boolean, "frames_ok": integer,
-            "frames_bad_checksum": integer, "frames_truncated": integer,
-            "garbage_bytes": integer, "implausible_jumps": integer, "reconnects": integer,
-        },
-    });
-    let base64 = json!({ "type": "string", "contentEncoding": "base64" });
-    let object = |title: &str, properties: Value| {
-        json!({
-            "$schema": "https://json-schema.org/draft/2020-12/schema",
-            "title": title,
-            "type": "object",
-            "properties": properties,
-        })
-    };
-    match name {
-        "mage.RunInfo" => object(
-            name,
-            json!({
-                "source": string, "world": string, "start": { "type": "array", "items": number },
-                "seed": integer, "duration_s": number, "mission": string, "periods": string,
-                "localize": string, "realtime": boolean, "grid": { "type": "object" },
-                "mage_version": string,
-            }),
-        ),
-        "mage.RangeReadings" => object(
-            name,
-            json!({ "readings": { "type": "array", "items": {
-                "type": "object",
-                "properties": { "index": integer, "range_m": { "type": ["number", "null"] }, "stamp": stamp },
-            } } }),
-        ),
-        "mage.BumperReadings" => object(
-            name,
-            json!({ "readings": { "type": "array", "items": {
-                "type": "object",
-                "properties": { "index": integer, "pressed": boolean, "stamp": stamp },
-            } } }),
-        ),
-        "mage.RangeReading" => object(
-            name,
-            json!({ "index": integer, "range_m": { "type": ["number", "null"] }, "stamp": stamp }),
-        ),
-        "mage.BumperReading" => object(
-            name,
-            json!({ "index": integer, "pressed": boolean, "stamp": stamp }),
-        ),
-        "mage.Odometry" => object(
-            name,
-            json!({
-                "pose_in_odom": pose2d, "velocity": velocity,
-                "distance_travelled_m": number, "stamp": stamp,
-            }),
-        ),
-        "mage.Battery" => object(name, json!({ "voltage_v": number, "stamp": stamp })),
-        "mage.HeadState" => object(
-            name,
-            json!({
-                "pan_rad": number, "tilt_rad": number, "zoom_ratio": number,
-                "horizontal_fov_rad": number, "vertical_fov_rad": number,
-                "moving": boolean, "stamp": stamp,
-            }),
-        ),
-        "mage.Links" => object(name, json!({ "base": link, "head": link })),
-        "mage.GroundTruth" => object(
-            name,
-            json!({
-                "pose": pose2d, "velocity": velocity, "distance_m": number,
-                "contacts": integer, "in_contact": boolean, "stamp": stamp,
-            }),
-        ),
-        "mage.TruthSample" => object(name, json!({ "sim_seconds": number, "truth": pose2d })),
-        "mage.MotionCommand" => object(
-            name,
-            json!({ "translate_m_per_s": number, "rotate_rad_per_s": number, "issued_at": stamp }),
-        ),
-        "mage.MotorBias" => object(
-            name,
-            json!({ "translate_m_per_s": number, "rotate_rad_per_s": number, "produced_at": stamp }),
-        ),
-        "mage.PeriodTable" => object(
-            name,
-            json!({ "periods_ms": { "type": "object", "additionalProperties": integer } }),
-        ),
-        "mage.PlannerMode" => object(
-            name,
-            json!({ "phase_number": { "type": ["integer", "null"] }, "mode": string, "since": stamp }),
-        ),
-        "mage.TopoMap" => object(
-            name,
-            json!({
-                "nodes": { "type": "array", "items": { "type": "array", "items": number } },
-                "edges": { "type": "array", "items": { "type": "array" } },
-                "route": { "type": "array", "items": { "type": "array", "items": number } },
-            }),
-        ),
-        "mage.Sighting" => object(
-            name,
-            json!({
-                "frame_stamp": stamp, "pixel_count": integer,
-                "centroid_px": { "type": "array", "items": number },
-                "range_m": number, "bearing_rad": number, "estimate": pose2d,
-                "perceived_m": { "type": "array", "items": number },
-                "matched_ring": { "type": ["integer", "null"] },
-                "match_distance_m": { "type": ["number", "null"] },
-            }),
-        ),
-        "mage.Correction" => object(
-            name,
-            json!({
-                "stamp": stamp, "ring": integer, "ring_use": integer,
-                "old_estimate": pose2d, "new_estimate": pose2d, "ring_distance_m": number,
-                "position_gain": { "type": ["number", "null"] },
-                "heading_gain": { "type": ["number", "null"] },
-                "since_last_correction_s": { "type": ["number", "null"] },
-            }),
-        ),
-        "mage.KnownRings" => object(
-            name,
-            json!({ "rings_m": { "type": "array", "items": { "type": "array", "items": number } } }),
-        ),
-        "foxglove.PoseInFrame" => object(
-            name,
-            json!({ "timestamp": time, "frame_id": string, "pose": pose }),
-        ),
-        "foxglove.FrameTransform" => object(
-            name,
-            json!({
-                "timestamp": time, "parent_frame_id": string, "child_frame_id": string,
-                "translation": vector3, "rotation": quaternion,
-            }),
-        ),
-        "foxglove.LaserScan" => object(
-            name,
-            json!({
-                "timestamp": time, "frame_id": string, "pose": pose,
-                "start_angle": number, "end_angle": number,
-                "ranges": { "type": "array", "items": number },
-                "intensities": { "type": "array", "items": number },
-            }),
-        ),
-        "foxglove.RawImage" => object(
-            name,
-            json!({
-                "timestamp": time, "frame_id": string, "width": integer, "height": integer,
-                "encoding": string, "step": integer, "data": base64,
-            }),
-        ),
-        "foxglove.Grid" => object(
-            name,
-            json!({
-                "timestamp": time, "frame_id": string, "pose": pose,
-                "column_count": integer,
-                "cell_size": { "type": "object", "properties": { "x": number, "y": number } },
-                "row_stride": integer, "cell_stride": integer,
-                "fields": { "type": "array", "items": {
-                    "type": "object",
-                    "properties": { "name": string, "offset": integer, "type": integer },
-                } },
-                "data": base64,
-            }),
-        ),
-        "foxglove.Log" => object(
-            name,
-            json!({
-                "timestamp": time, "level": integer, "message": string, "name": string,
-                "file": string, "line": integer,
-            }),
-        ),
-        _ => object(name, json!({})),
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    #[test]
-    fn a_payload_goes_in_front_of_the_rest_of_its_object() {
-        use base64::Engine as _;
-        let pixels: Vec<u8> = (0..2 * 3 * 3).map(|i| (i * 37 + 11) as u8).collect();
-        let image = image::RgbImage::from_raw(2, 3, pixels.clone()).expect("2×3 rgb");
-        let payload = Payload::Image(std::sync::Arc::new(image));
-        let mut out = Vec::new();
-        payload.write_object(br#"{"width":2,"height":3}"#, &mut out);
-        let message: Value = serde_json::from_slice(&out).expect("JSON");
-        assert_eq!(message["width"], 2);
-        assert_eq!(message["height"], 3);
-        let data = base64::engine::general_purpose::STANDARD
-            .decode(message["data"].as_str().expect("a string"))
-            .expect("base64");
-        assert_eq!(data, pixels);
-        // An object with no other field.
-        payload.write_object(b"{}", &mut out);
-        let alone: Value = serde_json::from_slice(&out).expect("JSON");
-        assert_eq!(alone.as_object().map(serde_json::Map::len), Some(1));
+    /// Bytes like a camera's noisy pixels: few distinct values, in no repeating order. Any
+    /// entropy coding shrinks them by half; a fast zstd level, which codes none, keeps
+    /// them as they are.
+    fn noisy_pixels(count: usize) -> Vec<u8> {
+        let mut state = 0x2545_f491_u32;
+        (0..count)
+            .map(|_| {
+                state ^= state << 13;
+                state ^= state >> 17;
+                state ^= state << 5;
+                100 + (state % 16) as u8
+            })
+            .collect()
     }
 
     #[test]
-    fn every_topic_has_a_schema_with_its_name() {
-        for (_, schema) in TOPICS {
-            assert_eq!(schema_definition(schema)["title"], *schema);
-            assert!(schema_definition(schema)["properties"].is_object());
-        }
+    fn chunks_are_written_at_a_fast_zstd_level() {
+        let mut file = std::io::Cursor::new(Vec::new());
+        let mut writer = write_options().create(&mut file).expect("a writer");
+        let channel = writer
+            .add_channel(0, "/pixels", "", &BTreeMap::new())
+            .expect("a channel");
+        let pixels = noisy_pixels(1 << 19);
+        let header = mcap::records::MessageHeader {
+            channel_id: channel,
+            sequence: 1,
+            log_time: 0,
+            publish_time: 0,
+        };
+        writer
+            .write_to_known_channel(&header, &pixels)
+            .expect("written");
+        writer.finish().expect("finished");
+        drop(writer);
+        let bytes = file.into_inner();
+        let summary = mcap::Summary::read(&bytes)
+            .expect("a summary")
+            .expect("a finished file");
+        let chunk = summary.chunk_indexes.first().expect("one chunk");
+        assert_eq!(chunk.compression, "zstd");
+        // At level 1 or above these pixels shrink to about half.
+        let kept = chunk.compressed_size as f64 / chunk.uncompressed_size as f64;
+        assert!(
+            kept > 0.95,
+            "the chunk kept {:.0} % of its size",
+            kept * 100.0
+        );
     }
 }

@@ -14,7 +14,7 @@ use crate::record::{Links, Readings, RunInfo, TruthSample, topics};
 use crate::stack::{Stack, StackError, StackLinks, StackOptions};
 use crate::summary::{LandmarkSummary, PhaseSummary, Summary, TopoSummary};
 use crate::{Localize, TrajectorySample, VizTarget, WorldChoice};
-use base64::Engine as _;
+use foxglove::Decode as _;
 use mage_grid::EvidenceGrid;
 use mage_planner::{Mission, MissionError};
 use mage_robot::{
@@ -232,17 +232,22 @@ impl Recording {
                 topics::SAMPLE => samples.push(parse!()),
                 topics::CAMERA_HEAD => camera_head = Some(parse!()),
                 topics::CAMERA_IMAGE => {
-                    let image: RawImage = parse!();
+                    let image = foxglove::messages::RawImage::decode(data.as_ref())
+                        .map_err(|error| decode_error(topic, error.to_string()))?;
                     let head = camera_head
                         .take()
                         .ok_or_else(|| decode_error(topic, "no /camera/head before it".into()))?;
-                    let pixels = base64::engine::general_purpose::STANDARD
-                        .decode(&image.data)
-                        .map_err(|error| decode_error(topic, format!("data: {error}")))?;
-                    let image = image::RgbImage::from_raw(image.width, image.height, pixels)
-                        .ok_or_else(|| {
-                            decode_error(topic, "data does not fill the image".into())
-                        })?;
+                    if image.encoding != "rgb8" || image.step != image.width * 3 {
+                        return Err(decode_error(
+                            topic,
+                            format!("{} with step {}, not rgb8", image.encoding, image.step),
+                        ));
+                    }
+                    let image =
+                        image::RgbImage::from_raw(image.width, image.height, image.data.into())
+                            .ok_or_else(|| {
+                                decode_error(topic, "data does not fill the image".into())
+                            })?;
                     messages.push((
                         at,
                         Update::Camera(CameraFrame {
@@ -294,14 +299,6 @@ impl Recording {
     pub fn localize(&self) -> Localize {
         Localize::parse(&self.info.localize).unwrap_or(Localize::Off)
     }
-}
-
-/// The parts of a `foxglove.RawImage` replay reads.
-#[derive(Debug, serde::Deserialize)]
-struct RawImage {
-    width: u32,
-    height: u32,
-    data: String,
 }
 
 /// Replays `options.path` and summarises it as `mage sim` would.

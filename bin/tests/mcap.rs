@@ -1,8 +1,8 @@
 //! `--mcap` recordings and `mage replay`: the file read back with the mcap crate, replay
 //! to an equal summary, a run killed mid-way, and files that cannot be replayed.
 
-use base64::Engine as _;
-use mage_app::record::{TOPICS, topics};
+use foxglove::Decode as _;
+use mage_app::record::{Encoding, TOPICS, topics};
 use mage_app::replay::{ReplayOptions, run_replay};
 use mage_app::{Localize, SimRunOptions, WorldChoice, run_sim};
 use std::collections::BTreeMap;
@@ -13,19 +13,47 @@ use std::time::Duration;
 /// The simulated base's tick: one sonar firing (0.5 s ring over 16 transducers).
 const TICK_S: f64 = 0.031_25;
 
-/// Every message of a recording up to where it can be read: topic, log time in ns, JSON.
+/// Every message of a recording up to where it can be read: topic, log time in ns, and
+/// the message as JSON (a protobuf message as a summary of its fields).
 fn messages(path: &Path) -> Vec<(String, u64, serde_json::Value)> {
     let bytes = std::fs::read(path).expect("the recording exists");
     mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
         .expect("an MCAP file")
         .map_while(Result::ok)
         .map(|message| {
-            let json = serde_json::from_slice(&message.data).unwrap_or_else(|error| {
-                panic!("a {} message is not JSON: {error}", message.channel.topic)
-            });
-            (message.channel.topic.clone(), message.log_time, json)
+            let topic = message.channel.topic.clone();
+            let json = match message.channel.message_encoding.as_str() {
+                "json" => serde_json::from_slice(&message.data)
+                    .unwrap_or_else(|error| panic!("a {topic} message is not JSON: {error}")),
+                "protobuf" => protobuf_summary(&topic, &message.data),
+                other => panic!("{topic}: message encoding {other}"),
+            };
+            (topic, message.log_time, json)
         })
         .collect()
+}
+
+/// A protobuf message decoded with the `foxglove` crate: its fields, and its data's length.
+fn protobuf_summary(topic: &str, data: &[u8]) -> serde_json::Value {
+    match topic {
+        topics::CAMERA_IMAGE => {
+            let image = foxglove::messages::RawImage::decode(data).expect("a foxglove.RawImage");
+            serde_json::json!({
+                "width": image.width, "height": image.height, "step": image.step,
+                "encoding": image.encoding, "frame_id": image.frame_id,
+                "data_len": image.data.len(),
+            })
+        }
+        topics::GRID => {
+            let grid = foxglove::messages::Grid::decode(data).expect("a foxglove.Grid");
+            serde_json::json!({
+                "column_count": grid.column_count, "cell_stride": grid.cell_stride,
+                "fields": grid.fields.iter().map(|field| field.name.clone()).collect::<Vec<_>>(),
+                "frame_id": grid.frame_id, "data_len": grid.data.len(),
+            })
+        }
+        other => panic!("{other} is not a protobuf channel"),
+    }
 }
 
 fn counts(messages: &[(String, u64, serde_json::Value)]) -> BTreeMap<String, usize> {
@@ -57,20 +85,39 @@ fn a_recording_reads_back_with_its_channels_schemas_and_every_message() {
     let summary = mcap::Summary::read(&bytes)
         .expect("a readable summary")
         .expect("a finished file has a summary");
-    for (topic, schema_name) in TOPICS {
+    for &(topic, schema_name, encoding) in TOPICS {
         let channel = summary
             .channels
             .values()
-            .find(|channel| channel.topic == *topic)
+            .find(|channel| channel.topic == topic)
             .unwrap_or_else(|| panic!("no channel {topic}"));
-        assert_eq!(channel.message_encoding, "json", "{topic}");
         let schema = channel.schema.as_ref().expect("every channel has a schema");
-        assert_eq!(schema.name, *schema_name, "{topic}");
-        assert_eq!(schema.encoding, "jsonschema", "{topic}");
-        let definition: serde_json::Value =
-            serde_json::from_slice(&schema.data).expect("the schema is JSON");
-        assert_eq!(definition["title"], *schema_name);
+        assert_eq!(schema.name, schema_name, "{topic}");
+        match encoding {
+            Encoding::Json => {
+                assert_eq!(channel.message_encoding, "json", "{topic}");
+                assert_eq!(schema.encoding, "jsonschema", "{topic}");
+                let definition: serde_json::Value =
+                    serde_json::from_slice(&schema.data).expect("the schema is JSON");
+                assert_eq!(definition["title"], schema_name);
+            }
+            Encoding::Protobuf => {
+                // Foxglove's own descriptors, which it needs to read the messages.
+                assert_eq!(channel.message_encoding, "protobuf", "{topic}");
+                assert_eq!(schema.encoding, "protobuf", "{topic}");
+                assert!(!schema.data.is_empty(), "{topic}");
+            }
+        }
     }
+    // The binary channels are Foxglove's well-known schemas.
+    let encoding_of = |topic: &str| {
+        TOPICS
+            .iter()
+            .find(|(name, _, _)| *name == topic)
+            .map(|&(_, _, encoding)| encoding)
+    };
+    assert_eq!(encoding_of(topics::CAMERA_IMAGE), Some(Encoding::Protobuf));
+    assert_eq!(encoding_of(topics::GRID), Some(Encoding::Protobuf));
     assert!(summary.chunk_indexes.len() > 1, "chunked");
     assert!(
         summary
@@ -149,11 +196,22 @@ fn a_recording_reads_back_with_its_channels_schemas_and_every_message() {
         .rev()
         .find(|(topic, _, _)| topic == topics::GRID)
         .expect("a grid");
-    let data = base64::engine::general_purpose::STANDARD
-        .decode(grid["data"].as_str().expect("data"))
-        .expect("base64");
     let columns = grid["column_count"].as_u64().expect("columns") as usize;
-    assert_eq!(data.len() % columns, 0);
+    assert!(columns > 0);
+    assert_eq!(
+        grid["data_len"].as_u64().expect("data") as usize % columns,
+        0
+    );
+    assert_eq!(grid["fields"], serde_json::json!(["log_odds"]));
+    // Every camera frame carries its whole rgb8 image.
+    for (topic, _, image) in &all {
+        if topic == topics::CAMERA_IMAGE {
+            assert_eq!(image["encoding"], "rgb8");
+            let (width, height) = (image["width"].as_u64(), image["height"].as_u64());
+            let (width, height) = (width.expect("width"), height.expect("height"));
+            assert_eq!(image["data_len"].as_u64(), Some(width * height * 3));
+        }
+    }
     let run_info = all
         .iter()
         .find(|(topic, _, _)| topic == topics::RUN)

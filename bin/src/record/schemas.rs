@@ -1,0 +1,212 @@
+//! The JSON Schemas of the recording's JSON channels (`jsonschema` in MCAP's terms).
+//!
+//! Foxglove checks a message against its schema and draws a well-known one (`foxglove.*`)
+//! with its own panels; the `mage.*` schemas document the rest. The protobuf channels
+//! take their descriptors from the `foxglove` crate instead (see [`super::wire`]).
+
+use serde_json::{Value, json};
+
+/// The JSON Schema of each JSON schema name in [`super::TOPICS`].
+#[must_use]
+pub fn schema_definition(name: &str) -> Value {
+    let number = json!({ "type": "number" });
+    let integer = json!({ "type": "integer" });
+    let string = json!({ "type": "string" });
+    let boolean = json!({ "type": "boolean" });
+    let stamp = json!({
+        "type": "object",
+        "description": "run time since start",
+        "properties": { "secs": integer, "nanos": integer },
+    });
+    let time = json!({
+        "type": "object", "title": "time",
+        "properties": { "sec": integer, "nsec": integer },
+    });
+    let vector3 = json!({
+        "type": "object",
+        "properties": { "x": number, "y": number, "z": number },
+    });
+    let quaternion = json!({
+        "type": "object",
+        "properties": { "x": number, "y": number, "z": number, "w": number },
+    });
+    let pose = json!({
+        "type": "object",
+        "properties": { "position": vector3, "orientation": quaternion },
+    });
+    let pose2d = json!({
+        "type": "object",
+        "properties": { "x_m": number, "y_m": number, "theta_rad": number },
+    });
+    let velocity = json!({
+        "type": "object",
+        "properties": { "translate_m_per_s": number, "rotate_rad_per_s": number },
+    });
+    let link = json!({
+        "type": "object",
+        "properties": {
+            "connected": boolean, "stale": boolean, "frames_ok": integer,
+            "frames_bad_checksum": integer, "frames_truncated": integer,
+            "garbage_bytes": integer, "implausible_jumps": integer, "reconnects": integer,
+        },
+    });
+    let object = |title: &str, properties: Value| {
+        json!({
+            "$schema": "https://json-schema.org/draft/2020-12/schema",
+            "title": title,
+            "type": "object",
+            "properties": properties,
+        })
+    };
+    match name {
+        "mage.RunInfo" => object(
+            name,
+            json!({
+                "source": string, "world": string, "start": { "type": "array", "items": number },
+                "seed": integer, "duration_s": number, "mission": string, "periods": string,
+                "localize": string, "realtime": boolean, "grid": { "type": "object" },
+                "mage_version": string,
+            }),
+        ),
+        "mage.RangeReadings" => object(
+            name,
+            json!({ "readings": { "type": "array", "items": {
+                "type": "object",
+                "properties": { "index": integer, "range_m": { "type": ["number", "null"] }, "stamp": stamp },
+            } } }),
+        ),
+        "mage.BumperReadings" => object(
+            name,
+            json!({ "readings": { "type": "array", "items": {
+                "type": "object",
+                "properties": { "index": integer, "pressed": boolean, "stamp": stamp },
+            } } }),
+        ),
+        "mage.RangeReading" => object(
+            name,
+            json!({ "index": integer, "range_m": { "type": ["number", "null"] }, "stamp": stamp }),
+        ),
+        "mage.BumperReading" => object(
+            name,
+            json!({ "index": integer, "pressed": boolean, "stamp": stamp }),
+        ),
+        "mage.Odometry" => object(
+            name,
+            json!({
+                "pose_in_odom": pose2d, "velocity": velocity,
+                "distance_travelled_m": number, "stamp": stamp,
+            }),
+        ),
+        "mage.Battery" => object(name, json!({ "voltage_v": number, "stamp": stamp })),
+        "mage.HeadState" => object(
+            name,
+            json!({
+                "pan_rad": number, "tilt_rad": number, "zoom_ratio": number,
+                "horizontal_fov_rad": number, "vertical_fov_rad": number,
+                "moving": boolean, "stamp": stamp,
+            }),
+        ),
+        "mage.Links" => object(name, json!({ "base": link, "head": link })),
+        "mage.GroundTruth" => object(
+            name,
+            json!({
+                "pose": pose2d, "velocity": velocity, "distance_m": number,
+                "contacts": integer, "in_contact": boolean, "stamp": stamp,
+            }),
+        ),
+        "mage.TruthSample" => object(name, json!({ "sim_seconds": number, "truth": pose2d })),
+        "mage.MotionCommand" => object(
+            name,
+            json!({ "translate_m_per_s": number, "rotate_rad_per_s": number, "issued_at": stamp }),
+        ),
+        "mage.MotorBias" => object(
+            name,
+            json!({ "translate_m_per_s": number, "rotate_rad_per_s": number, "produced_at": stamp }),
+        ),
+        "mage.PeriodTable" => object(
+            name,
+            json!({ "periods_ms": { "type": "object", "additionalProperties": integer } }),
+        ),
+        "mage.PlannerMode" => object(
+            name,
+            json!({ "phase_number": { "type": ["integer", "null"] }, "mode": string, "since": stamp }),
+        ),
+        "mage.TopoMap" => object(
+            name,
+            json!({
+                "nodes": { "type": "array", "items": { "type": "array", "items": number } },
+                "edges": { "type": "array", "items": { "type": "array" } },
+                "route": { "type": "array", "items": { "type": "array", "items": number } },
+            }),
+        ),
+        "mage.Sighting" => object(
+            name,
+            json!({
+                "frame_stamp": stamp, "pixel_count": integer,
+                "centroid_px": { "type": "array", "items": number },
+                "range_m": number, "bearing_rad": number, "estimate": pose2d,
+                "perceived_m": { "type": "array", "items": number },
+                "matched_ring": { "type": ["integer", "null"] },
+                "match_distance_m": { "type": ["number", "null"] },
+            }),
+        ),
+        "mage.Correction" => object(
+            name,
+            json!({
+                "stamp": stamp, "ring": integer, "ring_use": integer,
+                "old_estimate": pose2d, "new_estimate": pose2d, "ring_distance_m": number,
+                "position_gain": { "type": ["number", "null"] },
+                "heading_gain": { "type": ["number", "null"] },
+                "since_last_correction_s": { "type": ["number", "null"] },
+            }),
+        ),
+        "mage.KnownRings" => object(
+            name,
+            json!({ "rings_m": { "type": "array", "items": { "type": "array", "items": number } } }),
+        ),
+        "foxglove.PoseInFrame" => object(
+            name,
+            json!({ "timestamp": time, "frame_id": string, "pose": pose }),
+        ),
+        "foxglove.FrameTransform" => object(
+            name,
+            json!({
+                "timestamp": time, "parent_frame_id": string, "child_frame_id": string,
+                "translation": vector3, "rotation": quaternion,
+            }),
+        ),
+        "foxglove.LaserScan" => object(
+            name,
+            json!({
+                "timestamp": time, "frame_id": string, "pose": pose,
+                "start_angle": number, "end_angle": number,
+                "ranges": { "type": "array", "items": number },
+                "intensities": { "type": "array", "items": number },
+            }),
+        ),
+        "foxglove.Log" => object(
+            name,
+            json!({
+                "timestamp": time, "level": integer, "message": string, "name": string,
+                "file": string, "line": integer,
+            }),
+        ),
+        _ => object(name, json!({})),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::record::{Encoding, TOPICS};
+
+    #[test]
+    fn every_json_topic_has_a_schema_with_its_name() {
+        for &(_, schema, encoding) in TOPICS {
+            if encoding == Encoding::Json {
+                assert_eq!(schema_definition(schema)["title"], schema);
+                assert!(schema_definition(schema)["properties"].is_object());
+            }
+        }
+    }
+}

@@ -1,0 +1,331 @@
+//! What wakes the recorder: a change on any watched channel, landmark events, or the end
+//! of the run.
+//!
+//! A simulated run changes some channel at every tick, so the recorder wakes tens of
+//! thousands of times a run, and what a wake costs is most of what recording costs the
+//! run's own thread. A `select!` over fresh `changed()` futures registered and dropped a
+//! waiter on each of ten channels per wake, under each channel's lock. Here every wait
+//! lives across wakes, on a clone of its channel's receiver, with a waker of its own that
+//! marks it: a wake polls only the waits that fired. The recorder's own receivers still
+//! tell what changed.
+
+use mage_robot::RobotState;
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::task::{Context, Poll, Wake, Waker};
+use tokio::sync::{mpsc, watch};
+use tokio_util::sync::{CancellationToken, ReusableBoxFuture};
+
+/// Why the recorder woke.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Woke {
+    /// The run ends: the token was cancelled, or the drivers' state closed.
+    Shutdown,
+    /// A watched channel changed, or landmark events came (see [`Wakes::landmarks`]).
+    Changed,
+}
+
+type LandmarkEvents = crate::stack::LandmarkEvents;
+
+/// The recorder's waits; see the module's front page.
+pub(super) struct Wakes {
+    task: Arc<TaskWaker>,
+    shutdown: Flagged<Pin<Box<tokio_util::sync::WaitForCancellationFutureOwned>>>,
+    state: Flagged<ChangeWait<RobotState>>,
+    others: Vec<Flagged<Box<dyn PollChange>>>,
+    landmarks: Option<Flagged<mpsc::Receiver<LandmarkEvents>>>,
+    /// Landmark events taken off their channel, for the recorder to record.
+    landmark_events: Vec<LandmarkEvents>,
+}
+
+impl Wakes {
+    /// The waits on `state` and `others` (clones of the recorder's receivers), on the
+    /// landmark events (which the waits take over), and on `shutdown`.
+    pub fn new(
+        shutdown: &CancellationToken,
+        state: &watch::Receiver<RobotState>,
+        others: Vec<Box<dyn PollChange>>,
+        landmarks: Option<mpsc::Receiver<LandmarkEvents>>,
+    ) -> Self {
+        let task = Arc::new(TaskWaker::default());
+        Self {
+            shutdown: Flagged::new(&task, Box::pin(shutdown.clone().cancelled_owned())),
+            state: Flagged::new(&task, ChangeWait::new(state.clone())),
+            others: others
+                .into_iter()
+                .map(|wait| Flagged::new(&task, wait))
+                .collect(),
+            landmarks: landmarks.map(|receiver| Flagged::new(&task, receiver)),
+            landmark_events: Vec::new(),
+            task,
+        }
+    }
+
+    /// Ready when anything happened since the last wake.
+    pub fn poll(&mut self, context: &mut Context<'_>) -> Poll<Woke> {
+        self.task.register(context.waker());
+        if let Some(mut shutdown) = self.shutdown.fired()
+            && shutdown.poll(|future, context| future.as_mut().poll(context)) == Poll::Ready(())
+        {
+            return Poll::Ready(Woke::Shutdown);
+        }
+        let mut changed = false;
+        if let Some(mut state) = self.state.fired() {
+            match state.poll(|wait, context| wait.poll_change(context)) {
+                Poll::Ready(Change::Closed) => return Poll::Ready(Woke::Shutdown),
+                Poll::Ready(Change::New) => changed = true,
+                Poll::Pending => {}
+            }
+        }
+        for wait in &mut self.others {
+            if let Some(mut wait) = wait.fired() {
+                changed |= wait.poll(|wait, context| wait.poll_change(context))
+                    == Poll::Ready(Change::New);
+            }
+        }
+        let mut closed = false;
+        if let Some(landmarks) = &mut self.landmarks
+            && let Some(mut landmarks) = landmarks.fired()
+        {
+            let events = &mut self.landmark_events;
+            let _ = landmarks.poll(|receiver, context| {
+                loop {
+                    match receiver.poll_recv(context) {
+                        Poll::Ready(Some(batch)) => events.push(batch),
+                        Poll::Ready(None) => {
+                            closed = true;
+                            return Poll::Ready(());
+                        }
+                        Poll::Pending => return Poll::Pending,
+                    }
+                }
+            });
+            changed |= !events.is_empty();
+        }
+        if closed {
+            self.landmarks = None;
+        }
+        if changed {
+            Poll::Ready(Woke::Changed)
+        } else {
+            Poll::Pending
+        }
+    }
+
+    /// The landmark events taken since the last call, and any still queued.
+    pub fn landmarks(&mut self) -> std::vec::Drain<'_, LandmarkEvents> {
+        if let Some(landmarks) = &mut self.landmarks {
+            while let Ok(batch) = landmarks.inner.try_recv() {
+                self.landmark_events.push(batch);
+            }
+        }
+        self.landmark_events.drain(..)
+    }
+}
+
+/// The recorder's task waker, shared by every wait's own waker.
+#[derive(Default)]
+struct TaskWaker {
+    waker: Mutex<Option<Waker>>,
+}
+
+impl TaskWaker {
+    fn register(&self, waker: &Waker) {
+        if let Ok(mut slot) = self.waker.lock()
+            && !slot
+                .as_ref()
+                .is_some_and(|current| current.will_wake(waker))
+        {
+            *slot = Some(waker.clone());
+        }
+    }
+
+    fn wake(&self) {
+        let waker = self.waker.lock().ok().and_then(|slot| slot.clone());
+        if let Some(waker) = waker {
+            waker.wake();
+        }
+    }
+}
+
+/// A wait's own waker: it marks the wait, then wakes the task.
+struct WaitFlag {
+    woken: AtomicBool,
+    task: Arc<TaskWaker>,
+}
+
+impl Wake for WaitFlag {
+    fn wake(self: Arc<Self>) {
+        self.wake_by_ref();
+    }
+
+    fn wake_by_ref(self: &Arc<Self>) {
+        self.woken.store(true, Ordering::Release);
+        self.task.wake();
+    }
+}
+
+/// A wait with its flag and its waker.
+struct Flagged<T> {
+    flag: Arc<WaitFlag>,
+    waker: Waker,
+    inner: T,
+}
+
+impl<T> Flagged<T> {
+    fn new(task: &Arc<TaskWaker>, inner: T) -> Self {
+        let flag = Arc::new(WaitFlag {
+            // Every wait is polled once first, which registers it.
+            woken: AtomicBool::new(true),
+            task: Arc::clone(task),
+        });
+        Self {
+            waker: Waker::from(Arc::clone(&flag)),
+            flag,
+            inner,
+        }
+    }
+
+    /// The wait, if its waker fired since it was last polled.
+    fn fired(&mut self) -> Option<FiredWait<'_, T>> {
+        self.flag
+            .woken
+            .swap(false, Ordering::AcqRel)
+            .then_some(FiredWait { wait: self })
+    }
+}
+
+struct FiredWait<'a, T> {
+    wait: &'a mut Flagged<T>,
+}
+
+impl<T> FiredWait<'_, T> {
+    /// Polls the wait with its own waker.
+    fn poll<R>(&mut self, poll: impl FnOnce(&mut T, &mut Context<'_>) -> Poll<R>) -> Poll<R> {
+        let mut context = Context::from_waker(&self.wait.waker);
+        poll(&mut self.wait.inner, &mut context)
+    }
+}
+
+/// What a wait saw.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum Change {
+    New,
+    Closed,
+}
+
+pub(super) trait PollChange: Send {
+    /// `Ready(New)` once for any number of changes since the last call, `Ready(Closed)`
+    /// once when the sender goes; then `Pending` for good.
+    fn poll_change(&mut self, context: &mut Context<'_>) -> Poll<Change>;
+}
+
+/// A clone of a watch receiver waiting for its next change, in one allocation reused
+/// for every wait.
+pub(super) struct ChangeWait<T> {
+    next: Option<ReusableBoxFuture<'static, (bool, watch::Receiver<T>)>>,
+}
+
+impl<T: Send + Sync + 'static> ChangeWait<T> {
+    pub fn new(receiver: watch::Receiver<T>) -> Self {
+        Self {
+            next: Some(ReusableBoxFuture::new(Self::wait(receiver))),
+        }
+    }
+
+    /// A boxed wait on a clone of `receiver`.
+    pub fn boxed(receiver: &watch::Receiver<T>) -> Box<dyn PollChange> {
+        Box::new(Self::new(receiver.clone()))
+    }
+
+    async fn wait(mut receiver: watch::Receiver<T>) -> (bool, watch::Receiver<T>) {
+        let open = receiver.changed().await.is_ok();
+        (open, receiver)
+    }
+}
+
+impl<T: Send + Sync + 'static> PollChange for ChangeWait<T> {
+    fn poll_change(&mut self, context: &mut Context<'_>) -> Poll<Change> {
+        let mut changed = false;
+        while let Some(next) = &mut self.next {
+            let Poll::Ready((open, receiver)) = next.poll(context) else {
+                break;
+            };
+            if !open {
+                self.next = None;
+                return Poll::Ready(Change::Closed);
+            }
+            changed = true;
+            // Wait again at once: the new wait registers with the channel.
+            next.set(Self::wait(receiver));
+        }
+        if changed {
+            Poll::Ready(Change::New)
+        } else {
+            Poll::Pending
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_wait_fires_once_for_many_changes_and_once_when_its_sender_goes() {
+        let (sender, receiver) = watch::channel(0);
+        let mut wait = ChangeWait::new(receiver);
+        let mut context = Context::from_waker(Waker::noop());
+        assert_eq!(wait.poll_change(&mut context), Poll::Pending);
+        sender.send_replace(1);
+        sender.send_replace(2);
+        assert_eq!(wait.poll_change(&mut context), Poll::Ready(Change::New));
+        assert_eq!(wait.poll_change(&mut context), Poll::Pending);
+        sender.send_replace(3);
+        assert_eq!(wait.poll_change(&mut context), Poll::Ready(Change::New));
+        drop(sender);
+        assert_eq!(wait.poll_change(&mut context), Poll::Ready(Change::Closed));
+        assert_eq!(wait.poll_change(&mut context), Poll::Pending);
+    }
+
+    #[test]
+    fn the_recorder_wakes_for_a_change_for_landmarks_and_for_the_end() {
+        let (state_sender, state) = watch::channel(RobotState::default());
+        let (command_sender, commands) = watch::channel(0u32);
+        let (landmark_sender, landmarks) = mpsc::channel(4);
+        let shutdown = CancellationToken::new();
+        let mut wakes = Wakes::new(
+            &shutdown,
+            &state,
+            vec![ChangeWait::boxed(&commands)],
+            Some(landmarks),
+        );
+        let mut context = Context::from_waker(Waker::noop());
+        assert_eq!(wakes.poll(&mut context), Poll::Pending);
+        command_sender.send_replace(1);
+        assert_eq!(wakes.poll(&mut context), Poll::Ready(Woke::Changed));
+        assert_eq!(wakes.poll(&mut context), Poll::Pending);
+        state_sender.send_modify(|state| state.updated_at = std::time::Duration::from_secs(1));
+        assert_eq!(wakes.poll(&mut context), Poll::Ready(Woke::Changed));
+        landmark_sender
+            .try_send(LandmarkEvents::default())
+            .expect("room");
+        assert_eq!(wakes.poll(&mut context), Poll::Ready(Woke::Changed));
+        assert_eq!(wakes.landmarks().count(), 1);
+        assert_eq!(wakes.poll(&mut context), Poll::Pending);
+        shutdown.cancel();
+        assert_eq!(wakes.poll(&mut context), Poll::Ready(Woke::Shutdown));
+    }
+
+    #[test]
+    fn the_state_closing_ends_the_recording() {
+        let (state_sender, state) = watch::channel(RobotState::default());
+        let mut wakes = Wakes::new(&CancellationToken::new(), &state, Vec::new(), None);
+        let mut context = Context::from_waker(Waker::noop());
+        assert_eq!(wakes.poll(&mut context), Poll::Pending);
+        drop(state_sender);
+        assert_eq!(wakes.poll(&mut context), Poll::Ready(Woke::Shutdown));
+    }
+}
