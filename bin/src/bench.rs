@@ -372,7 +372,7 @@ pub fn all_figures(only: Option<&str>) -> anyhow::Result<Figures> {
         );
     }
     if wanted("record") {
-        figures.extend(crate::bench_record::record_figures(1)?);
+        figures.extend(crate::bench_record::record_figures(3)?);
     }
     if wanted("rflex") {
         figures.insert(

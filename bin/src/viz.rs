@@ -4,11 +4,11 @@
 //! Entity tree (in the `map` frame, z up, metres):
 //! - `world/floorplan`: the simulator's floor plan, a `GridMap` (static);
 //! - `world/robot/truth`, `world/robot/odometry`: the true and the odometry pose (the
-//!   body as a point of its radius, the heading as an arrow), every [`POSE_LOG_PERIOD`],
-//!   with `…/trail` line strips;
+//!   body as a point of its radius, the heading as an arrow `…/heading`), every
+//!   [`POSE_LOG_PERIOD`], with `…/trail` line strips;
 //! - `world/robot/sonar/<k>`: each sonar cone as it fires (the cone's edges and its arc
 //!   at the echo range, or at the maximum range, dimmed, for no echo), each at its firing
-//!   time, sent in columns every [`SONAR_SEND_PERIOD`];
+//!   time;
 //! - `world/robot/bumpers`: the pressed bumper panels, when they change;
 //! - `planner/mode`: the planner's mode as coloured lanes over time (`StateChange`), and
 //!   `planner/log` a line at each change;
@@ -32,7 +32,9 @@
 //! A default blueprint lays out the map in 3D beside the camera, the plots and the
 //! planner's log, so a first look needs no arranging.
 //!
-//! The timeline is `sim_time`, in seconds of the run's clock.
+//! The timeline is `sim_time`, in seconds of the run's clock. The values that come
+//! often (cones, poses, plots) go in columns every [`COLUMN_SEND_PERIOD`] of wall time,
+//! each at its own time on that timeline.
 
 use crate::sim_run::{RunError, VizTarget};
 use crate::stack::MapSnapshot;
@@ -47,12 +49,25 @@ use tokio_util::sync::CancellationToken;
 const TIMELINE: &str = "sim_time";
 /// Trails are re-logged whole, so not at every tick.
 const TRAIL_PERIOD: Duration = Duration::from_secs(1);
-/// The robot's poses are logged this often rather than at each of the base's 32 ticks a
-/// second: a log call costs more than the tick it would draw.
+/// The robot's poses are drawn this often rather than at each of the base's 32 ticks a
+/// second.
 pub const POSE_LOG_PERIOD: Duration = Duration::from_millis(200);
-/// Sonar cones are gathered and sent this often, each at its own firing time, as one
-/// column per transducer (`send_columns`) instead of one log call per cone.
-pub const SONAR_SEND_PERIOD: Duration = Duration::from_secs(1);
+/// What comes every tick or every second (sonar cones, poses, plotted values) is gathered
+/// and sent this often, each value at its own time, as columns (`send_columns`) instead
+/// of one log call each. Wall time, not run time: a viewer watching live sees each value
+/// within this, and a run under paused time sends a few long columns. Every log call and
+/// every column becomes a chunk of its own in Rerun: one call per value, or one column
+/// per simulated second, cost a ten-minute run tens of thousands of chunks, more than
+/// the rest of the view together.
+pub const COLUMN_SEND_PERIOD: Duration = Duration::from_millis(250);
+/// The gathered values are sent at the latest when there are this many.
+const COLUMN_SEND_VALUES: usize = 4096;
+/// The poses drawn, with their colours.
+const POSES: [(&str, [u8; 3]); 3] = [
+    ("world/robot/truth", [0, 160, 0]),
+    ("world/robot/odometry", [200, 40, 40]),
+    ("world/robot/estimate", [40, 90, 220]),
+];
 /// The grid and the graph are logged whole (a 30 m grid is 360 000 cells), so seldom:
 /// at the pace the MCAP recording keeps them ([`crate::record::MAP_RECORD_PERIOD`]).
 pub const MAP_LOG_PERIOD: Duration = Duration::from_secs(5);
@@ -110,6 +125,7 @@ impl Viz {
             profile: profile.clone(),
         };
         viz.log_world(world);
+        viz.log_pose_styles();
         Ok(Some(viz))
     }
 
@@ -157,8 +173,7 @@ impl Viz {
         let mut next_trail = Duration::ZERO;
         let mut next_camera = Duration::ZERO;
         let mut next_pose = Duration::ZERO;
-        let mut next_sonar_send = SONAR_SEND_PERIOD;
-        let mut cones = SonarCones::new(self.profile.sonar.len());
+        let mut columns = Columns::new(self.profile.sonar.len());
         let mut bumpers_pressed: Option<Vec<[f32; 3]>> = None;
         let mut last_sighting: Option<mage_landmark::SightingRecord> = None;
         if let Some(rings) = sources.rings.as_mut() {
@@ -192,9 +207,12 @@ impl Viz {
                     });
             if now >= next_pose {
                 next_pose = now + POSE_LOG_PERIOD;
-                self.log_pose("world/robot/truth", &truth_now.pose, [0, 160, 0]);
-                self.log_pose("world/robot/odometry", &odometry_in_map, [200, 40, 40]);
-                self.log_pose("world/robot/estimate", &estimate, [40, 90, 220]);
+                for (index, pose) in [truth_now.pose, odometry_in_map, estimate]
+                    .iter()
+                    .enumerate()
+                {
+                    self.gather_pose(&mut columns, index, now, pose);
+                }
             }
             if let Some(rings) = sources.rings.as_mut()
                 && rings.has_changed().unwrap_or(false)
@@ -224,10 +242,15 @@ impl Viz {
                     self.log_maps(&maps);
                 }
             }
-            self.gather_sonar(&snapshot, &truth_now.pose, &mut last_sonar, now, &mut cones);
-            if now >= next_sonar_send {
-                next_sonar_send = now + SONAR_SEND_PERIOD;
-                self.send_sonar(&mut cones);
+            self.gather_sonar(
+                &snapshot,
+                &truth_now.pose,
+                &mut last_sonar,
+                now,
+                &mut columns,
+            );
+            if columns.send_is_due() {
+                self.send_columns(&mut columns);
             }
             self.log_bumpers(&snapshot, &truth_now.pose, &mut bumpers_pressed);
             if sources.mode.has_changed().unwrap_or(false) {
@@ -272,28 +295,21 @@ impl Viz {
                         ),
                     );
                 }
-                Self::warn_on_error(self.stream.log(
-                    "plots/pose_error",
-                    &rerun::Scalars::single(estimate.distance_to(&truth_now.pose)),
-                ));
-                Self::warn_on_error(self.stream.log(
-                    "plots/heading_error",
-                    &rerun::Scalars::single(truth_now.pose.heading_difference(&estimate).abs()),
-                ));
-                let stats = sources.schema_stats.borrow().clone();
+                let pose_error = estimate.distance_to(&truth_now.pose);
+                columns.scalar("plots/pose_error", now, pose_error);
+                let heading_error = truth_now.pose.heading_difference(&estimate).abs();
+                columns.scalar("plots/heading_error", now, heading_error);
+                let stats = sources.schema_stats.borrow();
                 for schema in &stats.schemas {
-                    Self::warn_on_error(self.stream.log(
-                        format!("plots/schema_runs/{}", schema.name),
-                        &rerun::Scalars::single(schema.run_count as f64),
-                    ));
-                    Self::warn_on_error(self.stream.log(
-                        format!("plots/schema_lateness/{}", schema.name),
-                        &rerun::Scalars::single(schema.lateness_p99.as_secs_f64() * 1000.0),
-                    ));
+                    let runs = schema.run_count as f64;
+                    columns.scalar(&format!("plots/schema_runs/{}", schema.name), now, runs);
+                    let lateness_ms = schema.lateness_p99.as_secs_f64() * 1000.0;
+                    let path = format!("plots/schema_lateness/{}", schema.name);
+                    columns.scalar(&path, now, lateness_ms);
                 }
             }
         }
-        self.send_sonar(&mut cones);
+        self.send_columns(&mut columns);
         if let Err(error) = self.stream.flush_with_timeout(Duration::from_secs(5)) {
             tracing::warn!("rerun: could not flush the recording: {error}");
         }
@@ -513,30 +529,39 @@ impl Viz {
         ));
     }
 
-    fn log_pose(&self, path: &str, pose: &Pose2D, colour: [u8; 3]) {
-        let colour = rerun::Color::from_rgb(colour[0], colour[1], colour[2]);
-        Self::warn_on_error(
-            self.stream.log(
-                path,
-                &rerun::Points3D::new([point(pose)])
-                    .with_radii([self.profile.body_radius_m as f32])
-                    .with_colors([colour]),
-            ),
-        );
+    /// The poses' radius and colours, once: their columns carry only where they are.
+    fn log_pose_styles(&self) {
+        for (path, colour) in POSES {
+            let colour = rerun::Color::from_rgb(colour[0], colour[1], colour[2]);
+            Self::warn_on_error(
+                self.stream.log_static(
+                    path,
+                    &rerun::Points3D::update_fields()
+                        .with_radii([self.profile.body_radius_m as f32])
+                        .with_colors([colour]),
+                ),
+            );
+            Self::warn_on_error(self.stream.log_static(
+                format!("{path}/heading"),
+                &rerun::Arrows3D::update_fields().with_colors([colour]),
+            ));
+        }
+    }
+
+    /// Gathers one of [`POSES`]: the body's centre and its heading, an arrow of one and a
+    /// half body radii.
+    fn gather_pose(&self, columns: &mut Columns, index: usize, now: Stamp, pose: &Pose2D) {
+        let Some(column) = columns.poses.get_mut(index) else {
+            return;
+        };
         let (sin, cos) = pose.theta_rad.sin_cos();
         let length = self.profile.body_radius_m * 1.5;
-        Self::warn_on_error(
-            self.stream.log(
-                format!("{path}/heading"),
-                &rerun::Arrows3D::from_vectors([[
-                    (cos * length) as f32,
-                    (sin * length) as f32,
-                    0.0,
-                ]])
-                .with_origins([point(pose)])
-                .with_colors([colour]),
-            ),
-        );
+        column.times_s.push(now.as_secs_f64());
+        column.positions.push(point(pose));
+        column
+            .headings
+            .push([(cos * length) as f32, (sin * length) as f32, 0.0]);
+        columns.gathered += 1;
     }
 
     /// Gathers the cones that fired since the last look, drawn at the true pose (the
@@ -547,7 +572,7 @@ impl Viz {
         pose: &Pose2D,
         last_seen: &mut [Stamp],
         now: Stamp,
-        cones: &mut SonarCones,
+        columns: &mut Columns,
     ) {
         let half_cone = self.profile.sonar_spec.cone_rad / 2.0;
         for reading in state.sonar.iter().flatten() {
@@ -560,7 +585,7 @@ impl Viz {
             *seen = reading.stamp;
             let (Some(transducer), Some(column)) = (
                 self.profile.sonar.get(reading.index),
-                cones.by_transducer.get_mut(reading.index),
+                columns.cones.get_mut(reading.index),
             ) else {
                 continue;
             };
@@ -588,29 +613,71 @@ impl Viz {
             column.times_s.push(now.as_secs_f64());
             column.outlines.push(outline);
             column.colours.push(colour);
+            columns.gathered += 1;
         }
     }
 
-    /// Sends the gathered cones: per transducer one column, each cone at its own time.
-    fn send_sonar(&self, cones: &mut SonarCones) {
-        for (index, column) in cones.by_transducer.iter_mut().enumerate() {
+    /// Sends what was gathered: per entity one column, each value at its own time.
+    fn send_columns(&self, columns: &mut Columns) {
+        use std::mem::take;
+        columns.gathered = 0;
+        columns.since = None;
+        let times = |times_s: Vec<f64>| rerun::TimeColumn::new_duration_secs(TIMELINE, times_s);
+        let send = |path: String,
+                    times: rerun::TimeColumn,
+                    data: Result<_, rerun::SerializationError>| match data {
+            Ok(data) => Self::warn_on_error(self.stream.send_columns(path, [times], data)),
+            Err(error) => tracing::warn!("rerun: {path} not sent: {error}"),
+        };
+        for (index, column) in columns.cones.iter_mut().enumerate() {
             if column.times_s.is_empty() {
                 continue;
             }
-            let times =
-                rerun::TimeColumn::new_duration_secs(TIMELINE, std::mem::take(&mut column.times_s));
-            let columns = rerun::LineStrips3D::update_fields()
-                .with_strips(std::mem::take(&mut column.outlines))
-                .with_colors(std::mem::take(&mut column.colours))
+            let data = rerun::LineStrips3D::update_fields()
+                .with_strips(take(&mut column.outlines))
+                .with_colors(take(&mut column.colours))
                 .columns_of_unit_batches();
-            match columns {
-                Ok(columns) => Self::warn_on_error(self.stream.send_columns(
-                    format!("world/robot/sonar/{index}"),
-                    [times],
-                    columns,
-                )),
-                Err(error) => tracing::warn!("rerun: sonar cones not sent: {error}"),
+            let path = format!("world/robot/sonar/{index}");
+            send(
+                path,
+                times(take(&mut column.times_s)),
+                data.map(Iterator::collect::<Vec<_>>),
+            );
+        }
+        for (column, (path, _)) in columns.poses.iter_mut().zip(POSES) {
+            if column.times_s.is_empty() {
+                continue;
             }
+            let positions = take(&mut column.positions);
+            let arrows = rerun::Arrows3D::update_fields()
+                .with_vectors(take(&mut column.headings))
+                .with_origins(positions.clone())
+                .columns_of_unit_batches();
+            let points = rerun::Points3D::update_fields()
+                .with_positions(positions)
+                .columns_of_unit_batches();
+            let times_s = take(&mut column.times_s);
+            send(
+                format!("{path}/heading"),
+                times(times_s.clone()),
+                arrows.map(Iterator::collect::<Vec<_>>),
+            );
+            send(
+                path.to_owned(),
+                times(times_s),
+                points.map(Iterator::collect::<Vec<_>>),
+            );
+        }
+        for (path, column) in &mut columns.scalars {
+            if column.times_s.is_empty() {
+                continue;
+            }
+            let data = rerun::Scalars::new(take(&mut column.values)).columns_of_unit_batches();
+            send(
+                path.clone(),
+                times(take(&mut column.times_s)),
+                data.map(Iterator::collect::<Vec<_>>),
+            );
         }
     }
 
@@ -727,8 +794,17 @@ pub fn blank_floor() -> Result<World, mage_sim::WorldError> {
 }
 
 /// Sonar cones gathered since the last send, per transducer.
-struct SonarCones {
-    by_transducer: Vec<ConeColumn>,
+/// The values gathered for [`Viz::send_columns`], by entity.
+struct Columns {
+    /// One column per sonar transducer.
+    cones: Vec<ConeColumn>,
+    /// One column per entry of [`POSES`].
+    poses: Vec<PoseColumn>,
+    /// Plotted values, by entity path.
+    scalars: std::collections::BTreeMap<String, ScalarColumn>,
+    /// Values gathered since the last send, and since when (wall time).
+    gathered: usize,
+    since: Option<std::time::Instant>,
 }
 
 #[derive(Default)]
@@ -738,11 +814,57 @@ struct ConeColumn {
     colours: Vec<rerun::Color>,
 }
 
-impl SonarCones {
+#[derive(Default)]
+struct PoseColumn {
+    times_s: Vec<f64>,
+    positions: Vec<[f32; 3]>,
+    /// The heading arrow, from the position.
+    headings: Vec<[f32; 3]>,
+}
+
+#[derive(Default)]
+struct ScalarColumn {
+    times_s: Vec<f64>,
+    values: Vec<f64>,
+}
+
+impl Columns {
     fn new(transducers: usize) -> Self {
         Self {
-            by_transducer: (0..transducers).map(|_| ConeColumn::default()).collect(),
+            cones: (0..transducers).map(|_| ConeColumn::default()).collect(),
+            poses: POSES.iter().map(|_| PoseColumn::default()).collect(),
+            scalars: std::collections::BTreeMap::new(),
+            gathered: 0,
+            since: None,
         }
+    }
+
+    fn scalar(&mut self, path: &str, now: Stamp, value: f64) {
+        let column = match self.scalars.get_mut(path) {
+            Some(column) => column,
+            None => self.scalars.entry(path.to_owned()).or_default(),
+        };
+        column.times_s.push(now.as_secs_f64());
+        column.values.push(value);
+        self.gathered += 1;
+    }
+
+    /// Whether the gathered values are due: [`COLUMN_SEND_VALUES`] of them, or the first
+    /// gathered [`COLUMN_SEND_PERIOD`] ago.
+    #[allow(
+        clippy::disallowed_methods,
+        reason = "how late a live viewer sees a value is a matter of wall time"
+    )]
+    fn send_is_due(&mut self) -> bool {
+        if self.gathered == 0 {
+            return false;
+        }
+        if self.gathered >= COLUMN_SEND_VALUES {
+            return true;
+        }
+        let now = std::time::Instant::now();
+        let since = *self.since.get_or_insert(now);
+        now.saturating_duration_since(since) >= COLUMN_SEND_PERIOD
     }
 }
 

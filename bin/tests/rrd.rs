@@ -22,6 +22,7 @@ fn a_saved_recording_decodes_and_holds_the_documented_entities() {
     );
     let file = std::io::BufReader::new(std::fs::File::open(&rrd).unwrap());
     let mut entities = BTreeSet::new();
+    let mut rows: std::collections::BTreeMap<String, usize> = Default::default();
     let mut messages = 0;
     for message in re_log_encoding::Decoder::<re_log_types::LogMsg>::decode_lazy(file) {
         let message = message.expect("every message decodes");
@@ -29,6 +30,7 @@ fn a_saved_recording_decodes_and_holds_the_documented_entities() {
         if let re_log_types::LogMsg::ArrowMsg(_, arrow) = &message {
             let chunk = re_chunk::Chunk::from_arrow_msg(arrow).expect("a chunk");
             entities.insert(chunk.entity_path().to_string());
+            *rows.entry(chunk.entity_path().to_string()).or_default() += chunk.num_rows();
         }
     }
     assert!(messages > 10, "{messages} messages");
@@ -36,6 +38,7 @@ fn a_saved_recording_decodes_and_holds_the_documented_entities() {
         "/world/floorplan",
         "/world/grid",
         "/world/robot/truth",
+        "/world/robot/truth/heading",
         "/world/robot/odometry",
         "/world/robot/estimate",
         "/world/robot/bumpers",
@@ -64,4 +67,11 @@ fn a_saved_recording_decodes_and_holds_the_documented_entities() {
             .any(|path| path.starts_with("/world/robot/sonar/")),
         "{entities:?}"
     );
+    // The values sent in columns are all there, each its own row: a pose every 200 ms
+    // of the minute, a cone every 0.5 s per transducer, a plotted value a second.
+    let rows_of = |path: &str| rows.get(path).copied().unwrap_or(0);
+    assert!(rows_of("/world/robot/truth") >= 295, "{rows:?}");
+    assert!(rows_of("/world/robot/estimate/heading") >= 295, "{rows:?}");
+    assert!(rows_of("/world/robot/sonar/0") >= 118, "{rows:?}");
+    assert!(rows_of("/plots/pose_error") >= 59, "{rows:?}");
 }
