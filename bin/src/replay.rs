@@ -155,20 +155,18 @@ impl Recording {
         Self::decode(path, &bytes)
     }
 
-    fn decode(path: &std::path::Path, bytes: &[u8]) -> Result<Self, ReplayError> {
+    /// Decodes the bytes of a recording; `path` names it in errors.
+    ///
+    /// # Errors
+    /// The bytes are not MCAP, or not a mage recording (see [`ReplayError::is_bad_input`]).
+    pub fn decode(path: &std::path::Path, bytes: &[u8]) -> Result<Self, ReplayError> {
         if !bytes.starts_with(mcap::MAGIC) {
             return Err(ReplayError::NotMcap {
                 path: path.to_owned(),
             });
         }
         let mut truncated = !bytes.ends_with(mcap::MAGIC) || mcap::read::footer(bytes).is_err();
-        let stream = mcap::MessageStream::new_with_options(
-            bytes,
-            mcap::read::Options::IgnoreEndMagic.into(),
-        )
-        .map_err(|_| ReplayError::NotMcap {
-            path: path.to_owned(),
-        })?;
+        let stream = mcap_messages(bytes);
         let decode_error = |topic: &str, reason: String| ReplayError::Decode {
             path: path.to_owned(),
             topic: topic.to_owned(),
@@ -299,6 +297,43 @@ impl Recording {
     pub fn localize(&self) -> Localize {
         Localize::parse(&self.info.localize).unwrap_or(Localize::Off)
     }
+}
+
+/// The largest record replay reads, compressed or not: far above any message mage writes
+/// (a camera frame is 58 kB, a 30 m grid 360 kB, a chunk 1 MiB), and a bound the mcap
+/// crate's message stream lacks: it trusted a record's length field, and a garbled one
+/// overflowed its arithmetic (found by the `mcap_replay` fuzz target).
+const RECORD_LENGTH_LIMIT: usize = 1 << 30;
+
+/// The messages of an MCAP file in file order, up to its data end or its first error;
+/// `mcap::MessageStream`, but with [`RECORD_LENGTH_LIMIT`].
+fn mcap_messages(
+    bytes: &[u8],
+) -> impl Iterator<Item = Result<mcap::Message<'static>, mcap::McapError>> + '_ {
+    let mut reader = mcap::sans_io::MessageReader::new_with_options(
+        mcap::sans_io::LinearReaderOptions::default()
+            .with_skip_end_magic(true)
+            .with_record_length_limit(RECORD_LENGTH_LIMIT),
+    );
+    let mut unread = bytes;
+    std::iter::from_fn(move || {
+        loop {
+            match reader.next_event()? {
+                Ok(mcap::sans_io::MessageReadEvent::ReadRequest(wanted)) => {
+                    let count = wanted.min(unread.len());
+                    reader
+                        .insert(count)
+                        .copy_from_slice(unread.get(..count).unwrap_or_default());
+                    reader.notify_read(count);
+                    unread = unread.get(count..).unwrap_or_default();
+                }
+                Ok(mcap::sans_io::MessageReadEvent::Message(message)) => {
+                    return Some(Ok(message));
+                }
+                Err(error) => return Some(Err(error)),
+            }
+        }
+    })
 }
 
 /// Replays `options.path` and summarises it as `mage sim` would.
@@ -780,6 +815,36 @@ pub fn main(args: &ReplayArgs) -> Result<(), (u8, anyhow::Error)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_record_longer_than_anything_is_an_error_not_a_panic() {
+        // What the fuzz target found: the magic, then a record whose length field is all
+        // ones, which the mcap crate's own message stream overflowed on.
+        let mut bytes = mcap::MAGIC.to_vec();
+        bytes.push(0x0a);
+        bytes.extend([0xff; 40]);
+        let error = Recording::decode(std::path::Path::new("garbled.mcap"), &bytes)
+            .expect_err("not a recording");
+        assert!(error.is_bad_input(), "{error}");
+        // The same inside a chunk stored uncompressed.
+        let mut inner = vec![0x05];
+        inner.extend(u64::MAX.to_le_bytes());
+        let mut chunk = Vec::new();
+        chunk.extend(0u64.to_le_bytes()); // start time
+        chunk.extend(0u64.to_le_bytes()); // end time
+        chunk.extend((inner.len() as u64).to_le_bytes()); // uncompressed size
+        chunk.extend(0u32.to_le_bytes()); // uncompressed CRC: none
+        chunk.extend(0u32.to_le_bytes()); // compression: "" (stored)
+        chunk.extend((inner.len() as u64).to_le_bytes()); // compressed size
+        chunk.extend(&inner);
+        let mut bytes = mcap::MAGIC.to_vec();
+        bytes.push(0x06);
+        bytes.extend((chunk.len() as u64).to_le_bytes());
+        bytes.extend(&chunk);
+        let error = Recording::decode(std::path::Path::new("garbled.mcap"), &bytes)
+            .expect_err("not a recording");
+        assert!(error.is_bad_input(), "{error}");
+    }
 
     #[test]
     fn a_file_that_is_not_mcap_is_refused() {
