@@ -3,7 +3,7 @@
 //! The recorder is one task on the run's runtime that watches the channels between the
 //! layers and turns each change into a message, and one writer thread that owns the
 //! file: the run never waits on the disk, and never pays for encoding or compression,
-//! which the writer does (see [`wire`]). The writer closes a chunk at least once a
+//! which the writer does (`record/wire.rs`). The writer closes a chunk at least once a
 //! second of wall time, so a run killed without warning keeps all but its last second;
 //! the end of the run (and Ctrl-C in `mage sim`) finishes the file with its summary.
 //!

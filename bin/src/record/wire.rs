@@ -77,7 +77,7 @@ pub(super) type Batch = Vec<Outgoing>;
 /// How a channel's messages are encoded.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Encoding {
-    /// JSON, with a JSON Schema (see [`super::schemas`]).
+    /// JSON, with a JSON Schema (see [`super::schema_definition`]).
     Json,
     /// Protobuf, with the `foxglove` crate's descriptor of a well-known schema.
     Protobuf,
