@@ -92,8 +92,153 @@ pub struct Sources {
 }
 
 pub struct Viz {
-    stream: rerun::RecordingStream,
+    stream: Stream,
     profile: RobotProfile,
+}
+
+/// The Rerun stream, created, flushed and dropped on a thread of its own. Rerun 0.36's
+/// gRPC client (`--connect`, `--spawn`) blocks on a tokio channel when it is handed a
+/// message on the calling thread, which it does as the stream opens, flushes and closes;
+/// inside a current-thread runtime, as every run's is, that block panics
+/// (re_grpc_client, write.rs:191). Logging itself goes through Rerun's own threads.
+struct Stream(rerun::RecordingStream);
+
+impl std::ops::Deref for Stream {
+    type Target = rerun::RecordingStream;
+
+    fn deref(&self) -> &rerun::RecordingStream {
+        &self.0
+    }
+}
+
+impl Drop for Stream {
+    fn drop(&mut self) {
+        let stream = std::mem::replace(&mut self.0, rerun::RecordingStream::disabled());
+        off_runtime(move || {
+            if let Err(error) = stream.flush_with_timeout(Duration::from_secs(5)) {
+                tracing::warn!("rerun: could not flush the recording: {error}");
+            }
+            drop(stream);
+        });
+    }
+}
+
+/// Where `--connect` with no URL streams to: a viewer started with `rerun` on this machine.
+const DEFAULT_VIEWER_URL: &str = "rerun+http://127.0.0.1:9876/proxy";
+
+/// How long a viewer has to take the stream before the view gives up on it.
+const VIEWER_GRACE: Duration = Duration::from_secs(5);
+
+/// Messages held for a viewer that has not answered yet, at most.
+const VIEWER_HELD_MESSAGES: usize = 10_000;
+
+/// The gRPC sink of `--connect` and `--spawn`, which gives up on a viewer that never
+/// answers. Rerun's own sink keeps trying to connect and takes a hundred messages meanwhile;
+/// then every send blocks, and with it, through Rerun's back-pressure, the run. Here
+/// messages wait (up to [`VIEWER_HELD_MESSAGES`]) until the viewer is connected, and if it
+/// is not within [`VIEWER_GRACE`], a warning says so and the view is dropped: the run goes
+/// on. A viewer that goes away mid-run closes the sink's channel, which Rerun handles.
+struct ViewerSink {
+    grpc: rerun::sink::GrpcSink,
+    link: std::sync::Mutex<ViewerLink>,
+}
+
+enum ViewerLink {
+    /// Not connected yet: the messages so far, and since when (wall time).
+    Waiting {
+        held: Vec<rerun::log::LogMsg>,
+        since: std::time::Instant,
+    },
+    Connected,
+    GaveUp,
+}
+
+impl ViewerSink {
+    #[allow(
+        clippy::disallowed_methods,
+        reason = "how long a viewer has to answer is a matter of wall time"
+    )]
+    fn boxed(url: &str) -> Result<Box<dyn rerun::sink::LogSink>, RunError> {
+        let uri = url
+            .parse::<rerun::external::re_uri::ProxyUri>()
+            .map_err(|error| RunError::Viz(format!("--connect {url}: {error}")))?;
+        Ok(Box::new(Self {
+            grpc: rerun::sink::GrpcSink::new(uri),
+            link: std::sync::Mutex::new(ViewerLink::Waiting {
+                held: Vec::new(),
+                since: std::time::Instant::now(),
+            }),
+        }))
+    }
+}
+
+impl rerun::sink::LogSink for ViewerSink {
+    fn send(&self, message: rerun::log::LogMsg) {
+        let Ok(mut link) = self.link.lock() else {
+            return;
+        };
+        if let ViewerLink::Waiting { held, since } = &mut *link {
+            match self.grpc.status() {
+                rerun::sink::GrpcSinkConnectionState::Connected => {
+                    let held = std::mem::take(held);
+                    *link = ViewerLink::Connected;
+                    self.grpc.send_all(held);
+                }
+                _ if since.elapsed() >= VIEWER_GRACE => {
+                    tracing::warn!(
+                        "rerun: no viewer took the stream within {} s; the run goes on \
+                         without the view (start `rerun` first, or save with --rrd PATH)",
+                        VIEWER_GRACE.as_secs()
+                    );
+                    *link = ViewerLink::GaveUp;
+                }
+                _ => {
+                    if held.len() < VIEWER_HELD_MESSAGES {
+                        held.push(message);
+                    }
+                    return;
+                }
+            }
+        }
+        if matches!(*link, ViewerLink::Connected) {
+            self.grpc.send(message);
+        }
+    }
+
+    fn flush_blocking(&self, timeout: Duration) -> Result<(), rerun::sink::SinkFlushError> {
+        let connected = self
+            .link
+            .lock()
+            .is_ok_and(|link| matches!(*link, ViewerLink::Connected));
+        if connected {
+            self.grpc.flush_blocking(timeout)
+        } else {
+            Err(rerun::sink::SinkFlushError::failed(
+                "no viewer took the stream",
+            ))
+        }
+    }
+
+    fn default_batcher_config(&self) -> rerun::log::ChunkBatcherConfig {
+        self.grpc.default_batcher_config()
+    }
+}
+
+/// Runs `work` on a thread outside any tokio runtime and waits for it; `None` if that
+/// thread could not start or `work` panicked there (Rerun's panic, already reported).
+fn off_runtime<T: Send>(work: impl FnOnce() -> T + Send) -> Option<T> {
+    std::thread::scope(|scope| {
+        let thread = std::thread::Builder::new()
+            .name("rerun-sink".to_owned())
+            .spawn_scoped(scope, work);
+        match thread {
+            Ok(thread) => thread.join().ok(),
+            Err(error) => {
+                tracing::warn!("rerun: no thread for the stream: {error}");
+                None
+            }
+        }
+    })
 }
 
 impl Viz {
@@ -103,23 +248,41 @@ impl Viz {
         world: &World,
         profile: &RobotProfile,
     ) -> Result<Option<Self>, RunError> {
-        let builder =
-            rerun::RecordingStreamBuilder::new("mage").with_default_blueprint(default_blueprint());
-        let viz_error = |error: rerun::RecordingStreamError| RunError::Viz(error.to_string());
-        let stream = match target {
-            VizTarget::None => return Ok(None),
-            VizTarget::Save(path) => builder.save(path).map_err(viz_error)?,
-            VizTarget::Connect(None) => builder.connect_grpc().map_err(viz_error)?,
-            VizTarget::Connect(Some(url)) => {
-                builder.connect_grpc_opts(url.clone()).map_err(viz_error)?
+        if matches!(target, VizTarget::None) {
+            return Ok(None);
+        }
+        let open = || {
+            let builder = rerun::RecordingStreamBuilder::new("mage")
+                .with_default_blueprint(default_blueprint());
+            let viz_error = |error: rerun::RecordingStreamError| RunError::Viz(error.to_string());
+            match target {
+                VizTarget::None => Ok(rerun::RecordingStream::disabled()),
+                VizTarget::Save(path) => builder.save(path).map_err(viz_error),
+                VizTarget::Connect(url) => {
+                    let url = url.clone().unwrap_or_else(|| DEFAULT_VIEWER_URL.to_owned());
+                    let sink = ViewerSink::boxed(&url)?;
+                    builder.set_sinks(vec![sink]).map_err(viz_error)
+                }
+                VizTarget::Spawn => {
+                    let options = rerun::SpawnOptions::default();
+                    rerun::spawn(&options).map_err(|error| {
+                        RunError::Viz(format!(
+                            "--spawn: could not start the `rerun` viewer ({error}); install it \
+                             with `pip install rerun-sdk==0.36.3`, or save with --rrd PATH instead"
+                        ))
+                    })?;
+                    let url = format!("rerun+http://{}/proxy", options.connect_addr());
+                    let sink = ViewerSink::boxed(&url)?;
+                    builder.set_sinks(vec![sink]).map_err(viz_error)
+                }
             }
-            VizTarget::Spawn => builder.spawn().map_err(|error| {
-                RunError::Viz(format!(
-                    "--spawn: could not start the `rerun` viewer ({error}); install it with \
-                     `pip install rerun-sdk==0.36.3`, or save with --rrd PATH instead"
-                ))
-            })?,
         };
+        let stream = off_runtime(open).unwrap_or_else(|| {
+            Err(RunError::Viz(
+                "the Rerun stream could not be opened".to_owned(),
+            ))
+        })?;
+        let stream = Stream(stream);
         let viz = Self {
             stream,
             profile: profile.clone(),
@@ -309,10 +472,8 @@ impl Viz {
                 }
             }
         }
+        // Flushed (within 5 s) and closed as the stream drops, off the runtime.
         self.send_columns(&mut columns);
-        if let Err(error) = self.stream.flush_with_timeout(Duration::from_secs(5)) {
-            tracing::warn!("rerun: could not flush the recording: {error}");
-        }
     }
 
     fn log_true_rings(&self, rings: &[mage_sim::PlacedRing]) {

@@ -164,6 +164,29 @@ fn worlds_lists_the_built_in_worlds() {
 }
 
 #[test]
+fn a_run_streaming_to_no_viewer_warns_and_finishes() {
+    // Nothing listens on port 1. Rerun's own sink would block the run once its queue
+    // filled, and on a current-thread runtime its first message panicked.
+    let dir = tempfile::tempdir().unwrap();
+    let output = mage(
+        &[
+            "--minutes",
+            "2",
+            "--out",
+            "run",
+            "--connect",
+            "rerun+http://127.0.0.1:1/proxy",
+        ],
+        dir.path(),
+    );
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "{stderr}");
+    assert!(stderr.contains("no viewer took the stream"), "{stderr}");
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(dir.path().join("run/summary.json").exists());
+}
+
+#[test]
 fn a_rerun_recording_is_saved() {
     let dir = tempfile::tempdir().unwrap();
     let output = mage(
