@@ -172,44 +172,67 @@ impl ViewerSink {
     }
 }
 
+impl ViewerSink {
+    /// Leaves `Waiting` once the viewer is connected (sending what was held) or its grace
+    /// is over (with a warning); true while still waiting.
+    fn settle(&self, link: &mut ViewerLink) -> bool {
+        use rerun::sink::LogSink as _;
+        let ViewerLink::Waiting { held, since } = link else {
+            return false;
+        };
+        if self.grpc.status() == rerun::sink::GrpcSinkConnectionState::Connected {
+            let held = std::mem::take(held);
+            *link = ViewerLink::Connected;
+            self.grpc.send_all(held);
+            false
+        } else if since.elapsed() >= VIEWER_GRACE {
+            tracing::warn!(
+                "rerun: no viewer took the stream within {} s; the run goes on without the \
+                 view (start `rerun` first, or save with --rrd PATH)",
+                VIEWER_GRACE.as_secs()
+            );
+            *link = ViewerLink::GaveUp;
+            false
+        } else {
+            true
+        }
+    }
+}
+
 impl rerun::sink::LogSink for ViewerSink {
     fn send(&self, message: rerun::log::LogMsg) {
         let Ok(mut link) = self.link.lock() else {
             return;
         };
-        if let ViewerLink::Waiting { held, since } = &mut *link {
-            match self.grpc.status() {
-                rerun::sink::GrpcSinkConnectionState::Connected => {
-                    let held = std::mem::take(held);
-                    *link = ViewerLink::Connected;
-                    self.grpc.send_all(held);
-                }
-                _ if since.elapsed() >= VIEWER_GRACE => {
-                    tracing::warn!(
-                        "rerun: no viewer took the stream within {} s; the run goes on \
-                         without the view (start `rerun` first, or save with --rrd PATH)",
-                        VIEWER_GRACE.as_secs()
-                    );
-                    *link = ViewerLink::GaveUp;
-                }
-                _ => {
-                    if held.len() < VIEWER_HELD_MESSAGES {
-                        held.push(message);
-                    }
-                    return;
-                }
+        if self.settle(&mut link) {
+            if let ViewerLink::Waiting { held, .. } = &mut *link
+                && held.len() < VIEWER_HELD_MESSAGES
+            {
+                held.push(message);
             }
-        }
-        if matches!(*link, ViewerLink::Connected) {
+        } else if matches!(*link, ViewerLink::Connected) {
             self.grpc.send(message);
         }
     }
 
+    /// A viewer still starting (`--spawn`, or a run shorter than the grace) gets the rest
+    /// of its grace to connect and take what was held before the flush gives up. This
+    /// runs on Rerun's threads or on the stream's own, never on the run's.
+    #[allow(
+        clippy::disallowed_methods,
+        reason = "waiting for a viewer, off the runtime, is a matter of wall time"
+    )]
     fn flush_blocking(&self, timeout: Duration) -> Result<(), rerun::sink::SinkFlushError> {
-        let connected = self
-            .link
-            .lock()
-            .is_ok_and(|link| matches!(*link, ViewerLink::Connected));
+        let connected = loop {
+            let Ok(mut link) = self.link.lock() else {
+                break false;
+            };
+            if !self.settle(&mut link) {
+                break matches!(*link, ViewerLink::Connected);
+            }
+            drop(link);
+            std::thread::sleep(Duration::from_millis(50));
+        };
         if connected {
             self.grpc.flush_blocking(timeout)
         } else {
