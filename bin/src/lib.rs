@@ -26,6 +26,7 @@
 //!
 //! The ground truth flows only to the measuring side, never to a layer.
 
+mod batch_age;
 pub mod bench;
 mod bench_record;
 mod bench_rflex;

@@ -269,7 +269,7 @@ pub struct Recorder {
     /// Messages not yet handed to the writer: they go in batches, since every hand-over
     /// wakes the writer thread.
     batch: Batch,
-    batch_since: Option<std::time::Instant>,
+    batch_age: crate::batch_age::BatchAge,
     channels: BTreeMap<&'static str, u16>,
     /// Messages sent, by channel id.
     counts: Vec<u64>,
@@ -355,7 +355,7 @@ impl Recorder {
             sender,
             spare,
             batch: Batch::with_capacity(BATCH_MESSAGES),
-            batch_since: None,
+            batch_age: crate::batch_age::BatchAge::new(BATCH_PERIOD),
             channels,
             counts: vec![0; channel_count.unwrap_or(0)],
             writer,
@@ -396,28 +396,16 @@ impl Recorder {
             body,
         });
         let count = self.batch.len();
-        if count >= BATCH_MESSAGES || (count % BATCH_CLOCK_EVERY == 1 && self.batch_is_old()) {
+        if count >= BATCH_MESSAGES || (count % BATCH_CLOCK_EVERY == 1 && self.batch_age.is_old()) {
             self.hand_over();
         }
-    }
-
-    /// Whether the open batch has gathered for longer than [`BATCH_PERIOD`] of wall time
-    /// (the clock starts with the batch's first look at it).
-    #[allow(
-        clippy::disallowed_methods,
-        reason = "batching is a matter of wall time: how long a killed run's last messages wait"
-    )]
-    fn batch_is_old(&mut self) -> bool {
-        let now = std::time::Instant::now();
-        let since = *self.batch_since.get_or_insert(now);
-        now.saturating_duration_since(since) >= BATCH_PERIOD
     }
 
     fn hand_over(&mut self) {
         if self.batch.is_empty() {
             return;
         }
-        self.batch_since = None;
+        self.batch_age.restart();
         let next = self
             .spare
             .try_recv()
@@ -1035,26 +1023,21 @@ fn fresh_readings<'a, T: Copy>(
         })
 }
 
-/// A Foxglove `Time`.
-fn timestamp(at: Stamp) -> Value {
-    json!({ "sec": at.as_secs(), "nsec": at.subsec_nanos() })
-}
-
 fn frame_transform(at: Stamp, parent: &str, child: &str, pose: &Pose2D) -> Value {
-    let half = pose.theta_rad / 2.0;
+    let pose = foxglove_pose(pose);
     json!({
-        "timestamp": timestamp(at),
+        "timestamp": foxglove_time(at),
         "parent_frame_id": parent,
         "child_frame_id": child,
-        "translation": { "x": pose.x_m, "y": pose.y_m, "z": 0.0 },
-        "rotation": { "x": 0.0, "y": 0.0, "z": half.sin(), "w": half.cos() },
+        "translation": pose.position,
+        "rotation": pose.orientation,
     })
 }
 
 fn log_message(at: Stamp, text: &str) -> Value {
     // Level 2: INFO.
     json!({
-        "timestamp": timestamp(at),
+        "timestamp": foxglove_time(at),
         "level": 2,
         "message": text,
         "name": "planner",

@@ -123,9 +123,6 @@ impl Drop for Stream {
     }
 }
 
-/// Where `--connect` with no URL streams to: a viewer started with `rerun` on this machine.
-const DEFAULT_VIEWER_URL: &str = "rerun+http://127.0.0.1:9876/proxy";
-
 /// How long a viewer has to take the stream before the view gives up on it.
 const VIEWER_GRACE: Duration = Duration::from_secs(5);
 
@@ -170,9 +167,7 @@ impl ViewerSink {
             }),
         }))
     }
-}
 
-impl ViewerSink {
     /// Leaves `Waiting` once the viewer is connected (sending what was held) or its grace
     /// is over (with a warning); true while still waiting.
     fn settle(&self, link: &mut ViewerLink) -> bool {
@@ -271,36 +266,32 @@ impl Viz {
         world: &World,
         profile: &RobotProfile,
     ) -> Result<Option<Self>, RunError> {
-        if matches!(target, VizTarget::None) {
-            return Ok(None);
-        }
-        let open = || {
-            let builder = rerun::RecordingStreamBuilder::new("mage")
-                .with_default_blueprint(default_blueprint());
-            let viz_error = |error: rerun::RecordingStreamError| RunError::Viz(error.to_string());
-            match target {
-                VizTarget::None => Ok(rerun::RecordingStream::disabled()),
-                VizTarget::Save(path) => builder.save(path).map_err(viz_error),
-                VizTarget::Connect(url) => {
-                    let url = url.clone().unwrap_or_else(|| DEFAULT_VIEWER_URL.to_owned());
-                    let sink = ViewerSink::boxed(&url)?;
-                    builder.set_sinks(vec![sink]).map_err(viz_error)
-                }
-                VizTarget::Spawn => {
-                    let options = rerun::SpawnOptions::default();
-                    rerun::spawn(&options).map_err(|error| {
-                        RunError::Viz(format!(
-                            "--spawn: could not start the `rerun` viewer ({error}); install it \
-                             with `pip install rerun-sdk==0.36.3`, or save with --rrd PATH instead"
-                        ))
-                    })?;
-                    let url = format!("rerun+http://{}/proxy", options.connect_addr());
-                    let sink = ViewerSink::boxed(&url)?;
-                    builder.set_sinks(vec![sink]).map_err(viz_error)
-                }
-            }
+        let builder = || {
+            rerun::RecordingStreamBuilder::new("mage").with_default_blueprint(default_blueprint())
         };
-        let stream = off_runtime(open).unwrap_or_else(|| {
+        let viz_error = |error: rerun::RecordingStreamError| RunError::Viz(error.to_string());
+        let to_viewer = |url: &str| {
+            let sink = ViewerSink::boxed(url)?;
+            builder().set_sinks(vec![sink]).map_err(viz_error)
+        };
+        let opened = match target {
+            VizTarget::None => return Ok(None),
+            VizTarget::Save(path) => off_runtime(|| builder().save(path).map_err(viz_error)),
+            VizTarget::Connect(url) => {
+                off_runtime(|| to_viewer(url.as_deref().unwrap_or(rerun::DEFAULT_CONNECT_URL)))
+            }
+            VizTarget::Spawn => off_runtime(|| {
+                let options = rerun::SpawnOptions::default();
+                rerun::spawn(&options).map_err(|error| {
+                    RunError::Viz(format!(
+                        "--spawn: could not start the `rerun` viewer ({error}); install it \
+                         with `pip install rerun-sdk==0.36.3`, or save with --rrd PATH instead"
+                    ))
+                })?;
+                to_viewer(&format!("rerun+http://{}/proxy", options.connect_addr()))
+            }),
+        };
+        let stream = opened.unwrap_or_else(|| {
             Err(RunError::Viz(
                 "the Rerun stream could not be opened".to_owned(),
             ))
@@ -749,7 +740,7 @@ impl Viz {
     }
 
     /// Gathers the cones that fired since the last look, drawn at the true pose (the
-    /// sensors sit on the real robot), to be sent by [`Self::send_sonar`].
+    /// sensors sit on the real robot), to be sent by [`Self::send_columns`].
     fn gather_sonar(
         &self,
         state: &RobotState,
@@ -805,7 +796,7 @@ impl Viz {
     fn send_columns(&self, columns: &mut Columns) {
         use std::mem::take;
         columns.gathered = 0;
-        columns.since = None;
+        columns.age.restart();
         let times = |times_s: Vec<f64>| rerun::TimeColumn::new_duration_secs(TIMELINE, times_s);
         let send = |path: String,
                     times: rerun::TimeColumn,
@@ -977,7 +968,6 @@ pub fn blank_floor() -> Result<World, mage_sim::WorldError> {
     )
 }
 
-/// Sonar cones gathered since the last send, per transducer.
 /// The values gathered for [`Viz::send_columns`], by entity.
 struct Columns {
     /// One column per sonar transducer.
@@ -986,9 +976,9 @@ struct Columns {
     poses: Vec<PoseColumn>,
     /// Plotted values, by entity path.
     scalars: std::collections::BTreeMap<String, ScalarColumn>,
-    /// Values gathered since the last send, and since when (wall time).
+    /// Values gathered since the last send, and for how long (wall time).
     gathered: usize,
-    since: Option<std::time::Instant>,
+    age: crate::batch_age::BatchAge,
 }
 
 #[derive(Default)]
@@ -1019,7 +1009,7 @@ impl Columns {
             poses: POSES.iter().map(|_| PoseColumn::default()).collect(),
             scalars: std::collections::BTreeMap::new(),
             gathered: 0,
-            since: None,
+            age: crate::batch_age::BatchAge::new(COLUMN_SEND_PERIOD),
         }
     }
 
@@ -1035,20 +1025,8 @@ impl Columns {
 
     /// Whether the gathered values are due: [`COLUMN_SEND_VALUES`] of them, or the first
     /// gathered [`COLUMN_SEND_PERIOD`] ago.
-    #[allow(
-        clippy::disallowed_methods,
-        reason = "how late a live viewer sees a value is a matter of wall time"
-    )]
     fn send_is_due(&mut self) -> bool {
-        if self.gathered == 0 {
-            return false;
-        }
-        if self.gathered >= COLUMN_SEND_VALUES {
-            return true;
-        }
-        let now = std::time::Instant::now();
-        let since = *self.since.get_or_insert(now);
-        now.saturating_duration_since(since) >= COLUMN_SEND_PERIOD
+        self.gathered > 0 && (self.gathered >= COLUMN_SEND_VALUES || self.age.is_old())
     }
 }
 

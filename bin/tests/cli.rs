@@ -12,6 +12,13 @@ fn mage(arguments: &[&str], working_dir: &Path) -> Output {
         .expect("the mage binary runs")
 }
 
+/// The run ended well; its stderr, for what it said on the way.
+fn assert_success(output: &Output) -> String {
+    let stderr = String::from_utf8_lossy(&output.stderr).into_owned();
+    assert!(output.status.success(), "{stderr}");
+    stderr
+}
+
 fn assert_bad_input(output: &Output, must_name: &str) {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert_eq!(output.status.code(), Some(2), "stderr: {stderr}");
@@ -109,8 +116,7 @@ fn a_short_run_leaves_its_files() {
         ],
         dir.path(),
     );
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(output.status.success(), "{stderr}");
+    assert_success(&output);
     for file in [
         "run/summary.json",
         "run/trajectory.csv",
@@ -179,8 +185,7 @@ fn a_run_streaming_to_no_viewer_warns_and_finishes() {
         ],
         dir.path(),
     );
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(output.status.success(), "{stderr}");
+    let stderr = assert_success(&output);
     assert!(stderr.contains("no viewer took the stream"), "{stderr}");
     assert!(!stderr.contains("panicked"), "{stderr}");
     assert!(dir.path().join("run/summary.json").exists());
@@ -193,8 +198,7 @@ fn a_rerun_recording_is_saved() {
         &["--minutes", "0.2", "--out", "run", "--rrd", "run.rrd"],
         dir.path(),
     );
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(output.status.success(), "{stderr}");
+    assert_success(&output);
     let bytes = std::fs::read(dir.path().join("run.rrd")).unwrap();
     // An .rrd file opens with Rerun's magic and holds the floor plan and the robot: far
     // more than an empty stream's header.

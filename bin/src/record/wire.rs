@@ -194,18 +194,21 @@ fn protobuf_time(at: Stamp) -> Option<fox::Timestamp> {
 }
 
 fn protobuf_pose(pose: &Pose2D) -> fox::Pose {
-    let half = pose.theta_rad / 2.0;
+    let FoxglovePose {
+        position,
+        orientation,
+    } = foxglove_pose(pose);
     fox::Pose {
         position: Some(fox::Vector3 {
-            x: pose.x_m,
-            y: pose.y_m,
-            z: 0.0,
+            x: position.x,
+            y: position.y,
+            z: position.z,
         }),
         orientation: Some(fox::Quaternion {
-            x: 0.0,
-            y: 0.0,
-            z: half.sin(),
-            w: half.cos(),
+            x: orientation.x,
+            y: orientation.y,
+            z: orientation.z,
+            w: orientation.w,
         }),
     }
 }
@@ -300,14 +303,14 @@ pub(super) struct FoxgloveTime {
 }
 
 #[derive(Serialize)]
-struct Vector3 {
+pub(super) struct Vector3 {
     x: f64,
     y: f64,
     z: f64,
 }
 
 #[derive(Serialize)]
-struct Quaternion {
+pub(super) struct Quaternion {
     x: f64,
     y: f64,
     z: f64,
@@ -316,8 +319,8 @@ struct Quaternion {
 
 #[derive(Serialize)]
 pub(super) struct FoxglovePose {
-    position: Vector3,
-    orientation: Quaternion,
+    pub position: Vector3,
+    pub orientation: Quaternion,
 }
 
 #[derive(Serialize)]
