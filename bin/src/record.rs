@@ -56,17 +56,23 @@ const BATCH_CLOCK_EVERY: usize = 32;
 /// A chunk is also closed when it grows this large.
 const CHUNK_SIZE_BYTES: u64 = 1 << 20;
 
-/// The chunks' zstd level: the one the MCAP reference writer (C++) calls `Fast`. At the
-/// usual level 1, compressing the camera's noisy pixels (they shrink by a fifth) cost a
-/// simulated run more than all of its other recording together; at a fast level zstd
-/// stores them as they are and still packs the JSON channels to a seventh and the grid
-/// to a thirtieth.
-const ZSTD_LEVEL: i32 = -3;
+/// The chunks' zstd level, far into zstd's fast levels (they reach −131072). The camera's
+/// pixels are noisy, as a real camera's are, and most of what a run records (173 MB in
+/// ten minutes): zstd hardly shrinks them at any level, and at MCAP's usual level 1 (or
+/// the reference C++ writer's `Fast`, −3) compressing them cost a simulated run more
+/// than everything else it records. This far out zstd passes them through at nearly the
+/// speed of a copy and still halves the JSON channels. Measured on 2 cores, ten minutes
+/// of `hicks`, interleaved runs, best of five: −3 cost the
+/// run 41 % and wrote 18.6 MB a minute, −100 24 % and 21.4 MB, −1000 19 % and 23.3 MB,
+/// no compression 20 % and 26.6 MB.
+const ZSTD_LEVEL: i32 = -1000;
 
 /// How the recording is written: zstd chunks of [`CHUNK_SIZE_BYTES`] at [`ZSTD_LEVEL`].
 fn write_options() -> mcap::WriteOptions {
     mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
+        // On the writer's own thread: zstd's worker threads would take the run's core.
+        .compression_threads(0)
         // The mcap crate takes the level as a `u32` and hands it to zstd as an `i32`, so a
         // fast (negative) level is spelled by its bits; a test checks that it still reaches
         // zstd as one.
@@ -76,83 +82,63 @@ fn write_options() -> mcap::WriteOptions {
         .library(concat!("mage ", env!("CARGO_PKG_VERSION")))
 }
 
-/// The recorded channels: topic, schema name, and whether replay needs it.
-pub mod topics {
-    pub const RUN: &str = "/mage/run";
-    pub const SONAR: &str = "/robot/sonar";
-    pub const IR: &str = "/robot/ir";
-    pub const BUMPER: &str = "/robot/bumper";
-    pub const ODOMETRY: &str = "/robot/odometry";
-    pub const BATTERY: &str = "/robot/battery";
-    pub const HEAD: &str = "/robot/head";
-    pub const LINK: &str = "/robot/link";
-    pub const CAMERA_IMAGE: &str = "/camera/image";
-    pub const CAMERA_HEAD: &str = "/camera/head";
-    pub const SONAR_SCAN: &str = "/robot/sonar_scan";
-    pub const ODOMETRY_POSE: &str = "/pose/odometry";
-    pub const ESTIMATE_POSE: &str = "/pose/estimate";
-    pub const MAP_FROM_ODOM: &str = "/tf";
-    pub const TRUTH: &str = "/sim/truth";
-    pub const TRUTH_POSE: &str = "/pose/truth";
-    pub const SAMPLE: &str = "/sim/sample";
-    pub const COMMAND: &str = "/motion/command";
-    pub const BIAS: &str = "/schema/bias";
-    pub const PERIODS: &str = "/planner/periods";
-    pub const MODE: &str = "/planner/mode";
-    pub const LOG: &str = "/planner/log";
-    pub const GRID: &str = "/map/grid";
-    pub const TOPO: &str = "/map/topo";
-    pub const SIGHTINGS: &str = "/landmark/sightings";
-    pub const CORRECTIONS: &str = "/landmark/corrections";
-    pub const KNOWN_RINGS: &str = "/landmark/known";
+/// Declares every channel once: the [`topics`] constants, [`Topic`] (which indexes
+/// [`TOPICS`], so the run's thread finds a channel without a lookup by name) and
+/// [`TOPICS`] itself, in one order.
+macro_rules! channels {
+    ($($variant:ident $constant:ident = $topic:literal, $schema:literal, $encoding:ident;)*) => {
+        /// The recorded channels' topics.
+        pub mod topics {
+            $(pub const $constant: &str = $topic;)*
+        }
+
+        /// A recorded channel, by its place in [`TOPICS`].
+        #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+        pub(crate) enum Topic {
+            $($variant,)*
+        }
+
+        /// Every channel of a recording: (topic, schema name, encoding).
+        pub const TOPICS: &[(&str, &str, Encoding)] = &[$(($topic, $schema, Encoding::$encoding),)*];
+    };
 }
 
-/// Every channel of a recording: (topic, schema name, encoding).
-pub const TOPICS: &[(&str, &str, Encoding)] = &[
-    (topics::RUN, "mage.RunInfo", Encoding::Json),
-    (topics::SONAR, "mage.RangeReading", Encoding::Json),
-    (topics::IR, "mage.RangeReadings", Encoding::Json),
-    (topics::BUMPER, "mage.BumperReadings", Encoding::Json),
-    (topics::ODOMETRY, "mage.Odometry", Encoding::Json),
-    (topics::BATTERY, "mage.Battery", Encoding::Json),
-    (topics::HEAD, "mage.HeadState", Encoding::Json),
-    (topics::LINK, "mage.Links", Encoding::Json),
-    (
-        topics::CAMERA_IMAGE,
-        "foxglove.RawImage",
-        Encoding::Protobuf,
-    ),
-    (topics::CAMERA_HEAD, "mage.HeadState", Encoding::Json),
-    (topics::SONAR_SCAN, "foxglove.LaserScan", Encoding::Json),
-    (
-        topics::ODOMETRY_POSE,
-        "foxglove.PoseInFrame",
-        Encoding::Json,
-    ),
-    (
-        topics::ESTIMATE_POSE,
-        "foxglove.PoseInFrame",
-        Encoding::Json,
-    ),
-    (
-        topics::MAP_FROM_ODOM,
-        "foxglove.FrameTransform",
-        Encoding::Json,
-    ),
-    (topics::TRUTH, "mage.GroundTruth", Encoding::Json),
-    (topics::TRUTH_POSE, "foxglove.PoseInFrame", Encoding::Json),
-    (topics::SAMPLE, "mage.TruthSample", Encoding::Json),
-    (topics::COMMAND, "mage.MotionCommand", Encoding::Json),
-    (topics::BIAS, "mage.MotorBias", Encoding::Json),
-    (topics::PERIODS, "mage.PeriodTable", Encoding::Json),
-    (topics::MODE, "mage.PlannerMode", Encoding::Json),
-    (topics::LOG, "foxglove.Log", Encoding::Json),
-    (topics::GRID, "foxglove.Grid", Encoding::Protobuf),
-    (topics::TOPO, "mage.TopoMap", Encoding::Json),
-    (topics::SIGHTINGS, "mage.Sighting", Encoding::Json),
-    (topics::CORRECTIONS, "mage.Correction", Encoding::Json),
-    (topics::KNOWN_RINGS, "mage.KnownRings", Encoding::Json),
-];
+channels! {
+    Run RUN = "/mage/run", "mage.RunInfo", Json;
+    Sonar SONAR = "/robot/sonar", "mage.RangeReading", Json;
+    Ir IR = "/robot/ir", "mage.RangeReadings", Json;
+    Bumper BUMPER = "/robot/bumper", "mage.BumperReadings", Json;
+    Odometry ODOMETRY = "/robot/odometry", "mage.Odometry", Json;
+    Battery BATTERY = "/robot/battery", "mage.Battery", Json;
+    Head HEAD = "/robot/head", "mage.HeadState", Json;
+    Link LINK = "/robot/link", "mage.Links", Json;
+    CameraImage CAMERA_IMAGE = "/camera/image", "foxglove.RawImage", Protobuf;
+    CameraHead CAMERA_HEAD = "/camera/head", "mage.HeadState", Json;
+    SonarScan SONAR_SCAN = "/robot/sonar_scan", "foxglove.LaserScan", Json;
+    OdometryPose ODOMETRY_POSE = "/pose/odometry", "foxglove.PoseInFrame", Json;
+    EstimatePose ESTIMATE_POSE = "/pose/estimate", "foxglove.PoseInFrame", Json;
+    MapFromOdom MAP_FROM_ODOM = "/tf", "foxglove.FrameTransform", Json;
+    Truth TRUTH = "/sim/truth", "mage.GroundTruth", Json;
+    TruthPose TRUTH_POSE = "/pose/truth", "foxglove.PoseInFrame", Json;
+    Sample SAMPLE = "/sim/sample", "mage.TruthSample", Json;
+    Command COMMAND = "/motion/command", "mage.MotionCommand", Json;
+    Bias BIAS = "/schema/bias", "mage.MotorBias", Json;
+    Periods PERIODS = "/planner/periods", "mage.PeriodTable", Json;
+    Mode MODE = "/planner/mode", "mage.PlannerMode", Json;
+    Log LOG = "/planner/log", "foxglove.Log", Json;
+    Grid GRID = "/map/grid", "foxglove.Grid", Protobuf;
+    Topo TOPO = "/map/topo", "mage.TopoMap", Json;
+    Sightings SIGHTINGS = "/landmark/sightings", "mage.Sighting", Json;
+    Corrections CORRECTIONS = "/landmark/corrections", "mage.Correction", Json;
+    KnownRings KNOWN_RINGS = "/landmark/known", "mage.KnownRings", Json;
+}
+
+impl Topic {
+    /// The topic's name (`/robot/sonar`).
+    pub(crate) fn name(self) -> &'static str {
+        TOPICS[self as usize].0
+    }
+}
 
 /// What decides a run, recorded first (`/mage/run`) so that replay can rebuild the layers
 /// as they were.
@@ -270,18 +256,14 @@ pub struct Recorder {
     /// wakes the writer thread.
     batch: Batch,
     batch_age: crate::batch_age::BatchAge,
-    channels: BTreeMap<&'static str, u16>,
-    /// Messages sent, by channel id.
-    counts: Vec<u64>,
-    writer: std::thread::JoinHandle<Result<(), String>>,
-    profile: RobotProfile,
+    /// The writer's count of messages, by [`Topic`], once it has finished the file.
+    writer: std::thread::JoinHandle<Result<Vec<u64>, String>>,
 }
 
 impl std::fmt::Debug for Recorder {
     fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         formatter
             .debug_struct("Recorder")
-            .field("channels", &self.channels.len())
             .field("unsent", &self.batch.len())
             .finish_non_exhaustive()
     }
@@ -309,7 +291,7 @@ impl Recorder {
         let mut writer = write_options()
             .create(std::io::BufWriter::new(file))
             .map_err(|error| create_error(error.to_string()))?;
-        let mut channels = BTreeMap::new();
+        let mut channels = Vec::with_capacity(TOPICS.len());
         let mut schema_ids: BTreeMap<&str, u16> = BTreeMap::new();
         for &(topic, schema_name, encoding) in TOPICS {
             let schema_id = match schema_ids.get(schema_name) {
@@ -331,8 +313,9 @@ impl Recorder {
                     &BTreeMap::new(),
                 )
                 .map_err(|error| create_error(error.to_string()))?;
-            channels.insert(topic, channel);
+            channels.push(channel);
         }
+        let wire = wire::WireWriter::new(writer, channels, wire::ScanLayout::of(profile));
         let (sender, receiver) = mpsc::unbounded_channel();
         let (spare_sender, spare) = mpsc::channel(SPARE_BATCHES);
         let runtime = tokio::runtime::Builder::new_current_thread()
@@ -343,55 +326,45 @@ impl Recorder {
             .name("mcap-writer".to_owned())
             .spawn(move || {
                 runtime.block_on(wire::write_loop(
-                    writer,
+                    wire,
                     receiver,
                     spare_sender,
                     exit_on_interrupt,
                 ))
             })
             .map_err(|error| create_error(error.to_string()))?;
-        let channel_count = channels.values().map(|&id| usize::from(id) + 1).max();
         let mut recorder = Self {
             sender,
             spare,
             batch: Batch::with_capacity(BATCH_MESSAGES),
             batch_age: crate::batch_age::BatchAge::new(BATCH_PERIOD),
-            channels,
-            counts: vec![0; channel_count.unwrap_or(0)],
             writer,
-            profile: profile.clone(),
         };
         let info = info.clone();
-        recorder.send_later(topics::RUN, Duration::ZERO, move |out| {
+        recorder.send_later(Topic::Run, Duration::ZERO, move |out| {
             serde_json::to_writer(out, &info)
         });
         Ok(recorder)
     }
 
     /// Sends one of the per-tick messages, which the writer serializes.
-    fn send(&mut self, topic: &'static str, at: Stamp, message: JsonBody) {
+    fn send(&mut self, topic: Topic, at: Stamp, message: JsonBody) {
         self.send_body(topic, at, Body::Json(message));
     }
 
     /// Sends a rare message whose JSON `write` builds on the writer thread.
     fn send_later(
         &mut self,
-        topic: &'static str,
+        topic: Topic,
         at: Stamp,
         write: impl FnOnce(&mut Vec<u8>) -> serde_json::Result<()> + Send + 'static,
     ) {
         self.send_body(topic, at, Body::Later(Box::new(write)));
     }
 
-    fn send_body(&mut self, topic: &'static str, at: Stamp, body: Body) {
-        let Some(&channel) = self.channels.get(topic) else {
-            return;
-        };
-        if let Some(count) = self.counts.get_mut(usize::from(channel)) {
-            *count += 1;
-        }
+    fn send_body(&mut self, topic: Topic, at: Stamp, body: Body) {
         self.batch.push(Outgoing {
-            channel,
+            topic,
             log_time_ns: u64::try_from(at.as_nanos()).unwrap_or(u64::MAX),
             body,
         });
@@ -418,7 +391,7 @@ impl Recorder {
     pub fn record_samples(&mut self, samples: &[TruthSample]) {
         for sample in samples {
             self.send(
-                topics::SAMPLE,
+                Topic::Sample,
                 Duration::from_secs_f64(sample.sim_seconds),
                 JsonBody::Sample(*sample),
             );
@@ -452,8 +425,8 @@ impl Recorder {
         };
         loop {
             let woke = std::future::poll_fn(|context| wakes.poll(context)).await;
-            self.take_changes(&mut sources, &mut seen, clock.now());
             let now = clock.now();
+            self.take_changes(&mut sources, &mut seen, now);
             for events in wakes.landmarks() {
                 self.record_landmarks(&events, now);
             }
@@ -479,24 +452,15 @@ impl Recorder {
     /// Writing the file failed.
     pub fn finish(mut self) -> Result<MessageCounts, RecordError> {
         self.hand_over();
-        let Self {
-            sender,
-            writer,
-            counts,
-            channels,
-            ..
-        } = self;
+        let Self { sender, writer, .. } = self;
         drop(sender);
-        let counts = channels
-            .iter()
-            .map(|(&topic, &channel)| {
-                let count = counts.get(usize::from(channel)).copied().unwrap_or(0);
-                (topic.to_owned(), count)
-            })
-            .filter(|&(_, count)| count > 0)
-            .collect();
         match writer.join() {
-            Ok(Ok(())) => Ok(counts),
+            Ok(Ok(counts)) => Ok(TOPICS
+                .iter()
+                .zip(counts)
+                .filter(|&(_, count)| count > 0)
+                .map(|(&(topic, _, _), count)| (topic.to_owned(), count))
+                .collect()),
             Ok(Err(error)) => Err(RecordError::Write(error)),
             Err(_) => Err(RecordError::Write("the writer thread panicked".to_owned())),
         }
@@ -514,14 +478,13 @@ impl Recorder {
             && truth.has_changed().unwrap_or(false)
         {
             let truth = *truth.borrow_and_update();
-            self.send(topics::TRUTH, now, JsonBody::Truth(truth));
-            let pose = pose_in_frame(now, "map", &truth.pose);
-            self.send(topics::TRUTH_POSE, now, JsonBody::Pose(pose));
+            // The writer adds its pose on `/pose/truth`.
+            self.send_body(Topic::Truth, now, Body::Truth(truth));
         }
         if sources.commands.has_changed().unwrap_or(false) {
             let command = *sources.commands.borrow_and_update();
             if let Some(command) = command {
-                self.send(topics::COMMAND, now, JsonBody::Command(command));
+                self.send(Topic::Command, now, JsonBody::Command(command));
             }
         }
         if let Some(bias) = sources.bias.as_mut()
@@ -532,7 +495,7 @@ impl Recorder {
                 && seen.bias != Some(bias)
             {
                 seen.bias = Some(bias);
-                self.send(topics::BIAS, now, JsonBody::Bias(bias));
+                self.send(Topic::Bias, now, JsonBody::Bias(bias));
             }
         }
         if sources.symbols.has_changed().unwrap_or(false) {
@@ -542,12 +505,12 @@ impl Recorder {
             {
                 seen.estimate = Some(estimate);
                 let pose = pose_in_frame(now, "map", &estimate);
-                self.send(topics::ESTIMATE_POSE, now, JsonBody::Pose(pose));
+                self.send(Topic::EstimatePose, now, JsonBody::Pose(pose));
             }
             if seen.map_from_odom != Some(symbols.map_from_odom) {
                 seen.map_from_odom = Some(symbols.map_from_odom);
                 let map_from_odom = symbols.map_from_odom;
-                self.send_later(topics::MAP_FROM_ODOM, now, move |out| {
+                self.send_later(Topic::MapFromOdom, now, move |out| {
                     serde_json::to_writer(out, &frame_transform(now, "map", "odom", &map_from_odom))
                 });
             }
@@ -563,7 +526,7 @@ impl Recorder {
                 mode: mode.mode,
                 since: mode.since,
             };
-            self.send_later(topics::MODE, now, move |out| {
+            self.send_later(Topic::Mode, now, move |out| {
                 serde_json::to_writer(out, &message)
             });
             self.send_log(now, text);
@@ -579,7 +542,7 @@ impl Recorder {
                 .map(|(name, period_ms)| format!("{name}={period_ms}"))
                 .collect::<Vec<_>>()
                 .join(",");
-            self.send_later(topics::PERIODS, now, move |out| {
+            self.send_later(Topic::Periods, now, move |out| {
                 serde_json::to_writer(out, &json!({ "periods_ms": periods }))
             });
             self.send_log(now, format!("periods {text}"));
@@ -602,7 +565,7 @@ impl Recorder {
 
     /// A line of the planner's log (`foxglove.Log`).
     fn send_log(&mut self, at: Stamp, text: String) {
-        self.send_later(topics::LOG, at, move |out| {
+        self.send_later(Topic::Log, at, move |out| {
             serde_json::to_writer(out, &log_message(at, &text))
         });
     }
@@ -610,13 +573,13 @@ impl Recorder {
     fn record_landmarks(&mut self, events: &crate::stack::LandmarkEvents, now: Stamp) {
         if let Some(known) = &events.known {
             let known = known.clone();
-            self.send_later(topics::KNOWN_RINGS, now, move |out| {
+            self.send_later(Topic::KnownRings, now, move |out| {
                 serde_json::to_writer(out, &json!({ "rings_m": known }))
             });
         }
         for sighting in &events.sightings {
             let sighting = *sighting;
-            self.send_later(topics::SIGHTINGS, now, move |out| {
+            self.send_later(Topic::Sightings, now, move |out| {
                 let message = json!({
                     "frame_stamp": sighting.frame_stamp,
                     "pixel_count": sighting.pixel_count,
@@ -633,7 +596,7 @@ impl Recorder {
         }
         for correction in &events.corrections {
             let correction = *correction;
-            self.send_later(topics::CORRECTIONS, now, move |out| {
+            self.send_later(Topic::Corrections, now, move |out| {
                 let message = json!({
                     "stamp": correction.stamp,
                     "ring": correction.ring,
@@ -651,56 +614,56 @@ impl Recorder {
     }
 
     fn record_state(&mut self, state: &RobotState, seen: &mut Seen, now: Stamp) {
-        let mut sonar_fired = false;
-        for reading in fresh_readings(&state.sonar, &mut seen.sonar, |reading| reading.stamp) {
-            self.send(topics::SONAR, now, JsonBody::Range(reading));
-            sonar_fired = true;
-        }
-        if sonar_fired {
-            let scan = self.sonar_scan(state, now);
-            self.send(topics::SONAR_SCAN, now, JsonBody::Scan(scan));
+        // The writer keeps the ring's ranges from these readings, and writes the scan
+        // on `/robot/sonar_scan` after the last reading of a change.
+        let mut fresh = fresh_readings(&state.sonar, &mut seen.sonar, |reading| reading.stamp);
+        let mut next = fresh.next();
+        while let Some(reading) = next {
+            next = fresh.next();
+            let then_scan = next.is_none();
+            self.send_body(Topic::Sonar, now, Body::Sonar { reading, then_scan });
         }
         // The IR ring and the bumpers report together: one message per publish.
         let ir: Vec<_> = fresh_readings(&state.ir, &mut seen.ir, |reading| reading.stamp).collect();
         if !ir.is_empty() {
-            self.send(topics::IR, now, JsonBody::Ranges(Readings { readings: ir }));
+            self.send(Topic::Ir, now, JsonBody::Ranges(Readings { readings: ir }));
         }
         let bumpers: Vec<_> =
             fresh_readings(&state.bumpers, &mut seen.bumpers, |reading| reading.stamp).collect();
         if !bumpers.is_empty() {
             let readings = Readings { readings: bumpers };
-            self.send(topics::BUMPER, now, JsonBody::Bumpers(readings));
+            self.send(Topic::Bumper, now, JsonBody::Bumpers(readings));
         }
         if let Some(odometry) = state.odometry
             && seen.odometry != Some(odometry.stamp)
         {
             seen.odometry = Some(odometry.stamp);
-            self.send(topics::ODOMETRY, now, JsonBody::Odometry(odometry));
-            let pose = pose_in_frame(now, "odom", &odometry.pose_in_odom);
-            self.send(topics::ODOMETRY_POSE, now, JsonBody::Pose(pose));
+            // The writer adds its pose on `/pose/odometry`.
+            self.send_body(Topic::Odometry, now, Body::Odometry(odometry));
         }
         if let Some(battery) = state.battery
             && seen.battery != Some(battery.stamp)
         {
             seen.battery = Some(battery.stamp);
-            self.send(topics::BATTERY, now, JsonBody::Battery(battery));
+            self.send(Topic::Battery, now, JsonBody::Battery(battery));
         }
         if let Some(head) = state.head
             && seen.head != Some(head.stamp)
         {
             seen.head = Some(head.stamp);
-            self.send(topics::HEAD, now, JsonBody::Head(head));
+            self.send(Topic::Head, now, JsonBody::Head(head));
         }
         if let Some(frame) = &state.camera
             && seen.camera != Some(frame.stamp)
         {
             seen.camera = Some(frame.stamp);
-            self.send(topics::CAMERA_HEAD, now, JsonBody::Head(frame.head));
+            // The writer writes the frame's head on `/camera/head` first.
             let image = Body::Image {
                 stamp: frame.stamp,
+                head: frame.head,
                 image: std::sync::Arc::clone(&frame.image),
             };
-            self.send_body(topics::CAMERA_IMAGE, now, image);
+            self.send_body(Topic::CameraImage, now, image);
         }
         let links = Links {
             base: LinkHealth {
@@ -718,42 +681,7 @@ impl Recorder {
                 base: state.base_link,
                 head: state.head_link,
             };
-            self.send(topics::LINK, now, JsonBody::Links(links));
-        }
-    }
-
-    /// The ring as a Foxglove laser scan from the body's centre: the transducers sit on a
-    /// ring facing outwards, evenly spaced.
-    fn sonar_scan(&self, state: &RobotState, now: Stamp) -> wire::LaserScan {
-        let transducers = &self.profile.sonar;
-        let ranges: Vec<f64> = state
-            .sonar
-            .iter()
-            .enumerate()
-            .map(|(index, reading)| {
-                let offset_m = transducers
-                    .get(index)
-                    .map_or(0.0, |pose| pose.x_m.hypot(pose.y_m));
-                reading
-                    .and_then(|reading| reading.range_m)
-                    .map_or(0.0, |range_m| range_m + offset_m)
-            })
-            .collect();
-        let start_angle = transducers.first().map_or(0.0, |pose| pose.heading_rad);
-        let end_angle = transducers.last().map_or(0.0, |pose| pose.heading_rad);
-        let end_angle = if end_angle < start_angle {
-            end_angle + std::f64::consts::TAU
-        } else {
-            end_angle
-        };
-        wire::LaserScan {
-            timestamp: foxglove_time(now),
-            frame_id: "base_link",
-            pose: foxglove_pose(&Pose2D::identity()),
-            start_angle,
-            end_angle,
-            ranges,
-            intensities: [],
+            self.send(Topic::Link, now, JsonBody::Links(links));
         }
     }
 
@@ -764,7 +692,7 @@ impl Recorder {
                 at,
                 grid: std::sync::Arc::clone(grid),
             };
-            self.send_body(topics::GRID, at, grid);
+            self.send_body(Topic::Grid, at, grid);
         }
         if let Some(topo) = &snapshot.topo {
             let graph = topo.graph();
@@ -787,7 +715,7 @@ impl Recorder {
                     .map(|waypoint| [waypoint.x_m, waypoint.y_m])
                     .collect(),
             };
-            self.send_later(topics::TOPO, at, move |out| {
+            self.send_later(Topic::Topo, at, move |out| {
                 serde_json::to_writer(out, &message)
             });
         }

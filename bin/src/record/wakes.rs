@@ -6,14 +6,15 @@
 //! run's own thread. A `select!` over fresh `changed()` futures registered and dropped a
 //! waiter on each of ten channels per wake, under each channel's lock. Here every wait
 //! lives across wakes, on a clone of its channel's receiver, with a waker of its own that
-//! marks it: a wake polls only the waits that fired. The recorder's own receivers still
-//! tell what changed.
+//! sets the wait's bit in one word the task shares: a wake reads that word once and
+//! polls only the waits that fired. The recorder's own receivers still tell what changed.
 
+use atomic_waker::AtomicWaker;
 use mage_robot::RobotState;
 use std::future::Future;
 use std::pin::Pin;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU32, Ordering};
 use std::task::{Context, Poll, Wake, Waker};
 use tokio::sync::{mpsc, watch};
 use tokio_util::sync::{CancellationToken, ReusableBoxFuture};
@@ -43,21 +44,30 @@ pub(super) struct Wakes {
 impl Wakes {
     /// The waits on `state` and `others` (clones of the recorder's receivers), on the
     /// landmark events (which the waits take over), and on `shutdown`.
+    ///
+    /// # Panics
+    /// With more than 29 `others`: each wait has a bit of one `u32`.
     pub fn new(
         shutdown: &CancellationToken,
         state: &watch::Receiver<RobotState>,
         others: Vec<Box<dyn PollChange>>,
         landmarks: Option<mpsc::Receiver<LandmarkEvents>>,
     ) -> Self {
-        let task = Arc::new(TaskWaker::default());
+        assert!(others.len() + 3 <= 32, "too many waits for one word");
+        let task = Arc::new(TaskWaker {
+            waker: AtomicWaker::new(),
+            // Every wait is polled once first, which registers it.
+            fired: AtomicU32::new(u32::MAX),
+        });
         Self {
-            shutdown: Flagged::new(&task, Box::pin(shutdown.clone().cancelled_owned())),
-            state: Flagged::new(&task, ChangeWait::new(state.clone())),
+            shutdown: Flagged::new(&task, 0, Box::pin(shutdown.clone().cancelled_owned())),
+            state: Flagged::new(&task, 1, ChangeWait::new(state.clone())),
+            landmarks: landmarks.map(|receiver| Flagged::new(&task, 2, receiver)),
             others: others
                 .into_iter()
-                .map(|wait| Flagged::new(&task, wait))
+                .zip(3..)
+                .map(|(wait, bit)| Flagged::new(&task, bit, wait))
                 .collect(),
-            landmarks: landmarks.map(|receiver| Flagged::new(&task, receiver)),
             landmark_events: Vec::new(),
             task,
         }
@@ -65,29 +75,33 @@ impl Wakes {
 
     /// Ready when anything happened since the last wake.
     pub fn poll(&mut self, context: &mut Context<'_>) -> Poll<Woke> {
-        self.task.register(context.waker());
-        if let Some(mut shutdown) = self.shutdown.fired()
-            && shutdown.poll(|future, context| future.as_mut().poll(context)) == Poll::Ready(())
+        self.task.waker.register(context.waker());
+        let fired = self.task.fired.swap(0, Ordering::AcqRel);
+        if self.shutdown.fired_in(fired)
+            && self
+                .shutdown
+                .poll(|future, context| future.as_mut().poll(context))
+                == Poll::Ready(())
         {
             return Poll::Ready(Woke::Shutdown);
         }
         let mut changed = false;
-        if let Some(mut state) = self.state.fired() {
-            match state.poll(|wait, context| wait.poll_change(context)) {
+        if self.state.fired_in(fired) {
+            match self.state.poll(|wait, context| wait.poll_change(context)) {
                 Poll::Ready(Change::Closed) => return Poll::Ready(Woke::Shutdown),
                 Poll::Ready(Change::New) => changed = true,
                 Poll::Pending => {}
             }
         }
         for wait in &mut self.others {
-            if let Some(mut wait) = wait.fired() {
+            if wait.fired_in(fired) {
                 changed |= wait.poll(|wait, context| wait.poll_change(context))
                     == Poll::Ready(Change::New);
             }
         }
         let mut closed = false;
         if let Some(landmarks) = &mut self.landmarks
-            && let Some(mut landmarks) = landmarks.fired()
+            && landmarks.fired_in(fired)
         {
             let events = &mut self.landmark_events;
             let _ = landmarks.poll(|receiver, context| {
@@ -125,34 +139,16 @@ impl Wakes {
     }
 }
 
-/// The recorder's task waker, shared by every wait's own waker.
-#[derive(Default)]
+/// The recorder's task waker, and which waits fired since the task last looked (one
+/// bit each), shared by every wait's own waker.
 struct TaskWaker {
-    waker: Mutex<Option<Waker>>,
+    waker: AtomicWaker,
+    fired: AtomicU32,
 }
 
-impl TaskWaker {
-    fn register(&self, waker: &Waker) {
-        if let Ok(mut slot) = self.waker.lock()
-            && !slot
-                .as_ref()
-                .is_some_and(|current| current.will_wake(waker))
-        {
-            *slot = Some(waker.clone());
-        }
-    }
-
-    fn wake(&self) {
-        let waker = self.waker.lock().ok().and_then(|slot| slot.clone());
-        if let Some(waker) = waker {
-            waker.wake();
-        }
-    }
-}
-
-/// A wait's own waker: it marks the wait, then wakes the task.
+/// A wait's own waker: it sets the wait's bit, then wakes the task.
 struct WaitFlag {
-    woken: AtomicBool,
+    bit: u32,
     task: Arc<TaskWaker>,
 }
 
@@ -162,50 +158,40 @@ impl Wake for WaitFlag {
     }
 
     fn wake_by_ref(self: &Arc<Self>) {
-        self.woken.store(true, Ordering::Release);
-        self.task.wake();
+        self.task.fired.fetch_or(self.bit, Ordering::AcqRel);
+        self.task.waker.wake();
     }
 }
 
-/// A wait with its flag and its waker.
+/// A wait with its bit and its waker.
 struct Flagged<T> {
-    flag: Arc<WaitFlag>,
+    bit: u32,
     waker: Waker,
     inner: T,
 }
 
 impl<T> Flagged<T> {
-    fn new(task: &Arc<TaskWaker>, inner: T) -> Self {
-        let flag = Arc::new(WaitFlag {
-            // Every wait is polled once first, which registers it.
-            woken: AtomicBool::new(true),
-            task: Arc::clone(task),
-        });
+    fn new(task: &Arc<TaskWaker>, index: u32, inner: T) -> Self {
+        let bit = 1 << index;
         Self {
-            waker: Waker::from(Arc::clone(&flag)),
-            flag,
+            waker: Waker::from(Arc::new(WaitFlag {
+                bit,
+                task: Arc::clone(task),
+            })),
+            bit,
             inner,
         }
     }
 
-    /// The wait, if its waker fired since it was last polled.
-    fn fired(&mut self) -> Option<FiredWait<'_, T>> {
-        self.flag
-            .woken
-            .swap(false, Ordering::AcqRel)
-            .then_some(FiredWait { wait: self })
+    /// Whether the wait's waker fired, in the word of `fired` bits.
+    fn fired_in(&self, fired: u32) -> bool {
+        fired & self.bit != 0
     }
-}
 
-struct FiredWait<'a, T> {
-    wait: &'a mut Flagged<T>,
-}
-
-impl<T> FiredWait<'_, T> {
     /// Polls the wait with its own waker.
     fn poll<R>(&mut self, poll: impl FnOnce(&mut T, &mut Context<'_>) -> Poll<R>) -> Poll<R> {
-        let mut context = Context::from_waker(&self.wait.waker);
-        poll(&mut self.wait.inner, &mut context)
+        let mut context = Context::from_waker(&self.waker);
+        poll(&mut self.inner, &mut context)
     }
 }
 

@@ -9,19 +9,18 @@
 //! carry their bytes as base64: a third larger, and slower to write than everything else
 //! in a run together.
 
-use super::{Links, Readings, TruthSample};
+use super::{Links, Readings, TOPICS, Topic, TruthSample};
 use foxglove::Encode as _;
 use foxglove::messages as fox;
 use image::RgbImage;
 use mage_grid::EvidenceGrid;
 use mage_robot::{
     Battery, BumperReading, HeadState, MotionCommand, MotorBias, Odometry, Pose2D, RangeReading,
-    Stamp,
+    RobotProfile, Stamp,
 };
 use mage_sim::GroundTruth;
 use serde::Serialize;
-use std::collections::BTreeMap;
-use std::io::BufWriter;
+use std::io::{BufWriter, Seek, Write};
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::mpsc;
@@ -31,19 +30,36 @@ const FLUSH_PERIOD: Duration = Duration::from_millis(500);
 
 /// One message for the writer thread.
 pub(super) struct Outgoing {
-    pub channel: u16,
+    pub topic: Topic,
     pub log_time_ns: u64,
     pub body: Body,
 }
 
-/// A message as the run made it, not yet encoded.
+/// A message as the run made it, not yet encoded. The run's thread sends only what it
+/// read; what follows from it (a reading's pose, the sonar scan, the camera's head) the
+/// writer derives and writes next to it, in the order the recording always had.
 pub(super) enum Body {
     /// The messages that come every tick, serialized by the writer.
     Json(JsonBody),
     /// A rare message whose JSON the writer builds, from values the closure owns.
     Later(WriteJson),
-    /// A camera frame: `foxglove.RawImage`, `rgb8`, stamped when it was taken.
-    Image { stamp: Stamp, image: Arc<RgbImage> },
+    /// One sonar reading; with `then_scan`, the last of its change, after which the
+    /// writer writes the ring as a `foxglove.LaserScan`.
+    Sonar {
+        reading: RangeReading,
+        then_scan: bool,
+    },
+    /// Odometry, followed by its pose in `odom` on `/pose/odometry`.
+    Odometry(Odometry),
+    /// The simulator's truth, followed by its pose in `map` on `/pose/truth`.
+    Truth(GroundTruth),
+    /// A camera frame: its head on `/camera/head`, then the frame as a
+    /// `foxglove.RawImage`, `rgb8`, stamped when it was taken.
+    Image {
+        stamp: Stamp,
+        head: HeadState,
+        image: Arc<RgbImage>,
+    },
     /// The evidence grid: `foxglove.Grid`, one `INT8` field of log-odds in the grid's
     /// own units (see `mage_grid`).
     Grid { at: Stamp, grid: Arc<EvidenceGrid> },
@@ -56,15 +72,11 @@ pub(super) type WriteJson = Box<dyn FnOnce(&mut Vec<u8>) -> serde_json::Result<(
 #[derive(Serialize)]
 #[serde(untagged)]
 pub(super) enum JsonBody {
-    Range(RangeReading),
-    Scan(LaserScan),
     Ranges(Readings<RangeReading>),
     Bumpers(Readings<BumperReading>),
-    Odometry(Odometry),
     Battery(Battery),
     Head(HeadState),
     Links(Links),
-    Truth(GroundTruth),
     Pose(PoseInFrame),
     Command(MotionCommand),
     Bias(MotorBias),
@@ -128,6 +140,15 @@ struct Encoder {
 }
 
 impl Encoder {
+    /// The JSON of `value`.
+    fn json(&mut self, value: &impl Serialize) -> Result<&[u8], String> {
+        self.buffer.clear();
+        serde_json::to_writer(&mut self.buffer, value).map_err(|error| json_error(&error))?;
+        Ok(&self.buffer)
+    }
+
+    /// The bytes of a message that stands alone: JSON, or the camera's or the grid's
+    /// protobuf. The writer takes the kinds it derives messages from apart first.
     fn encode(&mut self, body: Body) -> Result<&[u8], String> {
         self.buffer.clear();
         let out = &mut self.buffer;
@@ -136,7 +157,16 @@ impl Encoder {
                 serde_json::to_writer(&mut *out, &json).map_err(|error| json_error(&error))?;
             }
             Body::Later(write) => write(out).map_err(|error| json_error(&error))?,
-            Body::Image { stamp, image } => {
+            Body::Sonar { reading, .. } => {
+                serde_json::to_writer(&mut *out, &reading).map_err(|error| json_error(&error))?;
+            }
+            Body::Odometry(odometry) => {
+                serde_json::to_writer(&mut *out, &odometry).map_err(|error| json_error(&error))?;
+            }
+            Body::Truth(truth) => {
+                serde_json::to_writer(&mut *out, &truth).map_err(|error| json_error(&error))?;
+            }
+            Body::Image { stamp, image, .. } => {
                 let (width, height) = image.dimensions();
                 fox::RawImage {
                     timestamp: protobuf_time(stamp),
@@ -213,35 +243,198 @@ fn protobuf_pose(pose: &Pose2D) -> fox::Pose {
     }
 }
 
+/// Where the sonar ring's transducers sit, for the scan the writer derives from the
+/// readings: each range is measured from the transducer, the scan from the body's centre.
+pub(super) struct ScanLayout {
+    offsets_m: Vec<f64>,
+    start_angle: f64,
+    end_angle: f64,
+}
+
+impl ScanLayout {
+    /// The ring of `profile`: evenly spaced transducers facing outwards.
+    pub fn of(profile: &RobotProfile) -> Self {
+        let transducers = &profile.sonar;
+        let start_angle = transducers.first().map_or(0.0, |pose| pose.heading_rad);
+        let end_angle = transducers.last().map_or(0.0, |pose| pose.heading_rad);
+        let end_angle = if end_angle < start_angle {
+            end_angle + std::f64::consts::TAU
+        } else {
+            end_angle
+        };
+        Self {
+            offsets_m: transducers
+                .iter()
+                .map(|pose| pose.x_m.hypot(pose.y_m))
+                .collect(),
+            start_angle,
+            end_angle,
+        }
+    }
+}
+
+/// The MCAP writer with what the writer thread keeps between messages: the channel of
+/// each [`Topic`], sequence numbers and counts, the encoder's buffer, and the sonar
+/// ring's latest ranges.
+pub(super) struct WireWriter<W: Write + Seek> {
+    sink: Sink<W>,
+    encoder: Encoder,
+    layout: ScanLayout,
+    /// The latest range of each transducer (none: not fired yet, or no echo).
+    ring: Vec<Option<f64>>,
+}
+
+impl<W: Write + Seek> WireWriter<W> {
+    /// `channels` holds the MCAP channel of each [`Topic`], in [`TOPICS`] order.
+    pub fn new(mcap: mcap::Writer<W>, channels: Vec<u16>, layout: ScanLayout) -> Self {
+        Self {
+            sink: Sink {
+                mcap,
+                channels,
+                sequences: vec![0; TOPICS.len()],
+                counts: vec![0; TOPICS.len()],
+            },
+            encoder: Encoder::default(),
+            ring: vec![None; layout.offsets_m.len()],
+            layout,
+        }
+    }
+
+    fn write(&mut self, message: Outgoing) -> Result<(), String> {
+        let Outgoing {
+            topic,
+            log_time_ns,
+            body,
+        } = message;
+        let at = Duration::from_nanos(log_time_ns);
+        match body {
+            Body::Sonar { reading, then_scan } => {
+                if self.ring.len() <= reading.index {
+                    self.ring.resize(reading.index + 1, None);
+                }
+                self.ring[reading.index] = reading.range_m;
+                let bytes = self.encoder.json(&reading);
+                self.sink.put(topic, log_time_ns, bytes)?;
+                if then_scan {
+                    let scan = self.scan(at);
+                    let bytes = self.encoder.json(&scan);
+                    self.sink.put(Topic::SonarScan, log_time_ns, bytes)?;
+                }
+            }
+            Body::Odometry(odometry) => {
+                let bytes = self.encoder.json(&odometry);
+                self.sink.put(topic, log_time_ns, bytes)?;
+                let pose = pose_in_frame(at, "odom", &odometry.pose_in_odom);
+                let bytes = self.encoder.json(&pose);
+                self.sink.put(Topic::OdometryPose, log_time_ns, bytes)?;
+            }
+            Body::Truth(truth) => {
+                let bytes = self.encoder.json(&truth);
+                self.sink.put(topic, log_time_ns, bytes)?;
+                let pose = pose_in_frame(at, "map", &truth.pose);
+                let bytes = self.encoder.json(&pose);
+                self.sink.put(Topic::TruthPose, log_time_ns, bytes)?;
+            }
+            Body::Image { head, .. } => {
+                let bytes = self.encoder.json(&head);
+                self.sink.put(Topic::CameraHead, log_time_ns, bytes)?;
+                let bytes = self.encoder.encode(body);
+                self.sink.put(topic, log_time_ns, bytes)?;
+            }
+            body => {
+                let bytes = self.encoder.encode(body);
+                self.sink.put(topic, log_time_ns, bytes)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The ring as a Foxglove laser scan from the body's centre.
+    fn scan(&self, at: Stamp) -> LaserScan {
+        let offsets = self
+            .layout
+            .offsets_m
+            .iter()
+            .copied()
+            .chain(std::iter::repeat(0.0));
+        LaserScan {
+            timestamp: foxglove_time(at),
+            frame_id: "base_link",
+            pose: foxglove_pose(&Pose2D::identity()),
+            start_angle: self.layout.start_angle,
+            end_angle: self.layout.end_angle,
+            ranges: self
+                .ring
+                .iter()
+                .zip(offsets)
+                .map(|(range_m, offset_m)| range_m.map_or(0.0, |range_m| range_m + offset_m))
+                .collect(),
+            intensities: [],
+        }
+    }
+}
+
+/// The MCAP file with the channel, the last sequence number and the count of messages
+/// of each [`Topic`].
+struct Sink<W: Write + Seek> {
+    mcap: mcap::Writer<W>,
+    channels: Vec<u16>,
+    sequences: Vec<u32>,
+    counts: Vec<u64>,
+}
+
+impl<W: Write + Seek> Sink<W> {
+    /// Writes one message's `bytes` on `topic`'s channel. A message the encoder refused
+    /// costs that message, not the recording.
+    fn put(
+        &mut self,
+        topic: Topic,
+        log_time_ns: u64,
+        bytes: Result<&[u8], String>,
+    ) -> Result<(), String> {
+        let data = match bytes {
+            Ok(data) => data,
+            Err(error) => {
+                tracing::warn!(topic = topic.name(), "mcap: {error}");
+                return Ok(());
+            }
+        };
+        let index = topic as usize;
+        let (Some(&channel_id), Some(sequence), Some(count)) = (
+            self.channels.get(index),
+            self.sequences.get_mut(index),
+            self.counts.get_mut(index),
+        ) else {
+            return Ok(());
+        };
+        *sequence += 1;
+        *count += 1;
+        let header = mcap::records::MessageHeader {
+            channel_id,
+            sequence: *sequence,
+            log_time: log_time_ns,
+            publish_time: log_time_ns,
+        };
+        self.mcap
+            .write_to_known_channel(&header, data)
+            .map_err(|error| error.to_string())
+    }
+}
+
 /// The writer thread's loop, on a small runtime of its own (wall time, and a signal
 /// driver the run's runtime may lack): batches in, each message encoded and written, a
 /// chunk closed at least every [`FLUSH_PERIOD`], the summary written when the channel
-/// closes. Emptied batches go back through `spare`, so that their memory is reused.
+/// closes, and the count of messages by [`Topic`] returned. Emptied batches go back
+/// through `spare`, so that their memory is reused.
 pub(super) async fn write_loop(
-    mut writer: mcap::Writer<BufWriter<std::fs::File>>,
+    mut wire: WireWriter<BufWriter<std::fs::File>>,
     mut receiver: mpsc::UnboundedReceiver<Batch>,
     spare: mpsc::Sender<Batch>,
     exit_on_interrupt: bool,
-) -> Result<(), String> {
-    let mut sequences: BTreeMap<u16, u32> = BTreeMap::new();
-    let mut encoder = Encoder::default();
-    let mut write = |writer: &mut mcap::Writer<_>, mut batch: Batch| -> Result<(), String> {
+) -> Result<Vec<u64>, String> {
+    let write = |wire: &mut WireWriter<_>, mut batch: Batch| -> Result<(), String> {
         for message in batch.drain(..) {
-            let sequence = sequences.entry(message.channel).or_insert(0);
-            *sequence += 1;
-            let header = mcap::records::MessageHeader {
-                channel_id: message.channel,
-                sequence: *sequence,
-                log_time: message.log_time_ns,
-                publish_time: message.log_time_ns,
-            };
-            match encoder.encode(message.body) {
-                Ok(data) => writer
-                    .write_to_known_channel(&header, data)
-                    .map_err(|error| error.to_string())?,
-                // One message the encoder refuses costs that message, not the recording.
-                Err(error) => tracing::warn!(channel = message.channel, "mcap: {error}"),
-            }
+            wire.write(message)?;
         }
         // With enough spares waiting (or the recorder gone), the batch is dropped.
         let _ = spare.try_send(batch);
@@ -263,9 +456,9 @@ pub(super) async fn write_loop(
             () = &mut interrupt => {
                 // Take what the run already handed over, then close the file.
                 while let Ok(batch) = receiver.try_recv() {
-                    write(&mut writer, batch)?;
+                    write(&mut wire, batch)?;
                 }
-                let code = match writer.finish() {
+                let code = match wire.sink.mcap.finish() {
                     Ok(_) => 130,
                     Err(error) => {
                         eprintln!("error: --mcap: finishing the recording failed: {error}");
@@ -277,21 +470,21 @@ pub(super) async fn write_loop(
             }
             _ = flush.tick() => {
                 if unflushed {
-                    writer.flush().map_err(|error| error.to_string())?;
+                    wire.sink.mcap.flush().map_err(|error| error.to_string())?;
                     unflushed = false;
                 }
             }
             batch = receiver.recv() => match batch {
                 Some(batch) => {
-                    write(&mut writer, batch)?;
+                    write(&mut wire, batch)?;
                     unflushed = true;
                 }
                 None => break,
             },
         }
     }
-    writer.finish().map_err(|error| error.to_string())?;
-    Ok(())
+    wire.sink.mcap.finish().map_err(|error| error.to_string())?;
+    Ok(wire.sink.counts)
 }
 
 /// Foxglove's `Time`, `Vector3`, `Quaternion`, `Pose`, `PoseInFrame` and `LaserScan` in
@@ -386,6 +579,7 @@ mod tests {
         let bytes = encoder
             .encode(Body::Image {
                 stamp: Duration::from_millis(1500),
+                head: head_at(Duration::from_millis(1500)),
                 image: Arc::new(image),
             })
             .expect("encoded")
@@ -396,6 +590,158 @@ mod tests {
         assert_eq!(message.data.as_ref(), pixels.as_slice());
         let stamp = message.timestamp.expect("stamped");
         assert_eq!((stamp.sec(), stamp.nsec()), (1, 500_000_000));
+    }
+
+    fn head_at(stamp: Stamp) -> HeadState {
+        HeadState {
+            pan_rad: 0.25,
+            tilt_rad: -0.4,
+            zoom_ratio: 1.0,
+            horizontal_fov_rad: 0.8,
+            vertical_fov_rad: 0.6,
+            moving: false,
+            stamp,
+        }
+    }
+
+    #[test]
+    fn the_writer_derives_the_scan_the_poses_and_the_head_next_to_their_readings() {
+        let profile = RobotProfile::magellan_pro();
+        let layout = ScanLayout::of(&profile);
+        let offset_m = |index: usize| profile.sonar[index].x_m.hypot(profile.sonar[index].y_m);
+        let mut mcap = mcap::WriteOptions::new()
+            .create(std::io::Cursor::new(Vec::new()))
+            .expect("a writer");
+        let channels = TOPICS
+            .iter()
+            .map(|&(topic, _, encoding)| {
+                mcap.add_channel(
+                    0,
+                    topic,
+                    encoding.message_encoding(),
+                    &std::collections::BTreeMap::new(),
+                )
+            })
+            .collect::<Result<Vec<_>, _>>()
+            .expect("channels");
+        let mut wire = WireWriter::new(mcap, channels, layout);
+        let at = Duration::from_millis(250);
+        let reading = |index, range_m| RangeReading {
+            index,
+            range_m,
+            stamp: at,
+        };
+        let sent = [
+            (
+                Topic::Sonar,
+                Body::Sonar {
+                    reading: reading(0, Some(1.5)),
+                    then_scan: false,
+                },
+            ),
+            (
+                Topic::Sonar,
+                Body::Sonar {
+                    reading: reading(2, None),
+                    then_scan: true,
+                },
+            ),
+            (
+                Topic::Sonar,
+                Body::Sonar {
+                    reading: reading(2, Some(0.5)),
+                    then_scan: true,
+                },
+            ),
+            (
+                Topic::Odometry,
+                Body::Odometry(Odometry {
+                    pose_in_odom: Pose2D::new(1.0, 2.0, 0.5),
+                    velocity: mage_robot::Velocity2D::default(),
+                    distance_travelled_m: 3.0,
+                    stamp: at,
+                }),
+            ),
+            (
+                Topic::Truth,
+                Body::Truth(GroundTruth {
+                    pose: Pose2D::new(4.0, 5.0, -0.5),
+                    ..GroundTruth::default()
+                }),
+            ),
+            (
+                Topic::CameraImage,
+                Body::Image {
+                    stamp: at,
+                    head: head_at(at),
+                    image: Arc::new(RgbImage::new(2, 2)),
+                },
+            ),
+        ];
+        for (topic, body) in sent {
+            wire.write(Outgoing {
+                topic,
+                log_time_ns: 250_000_000,
+                body,
+            })
+            .expect("written");
+        }
+        assert_eq!(wire.sink.counts[Topic::SonarScan as usize], 2);
+        wire.sink.mcap.finish().expect("finished");
+        let WireWriter { sink, .. } = wire;
+        let bytes = sink.mcap.into_inner().into_inner();
+        let messages: Vec<(String, Vec<u8>)> = mcap::MessageStream::new(&bytes)
+            .expect("a recording")
+            .map(|message| {
+                let message = message.expect("a message");
+                (message.channel.topic.clone(), message.data.into_owned())
+            })
+            .collect();
+        let topics: Vec<&str> = messages.iter().map(|(topic, _)| topic.as_str()).collect();
+        assert_eq!(
+            topics,
+            [
+                "/robot/sonar",
+                "/robot/sonar",
+                "/robot/sonar_scan",
+                "/robot/sonar",
+                "/robot/sonar_scan",
+                "/robot/odometry",
+                "/pose/odometry",
+                "/sim/truth",
+                "/pose/truth",
+                "/camera/head",
+                "/camera/image",
+            ]
+        );
+        let json = |index: usize| -> serde_json::Value {
+            serde_json::from_slice(&messages[index].1).expect("JSON")
+        };
+        let ranges = |index: usize| -> Vec<f64> {
+            json(index)["ranges"]
+                .as_array()
+                .expect("ranges")
+                .iter()
+                .map(|range| range.as_f64().expect("a number"))
+                .collect()
+        };
+        // A transducer with no echo (or none yet) is 0; the others from the body's centre.
+        let first = ranges(2);
+        assert_eq!(first.len(), profile.sonar.len());
+        assert!((first[0] - (1.5 + offset_m(0))).abs() < 1e-12);
+        assert_eq!((first[1], first[2]), (0.0, 0.0));
+        let second = ranges(4);
+        assert!(
+            (second[0] - first[0]).abs() < 1e-12,
+            "the ring keeps its ranges"
+        );
+        assert!((second[2] - (0.5 + offset_m(2))).abs() < 1e-12);
+        assert_eq!(json(4)["timestamp"]["nsec"], 250_000_000);
+        assert_eq!(json(6)["frame_id"], "odom");
+        assert_eq!(json(6)["pose"]["position"]["y"], 2.0);
+        assert_eq!(json(8)["frame_id"], "map");
+        assert_eq!(json(8)["pose"]["position"]["x"], 4.0);
+        assert_eq!(json(9)["pan_rad"], 0.25);
     }
 
     #[test]

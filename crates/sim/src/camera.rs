@@ -502,7 +502,56 @@ impl CameraRenderer {
         rings: &[PlacedRing],
         frame_index: u64,
     ) -> (RgbImage, FrameContents) {
-        render_with(self, world, pose, rings, frame_index)
+        render_with(self, world, pose, rings, frame_index, Vec::new())
+    }
+
+    /// [`CameraRenderer::render`] into the pixels of a frame no one holds any more,
+    /// which it overwrites: a driver recycles its frames rather than allocating one each
+    /// time (see [`FramePool`]).
+    #[must_use]
+    pub fn render_into(
+        &self,
+        world: &World,
+        pose: &CameraPose,
+        rings: &[PlacedRing],
+        frame_index: u64,
+        recycled: RgbImage,
+    ) -> (RgbImage, FrameContents) {
+        render_with(self, world, pose, rings, frame_index, recycled.into_raw())
+    }
+}
+
+/// The frames a camera driver has published, to render the next one into the pixels of
+/// a frame every reader has let go of. Readers hold frames for a while (the recorder
+/// until its writer has written them), and a fresh frame each time would cost the
+/// driver's thread an allocation, zeroing and cold memory per frame.
+#[derive(Debug, Default)]
+pub struct FramePool {
+    published: std::collections::VecDeque<Arc<RgbImage>>,
+}
+
+impl FramePool {
+    /// Frames held for reuse at most; beyond, the oldest is left to its readers.
+    const MOST_FRAMES: usize = 64;
+
+    /// A frame no reader holds any more, if there is one: its pixels are stale.
+    pub fn take_free(&mut self) -> Option<RgbImage> {
+        let index = self
+            .published
+            .iter()
+            .position(|frame| Arc::strong_count(frame) == 1 && Arc::weak_count(frame) == 0)?;
+        let frame = self.published.remove(index)?;
+        Arc::try_unwrap(frame).ok()
+    }
+
+    /// Publishes `image`: the returned `Arc` goes to the readers, the pool keeps a clone.
+    pub fn publish(&mut self, image: RgbImage) -> Arc<RgbImage> {
+        let frame = Arc::new(image);
+        if self.published.len() >= Self::MOST_FRAMES {
+            self.published.pop_front();
+        }
+        self.published.push_back(Arc::clone(&frame));
+        frame
     }
 }
 
@@ -512,6 +561,7 @@ fn render_with(
     pose: &CameraPose,
     rings: &[PlacedRing],
     frame_index: u64,
+    mut pixels: Vec<u8>,
 ) -> (RgbImage, FrameContents) {
     let config = &renderer.config;
     let view = View::new(config, pose);
@@ -621,7 +671,8 @@ fn render_with(
     let any_floor_from = floor_from_row.iter().copied().min().unwrap_or(0);
 
     let row_bytes = width * 3;
-    let mut pixels = vec![0u8; row_bytes * height];
+    // Every row is written in full below, so recycled pixels need no clearing.
+    pixels.resize(row_bytes * height, 0);
     let noise_span = (renderer.noise.len() - row_bytes) as u64;
     for (row, line) in pixels.chunks_exact_mut(row_bytes).enumerate() {
         if row < any_floor_from {
@@ -1043,6 +1094,7 @@ impl HeadDriver for SimHead {
         let mut last_command: Option<HeadCommand> = None;
         let mut last_advance = link.clock.now();
         let mut frame_index = 0u64;
+        let mut frames = FramePool::default();
         link.state.send_modify(|state| {
             state.head = Some(head_state(&config, &head, last_advance));
             state.head_link = LinkHealth {
@@ -1114,11 +1166,16 @@ impl HeadDriver for SimHead {
                         tilt_rad: head.tilt_rad,
                         zoom_ratio: head.zoom_ratio(&config),
                     };
-                    let (image, _) = renderer.render(&self.world, &pose, &rings, frame_index);
+                    let (image, _) = match frames.take_free() {
+                        Some(free) => {
+                            renderer.render_into(&self.world, &pose, &rings, frame_index, free)
+                        }
+                        None => renderer.render(&self.world, &pose, &rings, frame_index),
+                    };
                     frame_index += 1;
                     let state_now = head_state(&config, &head, now);
                     let frame = CameraFrame {
-                        image: Arc::new(image),
+                        image: frames.publish(image),
                         head: state_now,
                         stamp: now,
                     };
@@ -1142,6 +1199,54 @@ mod tests {
     use super::*;
     use mage_robot::{RobotState, RunClock};
     use tokio_util::sync::CancellationToken;
+
+    #[test]
+    fn a_frame_rendered_into_stale_pixels_equals_a_fresh_one() {
+        let world = World::builtin("hicks").expect("built in");
+        let renderer = CameraRenderer::new(CameraConfig::default());
+        let pose = |x_m: f64, pan_rad: f64| CameraPose {
+            robot: Pose2D::new(x_m, 4.45, 0.0),
+            pan_rad,
+            tilt_rad: -0.4,
+            zoom_ratio: 1.0,
+        };
+        let ring = PlacedRing {
+            x_m: 6.5,
+            y_m: 4.45,
+            dropped_at: Duration::ZERO,
+            estimated_in_map: None,
+        };
+        let (first, _) = renderer.render(&world, &pose(5.0, 0.0), &[ring], 0);
+        let (fresh, contents) = renderer.render(&world, &pose(3.0, 0.5), &[], 1);
+        let (recycled, recycled_contents) =
+            renderer.render_into(&world, &pose(3.0, 0.5), &[], 1, first);
+        assert_eq!(recycled, fresh);
+        assert_eq!(recycled_contents, contents);
+        let (width, height) = fresh.dimensions();
+        let garbage = RgbImage::from_pixel(width, height, image::Rgb([0xAB, 0x00, 0xFF]));
+        let (from_garbage, _) = renderer.render_into(&world, &pose(3.0, 0.5), &[], 1, garbage);
+        assert_eq!(from_garbage, fresh);
+    }
+
+    #[test]
+    fn the_pool_reuses_a_frame_only_once_no_reader_holds_it() {
+        let mut pool = FramePool::default();
+        let reader = pool.publish(RgbImage::new(4, 3));
+        assert!(pool.take_free().is_none(), "a reader still holds the frame");
+        drop(reader);
+        let free = pool.take_free().expect("the frame is free again");
+        assert_eq!(free.dimensions(), (4, 3));
+        assert!(
+            pool.take_free().is_none(),
+            "the pool gave its one frame away"
+        );
+        let readers: Vec<_> = (0..FramePool::MOST_FRAMES + 5)
+            .map(|_| pool.publish(RgbImage::new(1, 1)))
+            .collect();
+        assert_eq!(pool.published.len(), FramePool::MOST_FRAMES);
+        drop(readers);
+        assert!(pool.take_free().is_some());
+    }
 
     #[tokio::test(start_paused = true)]
     async fn the_head_moves_at_its_speed_renders_frames_and_lays_rings_at_the_truth() {
