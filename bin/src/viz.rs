@@ -351,6 +351,7 @@ impl Viz {
         let mut next_camera = Duration::ZERO;
         let mut next_pose = Duration::ZERO;
         let mut columns = Columns::new(self.profile.sonar.len());
+        let mut grid_view = GridView::default();
         let mut bumpers_pressed: Option<Vec<[f32; 3]>> = None;
         let mut last_sighting: Option<mage_landmark::SightingRecord> = None;
         if let Some(rings) = sources.rings.as_mut() {
@@ -370,7 +371,9 @@ impl Viz {
             }
             let now = clock.now();
             self.stream.set_duration_secs(TIMELINE, now.as_secs_f64());
-            let snapshot = sources.state.borrow_and_update().clone();
+            // Read in place: no await until the next change, and a copy of the state
+            // per change would cost the run more than the view.
+            let snapshot = sources.state.borrow_and_update();
             let truth_now = *sources.truth.borrow();
             let map_from_odom = sources.symbols.borrow().map_from_odom;
             let (odometry_in_map, estimate) =
@@ -416,7 +419,7 @@ impl Viz {
             {
                 let maps = maps.borrow_and_update().clone();
                 if let Some(maps) = maps {
-                    self.log_maps(&maps);
+                    self.log_maps(&maps, &mut grid_view);
                 }
             }
             self.gather_sonar(
@@ -610,26 +613,11 @@ impl Viz {
         );
     }
 
-    fn log_maps(&self, maps: &MapSnapshot) {
+    fn log_maps(&self, maps: &MapSnapshot, grid_view: &mut GridView) {
         if let Some(grid) = &maps.grid {
             let geometry = grid.geometry();
-            let scale = mage_grid::LOG_ODDS_UNITS_PER_NAT;
-            // ROS occupancy values, by table: a cell holds one of 256 log-odds.
-            let mut ros_value = [0u8; 256];
-            for (slot, units) in ros_value.iter_mut().zip(i8::MIN..=i8::MAX) {
-                *slot = if units == 0 {
-                    255
-                } else {
-                    let probability = 1.0 / (1.0 + (-f64::from(units) / scale).exp());
-                    (probability * 100.0).round() as u8
-                };
-            }
             // Row 0 of the grid is its bottom row, as GridMap wants.
-            let cells: Vec<u8> = grid
-                .log_odds_units()
-                .iter()
-                .map(|&units| ros_value[(i16::from(units) - i16::from(i8::MIN)) as usize])
-                .collect();
+            let cells = grid_view.ros_values(grid.log_odds_units()).to_vec();
             let map = rerun::GridMap::new(
                 cells,
                 rerun::components::ImageFormat::from_color_model(
@@ -968,6 +956,62 @@ pub fn blank_floor() -> Result<World, mage_sim::WorldError> {
     )
 }
 
+/// The grid as ROS occupancy values (0 to 100, 255 unknown), kept between snapshots:
+/// a snapshot converts only the blocks of cells that changed since the last one, since
+/// in five seconds a run touches a small part of its map.
+#[derive(Default)]
+struct GridView {
+    units: Vec<i8>,
+    ros: Vec<u8>,
+    /// The ROS value of each log-odds, by the cell's byte.
+    table: Option<[u8; 256]>,
+}
+
+impl GridView {
+    /// Cells compared and converted together.
+    const BLOCK_CELLS: usize = 64;
+
+    fn ros_values(&mut self, units: &[i8]) -> &[u8] {
+        let table = *self.table.get_or_insert_with(|| {
+            let scale = mage_grid::LOG_ODDS_UNITS_PER_NAT;
+            let mut table = [0u8; 256];
+            for units in i8::MIN..=i8::MAX {
+                table[usize::from(units.to_le_bytes()[0])] = if units == 0 {
+                    255
+                } else {
+                    let probability = 1.0 / (1.0 + (-f64::from(units) / scale).exp());
+                    (probability * 100.0).round() as u8
+                };
+            }
+            table
+        });
+        let convert = |source: &[i8], out: &mut [u8]| {
+            for (out, &units) in out.iter_mut().zip(source) {
+                *out = table[usize::from(units.to_le_bytes()[0])];
+            }
+        };
+        if self.units.len() == units.len() {
+            for ((known, ros), source) in self
+                .units
+                .chunks_mut(Self::BLOCK_CELLS)
+                .zip(self.ros.chunks_mut(Self::BLOCK_CELLS))
+                .zip(units.chunks(Self::BLOCK_CELLS))
+            {
+                if known != source {
+                    known.copy_from_slice(source);
+                    convert(source, ros);
+                }
+            }
+        } else {
+            // A first snapshot, or a grid of another size.
+            self.units = units.to_vec();
+            self.ros = vec![0; units.len()];
+            convert(units, &mut self.ros);
+        }
+        &self.ros
+    }
+}
+
 /// The values gathered for [`Viz::send_columns`], by entity.
 struct Columns {
     /// One column per sonar transducer.
@@ -1032,4 +1076,39 @@ impl Columns {
 
 fn point(pose: &Pose2D) -> [f32; 3] {
     [pose.x_m as f32, pose.y_m as f32, 0.0]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::GridView;
+
+    #[test]
+    fn the_grid_view_updates_changed_blocks_to_what_a_full_conversion_gives() {
+        let mut units: Vec<i8> = (0..1000)
+            .map(|cell| ((cell * 37) % 256) as u8 as i8)
+            .collect();
+        let mut view = GridView::default();
+        let first = view.ros_values(&units).to_vec();
+        assert_eq!(first[0], 255, "zero log-odds is unknown");
+        assert!(first.iter().all(|&value| value <= 100 || value == 255));
+        // Occupied evidence reads above 50, free evidence below.
+        let occupied = units
+            .iter()
+            .position(|&cell| cell > 40)
+            .expect("an occupied cell");
+        let free = units
+            .iter()
+            .position(|&cell| cell < -40)
+            .expect("a free cell");
+        assert!(first[occupied] > 50 && first[free] < 50);
+        units[5] = 90;
+        units[700] = -90;
+        units[999] = 0;
+        let updated = view.ros_values(&units).to_vec();
+        let full = GridView::default().ros_values(&units).to_vec();
+        assert_eq!(updated, full);
+        assert_ne!(updated, first);
+        // A grid of another size starts over.
+        assert_eq!(view.ros_values(&units[..10]), &full[..10]);
+    }
 }
