@@ -372,7 +372,9 @@ pub fn all_figures(only: Option<&str>) -> anyhow::Result<Figures> {
         );
     }
     if wanted("record") {
-        figures.extend(crate::bench_record::record_figures(3)?);
+        // Best of five: on a shared virtual machine a recording run's time varies by a
+        // tenth from one run to the next, and the best is the least disturbed.
+        figures.extend(crate::bench_record::record_figures(5)?);
     }
     if wanted("rflex") {
         figures.insert(
