@@ -307,14 +307,14 @@ impl<W: Write + Seek> WireWriter<W> {
             body,
         } = message;
         let at = Duration::from_nanos(log_time_ns);
-        match body {
-            Body::Sonar { reading, then_scan } => {
+        match &body {
+            &Body::Sonar { reading, then_scan } => {
                 if self.ring.len() <= reading.index {
                     self.ring.resize(reading.index + 1, None);
                 }
                 self.ring[reading.index] = reading.range_m;
-                let bytes = self.encoder.json(&reading);
-                self.sink.put(topic, log_time_ns, bytes)?;
+                self.sink
+                    .put(topic, log_time_ns, self.encoder.encode(body))?;
                 if then_scan {
                     let scan = self.scan(at);
                     let bytes = self.encoder.json(&scan);
@@ -322,31 +322,41 @@ impl<W: Write + Seek> WireWriter<W> {
                 }
             }
             Body::Odometry(odometry) => {
-                let bytes = self.encoder.json(&odometry);
-                self.sink.put(topic, log_time_ns, bytes)?;
-                let pose = pose_in_frame(at, "odom", &odometry.pose_in_odom);
-                let bytes = self.encoder.json(&pose);
-                self.sink.put(Topic::OdometryPose, log_time_ns, bytes)?;
+                let pose = odometry.pose_in_odom;
+                self.sink
+                    .put(topic, log_time_ns, self.encoder.encode(body))?;
+                self.put_pose(Topic::OdometryPose, log_time_ns, "odom", &pose)?;
             }
             Body::Truth(truth) => {
-                let bytes = self.encoder.json(&truth);
-                self.sink.put(topic, log_time_ns, bytes)?;
-                let pose = pose_in_frame(at, "map", &truth.pose);
-                let bytes = self.encoder.json(&pose);
-                self.sink.put(Topic::TruthPose, log_time_ns, bytes)?;
+                let pose = truth.pose;
+                self.sink
+                    .put(topic, log_time_ns, self.encoder.encode(body))?;
+                self.put_pose(Topic::TruthPose, log_time_ns, "map", &pose)?;
             }
             Body::Image { head, .. } => {
-                let bytes = self.encoder.json(&head);
+                let bytes = self.encoder.json(head);
                 self.sink.put(Topic::CameraHead, log_time_ns, bytes)?;
-                let bytes = self.encoder.encode(body);
-                self.sink.put(topic, log_time_ns, bytes)?;
+                self.sink
+                    .put(topic, log_time_ns, self.encoder.encode(body))?;
             }
-            body => {
-                let bytes = self.encoder.encode(body);
-                self.sink.put(topic, log_time_ns, bytes)?;
-            }
+            _ => self
+                .sink
+                .put(topic, log_time_ns, self.encoder.encode(body))?,
         }
         Ok(())
+    }
+
+    /// A pose derived from a reading, as a `foxglove.PoseInFrame` in `frame`.
+    fn put_pose(
+        &mut self,
+        topic: Topic,
+        log_time_ns: u64,
+        frame: &'static str,
+        pose: &Pose2D,
+    ) -> Result<(), String> {
+        let pose = pose_in_frame(Duration::from_nanos(log_time_ns), frame, pose);
+        let bytes = self.encoder.json(&pose);
+        self.sink.put(topic, log_time_ns, bytes)
     }
 
     /// The ring as a Foxglove laser scan from the body's centre.
