@@ -5,7 +5,9 @@
 //! - `world/floorplan`: the simulator's floor plan, a `GridMap` (static);
 //! - `world/robot/truth`, `world/robot/odometry`: the true and the odometry pose (the
 //!   body as a point of its radius, the heading as an arrow `…/heading`), every
-//!   [`POSE_LOG_PERIOD`], with `…/trail` line strips;
+//!   [`POSE_LOG_PERIOD`], with their trails as line strips `…/trail/<k>`, one for each
+//!   [`TRAIL_SEGMENT_POINTS`] points (a minute), so that each log carries only the
+//!   newest stretch and an hour's recording grows with the hour, not its square;
 //! - `world/robot/sonar/<k>`: each sonar cone as it fires (the cone's edges and its arc
 //!   at the echo range, or at the maximum range, dimmed, for no echo), each at its firing
 //!   time;
@@ -47,8 +49,11 @@ use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
 
 const TIMELINE: &str = "sim_time";
-/// Trails are re-logged whole, so not at every tick.
+/// A trail gets a point this often: its newest stretch is re-logged whole, so not at
+/// every tick.
 const TRAIL_PERIOD: Duration = Duration::from_secs(1);
+/// Points in each stretch of a trail before the next begins (a minute of them).
+pub const TRAIL_SEGMENT_POINTS: usize = 60;
 /// The robot's poses are drawn this often rather than at each of the base's 32 ticks a
 /// second.
 pub const POSE_LOG_PERIOD: Duration = Duration::from_millis(200);
@@ -345,8 +350,8 @@ impl Viz {
     pub async fn run(self, mut sources: Sources, clock: RunClock, shutdown: CancellationToken) {
         let start = sources.symbols.borrow().map_from_odom;
         let mut last_sonar: Vec<Stamp> = vec![Duration::ZERO; self.profile.sonar.len()];
-        let mut truth_trail: Vec<[f32; 3]> = Vec::new();
-        let mut odometry_trail: Vec<[f32; 3]> = Vec::new();
+        let mut truth_trail = Trail::new("world/robot/truth/trail", [0, 160, 0]);
+        let mut odometry_trail = Trail::new("world/robot/odometry/trail", [200, 40, 40]);
         let mut next_trail = Duration::ZERO;
         let mut next_camera = Duration::ZERO;
         let mut next_pose = Duration::ZERO;
@@ -460,21 +465,8 @@ impl Viz {
             }
             if now >= next_trail {
                 next_trail = now + TRAIL_PERIOD;
-                truth_trail.push(point(&truth_now.pose));
-                odometry_trail.push(point(&odometry_in_map));
-                for (path, trail, colour) in [
-                    ("world/robot/truth/trail", &truth_trail, [0, 160, 0]),
-                    ("world/robot/odometry/trail", &odometry_trail, [200, 40, 40]),
-                ] {
-                    Self::warn_on_error(
-                        self.stream.log(
-                            path,
-                            &rerun::LineStrips3D::new([trail.clone()]).with_colors([
-                                rerun::Color::from_rgb(colour[0], colour[1], colour[2]),
-                            ]),
-                        ),
-                    );
-                }
+                truth_trail.extend(&self.stream, point(&truth_now.pose));
+                odometry_trail.extend(&self.stream, point(&odometry_in_map));
                 let pose_error = estimate.distance_to(&truth_now.pose);
                 columns.scalar("plots/pose_error", now, pose_error);
                 let heading_error = truth_now.pose.heading_difference(&estimate).abs();
@@ -954,6 +946,44 @@ pub fn blank_floor() -> Result<World, mage_sim::WorldError> {
         vec![mage_sim::Cell::Free; CELLS * CELLS],
         Some(Pose2D::identity()),
     )
+}
+
+/// A pose's trail, in stretches of [`TRAIL_SEGMENT_POINTS`] points, each its own entity
+/// `<path>/<k>`. A stretch starts at the last point of the one before, so the line is
+/// unbroken.
+struct Trail {
+    path: &'static str,
+    colour: rerun::Color,
+    stretch: usize,
+    points: Vec<[f32; 3]>,
+}
+
+impl Trail {
+    fn new(path: &'static str, colour: [u8; 3]) -> Self {
+        Self {
+            path,
+            colour: rerun::Color::from_rgb(colour[0], colour[1], colour[2]),
+            stretch: 0,
+            points: Vec::with_capacity(TRAIL_SEGMENT_POINTS + 1),
+        }
+    }
+
+    /// Adds `point` and logs the stretch it belongs to.
+    fn extend(&mut self, stream: &rerun::RecordingStream, point: [f32; 3]) {
+        // The first stretch has no point carried over from a previous one.
+        let carried = usize::from(self.stretch > 0);
+        if self.points.len() >= TRAIL_SEGMENT_POINTS + carried {
+            let last = self.points.last().copied();
+            self.points.clear();
+            self.points.extend(last);
+            self.stretch += 1;
+        }
+        self.points.push(point);
+        Viz::warn_on_error(stream.log(
+            format!("{}/{}", self.path, self.stretch),
+            &rerun::LineStrips3D::new([self.points.as_slice()]).with_colors([self.colour]),
+        ));
+    }
 }
 
 /// The grid as ROS occupancy values (0 to 100, 255 unknown), kept between snapshots:

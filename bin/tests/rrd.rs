@@ -74,4 +74,9 @@ fn a_saved_recording_decodes_and_holds_the_documented_entities() {
     assert!(rows_of("/world/robot/estimate/heading") >= 295, "{rows:?}");
     assert!(rows_of("/world/robot/sonar/0") >= 118, "{rows:?}");
     assert!(rows_of("/plots/pose_error") >= 59, "{rows:?}");
+    // A trail point a second, in stretches of a minute: the first holds 60 points (one
+    // row per point), the next starts with the run's last second.
+    assert_eq!(rows_of("/world/robot/truth/trail/0"), 60, "{rows:?}");
+    assert!(rows_of("/world/robot/truth/trail/1") >= 1, "{rows:?}");
+    assert!(rows_of("/world/robot/odometry/trail/1") >= 1, "{rows:?}");
 }
