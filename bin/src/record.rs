@@ -62,9 +62,8 @@ const CHUNK_SIZE_BYTES: u64 = 1 << 20;
 /// the reference C++ writer's `Fast`, −3) compressing them cost a simulated run more
 /// than everything else it records. This far out zstd passes them through at nearly the
 /// speed of a copy and still halves the JSON channels. Measured on 2 cores, ten minutes
-/// of `hicks`, interleaved runs, best of five: −3 cost the
-/// run 41 % and wrote 18.6 MB a minute, −100 24 % and 21.4 MB, −1000 19 % and 23.3 MB,
-/// no compression 20 % and 26.6 MB.
+/// of `hicks`, interleaved runs, best of five: −3 cost the run 41 % and wrote 18.6 MB a
+/// minute, −100 24 % and 21.4 MB, −1000 19 % and 23.3 MB, no compression 20 % and 26.6 MB.
 const ZSTD_LEVEL: i32 = -1000;
 
 /// How the recording is written: zstd chunks of [`CHUNK_SIZE_BYTES`] at [`ZSTD_LEVEL`].
@@ -136,7 +135,7 @@ channels! {
 impl Topic {
     /// The topic's name (`/robot/sonar`).
     pub(crate) fn name(self) -> &'static str {
-        TOPICS[self as usize].0
+        TOPICS.get(self as usize).map_or("", |&(topic, _, _)| topic)
     }
 }
 

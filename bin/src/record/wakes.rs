@@ -44,16 +44,12 @@ pub(super) struct Wakes {
 impl Wakes {
     /// The waits on `state` and `others` (clones of the recorder's receivers), on the
     /// landmark events (which the waits take over), and on `shutdown`.
-    ///
-    /// # Panics
-    /// With more than 29 `others`: each wait has a bit of one `u32`.
     pub fn new(
         shutdown: &CancellationToken,
         state: &watch::Receiver<RobotState>,
         others: Vec<Box<dyn PollChange>>,
         landmarks: Option<mpsc::Receiver<LandmarkEvents>>,
     ) -> Self {
-        assert!(others.len() + 3 <= 32, "too many waits for one word");
         let task = Arc::new(TaskWaker {
             waker: AtomicWaker::new(),
             // Every wait is polled once first, which registers it.
@@ -172,7 +168,9 @@ struct Flagged<T> {
 
 impl<T> Flagged<T> {
     fn new(task: &Arc<TaskWaker>, index: u32, inner: T) -> Self {
-        let bit = 1 << index;
+        // Waits past the 32nd share the last bit: each is polled when any of them fires,
+        // which costs a poll, never a change.
+        let bit = 1 << index.min(31);
         Self {
             waker: Waker::from(Arc::new(WaitFlag {
                 bit,
@@ -303,6 +301,24 @@ mod tests {
         assert_eq!(wakes.poll(&mut context), Poll::Pending);
         shutdown.cancel();
         assert_eq!(wakes.poll(&mut context), Poll::Ready(Woke::Shutdown));
+    }
+
+    #[test]
+    fn waits_past_the_word_share_its_last_bit_and_still_wake_the_recorder() {
+        let (_state_sender, state) = watch::channel(RobotState::default());
+        let channels: Vec<_> = (0..40).map(|_| watch::channel(0u32)).collect();
+        let waits = channels
+            .iter()
+            .map(|(_, receiver)| ChangeWait::boxed(receiver))
+            .collect();
+        let mut wakes = Wakes::new(&CancellationToken::new(), &state, waits, None);
+        let mut context = Context::from_waker(Waker::noop());
+        assert_eq!(wakes.poll(&mut context), Poll::Pending);
+        for (sender, _) in [&channels[0], &channels[28], &channels[33], &channels[39]] {
+            sender.send_replace(1);
+            assert_eq!(wakes.poll(&mut context), Poll::Ready(Woke::Changed));
+            assert_eq!(wakes.poll(&mut context), Poll::Pending);
+        }
     }
 
     #[test]
