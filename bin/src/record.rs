@@ -694,27 +694,29 @@ impl Recorder {
             self.send_body(Topic::Grid, at, grid);
         }
         if let Some(topo) = &snapshot.topo {
-            let graph = topo.graph();
-            let message = TopoSnapshot {
-                nodes: graph
-                    .node_weights()
-                    .map(|node| [node.x_m, node.y_m])
-                    .collect(),
-                edges: graph
-                    .edge_indices()
-                    .filter_map(|edge| {
-                        let (a, b) = graph.edge_endpoints(edge)?;
-                        let weight = graph.edge_weight(edge)?;
-                        Some((a.index(), b.index(), weight.length_m, weight.blocked))
-                    })
-                    .collect(),
-                route: snapshot
-                    .route
-                    .iter()
-                    .map(|waypoint| [waypoint.x_m, waypoint.y_m])
-                    .collect(),
-            };
+            // The writer walks the graph: the run's thread hands over the snapshot.
+            let topo = std::sync::Arc::clone(topo);
+            let route = snapshot.route.clone();
             self.send_later(Topic::Topo, at, move |out| {
+                let graph = topo.graph();
+                let message = TopoSnapshot {
+                    nodes: graph
+                        .node_weights()
+                        .map(|node| [node.x_m, node.y_m])
+                        .collect(),
+                    edges: graph
+                        .edge_indices()
+                        .filter_map(|edge| {
+                            let (a, b) = graph.edge_endpoints(edge)?;
+                            let weight = graph.edge_weight(edge)?;
+                            Some((a.index(), b.index(), weight.length_m, weight.blocked))
+                        })
+                        .collect(),
+                    route: route
+                        .iter()
+                        .map(|waypoint| [waypoint.x_m, waypoint.y_m])
+                        .collect(),
+                };
                 serde_json::to_writer(out, &message)
             });
         }

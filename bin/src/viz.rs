@@ -332,17 +332,12 @@ impl Viz {
             .flatten()
             .map(|cell| if cell.blocks() { 100 } else { 0 })
             .collect();
-        let grid = rerun::GridMap::new(
+        let grid = ros_grid_map(
             cells,
-            rerun::components::ImageFormat::from_color_model(
-                [width as u32, height as u32],
-                rerun::ColorModel::L,
-                rerun::ChannelDatatype::U8,
-            ),
-            resolution as f32,
-        )
-        .with_translation([origin.x_m as f32, origin.y_m as f32, -0.01])
-        .with_colormap(rerun::components::Colormap::RvizMap);
+            [width, height],
+            resolution,
+            [origin.x_m, origin.y_m, -0.01],
+        );
         Self::warn_on_error(self.stream.log_static("world/floorplan", &grid));
     }
 
@@ -350,8 +345,9 @@ impl Viz {
     pub async fn run(self, mut sources: Sources, clock: RunClock, shutdown: CancellationToken) {
         let start = sources.symbols.borrow().map_from_odom;
         let mut last_sonar: Vec<Stamp> = vec![Duration::ZERO; self.profile.sonar.len()];
-        let mut truth_trail = Trail::new("world/robot/truth/trail", [0, 160, 0]);
-        let mut odometry_trail = Trail::new("world/robot/odometry/trail", [200, 40, 40]);
+        let [truth_pose, odometry_pose, _] = POSES;
+        let mut truth_trail = Trail::of(truth_pose);
+        let mut odometry_trail = Trail::of(odometry_pose);
         let mut next_trail = Duration::ZERO;
         let mut next_camera = Duration::ZERO;
         let mut next_pose = Duration::ZERO;
@@ -610,17 +606,12 @@ impl Viz {
             let geometry = grid.geometry();
             // Row 0 of the grid is its bottom row, as GridMap wants.
             let cells = grid_view.ros_values(grid.log_odds_units()).to_vec();
-            let map = rerun::GridMap::new(
+            let map = ros_grid_map(
                 cells,
-                rerun::components::ImageFormat::from_color_model(
-                    [geometry.width_cells as u32, geometry.height_cells as u32],
-                    rerun::ColorModel::L,
-                    rerun::ChannelDatatype::U8,
-                ),
-                geometry.resolution_m as f32,
-            )
-            .with_translation([geometry.origin_x_m as f32, geometry.origin_y_m as f32, 0.0])
-            .with_colormap(rerun::components::Colormap::RvizMap);
+                [geometry.width_cells, geometry.height_cells],
+                geometry.resolution_m,
+                [geometry.origin_x_m, geometry.origin_y_m, 0.0],
+            );
             Self::warn_on_error(self.stream.log("world/grid", &map));
         }
         if let Some(topo) = &maps.topo {
@@ -948,20 +939,42 @@ pub fn blank_floor() -> Result<World, mage_sim::WorldError> {
     )
 }
 
+/// A `GridMap` of ROS occupancy values (bottom row first), drawn as RViz draws maps, its
+/// bottom-left corner at `origin` ([x_m, y_m, z_m]).
+fn ros_grid_map(
+    cells: Vec<u8>,
+    [width, height]: [usize; 2],
+    resolution_m: f64,
+    origin: [f64; 3],
+) -> rerun::GridMap {
+    rerun::GridMap::new(
+        cells,
+        rerun::components::ImageFormat::from_color_model(
+            [width as u32, height as u32],
+            rerun::ColorModel::L,
+            rerun::ChannelDatatype::U8,
+        ),
+        resolution_m as f32,
+    )
+    .with_translation(origin.map(|coordinate| coordinate as f32))
+    .with_colormap(rerun::components::Colormap::RvizMap)
+}
+
 /// A pose's trail, in stretches of [`TRAIL_SEGMENT_POINTS`] points, each its own entity
-/// `<path>/<k>`. A stretch starts at the last point of the one before, so the line is
-/// unbroken.
+/// `<pose>/trail/<k>`. A stretch starts at the last point of the one before, so the line
+/// is unbroken.
 struct Trail {
-    path: &'static str,
+    path: String,
     colour: rerun::Color,
     stretch: usize,
     points: Vec<[f32; 3]>,
 }
 
 impl Trail {
-    fn new(path: &'static str, colour: [u8; 3]) -> Self {
+    /// The trail of one of [`POSES`], in its colour.
+    fn of((pose, colour): (&str, [u8; 3])) -> Self {
         Self {
-            path,
+            path: format!("{pose}/trail"),
             colour: rerun::Color::from_rgb(colour[0], colour[1], colour[2]),
             stretch: 0,
             points: Vec::with_capacity(TRAIL_SEGMENT_POINTS + 1),
@@ -989,12 +1002,29 @@ impl Trail {
 /// The grid as ROS occupancy values (0 to 100, 255 unknown), kept between snapshots:
 /// a snapshot converts only the blocks of cells that changed since the last one, since
 /// in five seconds a run touches a small part of its map.
-#[derive(Default)]
 struct GridView {
     units: Vec<i8>,
     ros: Vec<u8>,
     /// The ROS value of each log-odds, by the cell's byte.
-    table: Option<[u8; 256]>,
+    table: [u8; 256],
+}
+
+impl Default for GridView {
+    fn default() -> Self {
+        let mut table = [0u8; 256];
+        for units in i8::MIN..=i8::MAX {
+            table[usize::from(units.to_le_bytes()[0])] = if units == 0 {
+                255
+            } else {
+                (mage_grid::units_to_probability(units) * 100.0).round() as u8
+            };
+        }
+        Self {
+            units: Vec::new(),
+            ros: Vec::new(),
+            table,
+        }
+    }
 }
 
 impl GridView {
@@ -1002,19 +1032,7 @@ impl GridView {
     const BLOCK_CELLS: usize = 64;
 
     fn ros_values(&mut self, units: &[i8]) -> &[u8] {
-        let table = *self.table.get_or_insert_with(|| {
-            let scale = mage_grid::LOG_ODDS_UNITS_PER_NAT;
-            let mut table = [0u8; 256];
-            for units in i8::MIN..=i8::MAX {
-                table[usize::from(units.to_le_bytes()[0])] = if units == 0 {
-                    255
-                } else {
-                    let probability = 1.0 / (1.0 + (-f64::from(units) / scale).exp());
-                    (probability * 100.0).round() as u8
-                };
-            }
-            table
-        });
+        let table = self.table;
         let convert = |source: &[i8], out: &mut [u8]| {
             for (out, &units) in out.iter_mut().zip(source) {
                 *out = table[usize::from(units.to_le_bytes()[0])];

@@ -6,9 +6,10 @@
 
 use serde_json::{Value, json};
 
-/// The JSON Schema of each JSON schema name in [`super::TOPICS`].
+/// The JSON Schema of each JSON schema name in [`super::TOPICS`]; none for a name it
+/// does not know.
 #[must_use]
-pub fn schema_definition(name: &str) -> Value {
+pub fn schema_definition(name: &str) -> Option<Value> {
     let number = json!({ "type": "number" });
     let integer = json!({ "type": "integer" });
     let string = json!({ "type": "string" });
@@ -50,6 +51,11 @@ pub fn schema_definition(name: &str) -> Value {
             "garbage_bytes": integer, "implausible_jumps": integer, "reconnects": integer,
         },
     });
+    let range_reading = json!({
+        "index": integer, "range_m": { "type": ["number", "null"] }, "stamp": stamp,
+    });
+    let bumper_reading = json!({ "index": integer, "pressed": boolean, "stamp": stamp });
+    let readings = |reading: &Value| json!({ "readings": { "type": "array", "items": { "type": "object", "properties": reading } } });
     let object = |title: &str, properties: Value| {
         json!({
             "$schema": "https://json-schema.org/draft/2020-12/schema",
@@ -58,7 +64,7 @@ pub fn schema_definition(name: &str) -> Value {
             "properties": properties,
         })
     };
-    match name {
+    Some(match name {
         "mage.RunInfo" => object(
             name,
             json!({
@@ -68,28 +74,9 @@ pub fn schema_definition(name: &str) -> Value {
                 "mage_version": string,
             }),
         ),
-        "mage.RangeReadings" => object(
-            name,
-            json!({ "readings": { "type": "array", "items": {
-                "type": "object",
-                "properties": { "index": integer, "range_m": { "type": ["number", "null"] }, "stamp": stamp },
-            } } }),
-        ),
-        "mage.BumperReadings" => object(
-            name,
-            json!({ "readings": { "type": "array", "items": {
-                "type": "object",
-                "properties": { "index": integer, "pressed": boolean, "stamp": stamp },
-            } } }),
-        ),
-        "mage.RangeReading" => object(
-            name,
-            json!({ "index": integer, "range_m": { "type": ["number", "null"] }, "stamp": stamp }),
-        ),
-        "mage.BumperReading" => object(
-            name,
-            json!({ "index": integer, "pressed": boolean, "stamp": stamp }),
-        ),
+        "mage.RangeReadings" => object(name, readings(&range_reading)),
+        "mage.BumperReadings" => object(name, readings(&bumper_reading)),
+        "mage.RangeReading" => object(name, range_reading),
         "mage.Odometry" => object(
             name,
             json!({
@@ -191,8 +178,8 @@ pub fn schema_definition(name: &str) -> Value {
                 "file": string, "line": integer,
             }),
         ),
-        _ => object(name, json!({})),
-    }
+        _ => return None,
+    })
 }
 
 #[cfg(test)]
@@ -204,8 +191,9 @@ mod tests {
     fn every_json_topic_has_a_schema_with_its_name() {
         for &(_, schema, encoding) in TOPICS {
             if encoding == Encoding::Json {
-                assert_eq!(schema_definition(schema)["title"], schema);
-                assert!(schema_definition(schema)["properties"].is_object());
+                let definition = schema_definition(schema).expect("a schema of its own");
+                assert_eq!(definition["title"], schema);
+                assert!(definition["properties"].is_object());
             }
         }
     }

@@ -115,9 +115,11 @@ pub(super) fn schema_record(name: &str, encoding: Encoding) -> (String, Vec<u8>)
     };
     match (encoding, protobuf) {
         (Encoding::Protobuf, Some(schema)) => (schema.encoding, schema.data.into_owned()),
+        // A JSON channel whose schema is not written down yet still opens, untyped.
         _ => (
             "jsonschema".to_owned(),
             super::schemas::schema_definition(name)
+                .unwrap_or_else(|| serde_json::json!({ "title": name, "type": "object" }))
                 .to_string()
                 .into_bytes(),
         ),
@@ -140,33 +142,33 @@ struct Encoder {
 }
 
 impl Encoder {
-    /// The JSON of `value`.
-    fn json(&mut self, value: &impl Serialize) -> Result<&[u8], String> {
+    /// The bytes `write` leaves in the buffer.
+    fn written(
+        &mut self,
+        write: impl FnOnce(&mut Vec<u8>) -> Result<(), String>,
+    ) -> Result<&[u8], String> {
         self.buffer.clear();
-        serde_json::to_writer(&mut self.buffer, value).map_err(|error| json_error(&error))?;
+        write(&mut self.buffer)?;
         Ok(&self.buffer)
     }
 
-    /// The bytes of a message that stands alone: JSON, or the camera's or the grid's
-    /// protobuf. The writer takes the kinds it derives messages from apart first.
+    /// The JSON of `value`.
+    fn json(&mut self, value: &impl Serialize) -> Result<&[u8], String> {
+        self.written(|out| serde_json::to_writer(out, value).map_err(|error| json_error(&error)))
+    }
+
+    /// The bytes of a body's own message: JSON, or the camera's or the grid's protobuf.
+    /// What the writer derives from a body (see [`WireWriter`]) it writes apart.
     fn encode(&mut self, body: Body) -> Result<&[u8], String> {
-        self.buffer.clear();
-        let out = &mut self.buffer;
         match body {
-            Body::Json(json) => {
-                serde_json::to_writer(&mut *out, &json).map_err(|error| json_error(&error))?;
+            Body::Json(json) => self.json(&json),
+            Body::Sonar { reading, .. } => self.json(&reading),
+            Body::Odometry(odometry) => self.json(&odometry),
+            Body::Truth(truth) => self.json(&truth),
+            Body::Later(write) => {
+                self.written(|out| write(out).map_err(|error| json_error(&error)))
             }
-            Body::Later(write) => write(out).map_err(|error| json_error(&error))?,
-            Body::Sonar { reading, .. } => {
-                serde_json::to_writer(&mut *out, &reading).map_err(|error| json_error(&error))?;
-            }
-            Body::Odometry(odometry) => {
-                serde_json::to_writer(&mut *out, &odometry).map_err(|error| json_error(&error))?;
-            }
-            Body::Truth(truth) => {
-                serde_json::to_writer(&mut *out, &truth).map_err(|error| json_error(&error))?;
-            }
-            Body::Image { stamp, image, .. } => {
+            Body::Image { stamp, image, .. } => self.written(|out| {
                 let (width, height) = image.dimensions();
                 fox::RawImage {
                     timestamp: protobuf_time(stamp),
@@ -178,9 +180,9 @@ impl Encoder {
                     data: foxglove::bytes::Bytes::from_owner(Pixels(image)),
                 }
                 .encode(out)
-                .map_err(|error| format!("a camera frame could not be encoded: {error}"))?;
-            }
-            Body::Grid { at, grid } => {
+                .map_err(|error| format!("a camera frame could not be encoded: {error}"))
+            }),
+            Body::Grid { at, grid } => self.written(|out| {
                 let geometry = grid.geometry();
                 let cells: Vec<u8> = grid
                     .log_odds_units()
@@ -208,10 +210,9 @@ impl Encoder {
                     data: cells.into(),
                 }
                 .encode(out)
-                .map_err(|error| format!("a grid could not be encoded: {error}"))?;
-            }
+                .map_err(|error| format!("a grid could not be encoded: {error}"))
+            }),
         }
-        Ok(&self.buffer)
     }
 }
 
@@ -274,7 +275,7 @@ impl ScanLayout {
 }
 
 /// The MCAP writer with what the writer thread keeps between messages: the channel of
-/// each [`Topic`], sequence numbers and counts, the encoder's buffer, and the sonar
+/// each [`Topic`] with its sequence numbers, the encoder's buffer, and the sonar
 /// ring's latest ranges.
 pub(super) struct WireWriter<W: Write + Seek> {
     sink: Sink<W>,
@@ -292,7 +293,6 @@ impl<W: Write + Seek> WireWriter<W> {
                 mcap,
                 channels,
                 sequences: vec![0; TOPICS.len()],
-                counts: vec![0; TOPICS.len()],
             },
             encoder: Encoder::default(),
             ring: vec![None; layout.offsets_m.len()],
@@ -384,13 +384,12 @@ impl<W: Write + Seek> WireWriter<W> {
     }
 }
 
-/// The MCAP file with the channel, the last sequence number and the count of messages
-/// of each [`Topic`].
+/// The MCAP file with the channel and the last sequence number of each [`Topic`]:
+/// sequences count from 1, so the last is also the topic's count of messages.
 struct Sink<W: Write + Seek> {
     mcap: mcap::Writer<W>,
     channels: Vec<u16>,
     sequences: Vec<u32>,
-    counts: Vec<u64>,
 }
 
 impl<W: Write + Seek> Sink<W> {
@@ -410,15 +409,12 @@ impl<W: Write + Seek> Sink<W> {
             }
         };
         let index = topic as usize;
-        let (Some(&channel_id), Some(sequence), Some(count)) = (
-            self.channels.get(index),
-            self.sequences.get_mut(index),
-            self.counts.get_mut(index),
-        ) else {
+        let (Some(&channel_id), Some(sequence)) =
+            (self.channels.get(index), self.sequences.get_mut(index))
+        else {
             return Ok(());
         };
         *sequence += 1;
-        *count += 1;
         let header = mcap::records::MessageHeader {
             channel_id,
             sequence: *sequence,
@@ -494,7 +490,7 @@ pub(super) async fn write_loop(
         }
     }
     wire.sink.mcap.finish().map_err(|error| error.to_string())?;
-    Ok(wire.sink.counts)
+    Ok(wire.sink.sequences.into_iter().map(u64::from).collect())
 }
 
 /// Foxglove's `Time`, `Vector3`, `Quaternion`, `Pose`, `PoseInFrame` and `LaserScan` in
@@ -696,7 +692,7 @@ mod tests {
             })
             .expect("written");
         }
-        assert_eq!(wire.sink.counts[Topic::SonarScan as usize], 2);
+        assert_eq!(wire.sink.sequences[Topic::SonarScan as usize], 2);
         wire.sink.mcap.finish().expect("finished");
         let WireWriter { sink, .. } = wire;
         let bytes = sink.mcap.into_inner().into_inner();

@@ -114,7 +114,7 @@ pub use export::{ROS_FREE_THRESHOLD, ROS_OCCUPIED_THRESHOLD, RosMap, RosMapMetad
 pub use geometry::{Cell, GridGeometry};
 pub use grid::{BeamKind, EvidenceGrid, GridConfig};
 pub use mapping::{Entered, EntrySummary, MappingRules, NoEchoPolicy, pair_by_heading};
-pub use model::{ANGLE_BINS, BeamModel, LOG_ODDS_UNITS_PER_NAT};
+pub use model::{ANGLE_BINS, BeamModel, LOG_ODDS_UNITS_PER_NAT, units_to_probability};
 pub use quality::{
     FREE_BELOW, MapQuality, OCCUPIED_ABOVE, TruthRaster, WALL_TOLERANCE_M, map_quality,
 };

@@ -177,8 +177,9 @@ pub(crate) fn probability_to_units(probability: f64) -> i16 {
     units.clamp(-127.0, 127.0) as i16
 }
 
-/// The probability of a fixed-point log-odds value.
-pub(crate) fn units_to_probability(units: i8) -> f64 {
+/// The probability of a fixed-point log-odds value (see [`LOG_ODDS_UNITS_PER_NAT`]).
+#[must_use]
+pub fn units_to_probability(units: i8) -> f64 {
     let nats = f64::from(units) / LOG_ODDS_UNITS_PER_NAT;
     1.0 / (1.0 + (-nats).exp())
 }

@@ -506,8 +506,8 @@ impl CameraRenderer {
     }
 
     /// [`CameraRenderer::render`] into the pixels of a frame no one holds any more,
-    /// which it overwrites: a driver recycles its frames rather than allocating one each
-    /// time (see [`FramePool`]).
+    /// which it overwrites: [`SimHead`] recycles its frames rather than allocating one
+    /// each time. An empty image is sized as needed.
     #[must_use]
     pub fn render_into(
         &self,
@@ -526,7 +526,7 @@ impl CameraRenderer {
 /// until its writer has written them), and a fresh frame each time would cost the
 /// driver's thread an allocation, zeroing and cold memory per frame.
 #[derive(Debug, Default)]
-pub struct FramePool {
+pub(crate) struct FramePool {
     published: std::collections::VecDeque<Arc<RgbImage>>,
 }
 
@@ -535,7 +535,7 @@ impl FramePool {
     const MOST_FRAMES: usize = 64;
 
     /// A frame no reader holds any more, if there is one: its pixels are stale.
-    pub fn take_free(&mut self) -> Option<RgbImage> {
+    pub(crate) fn take_free(&mut self) -> Option<RgbImage> {
         let index = self
             .published
             .iter()
@@ -545,7 +545,7 @@ impl FramePool {
     }
 
     /// Publishes `image`: the returned `Arc` goes to the readers, the pool keeps a clone.
-    pub fn publish(&mut self, image: RgbImage) -> Arc<RgbImage> {
+    pub(crate) fn publish(&mut self, image: RgbImage) -> Arc<RgbImage> {
         let frame = Arc::new(image);
         if self.published.len() >= Self::MOST_FRAMES {
             self.published.pop_front();
@@ -1166,12 +1166,10 @@ impl HeadDriver for SimHead {
                         tilt_rad: head.tilt_rad,
                         zoom_ratio: head.zoom_ratio(&config),
                     };
-                    let (image, _) = match frames.take_free() {
-                        Some(free) => {
-                            renderer.render_into(&self.world, &pose, &rings, frame_index, free)
-                        }
-                        None => renderer.render(&self.world, &pose, &rings, frame_index),
-                    };
+                    // With no free frame, an empty one: the renderer sizes it.
+                    let recycled = frames.take_free().unwrap_or_default();
+                    let (image, _) =
+                        renderer.render_into(&self.world, &pose, &rings, frame_index, recycled);
                     frame_index += 1;
                     let state_now = head_state(&config, &head, now);
                     let frame = CameraFrame {

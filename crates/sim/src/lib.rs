@@ -72,8 +72,8 @@ mod simulation;
 mod world;
 
 pub use camera::{
-    CameraConfig, CameraError, CameraPose, CameraRenderer, FrameContents, FramePool, PlacedRing,
-    SimHead, SimHeadChannels, render_frame,
+    CameraConfig, CameraError, CameraPose, CameraRenderer, FrameContents, PlacedRing, SimHead,
+    SimHeadChannels, render_frame,
 };
 pub use driver::SimBase;
 pub use emulator::{ControllerOptions, RflexEmulator, RflexFaults, RflexHandle};
