@@ -41,6 +41,7 @@ pub mod stack;
 mod summary;
 #[cfg(feature = "rerun")]
 mod viz;
+mod wakes;
 
 /// How early the scheduler wakes before a run is due in real time, to start it on the
 /// microsecond rather than on tokio's millisecond timer tick.

@@ -15,7 +15,6 @@
 //! schemas of their own. [`TOPICS`] lists them all.
 
 mod schemas;
-mod wakes;
 mod wire;
 
 pub use schemas::schema_definition;
@@ -23,6 +22,7 @@ pub use wire::Encoding;
 use wire::{Batch, Body, JsonBody, Outgoing, foxglove_pose, foxglove_time, pose_in_frame};
 
 use crate::stack::MapSnapshot;
+use crate::wakes::{ChangeWait, Wakes, Woke};
 use mage_grid::GridConfig;
 use mage_planner::CurrentMode;
 use mage_robot::{
@@ -409,7 +409,6 @@ impl Recorder {
     ) -> Result<MessageCounts, RecordError> {
         let mut seen = Seen::new(&sources.state.borrow());
         let mut wakes = {
-            use wakes::ChangeWait;
             let mut others = vec![
                 ChangeWait::boxed(&sources.commands),
                 ChangeWait::boxed(&sources.symbols),
@@ -420,7 +419,7 @@ impl Recorder {
             others.extend(sources.maps.as_ref().map(ChangeWait::boxed));
             others.extend(sources.truth.as_ref().map(ChangeWait::boxed));
             others.extend(sources.samples.as_ref().map(ChangeWait::boxed));
-            wakes::Wakes::new(&shutdown, &sources.state, others, sources.landmarks.take())
+            Wakes::new(&shutdown, &sources.state, others, sources.landmarks.take())
         };
         loop {
             let woke = std::future::poll_fn(|context| wakes.poll(context)).await;
@@ -429,7 +428,7 @@ impl Recorder {
             for events in wakes.landmarks() {
                 self.record_landmarks(&events, now);
             }
-            if woke == wakes::Woke::Shutdown {
+            if woke == Woke::Shutdown {
                 break;
             }
         }

@@ -1,5 +1,11 @@
-//! The Rerun view of a run. Everything is logged from this one task, so the per-thread
-//! current time of the Rerun SDK is set and used without an `.await` in between.
+//! The Rerun view of a run, on two sides. On the run's thread, one task wakes at each
+//! new state (through [`crate::wakes`]) and gathers what it read, as it read it, into
+//! batches ([`Draw`]); a thread of the view's own (`rerun-view`) takes each batch and
+//! does everything else: the geometry of cones and bumpers, the grid's conversion to ROS
+//! values, the trails, and every call into Rerun, which serialises, and wakes Rerun's
+//! own threads at each call. The run's thread so pays for its reads, not for the view.
+//! Everything is logged from that one thread, so the per-thread current time of the
+//! Rerun SDK is set and used there, with nothing in between.
 //!
 //! Entity tree (in the `map` frame, z up, metres):
 //! - `world/floorplan`: the simulator's floor plan, a `GridMap` (static);
@@ -40,6 +46,7 @@
 
 use crate::sim_run::{RunError, VizTarget};
 use crate::stack::MapSnapshot;
+use crate::wakes::{Wakes, Woke};
 use mage_planner::CurrentMode;
 use mage_robot::{Pose2D, RobotProfile, RobotState, RunClock, Stamp};
 use mage_schema::{MiddleSymbols, PeriodTable, SchedulerStats};
@@ -96,9 +103,71 @@ pub struct Sources {
     pub landmarks: Option<tokio::sync::mpsc::Receiver<crate::stack::LandmarkEvents>>,
 }
 
+/// The view of a run: the Rerun stream lives on a thread of its own, which builds and
+/// logs everything; the run's thread only gathers what it read into batches for it.
 pub struct Viz {
+    /// Batches of what to draw, to the view's thread; `None` once closed.
+    #[allow(
+        clippy::disallowed_types,
+        reason = "the view must never make the run wait; the batches are few (one per HAND_OVER_PERIOD or HAND_OVER_DRAWN), and the view's thread keeps up with them"
+    )]
+    inbox: Option<tokio::sync::mpsc::UnboundedSender<Vec<Drawn>>>,
+    /// The view's thread; it flushes the stream as it ends.
+    painter: Option<std::thread::JoinHandle<()>>,
+    transducers: usize,
+}
+
+/// The run's thread hands the view's thread a batch once this many things to draw have
+/// gathered or this much wall time has passed (each hand-over wakes the view's thread).
+const HAND_OVER_DRAWN: usize = 1024;
+const HAND_OVER_PERIOD: Duration = Duration::from_millis(100);
+
+/// One thing to draw, at its time on the run's clock.
+struct Drawn {
+    at: Stamp,
+    what: Draw,
+}
+
+/// What the run's thread read, as it read it: the view's thread does the geometry, the
+/// conversions and the logging.
+enum Draw {
+    /// Each of [`POSES`], in its order, every [`POSE_LOG_PERIOD`].
+    Poses([Pose2D; 3]),
+    /// A sonar reading that fired since the last look, with the true pose to draw its cone
+    /// at (the sensors sit on the real robot).
+    Sonar {
+        reading: mage_robot::RangeReading,
+        pose: Pose2D,
+    },
+    /// The pressed bumpers (the profile's panel indices), at the true pose.
+    Bumpers {
+        pressed: Vec<usize>,
+        pose: Pose2D,
+    },
+    TrueRings(Vec<mage_sim::PlacedRing>),
+    Landmarks(crate::stack::LandmarkEvents),
+    Camera(mage_robot::CameraFrame),
+    Maps(MapSnapshot),
+    Mode(String),
+    Periods(PeriodTable),
+    /// Every [`TRAIL_PERIOD`]: the trails' next points, and the plotted values.
+    Second {
+        poses: [Pose2D; 3],
+        /// Each schema's name, run count and p99 lateness.
+        schemas: Vec<(&'static str, u64, Duration)>,
+    },
+}
+
+/// The stream and what the view's thread needs to draw.
+struct Painter {
     stream: Stream,
     profile: RobotProfile,
+}
+
+fn warn_on_error(result: Result<(), rerun::RecordingStreamError>) {
+    if let Err(error) = result {
+        tracing::warn!("rerun: {error}");
+    }
 }
 
 /// The Rerun stream, created, flushed and dropped on a thread of its own. Rerun 0.36's
@@ -265,7 +334,7 @@ fn off_runtime<T: Send>(work: impl FnOnce() -> T + Send) -> Option<T> {
 }
 
 impl Viz {
-    /// Opens the sink; `None` when the run is not visualised.
+    /// Opens the sink and starts the view's thread; `None` when the run is not visualised.
     pub fn open(
         target: &VizTarget,
         world: &World,
@@ -301,24 +370,297 @@ impl Viz {
                 "the Rerun stream could not be opened".to_owned(),
             ))
         })?;
-        let stream = Stream(stream);
-        let viz = Self {
-            stream,
+        let painter = Painter {
+            stream: Stream(stream),
             profile: profile.clone(),
         };
-        viz.log_world(world);
-        viz.log_pose_styles();
-        Ok(Some(viz))
+        painter.log_world(world);
+        painter.log_pose_styles();
+        let (inbox, mut batches) = tokio::sync::mpsc::unbounded_channel();
+        let thread = std::thread::Builder::new()
+            .name("rerun-view".to_owned())
+            .spawn(move || painter.paint(&mut batches))
+            .map_err(|error| RunError::Viz(format!("no thread for the view: {error}")))?;
+        Ok(Some(Self {
+            inbox: Some(inbox),
+            painter: Some(thread),
+            transducers: profile.sonar.len(),
+        }))
     }
 
-    fn warn_on_error(result: Result<(), rerun::RecordingStreamError>) {
-        if let Err(error) = result {
-            tracing::warn!("rerun: {error}");
+    /// Gathers until shutdown, at every new state and every batch of landmark events,
+    /// and hands the view's thread what it gathered; then waits for that thread to log
+    /// the rest and flush the stream.
+    pub async fn run(self, mut sources: Sources, clock: RunClock, shutdown: CancellationToken) {
+        let start = sources.symbols.borrow().map_from_odom;
+        let mut gather = Gather::new(self.transducers);
+        if let Some(rings) = sources.rings.as_mut() {
+            rings.mark_changed();
+        }
+        sources.mode.mark_changed();
+        sources.periods.mark_changed();
+        let mut wakes = Wakes::new(
+            &shutdown,
+            &sources.state,
+            Vec::new(),
+            sources.landmarks.take(),
+        );
+        loop {
+            let woke = std::future::poll_fn(|context| wakes.poll(context)).await;
+            let now = clock.now();
+            for events in wakes.landmarks() {
+                gather.push(now, Draw::Landmarks(events));
+            }
+            if woke == Woke::Shutdown {
+                break;
+            }
+            gather.look(&mut sources, start, now);
+            if gather.batch.len() >= HAND_OVER_DRAWN || gather.age.is_old() {
+                self.hand_over(&mut gather);
+            }
+        }
+        self.hand_over(&mut gather);
+        // Dropping the view closes the inbox and waits for the view's thread.
+    }
+
+    fn hand_over(&self, gather: &mut Gather) {
+        gather.age.restart();
+        if gather.batch.is_empty() {
+            return;
+        }
+        let batch = std::mem::replace(&mut gather.batch, Vec::with_capacity(HAND_OVER_DRAWN));
+        if let Some(inbox) = &self.inbox
+            && inbox.send(batch).is_err()
+        {
+            tracing::warn!("rerun: the view's thread has ended; the run goes on without it");
+        }
+    }
+}
+
+impl Drop for Viz {
+    /// The view's thread logs what it was handed and flushes the stream (within 5 s) before
+    /// the run ends, so a saved recording is complete.
+    fn drop(&mut self) {
+        drop(self.inbox.take());
+        if let Some(painter) = self.painter.take()
+            && painter.join().is_err()
+        {
+            tracing::warn!("rerun: the view's thread panicked; the recording may be short");
+        }
+    }
+}
+
+/// What the run's thread keeps between looks, and the batch it is filling.
+struct Gather {
+    batch: Vec<Drawn>,
+    age: crate::batch_age::BatchAge,
+    /// The stamp of each transducer's last drawn reading.
+    last_sonar: Vec<Stamp>,
+    /// Whether no bumper was pressed at the last look (`None` before the first).
+    none_pressed: Option<bool>,
+    next_pose: Stamp,
+    next_camera: Stamp,
+    next_trail: Stamp,
+}
+
+impl Gather {
+    fn new(transducers: usize) -> Self {
+        Self {
+            batch: Vec::with_capacity(HAND_OVER_DRAWN),
+            age: crate::batch_age::BatchAge::new(HAND_OVER_PERIOD),
+            last_sonar: vec![Duration::ZERO; transducers],
+            none_pressed: None,
+            next_pose: Duration::ZERO,
+            next_camera: Duration::ZERO,
+            next_trail: Duration::ZERO,
         }
     }
 
+    fn push(&mut self, at: Stamp, what: Draw) {
+        self.batch.push(Drawn { at, what });
+    }
+
+    /// Takes what is new since the last look.
+    fn look(&mut self, sources: &mut Sources, start: Pose2D, now: Stamp) {
+        // Read in place: no await until the next change, and a copy of the state per
+        // change would cost the run more than the view.
+        let state = sources.state.borrow_and_update();
+        let truth = sources.truth.borrow().pose;
+        let map_from_odom = sources.symbols.borrow().map_from_odom;
+        let (odometry, estimate) = state.odometry.map_or((start, map_from_odom), |odometry| {
+            (
+                start.compose(&odometry.pose_in_odom),
+                map_from_odom.compose(&odometry.pose_in_odom),
+            )
+        });
+        let poses = [truth, odometry, estimate];
+        if now >= self.next_pose {
+            self.next_pose = now + POSE_LOG_PERIOD;
+            self.push(now, Draw::Poses(poses));
+        }
+        if let Some(rings) = sources.rings.as_mut()
+            && rings.has_changed().unwrap_or(false)
+        {
+            let rings = rings.borrow_and_update().clone();
+            self.push(now, Draw::TrueRings(rings));
+        }
+        if now >= self.next_camera
+            && let Some(frame) = &state.camera
+        {
+            self.next_camera = now + CAMERA_LOG_PERIOD;
+            self.push(now, Draw::Camera(frame.clone()));
+        }
+        if let Some(maps) = sources.maps.as_mut()
+            && maps.has_changed().unwrap_or(false)
+        {
+            let maps = maps.borrow_and_update().clone();
+            if let Some(maps) = maps {
+                self.push(now, Draw::Maps(maps));
+            }
+        }
+        for reading in state.sonar.iter().flatten() {
+            if let Some(seen) = self.last_sonar.get_mut(reading.index)
+                && reading.stamp > *seen
+            {
+                *seen = reading.stamp;
+                let reading = *reading;
+                self.push(
+                    now,
+                    Draw::Sonar {
+                        reading,
+                        pose: truth,
+                    },
+                );
+            }
+        }
+        let pressed: Vec<usize> = state
+            .bumpers
+            .iter()
+            .flatten()
+            .filter(|bumper| bumper.pressed)
+            .map(|bumper| bumper.index)
+            .collect();
+        // Positions move with the robot; what changes the picture is which are pressed.
+        if !(self.none_pressed == Some(true) && pressed.is_empty()) {
+            self.none_pressed = Some(pressed.is_empty());
+            self.push(
+                now,
+                Draw::Bumpers {
+                    pressed,
+                    pose: truth,
+                },
+            );
+        }
+        drop(state);
+        if sources.mode.has_changed().unwrap_or(false) {
+            let mode = sources.mode.borrow_and_update().mode.clone();
+            self.push(now, Draw::Mode(mode));
+        }
+        if sources.periods.has_changed().unwrap_or(false) {
+            let table = sources.periods.borrow_and_update().clone();
+            self.push(now, Draw::Periods(table));
+        }
+        if now >= self.next_trail {
+            self.next_trail = now + TRAIL_PERIOD;
+            let schemas = sources
+                .schema_stats
+                .borrow()
+                .schemas
+                .iter()
+                .map(|schema| (schema.name, schema.run_count, schema.lateness_p99))
+                .collect();
+            self.push(now, Draw::Second { poses, schemas });
+        }
+    }
+}
+
+impl Painter {
+    /// Draws every batch the run's thread hands over, in order, until it closes the
+    /// inbox; then sends the last columns. The stream flushes as it drops.
+    fn paint(self, batches: &mut tokio::sync::mpsc::UnboundedReceiver<Vec<Drawn>>) {
+        let [truth_pose, odometry_pose, _] = POSES;
+        let mut trails = [Trail::of(truth_pose), Trail::of(odometry_pose)];
+        let mut columns = Columns::new(self.profile.sonar.len());
+        let mut grid_view = GridView::default();
+        let mut last_sighting: Option<mage_landmark::SightingRecord> = None;
+        let mut time: Option<Stamp> = None;
+        while let Some(batch) = batches.blocking_recv() {
+            for Drawn { at, what } in batch {
+                if time != Some(at) {
+                    time = Some(at);
+                    self.stream.set_duration_secs(TIMELINE, at.as_secs_f64());
+                }
+                match what {
+                    Draw::Poses(poses) => {
+                        for (index, pose) in poses.iter().enumerate() {
+                            self.gather_pose(&mut columns, index, at, pose);
+                        }
+                    }
+                    Draw::Sonar { reading, pose } => {
+                        self.gather_cone(&reading, &pose, at, &mut columns);
+                    }
+                    Draw::Bumpers { pressed, pose } => self.log_bumpers(&pressed, &pose),
+                    Draw::TrueRings(rings) => self.log_true_rings(&rings),
+                    Draw::Landmarks(events) => {
+                        if let Some(sighting) = events.sightings.last() {
+                            last_sighting = Some(*sighting);
+                        }
+                        self.log_landmarks(&events);
+                    }
+                    Draw::Camera(frame) => self.log_camera(&frame, last_sighting.as_ref()),
+                    Draw::Maps(maps) => self.log_maps(&maps, &mut grid_view),
+                    Draw::Mode(mode) => {
+                        warn_on_error(
+                            self.stream
+                                .log("planner/mode", &rerun::StateChange::single(mode.clone())),
+                        );
+                        warn_on_error(
+                            self.stream
+                                .log("planner/log", &rerun::TextLog::new(format!("mode: {mode}"))),
+                        );
+                    }
+                    Draw::Periods(table) => {
+                        for (name, period_ms) in table.iter() {
+                            let text = if period_ms == 0 {
+                                "off".to_owned()
+                            } else {
+                                format!("{period_ms} ms")
+                            };
+                            warn_on_error(self.stream.log(
+                                format!("planner/periods/{name}"),
+                                &rerun::StateChange::single(text),
+                            ));
+                        }
+                    }
+                    Draw::Second {
+                        poses: [truth, odometry, estimate],
+                        schemas,
+                    } => {
+                        let [truth_trail, odometry_trail] = &mut trails;
+                        truth_trail.extend(&self.stream, point(&truth));
+                        odometry_trail.extend(&self.stream, point(&odometry));
+                        columns.scalar("plots/pose_error", at, estimate.distance_to(&truth));
+                        let heading_error = truth.heading_difference(&estimate).abs();
+                        columns.scalar("plots/heading_error", at, heading_error);
+                        for (name, run_count, lateness_p99) in schemas {
+                            let runs = run_count as f64;
+                            columns.scalar(&format!("plots/schema_runs/{name}"), at, runs);
+                            let lateness_ms = lateness_p99.as_secs_f64() * 1000.0;
+                            let path = format!("plots/schema_lateness/{name}");
+                            columns.scalar(&path, at, lateness_ms);
+                        }
+                    }
+                }
+            }
+            if columns.send_is_due() {
+                self.send_columns(&mut columns);
+            }
+        }
+        self.send_columns(&mut columns);
+    }
+
     fn log_world(&self, world: &World) {
-        Self::warn_on_error(
+        warn_on_error(
             self.stream
                 .log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP()),
         );
@@ -338,147 +680,7 @@ impl Viz {
             resolution,
             [origin.x_m, origin.y_m, -0.01],
         );
-        Self::warn_on_error(self.stream.log_static("world/floorplan", &grid));
-    }
-
-    /// Logs until shutdown, at every new state.
-    pub async fn run(self, mut sources: Sources, clock: RunClock, shutdown: CancellationToken) {
-        let start = sources.symbols.borrow().map_from_odom;
-        let mut last_sonar: Vec<Stamp> = vec![Duration::ZERO; self.profile.sonar.len()];
-        let [truth_pose, odometry_pose, _] = POSES;
-        let mut truth_trail = Trail::of(truth_pose);
-        let mut odometry_trail = Trail::of(odometry_pose);
-        let mut next_trail = Duration::ZERO;
-        let mut next_camera = Duration::ZERO;
-        let mut next_pose = Duration::ZERO;
-        let mut columns = Columns::new(self.profile.sonar.len());
-        let mut grid_view = GridView::default();
-        let mut bumpers_pressed: Option<Vec<[f32; 3]>> = None;
-        let mut last_sighting: Option<mage_landmark::SightingRecord> = None;
-        if let Some(rings) = sources.rings.as_mut() {
-            rings.mark_changed();
-        }
-        sources.mode.mark_changed();
-        sources.periods.mark_changed();
-        loop {
-            tokio::select! {
-                biased;
-                () = shutdown.cancelled() => break,
-                changed = sources.state.changed() => {
-                    if changed.is_err() {
-                        break;
-                    }
-                }
-            }
-            let now = clock.now();
-            self.stream.set_duration_secs(TIMELINE, now.as_secs_f64());
-            // Read in place: no await until the next change, and a copy of the state
-            // per change would cost the run more than the view.
-            let snapshot = sources.state.borrow_and_update();
-            let truth_now = *sources.truth.borrow();
-            let map_from_odom = sources.symbols.borrow().map_from_odom;
-            let (odometry_in_map, estimate) =
-                snapshot
-                    .odometry
-                    .map_or((start, map_from_odom), |odometry| {
-                        (
-                            start.compose(&odometry.pose_in_odom),
-                            map_from_odom.compose(&odometry.pose_in_odom),
-                        )
-                    });
-            if now >= next_pose {
-                next_pose = now + POSE_LOG_PERIOD;
-                for (index, pose) in [truth_now.pose, odometry_in_map, estimate]
-                    .iter()
-                    .enumerate()
-                {
-                    self.gather_pose(&mut columns, index, now, pose);
-                }
-            }
-            if let Some(rings) = sources.rings.as_mut()
-                && rings.has_changed().unwrap_or(false)
-            {
-                let rings = rings.borrow_and_update().clone();
-                self.log_true_rings(&rings);
-            }
-            if let Some(landmarks) = sources.landmarks.as_mut() {
-                while let Ok(events) = landmarks.try_recv() {
-                    if let Some(sighting) = events.sightings.last() {
-                        last_sighting = Some(*sighting);
-                    }
-                    self.log_landmarks(&events);
-                }
-            }
-            if now >= next_camera
-                && let Some(frame) = &snapshot.camera
-            {
-                next_camera = now + CAMERA_LOG_PERIOD;
-                self.log_camera(frame, last_sighting.as_ref());
-            }
-            if let Some(maps) = sources.maps.as_mut()
-                && maps.has_changed().unwrap_or(false)
-            {
-                let maps = maps.borrow_and_update().clone();
-                if let Some(maps) = maps {
-                    self.log_maps(&maps, &mut grid_view);
-                }
-            }
-            self.gather_sonar(
-                &snapshot,
-                &truth_now.pose,
-                &mut last_sonar,
-                now,
-                &mut columns,
-            );
-            if columns.send_is_due() {
-                self.send_columns(&mut columns);
-            }
-            self.log_bumpers(&snapshot, &truth_now.pose, &mut bumpers_pressed);
-            if sources.mode.has_changed().unwrap_or(false) {
-                let mode = sources.mode.borrow_and_update().clone();
-                Self::warn_on_error(self.stream.log(
-                    "planner/mode",
-                    &rerun::StateChange::single(mode.mode.clone()),
-                ));
-                Self::warn_on_error(self.stream.log(
-                    "planner/log",
-                    &rerun::TextLog::new(format!("mode: {}", mode.mode)),
-                ));
-            }
-            if sources.periods.has_changed().unwrap_or(false) {
-                let table = sources.periods.borrow_and_update().clone();
-                for (name, period_ms) in table.iter() {
-                    let text = if period_ms == 0 {
-                        "off".to_owned()
-                    } else {
-                        format!("{period_ms} ms")
-                    };
-                    Self::warn_on_error(self.stream.log(
-                        format!("planner/periods/{name}"),
-                        &rerun::StateChange::single(text),
-                    ));
-                }
-            }
-            if now >= next_trail {
-                next_trail = now + TRAIL_PERIOD;
-                truth_trail.extend(&self.stream, point(&truth_now.pose));
-                odometry_trail.extend(&self.stream, point(&odometry_in_map));
-                let pose_error = estimate.distance_to(&truth_now.pose);
-                columns.scalar("plots/pose_error", now, pose_error);
-                let heading_error = truth_now.pose.heading_difference(&estimate).abs();
-                columns.scalar("plots/heading_error", now, heading_error);
-                let stats = sources.schema_stats.borrow();
-                for schema in &stats.schemas {
-                    let runs = schema.run_count as f64;
-                    columns.scalar(&format!("plots/schema_runs/{}", schema.name), now, runs);
-                    let lateness_ms = schema.lateness_p99.as_secs_f64() * 1000.0;
-                    let path = format!("plots/schema_lateness/{}", schema.name);
-                    columns.scalar(&path, now, lateness_ms);
-                }
-            }
-        }
-        // Flushed (within 5 s) and closed as the stream drops, off the runtime.
-        self.send_columns(&mut columns);
+        warn_on_error(self.stream.log_static("world/floorplan", &grid));
     }
 
     fn log_true_rings(&self, rings: &[mage_sim::PlacedRing]) {
@@ -486,7 +688,7 @@ impl Viz {
             .iter()
             .map(|ring| [ring.x_m as f32, ring.y_m as f32, 0.01])
             .collect();
-        Self::warn_on_error(
+        warn_on_error(
             self.stream.log(
                 "world/rings/true",
                 &rerun::Points3D::new(points)
@@ -502,7 +704,7 @@ impl Viz {
                 .iter()
                 .map(|(x_m, y_m)| [*x_m as f32, *y_m as f32, 0.02])
                 .collect();
-            Self::warn_on_error(
+            warn_on_error(
                 self.stream.log(
                     "world/rings/known",
                     &rerun::Points3D::new(points)
@@ -531,7 +733,7 @@ impl Viz {
                     )
                 })
                 .unzip();
-            Self::warn_on_error(
+            warn_on_error(
                 self.stream.log(
                     "world/rings/sightings",
                     &rerun::Points3D::new(points)
@@ -557,7 +759,7 @@ impl Viz {
                     ]
                 })
                 .collect();
-            Self::warn_on_error(
+            warn_on_error(
                 self.stream.log(
                     "world/corrections",
                     &rerun::Arrows3D::from_vectors(vectors)
@@ -566,7 +768,7 @@ impl Viz {
                 ),
             );
             for correction in &events.corrections {
-                Self::warn_on_error(self.stream.log(
+                warn_on_error(self.stream.log(
                     "plots/correction_m",
                     &rerun::Scalars::single(correction.size().0),
                 ));
@@ -580,7 +782,7 @@ impl Viz {
         last_sighting: Option<&mage_landmark::SightingRecord>,
     ) {
         let (width, height) = frame.image.dimensions();
-        Self::warn_on_error(self.stream.log(
+        warn_on_error(self.stream.log(
             "camera/image",
             &rerun::Image::from_rgb24(frame.image.as_raw().clone(), [width, height]),
         ));
@@ -591,7 +793,7 @@ impl Viz {
             .into_iter()
             .collect();
         let radius = last_sighting.map_or(1.0, |sighting| (sighting.pixel_count as f32).sqrt());
-        Self::warn_on_error(
+        warn_on_error(
             self.stream.log(
                 "camera/image/blob",
                 &rerun::Points2D::new(blob)
@@ -612,7 +814,7 @@ impl Viz {
                 geometry.resolution_m,
                 [geometry.origin_x_m, geometry.origin_y_m, 0.0],
             );
-            Self::warn_on_error(self.stream.log("world/grid", &map));
+            warn_on_error(self.stream.log("world/grid", &map));
         }
         if let Some(topo) = &maps.topo {
             let graph = topo.graph();
@@ -620,7 +822,7 @@ impl Viz {
                 .node_weights()
                 .map(|node| [node.x_m as f32, node.y_m as f32, 0.02])
                 .collect();
-            Self::warn_on_error(
+            warn_on_error(
                 self.stream.log(
                     "world/topo/nodes",
                     &rerun::Points3D::new(nodes)
@@ -645,16 +847,16 @@ impl Viz {
                     open.push(strip);
                 }
             }
-            Self::warn_on_error(self.stream.log(
+            warn_on_error(self.stream.log(
                 "world/topo/edges",
                 &rerun::LineStrips3D::new(open).with_colors([rerun::Color::from_rgb(230, 120, 0)]),
             ));
-            Self::warn_on_error(self.stream.log(
+            warn_on_error(self.stream.log(
                 "world/topo/blocked_edges",
                 &rerun::LineStrips3D::new(blocked).with_colors([rerun::Color::from_rgb(220, 0, 0)]),
             ));
             if let Some(base) = topo.node(topo.base()) {
-                Self::warn_on_error(
+                warn_on_error(
                     self.stream.log(
                         "world/topo/base",
                         &rerun::Points3D::new([[base.x_m as f32, base.y_m as f32, 0.03]])
@@ -669,7 +871,7 @@ impl Viz {
             .iter()
             .map(|waypoint| [waypoint.x_m as f32, waypoint.y_m as f32, 0.04])
             .collect();
-        Self::warn_on_error(self.stream.log(
+        warn_on_error(self.stream.log(
             "world/topo/path",
             &rerun::LineStrips3D::new([route]).with_colors([rerun::Color::from_rgb(40, 90, 220)]),
         ));
@@ -679,7 +881,7 @@ impl Viz {
     fn log_pose_styles(&self) {
         for (path, colour) in POSES {
             let colour = rerun::Color::from_rgb(colour[0], colour[1], colour[2]);
-            Self::warn_on_error(
+            warn_on_error(
                 self.stream.log_static(
                     path,
                     &rerun::Points3D::update_fields()
@@ -687,7 +889,7 @@ impl Viz {
                         .with_colors([colour]),
                 ),
             );
-            Self::warn_on_error(self.stream.log_static(
+            warn_on_error(self.stream.log_static(
                 format!("{path}/heading"),
                 &rerun::Arrows3D::update_fields().with_colors([colour]),
             ));
@@ -710,59 +912,6 @@ impl Viz {
         columns.gathered += 1;
     }
 
-    /// Gathers the cones that fired since the last look, drawn at the true pose (the
-    /// sensors sit on the real robot), to be sent by [`Self::send_columns`].
-    fn gather_sonar(
-        &self,
-        state: &RobotState,
-        pose: &Pose2D,
-        last_seen: &mut [Stamp],
-        now: Stamp,
-        columns: &mut Columns,
-    ) {
-        let half_cone = self.profile.sonar_spec.cone_rad / 2.0;
-        for reading in state.sonar.iter().flatten() {
-            let Some(seen) = last_seen.get_mut(reading.index) else {
-                continue;
-            };
-            if reading.stamp <= *seen {
-                continue;
-            }
-            *seen = reading.stamp;
-            let (Some(transducer), Some(column)) = (
-                self.profile.sonar.get(reading.index),
-                columns.cones.get_mut(reading.index),
-            ) else {
-                continue;
-            };
-            let sensor = pose.compose(&transducer.as_pose());
-            let (range_m, colour) = match reading.range_m {
-                Some(range_m) => (
-                    range_m,
-                    rerun::Color::from_unmultiplied_rgba(255, 200, 0, 200),
-                ),
-                None => (
-                    self.profile.sonar_spec.max_range_m,
-                    rerun::Color::from_unmultiplied_rgba(120, 120, 120, 60),
-                ),
-            };
-            let mut outline = vec![point(&sensor)];
-            for step in 0..=8 {
-                let angle = sensor.theta_rad - half_cone + half_cone * f64::from(step) / 4.0;
-                outline.push([
-                    (sensor.x_m + angle.cos() * range_m) as f32,
-                    (sensor.y_m + angle.sin() * range_m) as f32,
-                    0.0,
-                ]);
-            }
-            outline.push(point(&sensor));
-            column.times_s.push(now.as_secs_f64());
-            column.outlines.push(outline);
-            column.colours.push(colour);
-            columns.gathered += 1;
-        }
-    }
-
     /// Sends what was gathered: per entity one column, each value at its own time.
     fn send_columns(&self, columns: &mut Columns) {
         use std::mem::take;
@@ -772,7 +921,7 @@ impl Viz {
         let send = |path: String,
                     times: rerun::TimeColumn,
                     data: Result<_, rerun::SerializationError>| match data {
-            Ok(data) => Self::warn_on_error(self.stream.send_columns(path, [times], data)),
+            Ok(data) => warn_on_error(self.stream.send_columns(path, [times], data)),
             Err(error) => tracing::warn!("rerun: {path} not sent: {error}"),
         };
         for (index, column) in columns.cones.iter_mut().enumerate() {
@@ -827,19 +976,54 @@ impl Viz {
         }
     }
 
-    /// The pressed bumpers, logged when they change.
-    fn log_bumpers(
+    /// Gathers the cone of one sonar reading, drawn at `pose`, to be sent by
+    /// [`Self::send_columns`].
+    fn gather_cone(
         &self,
-        state: &RobotState,
+        reading: &mage_robot::RangeReading,
         pose: &Pose2D,
-        last_pressed: &mut Option<Vec<[f32; 3]>>,
+        now: Stamp,
+        columns: &mut Columns,
     ) {
-        let pressed: Vec<[f32; 3]> = state
-            .bumpers
+        let (Some(transducer), Some(column)) = (
+            self.profile.sonar.get(reading.index),
+            columns.cones.get_mut(reading.index),
+        ) else {
+            return;
+        };
+        let half_cone = self.profile.sonar_spec.cone_rad / 2.0;
+        let sensor = pose.compose(&transducer.as_pose());
+        let (range_m, colour) = match reading.range_m {
+            Some(range_m) => (
+                range_m,
+                rerun::Color::from_unmultiplied_rgba(255, 200, 0, 200),
+            ),
+            None => (
+                self.profile.sonar_spec.max_range_m,
+                rerun::Color::from_unmultiplied_rgba(120, 120, 120, 60),
+            ),
+        };
+        let mut outline = vec![point(&sensor)];
+        for step in 0..=8 {
+            let angle = sensor.theta_rad - half_cone + half_cone * f64::from(step) / 4.0;
+            outline.push([
+                (sensor.x_m + angle.cos() * range_m) as f32,
+                (sensor.y_m + angle.sin() * range_m) as f32,
+                0.0,
+            ]);
+        }
+        outline.push(point(&sensor));
+        column.times_s.push(now.as_secs_f64());
+        column.outlines.push(outline);
+        column.colours.push(colour);
+        columns.gathered += 1;
+    }
+
+    /// The pressed bumper panels (indices into the profile's), at `pose`.
+    fn log_bumpers(&self, pressed: &[usize], pose: &Pose2D) {
+        let points: Vec<[f32; 3]> = pressed
             .iter()
-            .flatten()
-            .filter(|bumper| bumper.pressed)
-            .filter_map(|bumper| self.profile.bumpers.get(bumper.index))
+            .filter_map(|&index| self.profile.bumpers.get(index))
             .map(|panel| {
                 let (x_m, y_m) = pose.transform_point(
                     panel.heading_rad.cos() * self.profile.body_radius_m,
@@ -848,18 +1032,10 @@ impl Viz {
                 [x_m as f32, y_m as f32, 0.0]
             })
             .collect();
-        // Positions move with the robot; what changes the picture is which are pressed.
-        if last_pressed
-            .as_ref()
-            .is_some_and(|last| last.is_empty() && pressed.is_empty())
-        {
-            return;
-        }
-        *last_pressed = Some(pressed.clone());
-        Self::warn_on_error(
+        warn_on_error(
             self.stream.log(
                 "world/robot/bumpers",
-                &rerun::Points3D::new(pressed)
+                &rerun::Points3D::new(points)
                     .with_radii([0.05])
                     .with_colors([rerun::Color::from_rgb(255, 0, 0)]),
             ),
@@ -992,7 +1168,7 @@ impl Trail {
             self.stretch += 1;
         }
         self.points.push(point);
-        Viz::warn_on_error(stream.log(
+        warn_on_error(stream.log(
             format!("{}/{}", self.path, self.stretch),
             &rerun::LineStrips3D::new([self.points.as_slice()]).with_colors([self.colour]),
         ));

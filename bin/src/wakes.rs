@@ -1,13 +1,13 @@
-//! What wakes the recorder: a change on any watched channel, landmark events, or the end
-//! of the run.
+//! What wakes a watcher of the run (the MCAP recorder, the Rerun view): a change of the
+//! drivers' state or of another watched channel, landmark events, or the end of the run.
 //!
-//! A simulated run changes some channel at every tick, so the recorder wakes tens of
-//! thousands of times a run, and what a wake costs is most of what recording costs the
+//! A simulated run changes some channel at every tick, so a watcher wakes tens of
+//! thousands of times a run, and what a wake costs is most of what watching costs the
 //! run's own thread. A `select!` over fresh `changed()` futures registered and dropped a
-//! waiter on each of ten channels per wake, under each channel's lock. Here every wait
-//! lives across wakes, on a clone of its channel's receiver, with a waker of its own that
-//! sets the wait's bit in one word the task shares: a wake reads that word once and
-//! polls only the waits that fired. The recorder's own receivers still tell what changed.
+//! waiter on each channel per wake, under each channel's lock. Here every wait lives
+//! across wakes, on a clone of its channel's receiver, with a waker of its own that sets
+//! the wait's bit in one word the task shares: a wake reads that word once and polls only
+//! the waits that fired. The watcher's own receivers still tell what changed.
 
 use atomic_waker::AtomicWaker;
 use mage_robot::RobotState;
@@ -19,9 +19,9 @@ use std::task::{Context, Poll, Wake, Waker};
 use tokio::sync::{mpsc, watch};
 use tokio_util::sync::{CancellationToken, ReusableBoxFuture};
 
-/// Why the recorder woke.
+/// Why the watcher woke.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(super) enum Woke {
+pub(crate) enum Woke {
     /// The run ends: the token was cancelled, or the drivers' state closed.
     Shutdown,
     /// A watched channel changed, or landmark events came (see [`Wakes::landmarks`]).
@@ -30,19 +30,19 @@ pub(super) enum Woke {
 
 type LandmarkEvents = crate::stack::LandmarkEvents;
 
-/// The recorder's waits; see the module's front page.
-pub(super) struct Wakes {
+/// A watcher's waits; see the module's front page.
+pub(crate) struct Wakes {
     task: Arc<TaskWaker>,
     shutdown: Flagged<Pin<Box<tokio_util::sync::WaitForCancellationFutureOwned>>>,
     state: Flagged<ChangeWait<RobotState>>,
     others: Vec<Flagged<Box<dyn PollChange>>>,
     landmarks: Option<Flagged<mpsc::Receiver<LandmarkEvents>>>,
-    /// Landmark events taken off their channel, for the recorder to record.
+    /// Landmark events taken off their channel, for the watcher.
     landmark_events: Vec<LandmarkEvents>,
 }
 
 impl Wakes {
-    /// The waits on `state` and `others` (clones of the recorder's receivers), on the
+    /// The waits on `state` and `others` (clones of the watcher's receivers), on the
     /// landmark events (which the waits take over), and on `shutdown`.
     pub fn new(
         shutdown: &CancellationToken,
@@ -135,7 +135,7 @@ impl Wakes {
     }
 }
 
-/// The recorder's task waker, and which waits fired since the task last looked (one
+/// The watcher's task waker, and which waits fired since the task last looked (one
 /// bit each), shared by every wait's own waker.
 struct TaskWaker {
     waker: AtomicWaker,
@@ -195,12 +195,12 @@ impl<T> Flagged<T> {
 
 /// What a wait saw.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(super) enum Change {
+pub(crate) enum Change {
     New,
     Closed,
 }
 
-pub(super) trait PollChange: Send {
+pub(crate) trait PollChange: Send {
     /// `Ready(New)` once for any number of changes since the last call, `Ready(Closed)`
     /// once when the sender goes; then `Pending` for good.
     fn poll_change(&mut self, context: &mut Context<'_>) -> Poll<Change>;
@@ -208,7 +208,7 @@ pub(super) trait PollChange: Send {
 
 /// A clone of a watch receiver waiting for its next change, in one allocation reused
 /// for every wait.
-pub(super) struct ChangeWait<T> {
+pub(crate) struct ChangeWait<T> {
     next: Option<ReusableBoxFuture<'static, (bool, watch::Receiver<T>)>>,
 }
 
@@ -275,7 +275,7 @@ mod tests {
     }
 
     #[test]
-    fn the_recorder_wakes_for_a_change_for_landmarks_and_for_the_end() {
+    fn a_watcher_wakes_for_a_change_for_landmarks_and_for_the_end() {
         let (state_sender, state) = watch::channel(RobotState::default());
         let (command_sender, commands) = watch::channel(0u32);
         let (landmark_sender, landmarks) = mpsc::channel(4);
@@ -304,7 +304,7 @@ mod tests {
     }
 
     #[test]
-    fn waits_past_the_word_share_its_last_bit_and_still_wake_the_recorder() {
+    fn waits_past_the_word_share_its_last_bit_and_still_wake_the_watcher() {
         let (_state_sender, state) = watch::channel(RobotState::default());
         let channels: Vec<_> = (0..40).map(|_| watch::channel(0u32)).collect();
         let waits = channels
