@@ -531,14 +531,24 @@ pub(crate) struct FramePool {
 }
 
 impl FramePool {
-    /// Frames held for reuse at most; beyond, the oldest is left to its readers.
-    const MOST_FRAMES: usize = 64;
+    /// The pixels held for reuse at most; beyond, the oldest frame is left to its readers.
+    /// Under paused time an MCAP writer can be hundreds of frames behind the camera (each
+    /// batch it is handed carries thirty), and with room for only 64 of them most of a
+    /// recorded run's frames were fresh. 32 MiB is 580 frames of 160 × 120.
+    const MOST_BYTES: usize = 32 << 20;
+    /// Frames held, at most, whatever their size.
+    const MOST_FRAMES: usize = 1024;
+    /// How many of the oldest frames are tried. Readers let go of frames in the order they
+    /// were published (the writer writes them in order, the view keeps one a second), and
+    /// each try reads a count that the reader's core last wrote.
+    const TRIED: usize = 8;
 
-    /// A frame no reader holds any more, if there is one: its pixels are stale.
+    /// A frame no reader holds any more, if one of the oldest is: its pixels are stale.
     pub(crate) fn take_free(&mut self) -> Option<RgbImage> {
         let index = self
             .published
             .iter()
+            .take(Self::TRIED)
             .position(|frame| Arc::strong_count(frame) == 1 && Arc::weak_count(frame) == 0)?;
         let frame = self.published.remove(index)?;
         Arc::try_unwrap(frame).ok()
@@ -546,8 +556,9 @@ impl FramePool {
 
     /// Publishes `image`: the returned `Arc` goes to the readers, the pool keeps a clone.
     pub(crate) fn publish(&mut self, image: RgbImage) -> Arc<RgbImage> {
+        let most = (Self::MOST_BYTES / image.as_raw().len().max(1)).clamp(1, Self::MOST_FRAMES);
         let frame = Arc::new(image);
-        if self.published.len() >= Self::MOST_FRAMES {
+        while self.published.len() >= most {
             self.published.pop_front();
         }
         self.published.push_back(Arc::clone(&frame));
@@ -1244,6 +1255,27 @@ mod tests {
         assert_eq!(pool.published.len(), FramePool::MOST_FRAMES);
         drop(readers);
         assert!(pool.take_free().is_some());
+    }
+
+    #[test]
+    fn the_pool_holds_its_bytes_worth_of_large_frames_and_tries_only_the_oldest() {
+        let mut pool = FramePool::default();
+        // 1 MiB frames: 1024 × 341 pixels of 3 bytes is just under.
+        let readers: Vec<_> = (0..40)
+            .map(|_| pool.publish(RgbImage::new(1024, 341)))
+            .collect();
+        assert_eq!(
+            pool.published.len(),
+            FramePool::MOST_BYTES / (1024 * 341 * 3)
+        );
+        // Only the newest frame is let go of: it is not among the oldest tried.
+        let mut readers = readers;
+        readers.pop();
+        assert!(pool.take_free().is_none());
+        // The reader of the oldest frame the pool still holds lets go.
+        let oldest_pooled = 40 - pool.published.len();
+        drop(readers.remove(oldest_pooled));
+        assert!(pool.take_free().is_some(), "the oldest frame is free");
     }
 
     #[tokio::test(start_paused = true)]
