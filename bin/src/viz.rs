@@ -106,21 +106,25 @@ pub struct Sources {
 /// The view of a run: the Rerun stream lives on a thread of its own, which builds and
 /// logs everything; the run's thread only gathers what it read into batches for it.
 pub struct Viz {
-    /// Batches of what to draw, to the view's thread; `None` once closed.
-    #[allow(
-        clippy::disallowed_types,
-        reason = "the view must never make the run wait; the batches are few (one per HAND_OVER_PERIOD or HAND_OVER_DRAWN), and the view's thread keeps up with them"
-    )]
-    inbox: Option<tokio::sync::mpsc::UnboundedSender<Vec<Drawn>>>,
+    /// Batches of what to draw, to the view's thread; `None` once that thread has ended.
+    inbox: Option<tokio::sync::mpsc::Sender<Vec<Drawn>>>,
     /// The view's thread; it flushes the stream as it ends.
     painter: Option<std::thread::JoinHandle<()>>,
     transducers: usize,
+    /// Things not drawn because the view's thread was [`VIEW_BACKLOG`] batches behind.
+    dropped: usize,
 }
 
 /// The run's thread hands the view's thread a batch once this many things to draw have
 /// gathered or this much wall time has passed (each hand-over wakes the view's thread).
 const HAND_OVER_DRAWN: usize = 1024;
 const HAND_OVER_PERIOD: Duration = Duration::from_millis(100);
+/// Batches the view's thread may fall behind by (25 s of a real-time run; several
+/// simulated hours under paused time). Beyond, the view drops what it cannot draw, with
+/// a warning, rather than hold memory without bound or make the run wait: a slow viewer
+/// (whose Rerun stream pushes back) must not stall the robot, and the MCAP recording,
+/// not the view, is the record of a run.
+const VIEW_BACKLOG: usize = 256;
 
 /// One thing to draw, at its time on the run's clock.
 struct Drawn {
@@ -376,7 +380,7 @@ impl Viz {
         };
         painter.log_world(world);
         painter.log_pose_styles();
-        let (inbox, mut batches) = tokio::sync::mpsc::unbounded_channel();
+        let (inbox, mut batches) = tokio::sync::mpsc::channel(VIEW_BACKLOG);
         let thread = std::thread::Builder::new()
             .name("rerun-view".to_owned())
             .spawn(move || painter.paint(&mut batches))
@@ -385,13 +389,14 @@ impl Viz {
             inbox: Some(inbox),
             painter: Some(thread),
             transducers: profile.sonar.len(),
+            dropped: 0,
         }))
     }
 
     /// Gathers until shutdown, at every new state and every batch of landmark events,
     /// and hands the view's thread what it gathered; then waits for that thread to log
     /// the rest and flush the stream.
-    pub async fn run(self, mut sources: Sources, clock: RunClock, shutdown: CancellationToken) {
+    pub async fn run(mut self, mut sources: Sources, clock: RunClock, shutdown: CancellationToken) {
         let start = sources.symbols.borrow().map_from_odom;
         let mut gather = Gather::new(self.transducers);
         if let Some(rings) = sources.rings.as_mut() {
@@ -419,20 +424,46 @@ impl Viz {
                 self.hand_over(&mut gather);
             }
         }
-        self.hand_over(&mut gather);
+        // The last batch waits for room: the run is over, and nothing of it is dropped.
+        if let Some(inbox) = &self.inbox
+            && !gather.batch.is_empty()
+            && inbox.send(std::mem::take(&mut gather.batch)).await.is_err()
+        {
+            tracing::warn!("rerun: the view's thread had ended before the run did");
+        }
+        if self.dropped > 0 {
+            tracing::warn!(
+                "rerun: the view fell behind and left {} things undrawn; the MCAP recording \
+                 (--mcap) keeps everything",
+                self.dropped
+            );
+        }
         // Dropping the view closes the inbox and waits for the view's thread.
     }
 
-    fn hand_over(&self, gather: &mut Gather) {
+    fn hand_over(&mut self, gather: &mut Gather) {
         gather.age.restart();
         if gather.batch.is_empty() {
             return;
         }
         let batch = std::mem::replace(&mut gather.batch, Vec::with_capacity(HAND_OVER_DRAWN));
-        if let Some(inbox) = &self.inbox
-            && inbox.send(batch).is_err()
-        {
-            tracing::warn!("rerun: the view's thread has ended; the run goes on without it");
+        let Some(inbox) = &self.inbox else {
+            return;
+        };
+        match inbox.try_send(batch) {
+            Ok(()) => {}
+            Err(tokio::sync::mpsc::error::TrySendError::Full(batch)) => {
+                if self.dropped == 0 {
+                    tracing::warn!(
+                        "rerun: the view is behind the run; it drops what it cannot draw"
+                    );
+                }
+                self.dropped += batch.len();
+            }
+            Err(tokio::sync::mpsc::error::TrySendError::Closed(_)) => {
+                tracing::warn!("rerun: the view's thread has ended; the run goes on without it");
+                self.inbox = None;
+            }
         }
     }
 }
@@ -577,7 +608,7 @@ impl Gather {
 impl Painter {
     /// Draws every batch the run's thread hands over, in order, until it closes the
     /// inbox; then sends the last columns. The stream flushes as it drops.
-    fn paint(self, batches: &mut tokio::sync::mpsc::UnboundedReceiver<Vec<Drawn>>) {
+    fn paint(self, batches: &mut tokio::sync::mpsc::Receiver<Vec<Drawn>>) {
         let [truth_pose, odometry_pose, _] = POSES;
         let mut trails = [Trail::of(truth_pose), Trail::of(odometry_pose)];
         let mut columns = Columns::new(self.profile.sonar.len());
@@ -1304,7 +1335,109 @@ fn point(pose: &Pose2D) -> [f32; 3] {
 
 #[cfg(test)]
 mod tests {
-    use super::GridView;
+    use super::{Draw, Gather, GridView, Viz};
+    use std::time::Duration;
+
+    fn gathered(gather: &mut Gather, count: usize) {
+        for _ in 0..count {
+            gather.push(Duration::ZERO, Draw::Mode("wander".to_owned()));
+        }
+    }
+
+    #[test]
+    fn the_gatherer_takes_each_sonar_reading_once_and_the_bumpers_when_they_matter() {
+        use mage_robot::{BumperReading, RangeReading, RobotState};
+        use tokio::sync::watch;
+        let (state_sender, state) = watch::channel(RobotState::default());
+        let mut sources = super::Sources {
+            state,
+            truth: watch::channel(mage_sim::GroundTruth::default()).1,
+            symbols: watch::channel(mage_schema::MiddleSymbols::default()).1,
+            mode: watch::channel(mage_planner::CurrentMode::default()).1,
+            periods: watch::channel(mage_schema::PeriodTable::default()).1,
+            schema_stats: watch::channel(mage_schema::SchedulerStats::default()).1,
+            maps: None,
+            rings: None,
+            landmarks: None,
+        };
+        let sonar = |index, stamp_ms| RangeReading {
+            index,
+            range_m: Some(1.0),
+            stamp: Duration::from_millis(stamp_ms),
+        };
+        let sonar_count = |gather: &Gather| {
+            let sonar = |drawn: &&super::Drawn| matches!(drawn.what, Draw::Sonar { .. });
+            gather.batch.iter().filter(sonar).count()
+        };
+        let bumper_count = |gather: &Gather| {
+            let bumpers = |drawn: &&super::Drawn| matches!(drawn.what, Draw::Bumpers { .. });
+            gather.batch.iter().filter(bumpers).count()
+        };
+        let mut gather = Gather::new(16);
+        let start = mage_robot::Pose2D::identity();
+        state_sender.send_modify(|state| {
+            state.set_sonar(sonar(0, 10));
+            state.set_sonar(sonar(1, 20));
+        });
+        gather.look(&mut sources, start, Duration::from_millis(20));
+        assert_eq!(sonar_count(&gather), 2);
+        assert_eq!(
+            bumper_count(&gather),
+            1,
+            "the first look draws the bumpers, pressed or not"
+        );
+        gather.look(&mut sources, start, Duration::from_millis(30));
+        assert_eq!(sonar_count(&gather), 2, "no reading is drawn twice");
+        assert_eq!(
+            bumper_count(&gather),
+            1,
+            "none pressed, as before: nothing to draw"
+        );
+        state_sender.send_modify(|state| {
+            state.set_sonar(sonar(1, 40));
+            state.set_bumper(BumperReading {
+                index: 2,
+                pressed: true,
+                stamp: Duration::from_millis(40),
+            });
+        });
+        gather.look(&mut sources, start, Duration::from_millis(40));
+        assert_eq!(sonar_count(&gather), 3);
+        assert_eq!(bumper_count(&gather), 2);
+        let last_bumpers = gather
+            .batch
+            .iter()
+            .rev()
+            .find_map(|drawn| match &drawn.what {
+                Draw::Bumpers { pressed, .. } => Some(pressed.clone()),
+                _ => None,
+            });
+        assert_eq!(last_bumpers, Some(vec![2]));
+    }
+
+    #[test]
+    fn a_view_that_is_behind_drops_and_counts_and_one_that_ended_is_let_go() {
+        let (inbox, mut batches) = tokio::sync::mpsc::channel(1);
+        let mut viz = Viz {
+            inbox: Some(inbox),
+            painter: None,
+            transducers: 0,
+            dropped: 0,
+        };
+        let mut gather = Gather::new(0);
+        gathered(&mut gather, 3);
+        viz.hand_over(&mut gather);
+        assert!(gather.batch.is_empty());
+        gathered(&mut gather, 2);
+        viz.hand_over(&mut gather);
+        assert_eq!(viz.dropped, 2, "the inbox was full");
+        assert_eq!(batches.try_recv().map(|batch| batch.len()).ok(), Some(3));
+        drop(batches);
+        gathered(&mut gather, 1);
+        viz.hand_over(&mut gather);
+        assert!(viz.inbox.is_none(), "the view's thread has ended");
+        assert_eq!(viz.dropped, 2);
+    }
 
     #[test]
     fn the_grid_view_updates_changed_blocks_to_what_a_full_conversion_gives() {
