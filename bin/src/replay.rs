@@ -548,7 +548,7 @@ async fn drive(
     stack_options.extra_schemas =
         crate::stack::landmark_schemas(setup.localize, Some(head_command_tx), Some(drops_tx));
     #[cfg(feature = "rerun")]
-    let (maps_seen, landmarks_seen) = crate::viz::observe(&setup.viz, &mut stack_options);
+    let (maps_seen, landmarks_seen) = crate::viz::observe(&setup.viz, &mut stack_options, None);
     let stack = Stack::spawn(
         profile,
         stack_options,

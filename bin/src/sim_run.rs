@@ -401,9 +401,13 @@ async fn drive(
     stack_options.reactive = options.reactive;
     stack_options.realtime = options.realtime;
     stack_options.grid = options.grid;
-    #[cfg(feature = "rerun")]
-    let (maps_seen, landmarks_seen) = crate::viz::observe(&options.viz, &mut stack_options);
     let maps_recorded = crate::record::SimRecording::observe_maps(options, &mut stack_options);
+    #[cfg(feature = "rerun")]
+    let (maps_seen, landmarks_seen) = crate::viz::observe(
+        &options.viz,
+        &mut stack_options,
+        maps_recorded.as_ref().map(|recorded| &recorded.maps),
+    );
     let commands_seen = command_rx.clone();
 
     let mut config = SimConfig::new(options.seed, start);

@@ -82,7 +82,7 @@ const POSES: [(&str, [u8; 3]); 3] = [
 ];
 /// The grid and the graph are logged whole (a 30 m grid is 360 000 cells), so seldom:
 /// at the pace the MCAP recording keeps them ([`crate::record::MAP_RECORD_PERIOD`]).
-pub const MAP_LOG_PERIOD: Duration = Duration::from_secs(5);
+pub const MAP_LOG_PERIOD: Duration = crate::record::MAP_RECORD_PERIOD;
 /// A camera frame is 57 kB at 160 × 120; the camera takes five a second, the view
 /// shows one.
 pub const CAMERA_LOG_PERIOD: Duration = Duration::from_secs(1);
@@ -1109,11 +1109,13 @@ fn default_blueprint() -> rerun::blueprint::Blueprint {
 const LANDMARK_BATCHES: usize = 1024;
 
 /// The taps on the middle layer a view needs, added to `stack_options` before the stack
-/// is spawned: the map snapshots and the landmark events, for [`Sources`]. None when
-/// nothing is viewed.
+/// is spawned: the map snapshots (unless `recorded`, the MCAP recording's, are there to
+/// share: one clone of the grid every [`MAP_LOG_PERIOD`] serves both) and the landmark
+/// events, for [`Sources`]. None when nothing is viewed.
 pub fn observe(
     target: &VizTarget,
     stack_options: &mut crate::stack::StackOptions,
+    recorded: Option<&watch::Receiver<Option<MapSnapshot>>>,
 ) -> (
     Option<watch::Receiver<Option<MapSnapshot>>>,
     Option<tokio::sync::mpsc::Receiver<crate::stack::LandmarkEvents>>,
@@ -1121,8 +1123,11 @@ pub fn observe(
     if *target == VizTarget::None {
         return (None, None);
     }
-    let (observer, maps) = crate::stack::map_snapshots(MAP_LOG_PERIOD);
-    stack_options.observers.push(observer);
+    let maps = recorded.cloned().unwrap_or_else(|| {
+        let (observer, maps) = crate::stack::map_snapshots(MAP_LOG_PERIOD);
+        stack_options.observers.push(observer);
+        maps
+    });
     let (observer, landmarks) = crate::stack::landmark_events(LANDMARK_BATCHES);
     stack_options.observers.push(observer);
     (Some(maps), Some(landmarks))
