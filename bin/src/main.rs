@@ -21,7 +21,9 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 /// kernel zero all of it: profiled, that zeroing was the largest single cost of `--rrd`
 /// on every thread of the view. With 4 KiB pages only what is touched is zeroed.
 /// Measured on 2 cores, ten minutes of `hicks`, median of ten runs: `--rrd` 374 → 307 ms,
-/// `--mcap` 334 → 312 ms, a plain run unchanged (255 → 251 ms).
+/// `--mcap` 334 → 312 ms, a plain run unchanged (255 → 251 ms). The setting is the
+/// process's and passes to what it starts: a viewer started by `--spawn` runs without
+/// huge pages too.
 fn small_pages_only() {
     #[cfg(target_os = "linux")]
     if let Err(error) = rustix::thread::disable_transparent_huge_pages(true) {

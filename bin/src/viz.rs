@@ -1,11 +1,13 @@
 //! The Rerun view of a run, on two sides. On the run's thread, one task wakes at each
-//! new state (through [`crate::wakes`]) and gathers what it read, as it read it, into
-//! batches ([`Draw`]); a thread of the view's own (`rerun-view`) takes each batch and
-//! does everything else: the geometry of cones and bumpers, the grid's conversion to ROS
-//! values, the trails, and every call into Rerun, which serialises, and wakes Rerun's
-//! own threads at each call. The run's thread so pays for its reads, not for the view.
-//! Everything is logged from that one thread, so the per-thread current time of the
-//! Rerun SDK is set and used there, with nothing in between.
+//! new state and each batch of landmark events (through [`crate::wakes`]) and gathers
+//! what it read, as it read it, into batches ([`Draw`]); a thread of the view's own
+//! (`rerun-view`) takes each batch and does everything else: the geometry of cones and
+//! bumpers, the grid's conversion to ROS values, the trails, and every call into Rerun,
+//! which serialises, and wakes Rerun's own threads at each call. The run's thread so pays
+//! for its reads, not for the view. Everything on the timeline is logged from that one
+//! thread, so the per-thread current time of the Rerun SDK is set and used there, with
+//! nothing in between (the floor plan and the poses' styles are static, logged once as
+//! the stream opens).
 //!
 //! Entity tree (in the `map` frame, z up, metres):
 //! - `world/floorplan`: the simulator's floor plan, a `GridMap` (static);
@@ -119,11 +121,13 @@ pub struct Viz {
 /// gathered or this much wall time has passed (each hand-over wakes the view's thread).
 const HAND_OVER_DRAWN: usize = 1024;
 const HAND_OVER_PERIOD: Duration = Duration::from_millis(100);
-/// Batches the view's thread may fall behind by (25 s of a real-time run; several
-/// simulated hours under paused time). Beyond, the view drops what it cannot draw, with
-/// a warning, rather than hold memory without bound or make the run wait: a slow viewer
-/// (whose Rerun stream pushes back) must not stall the robot, and the MCAP recording,
-/// not the view, is the record of a run.
+/// Batches the view's thread may fall behind by: 25 s of a real-time run, and 256 × 1024
+/// things to draw under paused time, ten times what a ten-minute run draws, which a view
+/// that keeps up on average (as it does on two cores) never nears. Beyond, the view drops
+/// what it cannot draw, with a warning, and draws the lost changes again at its next look,
+/// rather than hold memory without bound or make the run wait: a slow viewer (whose Rerun
+/// stream pushes back) must not stall the robot, and the MCAP recording, not the view, is
+/// the record of a run.
 const VIEW_BACKLOG: usize = 256;
 
 /// One thing to draw, at its time on the run's clock.
@@ -425,7 +429,7 @@ impl Viz {
             }
         }
         // The last batch waits for room: the run is over, and nothing of it is dropped.
-        if let Some(inbox) = &self.inbox
+        if let Some(inbox) = self.inbox.take()
             && !gather.batch.is_empty()
             && inbox.send(std::mem::take(&mut gather.batch)).await.is_err()
         {
@@ -438,7 +442,15 @@ impl Viz {
                 self.dropped
             );
         }
-        // Dropping the view closes the inbox and waits for the view's thread.
+        // The inbox is closed: the view's thread draws what it holds and flushes the stream.
+        // Waited for off the runtime, so that the other tasks' own ends (a driver stopping
+        // the motors) go on meanwhile.
+        if let Some(painter) = self.painter.take() {
+            let joined = tokio::task::spawn_blocking(move || painter.join()).await;
+            if !matches!(joined, Ok(Ok(()))) {
+                tracing::warn!("rerun: the view's thread panicked; the recording may be short");
+            }
+        }
     }
 
     fn hand_over(&mut self, gather: &mut Gather) {
@@ -459,6 +471,8 @@ impl Viz {
                     );
                 }
                 self.dropped += batch.len();
+                // What the lost batch changed is drawn again at the next look.
+                gather.redraw = true;
             }
             Err(tokio::sync::mpsc::error::TrySendError::Closed(_)) => {
                 tracing::warn!("rerun: the view's thread has ended; the run goes on without it");
@@ -469,8 +483,9 @@ impl Viz {
 }
 
 impl Drop for Viz {
-    /// The view's thread logs what it was handed and flushes the stream (within 5 s) before
-    /// the run ends, so a saved recording is complete.
+    /// A view dropped before [`Viz::run`] ended (its run failed): the view's thread logs
+    /// what it was handed and flushes the stream before the view is gone, so a saved
+    /// recording is complete.
     fn drop(&mut self) {
         drop(self.inbox.take());
         if let Some(painter) = self.painter.take()
@@ -489,6 +504,10 @@ struct Gather {
     last_sonar: Vec<Stamp>,
     /// Whether no bumper was pressed at the last look (`None` before the first).
     none_pressed: Option<bool>,
+    /// A batch was dropped: the next look draws again what only changes now and then (the
+    /// bumpers, the mode, the periods, the maps and the rings), so that the view does not
+    /// keep a lost change's stale picture.
+    redraw: bool,
     next_pose: Stamp,
     next_camera: Stamp,
     next_trail: Stamp,
@@ -501,6 +520,7 @@ impl Gather {
             age: crate::batch_age::BatchAge::new(HAND_OVER_PERIOD),
             last_sonar: vec![Duration::ZERO; transducers],
             none_pressed: None,
+            redraw: false,
             next_pose: Duration::ZERO,
             next_camera: Duration::ZERO,
             next_trail: Duration::ZERO,
@@ -513,6 +533,17 @@ impl Gather {
 
     /// Takes what is new since the last look.
     fn look(&mut self, sources: &mut Sources, start: Pose2D, now: Stamp) {
+        if std::mem::take(&mut self.redraw) {
+            self.none_pressed = None;
+            sources.mode.mark_changed();
+            sources.periods.mark_changed();
+            if let Some(maps) = sources.maps.as_mut() {
+                maps.mark_changed();
+            }
+            if let Some(rings) = sources.rings.as_mut() {
+                rings.mark_changed();
+            }
+        }
         // Read in place: no await until the next change, and a copy of the state per
         // change would cost the run more than the view.
         let state = sources.state.borrow_and_update();
@@ -628,7 +659,7 @@ impl Painter {
                         }
                     }
                     Draw::Sonar { reading, pose } => {
-                        self.gather_cone(&reading, &pose, at, &mut columns);
+                        self.gather_cone(&reading, &pose, &mut columns);
                     }
                     Draw::Bumpers { pressed, pose } => self.log_bumpers(&pressed, &pose),
                     Draw::TrueRings(rings) => self.log_true_rings(&rings),
@@ -1007,13 +1038,12 @@ impl Painter {
         }
     }
 
-    /// Gathers the cone of one sonar reading, drawn at `pose`, to be sent by
-    /// [`Self::send_columns`].
+    /// Gathers the cone of one sonar reading, drawn at `pose` at the reading's own time
+    /// (when it fired), to be sent by [`Self::send_columns`].
     fn gather_cone(
         &self,
         reading: &mage_robot::RangeReading,
         pose: &Pose2D,
-        now: Stamp,
         columns: &mut Columns,
     ) {
         let (Some(transducer), Some(column)) = (
@@ -1044,7 +1074,7 @@ impl Painter {
             ]);
         }
         outline.push(point(&sensor));
-        column.times_s.push(now.as_secs_f64());
+        column.times_s.push(reading.stamp.as_secs_f64());
         column.outlines.push(outline);
         column.colours.push(colour);
         columns.gathered += 1;
@@ -1272,7 +1302,7 @@ impl GridView {
     }
 }
 
-/// The values gathered for [`Viz::send_columns`], by entity.
+/// The values gathered for [`Painter::send_columns`], by entity.
 struct Columns {
     /// One column per sonar transducer.
     cones: Vec<ConeColumn>,
@@ -1354,11 +1384,13 @@ mod tests {
         use mage_robot::{BumperReading, RangeReading, RobotState};
         use tokio::sync::watch;
         let (state_sender, state) = watch::channel(RobotState::default());
+        // Held, so that the mode's channel stays open.
+        let (_mode_sender, mode) = watch::channel(mage_planner::CurrentMode::default());
         let mut sources = super::Sources {
             state,
             truth: watch::channel(mage_sim::GroundTruth::default()).1,
             symbols: watch::channel(mage_schema::MiddleSymbols::default()).1,
-            mode: watch::channel(mage_planner::CurrentMode::default()).1,
+            mode,
             periods: watch::channel(mage_schema::PeriodTable::default()).1,
             schema_stats: watch::channel(mage_schema::SchedulerStats::default()).1,
             maps: None,
@@ -1418,6 +1450,26 @@ mod tests {
                 _ => None,
             });
         assert_eq!(last_bumpers, Some(vec![2]));
+        // After a lost batch the next look draws the bumpers and the mode again.
+        let modes = |gather: &Gather| {
+            let mode = |drawn: &&super::Drawn| matches!(drawn.what, Draw::Mode(_));
+            gather.batch.iter().filter(mode).count()
+        };
+        state_sender.send_modify(|state| {
+            state.set_bumper(BumperReading {
+                index: 2,
+                pressed: false,
+                stamp: Duration::from_millis(50),
+            });
+        });
+        gather.look(&mut sources, start, Duration::from_millis(50));
+        gather.look(&mut sources, start, Duration::from_millis(60));
+        let (bumpers_before, modes_before) = (bumper_count(&gather), modes(&gather));
+        gather.redraw = true;
+        gather.look(&mut sources, start, Duration::from_millis(70));
+        assert_eq!(bumper_count(&gather), bumpers_before + 1);
+        assert_eq!(modes(&gather), modes_before + 1);
+        assert!(!gather.redraw);
     }
 
     #[test]
@@ -1436,6 +1488,7 @@ mod tests {
         gathered(&mut gather, 2);
         viz.hand_over(&mut gather);
         assert_eq!(viz.dropped, 2, "the inbox was full");
+        assert!(gather.redraw, "what the lost batch changed is drawn again");
         assert_eq!(batches.try_recv().map(|batch| batch.len()).ok(), Some(3));
         drop(batches);
         gathered(&mut gather, 1);
