@@ -8,6 +8,15 @@
 
 use std::time::{Duration, Instant};
 
+/// An output hands its batch over once this many items have gathered or
+/// [`HAND_OVER_PERIOD`] of wall time has passed: the MCAP recorder's messages to its
+/// writer thread, the Rerun view's things to draw to its own thread. In a real-time run a
+/// batch is well inside the writer's flush period and the view's column period; under
+/// paused time a batch of run time passes in microseconds, and handing over that often
+/// (each hand-over wakes the other thread) would cost the run more than the output.
+pub(crate) const HAND_OVER_ITEMS: usize = 1024;
+pub(crate) const HAND_OVER_PERIOD: Duration = Duration::from_millis(100);
+
 /// The wall-clock age of an open batch, from the first look at it.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct BatchAge {

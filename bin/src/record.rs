@@ -21,6 +21,7 @@ pub use schemas::schema_definition;
 pub use wire::Encoding;
 use wire::{Batch, Body, JsonBody, Outgoing, foxglove_pose, foxglove_time, pose_in_frame};
 
+use crate::batch_age::{BatchAge, HAND_OVER_ITEMS, HAND_OVER_PERIOD};
 use crate::stack::MapSnapshot;
 use crate::wakes::{ChangeWait, Wakes, Woke};
 use mage_grid::GridConfig;
@@ -41,13 +42,6 @@ use tokio_util::sync::CancellationToken;
 /// How often grid and topological-map snapshots are recorded, in run time.
 pub const MAP_RECORD_PERIOD: Duration = Duration::from_secs(5);
 
-/// The recorder hands messages to the writer once this many have gathered or this much
-/// wall time has passed. Wall time, not run time: in a real-time run the two agree, and a
-/// batch is well inside the writer's flush period; under paused time a batch of run time
-/// passes in microseconds, and handing over that often (each hand-over wakes the writer
-/// thread) would cost the run more than the recording.
-const BATCH_MESSAGES: usize = 1024;
-const BATCH_PERIOD: Duration = Duration::from_millis(100);
 /// Emptied batches the writer hands back for reuse, at most.
 const SPARE_BATCHES: usize = 4;
 /// The wall clock is read once per this many messages.
@@ -254,7 +248,7 @@ pub struct Recorder {
     /// Messages not yet handed to the writer: they go in batches, since every hand-over
     /// wakes the writer thread.
     batch: Batch,
-    batch_age: crate::batch_age::BatchAge,
+    batch_age: BatchAge,
     /// The writer's count of messages, by [`Topic`], once it has finished the file.
     writer: std::thread::JoinHandle<Result<Vec<u64>, String>>,
 }
@@ -335,8 +329,8 @@ impl Recorder {
         let mut recorder = Self {
             sender,
             spare,
-            batch: Batch::with_capacity(BATCH_MESSAGES),
-            batch_age: crate::batch_age::BatchAge::new(BATCH_PERIOD),
+            batch: Batch::with_capacity(HAND_OVER_ITEMS),
+            batch_age: BatchAge::new(HAND_OVER_PERIOD),
             writer,
         };
         let info = info.clone();
@@ -368,7 +362,7 @@ impl Recorder {
             body,
         });
         let count = self.batch.len();
-        if count >= BATCH_MESSAGES || (count % BATCH_CLOCK_EVERY == 1 && self.batch_age.is_old()) {
+        if count >= HAND_OVER_ITEMS || (count % BATCH_CLOCK_EVERY == 1 && self.batch_age.is_old()) {
             self.hand_over();
         }
     }
@@ -381,7 +375,7 @@ impl Recorder {
         let next = self
             .spare
             .try_recv()
-            .unwrap_or_else(|_| Batch::with_capacity(BATCH_MESSAGES));
+            .unwrap_or_else(|_| Batch::with_capacity(HAND_OVER_ITEMS));
         // A closed writer has already reported its error; the run goes on without it.
         let _ = self.sender.send(std::mem::replace(&mut self.batch, next));
     }

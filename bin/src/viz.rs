@@ -46,6 +46,7 @@
 //! often (cones, poses, plots) go in columns every [`COLUMN_SEND_PERIOD`] of wall time,
 //! each at its own time on that timeline.
 
+use crate::batch_age::{HAND_OVER_ITEMS, HAND_OVER_PERIOD};
 use crate::sim_run::{RunError, VizTarget};
 use crate::stack::MapSnapshot;
 use crate::wakes::{Wakes, Woke};
@@ -117,10 +118,6 @@ pub struct Viz {
     dropped: usize,
 }
 
-/// The run's thread hands the view's thread a batch once this many things to draw have
-/// gathered or this much wall time has passed (each hand-over wakes the view's thread).
-const HAND_OVER_DRAWN: usize = 1024;
-const HAND_OVER_PERIOD: Duration = Duration::from_millis(100);
 /// Batches the view's thread may fall behind by: 25 s of a real-time run, and 256 × 1024
 /// things to draw under paused time, ten times what a ten-minute run draws, which a view
 /// that keeps up on average (as it does on two cores) never nears. Beyond, the view drops
@@ -424,7 +421,7 @@ impl Viz {
                 break;
             }
             gather.look(&mut sources, start, now);
-            if gather.batch.len() >= HAND_OVER_DRAWN || gather.age.is_old() {
+            if gather.batch.len() >= HAND_OVER_ITEMS || gather.age.is_old() {
                 self.hand_over(&mut gather);
             }
         }
@@ -458,7 +455,7 @@ impl Viz {
         if gather.batch.is_empty() {
             return;
         }
-        let batch = std::mem::replace(&mut gather.batch, Vec::with_capacity(HAND_OVER_DRAWN));
+        let batch = std::mem::replace(&mut gather.batch, Vec::with_capacity(HAND_OVER_ITEMS));
         let Some(inbox) = &self.inbox else {
             return;
         };
@@ -516,7 +513,7 @@ struct Gather {
 impl Gather {
     fn new(transducers: usize) -> Self {
         Self {
-            batch: Vec::with_capacity(HAND_OVER_DRAWN),
+            batch: Vec::with_capacity(HAND_OVER_ITEMS),
             age: crate::batch_age::BatchAge::new(HAND_OVER_PERIOD),
             last_sonar: vec![Duration::ZERO; transducers],
             none_pressed: None,
@@ -595,13 +592,7 @@ impl Gather {
                 );
             }
         }
-        let pressed: Vec<usize> = state
-            .bumpers
-            .iter()
-            .flatten()
-            .filter(|bumper| bumper.pressed)
-            .map(|bumper| bumper.index)
-            .collect();
+        let pressed: Vec<usize> = state.pressed_bumpers().collect();
         // Positions move with the robot; what changes the picture is which are pressed.
         if !(self.none_pressed == Some(true) && pressed.is_empty()) {
             self.none_pressed = Some(pressed.is_empty());

@@ -322,7 +322,7 @@ mod tests {
     }
 
     #[test]
-    fn the_state_closing_ends_the_recording() {
+    fn the_state_closing_ends_the_watch() {
         let (state_sender, state) = watch::channel(RobotState::default());
         let mut wakes = Wakes::new(&CancellationToken::new(), &state, Vec::new(), None);
         let mut context = Context::from_waker(Waker::noop());

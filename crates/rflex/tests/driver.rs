@@ -365,13 +365,7 @@ async fn bumpers_decode_in_the_bit_and_the_address_style() {
         .send_raw(&hex("1B 02 05 3B 01 07 00 01 23 45 40 00 05 1A 1B 03"))
         .await;
     let state = magellan.wait_for(|state| state.bumpers[0].is_some()).await;
-    let pressed: Vec<usize> = state
-        .bumpers
-        .iter()
-        .flatten()
-        .filter(|bumper| bumper.pressed)
-        .map(|bumper| bumper.index)
-        .collect();
+    let pressed: Vec<usize> = state.pressed_bumpers().collect();
     assert_eq!(pressed, [0, 2]);
     assert_eq!(state.bumpers.iter().flatten().count(), 8);
 

@@ -60,7 +60,16 @@ impl RobotState {
     /// True if any bumper is pressed.
     #[must_use]
     pub fn any_bumper_pressed(&self) -> bool {
-        self.bumpers.iter().flatten().any(|bumper| bumper.pressed)
+        self.pressed_bumpers().next().is_some()
+    }
+
+    /// The indices of the pressed bumpers, in the profile's order.
+    pub fn pressed_bumpers(&self) -> impl Iterator<Item = usize> + '_ {
+        self.bumpers
+            .iter()
+            .flatten()
+            .filter(|bumper| bumper.pressed)
+            .map(|bumper| bumper.index)
     }
 
     /// Stores a sonar reading in its slot, growing the ring if a driver reports an index

@@ -1261,7 +1261,7 @@ mod tests {
     fn the_pool_holds_its_bytes_worth_of_large_frames_and_tries_only_the_oldest() {
         let mut pool = FramePool::default();
         // 1 MiB frames: 1024 × 341 pixels of 3 bytes is just under.
-        let readers: Vec<_> = (0..40)
+        let mut readers: Vec<_> = (0..40)
             .map(|_| pool.publish(RgbImage::new(1024, 341)))
             .collect();
         assert_eq!(
@@ -1269,7 +1269,6 @@ mod tests {
             FramePool::MOST_BYTES / (1024 * 341 * 3)
         );
         // Only the newest frame is let go of: it is not among the oldest tried.
-        let mut readers = readers;
         readers.pop();
         assert!(pool.take_free().is_none());
         // The reader of the oldest frame the pool still holds lets go.

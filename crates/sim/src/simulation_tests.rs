@@ -210,13 +210,7 @@ fn driving_into_a_wall_stops_at_contact_and_presses_the_front_bumpers() {
     assert!(truth.in_contact);
     assert_eq!(truth.contacts, 1);
     assert!(truth.velocity.translate_m_per_s.abs() < 1e-6);
-    let pressed: Vec<usize> = state
-        .bumpers
-        .iter()
-        .flatten()
-        .filter(|bumper| bumper.pressed)
-        .map(|bumper| bumper.index)
-        .collect();
+    let pressed: Vec<usize> = state.pressed_bumpers().collect();
     assert_eq!(pressed, vec![10, 11, 12]);
 
     // Turning in place at the wall is allowed and does not push into it.
