@@ -78,18 +78,16 @@ pub fn record_figures(repeats: usize) -> anyhow::Result<Vec<(String, f64)>> {
         ),
         ("replay.real_time_factor".to_owned(), replay),
     ];
+    let cpu_figure = |variant: &str, least: LeastCpu| {
+        let cpu_ms = least.cpu_ms?;
+        Some((format!("record.{variant}_run_thread_cpu_ms"), cpu_ms))
+    };
+    figures.extend(cpu_figure("plain", plain_thread));
+    figures.extend(cpu_figure("mcap", mcap_thread));
     if cfg!(feature = "rerun") {
         figures.push(("record.rrd_real_time_factor".to_owned(), rrd));
         figures.push(("record.rrd_overhead_pct".to_owned(), overhead_pct(rrd)));
-    }
-    let mut variants = vec![("plain", plain_thread), ("mcap", mcap_thread)];
-    if cfg!(feature = "rerun") {
-        variants.push(("rrd", rrd_thread));
-    }
-    for (variant, least) in variants {
-        if let Some(cpu_ms) = least.cpu_ms {
-            figures.push((format!("record.{variant}_run_thread_cpu_ms"), cpu_ms));
-        }
+        figures.extend(cpu_figure("rrd", rrd_thread));
     }
     if let Err(error) = std::fs::remove_dir_all(&dir) {
         tracing::warn!(%error, "bench: the temporary recordings were not removed");
