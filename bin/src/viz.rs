@@ -46,7 +46,7 @@
 //! often (cones, poses, plots) go in columns every [`COLUMN_SEND_PERIOD`] of wall time,
 //! each at its own time on that timeline.
 
-use crate::batch_age::{HAND_OVER_ITEMS, HAND_OVER_PERIOD};
+use crate::batch_age::{BatchAge, HAND_OVER_ITEMS, HAND_OVER_PERIOD};
 use crate::sim_run::{RunError, VizTarget};
 use crate::stack::MapSnapshot;
 use crate::wakes::{Wakes, Woke};
@@ -496,7 +496,7 @@ impl Drop for Viz {
 /// What the run's thread keeps between looks, and the batch it is filling.
 struct Gather {
     batch: Vec<Drawn>,
-    age: crate::batch_age::BatchAge,
+    age: BatchAge,
     /// The stamp of each transducer's last drawn reading.
     last_sonar: Vec<Stamp>,
     /// Whether no bumper was pressed at the last look (`None` before the first).
@@ -514,7 +514,7 @@ impl Gather {
     fn new(transducers: usize) -> Self {
         Self {
             batch: Vec::with_capacity(HAND_OVER_ITEMS),
-            age: crate::batch_age::BatchAge::new(HAND_OVER_PERIOD),
+            age: BatchAge::new(HAND_OVER_PERIOD),
             last_sonar: vec![Duration::ZERO; transducers],
             none_pressed: None,
             redraw: false,
@@ -1303,7 +1303,7 @@ struct Columns {
     scalars: std::collections::BTreeMap<String, ScalarColumn>,
     /// Values gathered since the last send, and for how long (wall time).
     gathered: usize,
-    age: crate::batch_age::BatchAge,
+    age: BatchAge,
 }
 
 #[derive(Default)]
@@ -1334,7 +1334,7 @@ impl Columns {
             poses: POSES.iter().map(|_| PoseColumn::default()).collect(),
             scalars: std::collections::BTreeMap::new(),
             gathered: 0,
-            age: crate::batch_age::BatchAge::new(COLUMN_SEND_PERIOD),
+            age: BatchAge::new(COLUMN_SEND_PERIOD),
         }
     }
 
