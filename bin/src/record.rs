@@ -23,7 +23,7 @@ use wire::{Batch, Body, JsonBody, Outgoing, foxglove_pose, foxglove_time, pose_i
 
 use crate::batch_age::{BatchAge, HAND_OVER_ITEMS, HAND_OVER_PERIOD};
 use crate::stack::MapSnapshot;
-use crate::wakes::{ChangeWait, Wakes, Woke};
+use crate::wakes::{ChangeWait, Wakes, Woke, fresh_readings};
 use mage_grid::GridConfig;
 use mage_planner::CurrentMode;
 use mage_robot::{
@@ -920,29 +920,6 @@ impl Seen {
             map_from_odom: None,
         }
     }
-}
-
-/// The readings of `slots` with a stamp other than the one last seen at their index, which
-/// becomes theirs: each reading is recorded once.
-fn fresh_readings<'a, T: Copy>(
-    slots: &'a [Option<T>],
-    seen: &'a mut Vec<Option<Stamp>>,
-    stamp: impl Fn(&T) -> Stamp + 'a,
-) -> impl Iterator<Item = T> + 'a {
-    if seen.len() < slots.len() {
-        seen.resize(slots.len(), None);
-    }
-    slots
-        .iter()
-        .zip(seen.iter_mut())
-        .filter_map(move |(reading, seen)| {
-            let reading = (*reading)?;
-            let stamp = stamp(&reading);
-            (*seen != Some(stamp)).then(|| {
-                *seen = Some(stamp);
-                reading
-            })
-        })
 }
 
 fn frame_transform(at: Stamp, parent: &str, child: &str, pose: &Pose2D) -> Value {

@@ -49,7 +49,7 @@
 use crate::batch_age::{BatchAge, HAND_OVER_ITEMS, HAND_OVER_PERIOD};
 use crate::sim_run::{RunError, VizTarget};
 use crate::stack::MapSnapshot;
-use crate::wakes::{Wakes, Woke};
+use crate::wakes::{Wakes, Woke, fresh_readings};
 use mage_planner::CurrentMode;
 use mage_robot::{Pose2D, RobotProfile, RobotState, RunClock, Stamp};
 use mage_schema::{MiddleSymbols, PeriodTable, SchedulerStats};
@@ -497,8 +497,8 @@ impl Drop for Viz {
 struct Gather {
     batch: Vec<Drawn>,
     age: BatchAge,
-    /// The stamp of each transducer's last drawn reading.
-    last_sonar: Vec<Stamp>,
+    /// The stamp of each sonar slot's last drawn reading.
+    last_sonar: Vec<Option<Stamp>>,
     /// Whether no bumper was pressed at the last look (`None` before the first).
     none_pressed: Option<bool>,
     /// A batch was dropped: the next look draws again what only changes now and then (the
@@ -515,7 +515,7 @@ impl Gather {
         Self {
             batch: Vec::with_capacity(HAND_OVER_ITEMS),
             age: BatchAge::new(HAND_OVER_PERIOD),
-            last_sonar: vec![Duration::ZERO; transducers],
+            last_sonar: vec![None; transducers],
             none_pressed: None,
             redraw: false,
             next_pose: Duration::ZERO,
@@ -577,20 +577,15 @@ impl Gather {
                 self.push(now, Draw::Maps(maps));
             }
         }
-        for reading in state.sonar.iter().flatten() {
-            if let Some(seen) = self.last_sonar.get_mut(reading.index)
-                && reading.stamp > *seen
-            {
-                *seen = reading.stamp;
-                let reading = *reading;
-                self.push(
-                    now,
-                    Draw::Sonar {
-                        reading,
-                        pose: truth,
-                    },
-                );
-            }
+        // The recorder's rule: a reading is drawn once, when its stamp is new.
+        for reading in fresh_readings(&state.sonar, &mut self.last_sonar, |reading| reading.stamp) {
+            self.batch.push(Drawn {
+                at: now,
+                what: Draw::Sonar {
+                    reading,
+                    pose: truth,
+                },
+            });
         }
         let pressed: Vec<usize> = state.pressed_bumpers().collect();
         // Positions move with the robot; what changes the picture is which are pressed.

@@ -7,10 +7,11 @@
 //! waiter on each channel per wake, under each channel's lock. Here every wait lives
 //! across wakes, on a clone of its channel's receiver, with a waker of its own that sets
 //! the wait's bit in one word the task shares: a wake reads that word once and polls only
-//! the waits that fired. The watcher's own receivers still tell what changed.
+//! the waits that fired. The watcher's own receivers still tell what changed, and
+//! [`fresh_readings`] which readings it has not taken yet.
 
 use atomic_waker::AtomicWaker;
-use mage_robot::RobotState;
+use mage_robot::{RobotState, Stamp};
 use std::future::Future;
 use std::pin::Pin;
 use std::sync::Arc;
@@ -253,9 +254,49 @@ impl<T: Send + Sync + 'static> PollChange for ChangeWait<T> {
     }
 }
 
+/// The readings of `slots` with a stamp other than the one last seen at their index, which
+/// becomes theirs: after a wake, what a watcher has not taken yet, so that it records or
+/// draws each reading once. `seen` grows to `slots`' length; `None` is a slot never seen.
+pub(crate) fn fresh_readings<'a, T: Copy>(
+    slots: &'a [Option<T>],
+    seen: &'a mut Vec<Option<Stamp>>,
+    stamp: impl Fn(&T) -> Stamp + 'a,
+) -> impl Iterator<Item = T> + 'a {
+    if seen.len() < slots.len() {
+        seen.resize(slots.len(), None);
+    }
+    slots
+        .iter()
+        .zip(seen.iter_mut())
+        .filter_map(move |(reading, seen)| {
+            let reading = (*reading)?;
+            let stamp = stamp(&reading);
+            (*seen != Some(stamp)).then(|| {
+                *seen = Some(stamp);
+                reading
+            })
+        })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn fresh_readings_takes_each_reading_once_even_one_stamped_at_zero() {
+        use std::time::Duration;
+        let at = Duration::from_millis;
+        let stamp = |&(_, stamp): &(u8, Stamp)| stamp;
+        let mut seen = Vec::new();
+        let slots = [Some((0, at(0))), None, Some((2, at(5)))];
+        let taken: Vec<_> = fresh_readings(&slots, &mut seen, stamp).collect();
+        assert_eq!(taken, vec![(0, at(0)), (2, at(5))]);
+        assert_eq!(seen.len(), 3, "seen grows to the slots");
+        assert_eq!(fresh_readings(&slots, &mut seen, stamp).count(), 0);
+        let slots = [Some((0, at(0))), Some((1, at(7))), Some((2, at(9)))];
+        let taken: Vec<_> = fresh_readings(&slots, &mut seen, stamp).collect();
+        assert_eq!(taken, vec![(1, at(7)), (2, at(9))]);
+    }
 
     #[test]
     fn a_wait_fires_once_for_many_changes_and_once_when_its_sender_goes() {
