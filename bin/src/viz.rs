@@ -113,7 +113,6 @@ pub struct Viz {
     inbox: Option<tokio::sync::mpsc::Sender<Vec<Drawn>>>,
     /// The view's thread; it flushes the stream as it ends.
     painter: Option<std::thread::JoinHandle<()>>,
-    transducers: usize,
     /// Things not drawn because the view's thread was [`VIEW_BACKLOG`] batches behind.
     dropped: usize,
 }
@@ -389,7 +388,6 @@ impl Viz {
         Ok(Some(Self {
             inbox: Some(inbox),
             painter: Some(thread),
-            transducers: profile.sonar.len(),
             dropped: 0,
         }))
     }
@@ -399,7 +397,7 @@ impl Viz {
     /// the rest and flush the stream.
     pub async fn run(mut self, mut sources: Sources, clock: RunClock, shutdown: CancellationToken) {
         let start = sources.symbols.borrow().map_from_odom;
-        let mut gather = Gather::new(self.transducers);
+        let mut gather = Gather::new();
         if let Some(rings) = sources.rings.as_mut() {
             rings.mark_changed();
         }
@@ -511,11 +509,12 @@ struct Gather {
 }
 
 impl Gather {
-    fn new(transducers: usize) -> Self {
+    fn new() -> Self {
         Self {
             batch: Vec::with_capacity(HAND_OVER_ITEMS),
             age: BatchAge::new(HAND_OVER_PERIOD),
-            last_sonar: vec![None; transducers],
+            // `fresh_readings` grows it to the state's sonar slots.
+            last_sonar: Vec::new(),
             none_pressed: None,
             redraw: false,
             next_pose: Duration::ZERO,
@@ -577,7 +576,7 @@ impl Gather {
                 self.push(now, Draw::Maps(maps));
             }
         }
-        // The recorder's rule: a reading is drawn once, when its stamp is new.
+        // Each reading is drawn once, when its stamp is new (the recorder's rule too).
         for reading in fresh_readings(&state.sonar, &mut self.last_sonar, |reading| reading.stamp) {
             self.batch.push(Drawn {
                 at: now,
@@ -1396,7 +1395,7 @@ mod tests {
             let bumpers = |drawn: &&super::Drawn| matches!(drawn.what, Draw::Bumpers { .. });
             gather.batch.iter().filter(bumpers).count()
         };
-        let mut gather = Gather::new(16);
+        let mut gather = Gather::new();
         let start = mage_robot::Pose2D::identity();
         state_sender.send_modify(|state| {
             state.set_sonar(sonar(0, 10));
@@ -1464,10 +1463,9 @@ mod tests {
         let mut viz = Viz {
             inbox: Some(inbox),
             painter: None,
-            transducers: 0,
             dropped: 0,
         };
-        let mut gather = Gather::new(0);
+        let mut gather = Gather::new();
         gathered(&mut gather, 3);
         viz.hand_over(&mut gather);
         assert!(gather.batch.is_empty());
