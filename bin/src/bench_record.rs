@@ -64,7 +64,7 @@ pub fn record_figures(repeats: usize) -> anyhow::Result<Vec<(String, f64)>> {
             path: mcap_path.clone(),
             ..ReplayOptions::default()
         })?;
-        replay = replay.max(replayed.summary.real_time_factor);
+        replay = replay.max(replayed.result.summary.real_time_factor);
     }
     let mcap_bytes = std::fs::metadata(&mcap_path).map_or(0, |metadata| metadata.len());
     let overhead_pct = |with: f64| (plain / with - 1.0) * 100.0;

@@ -1,12 +1,17 @@
 //! `mage emulate`: the simulated robot behind the real bytes. A virtual rFlex controller
-//! and a virtual VC-C4, each on a pseudo-terminal, until Ctrl-C; `mage robot` (or any
-//! other rFlex or VC-C4 host) then drives the simulated robot through the real protocol.
+//! and a virtual VC-C4, each on a pseudo-terminal, the simulated camera's frames on a Unix
+//! socket (rendered from the robot's true pose and the virtual VC-C4's angles), and a ring
+//! dispenser on one of the controller's digital outputs, until Ctrl-C; `mage robot` (or
+//! any other rFlex or VC-C4 host) then drives the simulated robot through the real
+//! protocol, and sees and drops rings as on a robot with a camera and a dispenser.
 
 use crate::WorldChoice;
 use mage_rflex::{ProfileError, RflexProfile};
-use mage_robot::Pose2D;
-use mage_sim::emulator::{ControllerOptions, Pty, PtyError, Vcc4Emulator};
-use mage_sim::{RflexEmulator, SimConfig, SimError, WorldError};
+use mage_robot::{CameraMount, Pose2D};
+use mage_sim::emulator::{
+    ControllerOptions, EmulatedCamera, Pty, PtyError, Vcc4Angles, Vcc4Emulator,
+};
+use mage_sim::{CameraConfig, RflexEmulator, SimConfig, SimError, WorldError};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
@@ -26,8 +31,23 @@ pub struct EmulateOptions {
     /// Also make the controller's terminal reachable at this path (a symbolic link).
     pub link_rflex: Option<PathBuf>,
     pub link_ptz: Option<PathBuf>,
+    /// Where the camera's frames are served (default: a socket in the system's temporary
+    /// directory, named by the process).
+    pub camera_socket: Option<PathBuf>,
     /// Stop after this long (tests); `None` runs until Ctrl-C or SIGTERM.
     pub duration: Option<Duration>,
+}
+
+/// Where the emulator can be reached, for the host.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct EmulatedDevices {
+    pub rflex: String,
+    pub ptz: String,
+    /// `unix:PATH`, as `mage robot --camera` takes it.
+    pub camera: String,
+    /// `dio:ADDR:BIT`, as `mage robot --dispenser` takes it (none if the controller has
+    /// no dispenser).
+    pub dispenser: Option<String>,
 }
 
 impl EmulateOptions {
@@ -40,6 +60,7 @@ impl EmulateOptions {
             profile: "magellan-pro".to_owned(),
             link_rflex: None,
             link_ptz: None,
+            camera_socket: None,
             duration: None,
         }
     }
@@ -61,6 +82,8 @@ pub enum EmulateError {
     Runtime(#[source] std::io::Error),
     #[error("the rFlex emulator failed: {0}")]
     Serve(#[source] std::io::Error),
+    #[error("--camera-socket {path}: {reason}")]
+    CameraSocket { path: PathBuf, reason: String },
 }
 
 impl EmulateError {
@@ -69,30 +92,44 @@ impl EmulateError {
     pub fn is_bad_input(&self) -> bool {
         matches!(
             self,
-            Self::World(_) | Self::Profile(_) | Self::Simulation(_) | Self::Link { .. }
+            Self::World(_)
+                | Self::Profile(_)
+                | Self::Simulation(_)
+                | Self::Link { .. }
+                | Self::CameraSocket { .. }
         )
     }
 }
 
-/// Runs both emulators until Ctrl-C, SIGTERM or the options' duration. `on_ready` gets
-/// the rFlex and VC-C4 terminal paths once a host can open them.
+/// Runs the emulators until Ctrl-C, SIGTERM or the options' duration. `on_ready` gets
+/// the devices' paths once a host can open them.
 ///
 /// # Errors
-/// Bad input (world, profile, start pose, a link path that is taken), or a system that
-/// cannot make pseudo-terminals.
+/// Bad input (world, profile, start pose, a link or socket path that is taken), or a
+/// system that cannot make pseudo-terminals.
 pub fn run_emulate(
     options: &EmulateOptions,
-    on_ready: impl FnOnce(&str, &str),
+    on_ready: impl FnOnce(&EmulatedDevices),
 ) -> Result<(), EmulateError> {
     let world = Arc::new(options.world.load()?);
     let profile = RflexProfile::load(&options.profile)?;
     let start = options.start.unwrap_or_else(|| world.default_start());
-    let (controller, handle) = RflexEmulator::new(
-        Arc::clone(&world),
-        profile,
-        SimConfig::new(options.seed, start),
-        ControllerOptions::default(),
-    )?;
+    let mount = profile
+        .robot
+        .camera
+        .unwrap_or_else(CameraMount::vcc4_on_magellan);
+    let camera_config = CameraConfig::for_mount(&mount);
+    let camera_config = CameraConfig {
+        seed: options.seed,
+        ..camera_config
+    };
+    let config = SimConfig::new(options.seed, start);
+    let controller_options = ControllerOptions::default();
+    let dispenser = controller_options
+        .dispenser
+        .map(|output| output.to_string());
+    let (controller, handle) =
+        RflexEmulator::new(Arc::clone(&world), profile, config, controller_options)?;
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
@@ -100,38 +137,72 @@ pub fn run_emulate(
     runtime.block_on(async move {
         let rflex = Pty::open("rflex")?;
         let ptz = Pty::open("vcc4")?;
+        let socket = options.camera_socket.clone().unwrap_or_else(|| {
+            std::env::temp_dir().join(format!("mage-emulate-{}.camera", std::process::id()))
+        });
+        let head = Vcc4Emulator::spawn(ptz.stream);
+        // The socket first: a path that is taken fails before any link is placed.
+        let camera = EmulatedCamera::bind(
+            &socket,
+            Arc::clone(&world),
+            camera_config,
+            handle.truth.clone(),
+            handle.rings.clone(),
+            Vcc4Angles::new(head, mount.wide_horizontal_fov_rad, mount.max_zoom_ratio),
+        )
+        .map_err(|error| EmulateError::CameraSocket {
+            path: socket.clone(),
+            reason: error.to_string(),
+        })?;
         let mut links = Vec::new();
         for (link, target) in [
             (&options.link_rflex, &rflex.path),
             (&options.link_ptz, &ptz.path),
         ] {
             if let Some(link) = link {
-                place_link(link, Path::new(target))?;
+                if let Err(error) = place_link(link, Path::new(target)) {
+                    // Best effort: nothing of a failed start is left behind.
+                    for placed in links.iter().chain([&socket]) {
+                        let _ = std::fs::remove_file(placed);
+                    }
+                    return Err(error);
+                }
                 links.push(link.clone());
             }
         }
-        on_ready(&rflex.path, &ptz.path);
+        on_ready(&EmulatedDevices {
+            rflex: rflex.path.clone(),
+            ptz: ptz.path.clone(),
+            camera: format!("unix:{}", socket.display()),
+            dispenser: dispenser.clone(),
+        });
         let shutdown = CancellationToken::new();
-        let served = tokio::spawn(controller.serve(rflex.stream, shutdown.clone()));
-        let _camera = Vcc4Emulator::spawn(ptz.stream);
+        let mut served = tokio::spawn(controller.serve(rflex.stream, shutdown.clone()));
+        let frames = tokio::spawn(camera.serve(shutdown.clone()));
         let mut reports = tokio::time::interval(REPORT_PERIOD);
         reports.tick().await;
         let stop = async {
             match options.duration {
                 Some(duration) => tokio::time::sleep(duration).await,
-                None => crate::robot::stop_signal().await,
+                None => crate::run::stop_signal().await,
             }
         };
         tokio::pin!(stop);
+        let mut ended = None;
         loop {
             tokio::select! {
                 biased;
                 () = &mut stop => break,
+                outcome = &mut served => {
+                    // The controller ended by itself: nothing is left to emulate.
+                    ended = Some(outcome);
+                    break;
+                }
                 _ = reports.tick() => {
                     let truth = *handle.truth.borrow();
                     let status = *handle.status.borrow();
                     println!(
-                        "  {:6.0} s  at ({:.2}, {:.2}) m  travelled {:.1} m  contacts {}  frames in {} out {}  watchdog stops {}",
+                        "  {:6.0} s  at ({:.2}, {:.2}) m  travelled {:.1} m  contacts {}  frames in {} out {}  watchdog stops {}  rings laid {}",
                         truth.stamp.as_secs_f64(),
                         truth.pose.x_m,
                         truth.pose.y_m,
@@ -140,12 +211,18 @@ pub fn run_emulate(
                         status.frames_received,
                         status.frames_sent,
                         status.watchdog_trips,
+                        status.rings_laid,
                     );
                 }
             }
         }
         shutdown.cancel();
-        let outcome = served.await;
+        let outcome = match ended {
+            Some(outcome) => outcome,
+            None => served.await,
+        };
+        // The camera's server removes its socket as it ends.
+        let _ = frames.await;
         for link in links {
             // Best effort: the link is ours, and a stale one would mislead the next host.
             let _ = std::fs::remove_file(link);
@@ -183,12 +260,19 @@ pub struct EmulateArgs {
     /// The rFlex profile the virtual controller speaks.
     #[arg(long, default_value = "magellan-pro", value_name = "NAME|PATH.toml")]
     pub profile: String,
+    /// Where the emulated robot starts, metres and radians (default: the world's start).
+    #[arg(long, value_name = "X,Y,THETA", value_parser = crate::args::parse_pose, allow_hyphen_values = true)]
+    pub start: Option<Pose2D>,
     /// Also reach the virtual rFlex at this path (a symbolic link to its terminal).
     #[arg(long, value_name = "PATH")]
     pub link_rflex: Option<PathBuf>,
     /// Also reach the virtual VC-C4 at this path.
     #[arg(long, value_name = "PATH")]
     pub link_ptz: Option<PathBuf>,
+    /// Serve the camera's frames on a Unix socket at this path (default: one in the
+    /// system's temporary directory).
+    #[arg(long, value_name = "PATH")]
+    pub camera_socket: Option<PathBuf>,
     /// The seed of every random number of the simulation.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -204,18 +288,37 @@ pub fn main(args: &EmulateArgs) -> Result<(), (u8, anyhow::Error)> {
     options.seed = args.seed;
     options.link_rflex = args.link_rflex.clone();
     options.link_ptz = args.link_ptz.clone();
-    run_emulate(&options, |rflex, ptz| {
+    options.camera_socket = args.camera_socket.clone();
+    options.start = args.start;
+    run_emulate(&options, |devices| {
         let shown = |path: &str, link: &Option<PathBuf>| match link {
             Some(link) => format!("{path} (linked at {})", link.display()),
             None => path.to_owned(),
         };
-        println!("rflex {}", shown(rflex, &options.link_rflex));
-        println!("ptz   {}", shown(ptz, &options.link_ptz));
+        let rflex = options
+            .link_rflex
+            .as_ref()
+            .map_or_else(|| devices.rflex.clone(), |link| link.display().to_string());
+        let ptz = options
+            .link_ptz
+            .as_ref()
+            .map_or_else(|| devices.ptz.clone(), |link| link.display().to_string());
+        println!("rflex {}", shown(&devices.rflex, &options.link_rflex));
+        println!("ptz   {}", shown(&devices.ptz, &options.link_ptz));
+        println!("camera {}", devices.camera);
+        let dispenser = match &devices.dispenser {
+            Some(dispenser) => {
+                println!("dispenser {dispenser}");
+                format!(" --dispenser {dispenser}")
+            }
+            None => String::new(),
+        };
         println!(
-            "mage emulate: {} with a {} (seed {}); drive it with `mage robot --port {rflex} --ptz-port {ptz}`; Ctrl-C ends",
+            "mage emulate: {} with a {} (seed {}); drive it with `mage robot --port {rflex} --ptz-port {ptz} --camera {}{dispenser}`; Ctrl-C ends",
             options.world.label(),
             options.profile,
-            options.seed
+            options.seed,
+            devices.camera,
         );
     })
     .map_err(|error| {

@@ -21,7 +21,8 @@
 //! The figures are drawn with `plotters` on its bitmap backend, with a font embedded in
 //! the binary: nothing on the machine is needed.
 
-use crate::sim_run::{Localize, RunError, SimRunOptions, WorldChoice, run_sim};
+use crate::run::RunError;
+use crate::sim_run::{Localize, SimRunOptions, WorldChoice, run_sim};
 use crate::summary::Summary;
 use clap::{Args, Subcommand};
 use mage_grid::EvidenceGrid;
@@ -327,10 +328,13 @@ pub fn run_kalman(plan: &KalmanPlan, progress: bool) -> Result<KalmanResults, Ex
                 let errors = result
                     .trajectory
                     .iter()
-                    .map(|sample| ErrorSample {
-                        sim_seconds: sample.sim_seconds,
-                        position_m: sample.truth.distance_to(&sample.estimate),
-                        heading_rad: sample.truth.heading_difference(&sample.estimate),
+                    .filter_map(|sample| {
+                        let truth = sample.truth?;
+                        Some(ErrorSample {
+                            sim_seconds: sample.sim_seconds,
+                            position_m: truth.distance_to(&sample.estimate),
+                            heading_rad: truth.heading_difference(&sample.estimate),
+                        })
                     })
                     .collect();
                 let corrections = result
@@ -446,9 +450,11 @@ pub fn table_rows(results: &KalmanResults) -> Vec<TableRow> {
                 setting,
                 world: group.unwrap_or("all").to_owned(),
                 runs: runs.len(),
-                pose_rms_m: spread(&|summary| Some(summary.pose_error_m.rms)),
-                pose_max_m: spread(&|summary| Some(summary.pose_error_m.max)),
-                heading_rms_rad: spread(&|summary| Some(summary.heading_error_rad.rms)),
+                pose_rms_m: spread(&|summary| summary.pose_error_m.map(|error| error.rms)),
+                pose_max_m: spread(&|summary| summary.pose_error_m.map(|error| error.max)),
+                heading_rms_rad: spread(&|summary| {
+                    summary.heading_error_rad.map(|error| error.rms)
+                }),
                 wall_precision: spread(&|summary| summary.map.map(|map| map.wall_precision)),
                 wall_recall: spread(&|summary| summary.map.map(|map| map.wall_recall)),
                 corrections: spread(&|summary| {
@@ -512,16 +518,18 @@ pub fn runs_csv(results: &KalmanResults) -> String {
         let summary = &run.summary;
         let map = summary.map.unwrap_or_default();
         let landmarks = summary.landmarks.unwrap_or_default();
+        let pose_error = summary.pose_error_m.unwrap_or_default();
+        let heading_error = summary.heading_error_rad.unwrap_or_default();
         let _ = writeln!(
             text,
             "{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{},{},{},{}",
             run.world,
             run.seed,
             results.plan.settings[run.setting].name().replace(',', ";"),
-            summary.pose_error_m.rms,
-            summary.pose_error_m.max,
-            summary.pose_error_m.final_value,
-            summary.heading_error_rad.rms,
+            pose_error.rms,
+            pose_error.max,
+            pose_error.final_value,
+            heading_error.rms,
             map.wall_precision,
             map.wall_recall,
             landmarks.dropped,

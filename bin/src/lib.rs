@@ -6,6 +6,9 @@
 //!
 //! ## Main types
 //!
+//! - [`run`]: the one wiring of a run. `mage sim` ([`run_sim`]), `mage robot`
+//!   ([`robot`]) and `mage replay` ([`replay`]) choose its sources and nothing else;
+//!   [`RunResult`] is what any of them produced, and [`args`] the flags they share.
 //! - [`SimRunOptions`] → [`run_sim`] → [`SimRunResult`]: one simulated run, under paused
 //!   virtual time (as fast as the CPU allows) or paced at wall-clock speed.
 //! - [`Summary`]: the stable `summary.json` contract (see its docs); later issues extend it.
@@ -26,16 +29,19 @@
 //!
 //! The ground truth flows only to the measuring side, never to a layer.
 
+pub mod args;
 mod batch_age;
 pub mod bench;
 mod bench_record;
 mod bench_rflex;
+pub mod dispenser;
 pub mod emulate;
 pub mod experiment;
 pub mod output;
 pub mod record;
 pub mod replay;
 pub mod robot;
+pub mod run;
 mod sim_run;
 pub mod stack;
 mod summary;
@@ -47,10 +53,22 @@ mod wakes;
 /// microsecond rather than on tokio's millisecond timer tick.
 pub const PRECISE_WAKE: std::time::Duration = std::time::Duration::from_micros(1500);
 
+pub use run::{RunError, RunResult, TrajectorySample};
 pub use sim_run::{
-    Localize, LocalizeError, RunError, SimRunOptions, SimRunResult, TrajectorySample, VizTarget,
-    WorldChoice, run_sim,
+    Localize, LocalizeError, SimRunOptions, SimRunResult, VizTarget, WorldChoice, run_sim,
 };
+
+/// Seconds since the Unix epoch on the wall clock, for naming a run's directory.
+#[allow(
+    clippy::disallowed_methods,
+    reason = "the run directory is named by the wall clock; no layer sees it"
+)]
+#[must_use]
+pub fn unix_seconds_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |elapsed| elapsed.as_secs())
+}
 pub use summary::{
     ErrorStats, LandmarkSummary, MapSummary, PhaseSummary, ReturnHomeSummary, SchemaSummary,
     Summary, TopoSummary,

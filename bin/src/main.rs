@@ -1,11 +1,10 @@
 //! `mage`: run the three-layer robot in the simulator (or, later, on an rFlex base) and
 //! watch it in Rerun. `mage` alone runs ten simulated minutes in the built-in `hicks`.
 
-use anyhow::Context;
+use anyhow::Context as _;
 use clap::{Args, Parser, Subcommand};
-use mage_app::{Localize, SimRunOptions, VizTarget, WorldChoice, output, run_sim};
+use mage_app::{SimRunOptions, WorldChoice, args, run_sim};
 use mage_robot::Pose2D;
-use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Duration;
 
@@ -76,10 +75,10 @@ struct SimArgs {
     #[arg(long, default_value = "hicks", value_name = "NAME|PATH.yaml")]
     world: String,
     /// Start pose in the map frame, metres and radians (default: the world's start).
-    #[arg(long, value_name = "X,Y,THETA", value_parser = parse_pose, allow_hyphen_values = true)]
+    #[arg(long, value_name = "X,Y,THETA", value_parser = args::parse_pose, allow_hyphen_values = true)]
     start: Option<Pose2D>,
     /// Simulated minutes to run.
-    #[arg(long, default_value_t = 10.0, value_parser = parse_minutes, allow_hyphen_values = true)]
+    #[arg(long, default_value_t = 10.0, value_parser = args::parse_minutes, allow_hyphen_values = true)]
     minutes: f64,
     /// The seed of every random number of the run.
     #[arg(long, default_value_t = 1)]
@@ -87,72 +86,12 @@ struct SimArgs {
     /// Pace the run at wall-clock speed instead of as fast as possible.
     #[arg(long)]
     realtime: bool,
-    /// Directory for the run's files (default: a new folder in runs/ named by the UTC time).
-    #[arg(long, value_name = "DIR")]
-    out: Option<PathBuf>,
-    /// Also write summary.json here.
-    #[arg(long, value_name = "PATH")]
-    summary_json: Option<PathBuf>,
-    /// Save a Rerun recording to this .rrd file.
-    #[arg(long, value_name = "PATH", conflicts_with = "connect")]
-    rrd: Option<PathBuf>,
-    /// Stream to a running Rerun viewer (default rerun+http://127.0.0.1:9876/proxy).
-    #[arg(long, value_name = "URL", num_args = 0..=1, default_missing_value = "")]
-    connect: Option<String>,
-    /// Start the `rerun` viewer found on PATH and stream to it.
-    #[arg(long, conflicts_with_all = ["rrd", "connect"])]
-    spawn: bool,
-    /// The planner's mission: phases with lengths (s, m) or end conditions, e.g.
-    /// `explore:10m,survey:1m,explore:4m`, `goto:X,Y`, `return-home`.
-    #[arg(long, default_value = "explore", value_name = "SPEC")]
-    mission: String,
-    /// Override schema periods in milliseconds (0 turns a schema off), e.g. `stalled=0`.
-    #[arg(long, value_name = "NAME=MS,...", allow_hyphen_values = true)]
-    periods: Option<String>,
-    /// How the robot knows where it is: `off` (odometry alone), `truth` (the
-    /// simulator's true pose, an oracle for measuring the mapping on its own), or a
-    /// landmark gain: `jump`, `const:KXY,KTHETA` (the default, the paper's 0.3/0.1),
-    /// `distance:NEAR..FAR`, `peraxis`, `growing`, `ekf`.
-    #[arg(long, default_value = "const:0.3,0.1", value_name = "MODE", value_parser = parse_localize)]
-    localize: Localize,
-    /// Record every reading and decision to this MCAP file (opens in Foxglove; `mage replay`).
-    #[arg(long, value_name = "PATH")]
-    mcap: Option<PathBuf>,
-}
-
-fn parse_localize(text: &str) -> Result<Localize, String> {
-    Localize::parse(text).map_err(|error| error.to_string())
-}
-
-fn parse_pose(text: &str) -> Result<Pose2D, String> {
-    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
-    let [x, y, theta] = parts.as_slice() else {
-        return Err(format!("expected X,Y,THETA (three numbers), got `{text}`"));
-    };
-    let number = |name: &str, value: &str| -> Result<f64, String> {
-        value
-            .parse::<f64>()
-            .ok()
-            .filter(|number| number.is_finite())
-            .ok_or_else(|| format!("{name} must be a finite number, got `{value}`"))
-    };
-    Ok(Pose2D::new(
-        number("X", x)?,
-        number("Y", y)?,
-        number("THETA", theta)?,
-    ))
-}
-
-fn parse_minutes(text: &str) -> Result<f64, String> {
-    let minutes: f64 = text
-        .parse()
-        .map_err(|_| format!("expected a number of minutes, got `{text}`"))?;
-    if !minutes.is_finite() || minutes < 0.0 {
-        return Err(format!(
-            "the duration must be zero or more minutes, got `{text}`"
-        ));
-    }
-    Ok(minutes)
+    /// The ring dispenser: `sim` (the simulator's, which lays each ring at the robot's
+    /// true centre) or `none`.
+    #[arg(long, default_value = "sim", value_name = "KIND")]
+    dispenser: String,
+    #[command(flatten)]
+    run: args::RunArgs,
 }
 
 /// An error that ends the program, with its exit code.
@@ -216,70 +155,37 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
     options.seed = args.seed;
     options.realtime = args.realtime;
     options.progress = true;
-    options.mission = args.mission.clone();
-    options.periods = args.periods.clone();
-    options.localize = args.localize;
-    options.mcap.clone_from(&args.mcap);
-    options.viz = VizTarget::from_flags(args.rrd.as_ref(), args.connect.as_ref(), args.spawn);
-    let out_dir = match &args.out {
-        Some(dir) => dir.clone(),
-        None => output::timestamped_run_dir(&PathBuf::from("runs"), unix_seconds_now()),
+    options.mission = args.run.mission_or_explore();
+    options.periods.clone_from(&args.run.periods);
+    options.localize = args.run.localize.unwrap_or_default();
+    options.mcap.clone_from(&args.run.mcap);
+    options.viz = args.run.viz();
+    options.stop_on_signal = true;
+    options.dispenser = match mage_app::dispenser::DispenserChoice::parse(&args.dispenser) {
+        Ok(mage_app::dispenser::DispenserChoice::Sim) => true,
+        Ok(mage_app::dispenser::DispenserChoice::None) => false,
+        Ok(_) => {
+            return Err(Failure {
+                code: 2,
+                error: anyhow::anyhow!(
+                    "--dispenser {}: the simulator lays its own rings (sim) or none; prompt and dio: are for `mage robot`",
+                    args.dispenser
+                ),
+            });
+        }
+        Err(error) => {
+            return Err(Failure {
+                code: 2,
+                error: error.into(),
+            });
+        }
     };
     let result = run_sim(&options).map_err(|error| Failure {
         code: if error.is_bad_input() { 2 } else { 1 },
         // The run error's message already names its cause; no chain to repeat.
         error: anyhow::anyhow!("{error}"),
     })?;
-    output::write_run_dir(&out_dir, &result).context("writing the run directory")?;
-    if let Some(path) = &args.summary_json {
-        output::write_summary(path, &result.summary).context("writing --summary-json")?;
-    }
-    let summary = &result.summary;
-    println!(
-        "mage sim: {} for {:.0} simulated s (seed {}) in {:.2} wall s, {:.0}x real time",
-        summary.world,
-        summary.sim_seconds,
-        summary.seed,
-        summary.wall_seconds,
-        summary.real_time_factor
-    );
-    println!(
-        "  travelled {:.1} m with {} contact(s); pose error final {:.2} m (rms {:.2}, max {:.2}), heading error final {:.3} rad",
-        summary.distance_m,
-        summary.contacts,
-        summary.pose_error_m.final_value,
-        summary.pose_error_m.rms,
-        summary.pose_error_m.max,
-        summary.heading_error_rad.final_value
-    );
-    if summary.mission.len() > 1 {
-        for phase in &summary.mission {
-            println!(
-                "  phase {:12} {:7.1} s .. {:7.1} s  {}",
-                phase.mode, phase.started_s, phase.ended_s, phase.outcome
-            );
-        }
-    }
-    summary.print_maps();
-    if let Some(home) = &summary.return_home {
-        println!(
-            "  return home: {} after {:.0} s, {:.2} m from the start",
-            if home.reached {
-                "reached"
-            } else {
-                "not reached"
-            },
-            home.seconds,
-            home.final_distance_m
-        );
-    }
-    if summary.stuck_escapes > 0 {
-        println!(
-            "  the boredom schema escaped {} time(s)",
-            summary.stuck_escapes
-        );
-    }
-    println!("  files in {}", out_dir.display());
+    args.run.finish("sim", &result)?;
     Ok(())
 }
 
@@ -310,14 +216,4 @@ fn bench(json: bool, only: Option<&str>) -> Result<(), Failure> {
         }
     }
     Ok(())
-}
-
-#[allow(
-    clippy::disallowed_methods,
-    reason = "the run directory is named by the wall clock; no layer sees it"
-)]
-fn unix_seconds_now() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |elapsed| elapsed.as_secs())
 }

@@ -1,6 +1,7 @@
-//! The files a run leaves behind: `summary.json`, `trajectory.csv` and `trajectory.png`.
+//! The files a run leaves behind, whichever its sources: `summary.json`,
+//! `trajectory.csv` and `trajectory.png`, and the maps the robot built.
 
-use crate::sim_run::{SimRunResult, TrajectorySample};
+use crate::run::{RunResult, TrajectorySample};
 use crate::summary::Summary;
 use image::{Rgb, RgbImage};
 use mage_sim::World;
@@ -86,7 +87,7 @@ pub fn write_summary(path: &Path, summary: &Summary) -> Result<(), OutputError> 
 ///
 /// # Errors
 /// The first file that could not be written.
-pub fn write_run_dir(dir: &Path, result: &SimRunResult) -> Result<(), OutputError> {
+pub fn write_run_dir(dir: &Path, result: &RunResult) -> Result<(), OutputError> {
     fs::create_dir_all(dir).map_err(|error| failed(dir, error))?;
     write_summary(&dir.join("summary.json"), &result.summary)?;
     write_trajectory_csv(&dir.join("trajectory.csv"), &result.trajectory)?;
@@ -108,7 +109,16 @@ pub fn write_run_dir(dir: &Path, result: &SimRunResult) -> Result<(), OutputErro
         fs::write(&json_path, json + "\n").map_err(|error| failed(&json_path, error))?;
     }
     let png = dir.join("trajectory.png");
-    let picture = plot_trajectory(&result.world, &result.trajectory);
+    // Over the floor plan; on a robot without one, over the map it built.
+    let floor = match (&result.floor, &result.grid) {
+        (Some(floor), _) => Some(std::borrow::Cow::Borrowed(floor.as_ref())),
+        (None, Some(grid)) => grid_as_floor(grid).map(std::borrow::Cow::Owned),
+        (None, None) => None,
+    };
+    let Some(floor) = floor else {
+        return Ok(());
+    };
+    let picture = plot_trajectory(&floor, &result.trajectory);
     // Three pixels a cell: a 5 cm map of a 16 m floor is then about a thousand pixels wide.
     let (width, height) = picture.dimensions();
     image::imageops::resize(
@@ -121,7 +131,8 @@ pub fn write_run_dir(dir: &Path, result: &SimRunResult) -> Result<(), OutputErro
     .map_err(|error| failed(&png, error))
 }
 
-/// One row per simulated second: the truth and the robot's estimate.
+/// One row per second of the run: the truth (where there is one) and the robot's
+/// estimate. Without a truth the truth's columns are not written.
 ///
 /// # Errors
 /// The path that could not be written.
@@ -129,26 +140,67 @@ pub fn write_trajectory_csv(
     path: &Path,
     trajectory: &[TrajectorySample],
 ) -> Result<(), OutputError> {
-    let mut text =
-        String::from("sim_s,true_x_m,true_y_m,true_theta_rad,est_x_m,est_y_m,est_theta_rad\n");
+    let with_truth = trajectory.iter().all(|sample| sample.truth.is_some());
+    let mut text = String::from(if with_truth {
+        "sim_s,true_x_m,true_y_m,true_theta_rad,est_x_m,est_y_m,est_theta_rad\n"
+    } else {
+        "sim_s,est_x_m,est_y_m,est_theta_rad\n"
+    });
     for sample in trajectory {
-        text.push_str(&format!(
-            "{},{},{},{},{},{},{}\n",
-            sample.sim_seconds,
-            sample.truth.x_m,
-            sample.truth.y_m,
-            sample.truth.theta_rad,
-            sample.estimate.x_m,
-            sample.estimate.y_m,
-            sample.estimate.theta_rad
-        ));
+        let estimate = sample.estimate;
+        match sample.truth.filter(|_| with_truth) {
+            Some(truth) => text.push_str(&format!(
+                "{},{},{},{},{},{},{}\n",
+                sample.sim_seconds,
+                truth.x_m,
+                truth.y_m,
+                truth.theta_rad,
+                estimate.x_m,
+                estimate.y_m,
+                estimate.theta_rad
+            )),
+            None => text.push_str(&format!(
+                "{},{},{},{}\n",
+                sample.sim_seconds, estimate.x_m, estimate.y_m, estimate.theta_rad
+            )),
+        }
     }
     let mut file = fs::File::create(path).map_err(|error| failed(path, error))?;
     file.write_all(text.as_bytes())
         .map_err(|error| failed(path, error))
 }
 
-/// The floor plan with the true path (green) and the robot's estimate (red), north up.
+/// The evidence grid as a floor plan to draw on: cells the grid calls occupied are
+/// walls. `None` for a grid that cannot make a world (none that the map schema builds).
+fn grid_as_floor(grid: &mage_grid::EvidenceGrid) -> Option<World> {
+    let geometry = grid.geometry();
+    let cells = grid
+        .log_odds_units()
+        .iter()
+        .map(|&units| {
+            if units > 0 {
+                mage_sim::Cell::Occupied
+            } else if units < 0 {
+                mage_sim::Cell::Free
+            } else {
+                mage_sim::Cell::Unknown
+            }
+        })
+        .collect();
+    World::from_cells(
+        "map",
+        geometry.resolution_m,
+        mage_robot::Pose2D::new(geometry.origin_x_m, geometry.origin_y_m, 0.0),
+        geometry.width_cells,
+        geometry.height_cells,
+        cells,
+        None,
+    )
+    .ok()
+}
+
+/// The floor plan with the true path (green, where there is a truth) and the robot's
+/// estimate (red), north up.
 #[must_use]
 pub fn plot_trajectory(world: &World, trajectory: &[TrajectorySample]) -> RgbImage {
     const WALL: Rgb<u8> = Rgb([40, 40, 40]);
@@ -173,10 +225,12 @@ pub fn plot_trajectory(world: &World, trajectory: &[TrajectorySample]) -> RgbIma
         }
     };
     for pair in trajectory.windows(2) {
-        for (from, to, colour) in [
-            (pair[0].truth, pair[1].truth, Rgb([0, 150, 0])),
-            (pair[0].estimate, pair[1].estimate, Rgb([200, 0, 0])),
-        ] {
+        let truth = pair[0].truth.zip(pair[1].truth);
+        let paths = truth
+            .map(|(from, to)| (from, to, Rgb([0, 150, 0])))
+            .into_iter()
+            .chain([(pair[0].estimate, pair[1].estimate, Rgb([200, 0, 0]))]);
+        for (from, to, colour) in paths {
             let steps = (from.distance_to(&to) / (resolution / 2.0)).ceil().max(1.0) as usize;
             for step in 0..=steps {
                 let fraction = step as f64 / steps as f64;

@@ -124,6 +124,7 @@ channels! {
     Sightings SIGHTINGS = "/landmark/sightings", "mage.Sighting", Json;
     Corrections CORRECTIONS = "/landmark/corrections", "mage.Correction", Json;
     KnownRings KNOWN_RINGS = "/landmark/known", "mage.KnownRings", Json;
+    Dispenser DISPENSER = "/robot/dispenser", "mage.DispenserReport", Json;
 }
 
 impl Topic {
@@ -148,11 +149,17 @@ pub struct RunInfo {
     pub duration_s: Option<f64>,
     pub mission: String,
     pub periods: Option<String>,
-    /// `off` or `truth`.
+    /// The `--localize` mode, as the flag spells it.
     pub localize: String,
     pub realtime: bool,
     pub grid: GridConfig,
     pub mage_version: String,
+    /// The robot the run drove (recordings before it was recorded: a Magellan Pro).
+    #[serde(default)]
+    pub profile: Option<RobotProfile>,
+    /// What the run's sources could do, which decides the schemas a replay installs.
+    #[serde(default)]
+    pub capabilities: Option<crate::run::Capabilities>,
 }
 
 /// The true pose the original run's measuring side read at one sample instant (written
@@ -164,14 +171,16 @@ pub struct TruthSample {
     pub truth: Pose2D,
 }
 
-/// The samples of a finished simulated run, for [`SimRecording::samples`].
+/// The samples of a finished simulated run, for [`Recording::samples`].
 #[must_use]
 pub fn truth_samples(trajectory: &[crate::TrajectorySample]) -> Vec<TruthSample> {
     trajectory
         .iter()
-        .map(|sample| TruthSample {
-            sim_seconds: sample.sim_seconds,
-            truth: sample.truth,
+        .filter_map(|sample| {
+            Some(TruthSample {
+                sim_seconds: sample.sim_seconds,
+                truth: sample.truth?,
+            })
         })
         .collect()
 }
@@ -264,9 +273,7 @@ impl std::fmt::Debug for Recorder {
 
 impl Recorder {
     /// Creates `path`, writes the schemas, the channels and the run's [`RunInfo`], and
-    /// starts the writer thread. With `exit_on_interrupt` (a simulated run, which has no
-    /// shutdown sequence of its own), Ctrl-C finishes the file and ends the process with
-    /// code 130.
+    /// starts the writer thread.
     ///
     /// # Errors
     /// The file cannot be created.
@@ -274,7 +281,6 @@ impl Recorder {
         path: &Path,
         info: &RunInfo,
         profile: &RobotProfile,
-        exit_on_interrupt: bool,
     ) -> Result<Self, RecordError> {
         let create_error = |reason: String| RecordError::Create {
             path: path.to_owned(),
@@ -312,19 +318,12 @@ impl Recorder {
         let (sender, receiver) = mpsc::unbounded_channel();
         let (spare_sender, spare) = mpsc::channel(SPARE_BATCHES);
         let runtime = tokio::runtime::Builder::new_current_thread()
-            .enable_all()
+            .enable_time()
             .build()
             .map_err(|error| create_error(error.to_string()))?;
         let writer = std::thread::Builder::new()
             .name("mcap-writer".to_owned())
-            .spawn(move || {
-                runtime.block_on(wire::write_loop(
-                    wire,
-                    receiver,
-                    spare_sender,
-                    exit_on_interrupt,
-                ))
-            })
+            .spawn(move || runtime.block_on(wire::write_loop(wire, receiver, spare_sender)))
             .map_err(|error| create_error(error.to_string()))?;
         let mut recorder = Self {
             sender,
@@ -645,6 +644,14 @@ impl Recorder {
             seen.head = Some(head.stamp);
             self.send(Topic::Head, now, JsonBody::Head(head));
         }
+        if let Some(report) = state.dispenser
+            && seen.dispenser != Some(report)
+        {
+            seen.dispenser = Some(report);
+            self.send_later(Topic::Dispenser, now, move |out| {
+                serde_json::to_writer(out, &report)
+            });
+        }
         if let Some(frame) = &state.camera
             && seen.camera != Some(frame.stamp)
         {
@@ -716,7 +723,7 @@ impl Recorder {
     }
 }
 
-/// What the recorder taps of the middle layer's blackboard (see [`SimRecording::observe_maps`]).
+/// What the recorder taps of the middle layer's blackboard (see [`Recording::observe`]).
 #[derive(Debug)]
 pub struct Observed {
     pub maps: watch::Receiver<Option<MapSnapshot>>,
@@ -726,26 +733,17 @@ pub struct Observed {
 /// Batches of landmark events the recorder's queue holds (one per scheduler refresh).
 const LANDMARK_BATCHES: usize = 4096;
 
-/// The recording of a simulated run, as `mage sim --mcap` wires it: see
-/// [`SimRecording::observe_maps`], [`SimRecording::start`], [`SimRecording::samples`]
-/// and [`SimRecording::join`], in that order.
+/// The recording of a run, as [`crate::run::run`] wires it: see [`Recording::observe`],
+/// [`Recording::start`], [`Recording::samples`] and [`Recording::join`], in that order.
 #[derive(Debug)]
-pub struct SimRecording {
+pub struct Recording {
     task: tokio::task::JoinHandle<Result<MessageCounts, RecordError>>,
     samples: watch::Sender<Vec<TruthSample>>,
 }
 
-impl SimRecording {
-    /// Before the stack is spawned: the observer of the maps, when the run records.
-    pub fn observe_maps(
-        options: &crate::SimRunOptions,
-        stack_options: &mut crate::stack::StackOptions,
-    ) -> Option<Observed> {
-        options.mcap.as_ref()?;
-        Some(Self::observe(stack_options))
-    }
-
-    /// The taps on the blackboard a recording needs, added to `stack_options`.
+impl Recording {
+    /// The taps on the blackboard a recording needs, added to `stack_options` before the
+    /// stack is spawned.
     pub fn observe(stack_options: &mut crate::stack::StackOptions) -> Observed {
         let (observer, maps) = crate::stack::map_snapshots(MAP_RECORD_PERIOD);
         stack_options.observers.push(observer);
@@ -754,58 +752,8 @@ impl SimRecording {
         Observed { maps, landmarks }
     }
 
-    /// `mage robot --mcap`: records the real drivers' readings (no truth). Ctrl-C is the
-    /// robot's own shutdown sequence, which ends the recording through `shutdown`.
-    ///
-    /// # Errors
-    /// The file cannot be created.
-    #[allow(
-        clippy::too_many_arguments,
-        reason = "one call in the run's wiring hands over every channel it watches"
-    )]
-    pub fn start_robot(
-        path: &Path,
-        options: &crate::robot::RobotOptions,
-        profile: &RobotProfile,
-        stack: &crate::stack::Stack,
-        state: &watch::Receiver<RobotState>,
-        commands: watch::Receiver<Option<MotionCommand>>,
-        observed: Observed,
-        clock: RunClock,
-        shutdown: &CancellationToken,
-    ) -> Result<Self, RecordError> {
-        let info = RunInfo {
-            source: "robot".to_owned(),
-            world: None,
-            start: [0.0, 0.0, 0.0],
-            seed: 0,
-            duration_s: options.duration.map(|duration| duration.as_secs_f64()),
-            mission: options.mission.clone(),
-            periods: options.periods.clone(),
-            localize: "off".to_owned(),
-            realtime: true,
-            grid: mage_grid::GridConfig::default(),
-            mage_version: env!("CARGO_PKG_VERSION").to_owned(),
-        };
-        let recorder = Recorder::create(path, &info, profile, false)?;
-        let (samples, _) = watch::channel(Vec::new());
-        let sources = Sources {
-            state: state.clone(),
-            commands,
-            bias: Some(stack.bias.clone()),
-            symbols: stack.symbols.clone(),
-            mode: stack.mode.clone(),
-            periods: stack.periods.clone(),
-            maps: Some(observed.maps),
-            truth: None,
-            landmarks: Some(observed.landmarks),
-            samples: None,
-        };
-        let task = tokio::spawn(recorder.run(sources, clock, shutdown.clone()));
-        Ok(Self { task, samples })
-    }
-
-    /// Opens the file and starts recording (nothing when the run does not record).
+    /// Opens the file and starts recording every channel of the run (and the truth, where
+    /// there is one).
     ///
     /// # Errors
     /// The file cannot be created.
@@ -814,34 +762,17 @@ impl SimRecording {
         reason = "one call in the run's wiring hands over every channel it watches"
     )]
     pub fn start(
-        options: &crate::SimRunOptions,
+        plan: &crate::run::RecordPlan,
         profile: &RobotProfile,
-        start: Pose2D,
         stack: &crate::stack::Stack,
         state: &watch::Receiver<RobotState>,
         commands: watch::Receiver<Option<MotionCommand>>,
-        truth: &watch::Receiver<GroundTruth>,
-        observed: Option<Observed>,
+        truth: Option<&watch::Receiver<GroundTruth>>,
+        observed: Observed,
         clock: RunClock,
         shutdown: &CancellationToken,
-    ) -> Result<Option<Self>, RecordError> {
-        let Some(path) = &options.mcap else {
-            return Ok(None);
-        };
-        let info = RunInfo {
-            source: "sim".to_owned(),
-            world: Some(options.world.label()),
-            start: [start.x_m, start.y_m, start.theta_rad],
-            seed: options.seed,
-            duration_s: Some(options.duration.as_secs_f64()),
-            mission: options.mission.clone(),
-            periods: options.periods.clone(),
-            localize: localize_name(options.localize),
-            realtime: options.realtime,
-            grid: options.grid,
-            mage_version: env!("CARGO_PKG_VERSION").to_owned(),
-        };
-        let recorder = Recorder::create(path, &info, profile, true)?;
+    ) -> Result<Self, RecordError> {
+        let recorder = Recorder::create(&plan.path, &plan.info, profile)?;
         let (samples, samples_rx) = watch::channel(Vec::new());
         let sources = Sources {
             state: state.clone(),
@@ -850,13 +781,13 @@ impl SimRecording {
             symbols: stack.symbols.clone(),
             mode: stack.mode.clone(),
             periods: stack.periods.clone(),
-            maps: observed.as_ref().map(|observed| observed.maps.clone()),
-            truth: Some(truth.clone()),
-            landmarks: observed.map(|observed| observed.landmarks),
-            samples: Some(samples_rx),
+            maps: Some(observed.maps),
+            truth: truth.cloned(),
+            landmarks: Some(observed.landmarks),
+            samples: truth.is_some().then_some(samples_rx),
         };
         let task = tokio::spawn(recorder.run(sources, clock, shutdown.clone()));
-        Ok(Some(Self { task, samples }))
+        Ok(Self { task, samples })
     }
 
     /// When the measuring side has finished: its samples of the truth, for replay.
@@ -897,6 +828,7 @@ struct Seen {
     battery: Option<Stamp>,
     head: Option<Stamp>,
     camera: Option<Stamp>,
+    dispenser: Option<mage_robot::DispenserReport>,
     links: Option<Links>,
     bias: Option<MotorBias>,
     estimate: Option<Pose2D>,
@@ -914,6 +846,7 @@ impl Seen {
             battery: None,
             head: None,
             camera: None,
+            dispenser: None,
             links: None,
             bias: None,
             estimate: None,

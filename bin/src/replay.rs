@@ -1,8 +1,12 @@
 //! `mage replay FILE.mcap`: a recording fed back through the middle and top layers.
 //!
-//! No simulator and no driver: a replay task publishes the recorded readings into the
-//! state vector at the instants they were recorded, under paused time, and the same
-//! [`Stack`] as `mage sim` runs over it. Within one instant the recorded readings go out
+//! No simulator and no driver: the recording's player is the run's base, publishing the
+//! recorded readings (and the head's states, the camera's frames and the dispenser's
+//! reports) into the state vector at the instants they were recorded, under paused time,
+//! and the same wiring as `mage sim` and `mage robot` ([`crate::run`]) runs over it, with
+//! the schemas the recorded run had. Its head and dispenser only listen: what the real
+//! ones did is in the recording, so the replay lays the recorded rings at the recorded
+//! moments whatever its own settings. Within one instant the recorded readings go out
 //! in one publish, as the driver's did, and the scheduler (which yields once before a
 //! due run) sees them, as it saw the driver's. The measuring side samples the estimate
 //! every second against the recorded truth; the original run's own samples of the
@@ -11,30 +15,25 @@
 //! gives the same map, topological map and pose errors as the run that made it.
 
 use crate::record::{Links, Readings, RunInfo, TruthSample, topics};
-use crate::stack::{Stack, StackError, StackLinks, StackOptions};
-use crate::summary::{LandmarkSummary, PhaseSummary, Summary, TopoSummary};
+use crate::run::{
+    BaseSource, CameraSource, Capabilities, DispenserSource, HeadSource, Measure, Measuring,
+    RecordPlan, RunError, RunResult, RunSettings, RunSources, SAMPLE_PERIOD,
+};
 use crate::{Localize, TrajectorySample, VizTarget, WorldChoice};
 use foxglove::Decode as _;
-use mage_grid::EvidenceGrid;
 use mage_planner::{Mission, MissionError};
 use mage_robot::{
-    Battery, BumperReading, CameraFrame, HeadState, Odometry, Pose2D, RangeReading, RobotProfile,
-    RobotState, RunClock, Stamp,
+    BaseLink, Battery, BumperReading, CameraFrame, DispenserLink, DispenserReport, HeadDriver,
+    HeadLink, HeadState, Odometry, Pose2D, RangeReading, RingDispenser, RobotProfile, RobotState,
+    Stamp,
 };
 use mage_schema::MiddleSymbols;
-use mage_sim::{GroundTruth, World};
-use mage_topo::TopoMap;
+use mage_sim::GroundTruth;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::watch;
 use tokio_util::sync::CancellationToken;
-
-/// Ring drops the replay's dispenser holds before it discards them.
-const RING_DROP_QUEUE: usize = 16;
-
-/// The measuring side's sample period (as in `mage sim`).
-const SAMPLE_PERIOD: Duration = Duration::from_secs(1);
 
 /// What `mage replay` takes.
 #[derive(Debug, Clone, Default)]
@@ -47,16 +46,19 @@ pub struct ReplayOptions {
     /// Another mission than the recording's.
     pub mission: Option<String>,
     pub viz: VizTarget,
+    /// Record the replay to this MCAP file.
+    pub mcap: Option<PathBuf>,
+    /// Ctrl-C and SIGTERM end the replay early (the command line's).
+    pub stop_on_signal: bool,
 }
 
 /// What a replay produced.
 #[derive(Debug)]
 pub struct ReplayResult {
-    pub summary: Summary,
+    /// What the run produced, as any run's.
+    pub result: RunResult,
     /// The file ended early (a run that was killed): replayed up to where it ends.
     pub truncated: bool,
-    pub grid: Option<EvidenceGrid>,
-    pub topo: Option<TopoMap>,
     pub info: RunInfo,
 }
 
@@ -82,13 +84,9 @@ pub enum ReplayError {
     #[error(transparent)]
     World(#[from] mage_sim::WorldError),
     #[error(transparent)]
-    Stack(#[from] StackError),
+    Run(#[from] RunError),
     #[error("cannot start the runtime: {0}")]
     Runtime(#[source] std::io::Error),
-    #[error("a task of the replay panicked: {0}")]
-    TaskPanicked(String),
-    #[error("{0}")]
-    Viz(String),
 }
 
 impl ReplayError {
@@ -103,8 +101,8 @@ impl ReplayError {
             | Self::Localize { .. }
             | Self::Mission(_)
             | Self::World(_) => true,
-            Self::Stack(error) => error.is_bad_input(),
-            _ => false,
+            Self::Run(error) => error.is_bad_input(),
+            Self::Runtime(_) => false,
         }
     }
 }
@@ -120,6 +118,7 @@ enum Update {
     Head(HeadState),
     Camera(CameraFrame),
     Links(Links),
+    Dispenser(DispenserReport),
     Truth(GroundTruth),
 }
 
@@ -140,6 +139,10 @@ pub struct Recording {
     pub last_at: Stamp,
     pub truncated: bool,
     pub message_count: usize,
+    /// What the recorded channels show the sources could do (for recordings that do not
+    /// say).
+    seen: Capabilities,
+    has_truth: bool,
 }
 
 impl Recording {
@@ -177,6 +180,10 @@ impl Recording {
         let mut samples = Vec::new();
         let mut camera_head: Option<HeadState> = None;
         let mut seen_sonar = false;
+        let mut seen_dispenser = false;
+        let mut seen_head = false;
+        let mut seen_frames = false;
+        let mut seen_truth = false;
         let mut seen_odometry = false;
         let mut message_count = 0;
         let mut last_at = 0u64;
@@ -224,12 +231,23 @@ impl Recording {
                     messages.push((at, Update::Odometry(parse!())));
                 }
                 topics::BATTERY => messages.push((at, Update::Battery(parse!()))),
-                topics::HEAD => messages.push((at, Update::Head(parse!()))),
+                topics::HEAD => {
+                    seen_head = true;
+                    messages.push((at, Update::Head(parse!())));
+                }
                 topics::LINK => messages.push((at, Update::Links(parse!()))),
-                topics::TRUTH => messages.push((at, Update::Truth(parse!()))),
+                topics::DISPENSER => {
+                    seen_dispenser = true;
+                    messages.push((at, Update::Dispenser(parse!())));
+                }
+                topics::TRUTH => {
+                    seen_truth = true;
+                    messages.push((at, Update::Truth(parse!())));
+                }
                 topics::SAMPLE => samples.push(parse!()),
                 topics::CAMERA_HEAD => camera_head = Some(parse!()),
                 topics::CAMERA_IMAGE => {
+                    seen_frames = true;
                     let image = foxglove::messages::RawImage::decode(data.as_ref())
                         .map_err(|error| decode_error(topic, error.to_string()))?;
                     let head = camera_head
@@ -282,6 +300,11 @@ impl Recording {
                 }),
             }
         }
+        let seen = Capabilities {
+            frames: seen_frames,
+            head: seen_head,
+            dispenser: seen_dispenser,
+        };
         Ok(Self {
             info,
             moments,
@@ -289,7 +312,22 @@ impl Recording {
             last_at: Duration::from_nanos(last_at),
             truncated,
             message_count,
+            seen,
+            has_truth: seen_truth,
         })
+    }
+
+    /// What the recorded run's sources could do: as it recorded them, or as its channels
+    /// show.
+    #[must_use]
+    pub fn capabilities(&self) -> Capabilities {
+        self.info.capabilities.unwrap_or(self.seen)
+    }
+
+    /// The recording has the simulator's truth.
+    #[must_use]
+    pub fn has_truth(&self) -> bool {
+        self.has_truth
     }
 
     /// The recording's localization (`off` if it names none this build knows).
@@ -370,7 +408,7 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
         .periods
         .clone()
         .or_else(|| recording.info.periods.clone());
-    let world = match &recording.info.world {
+    let floor = match &recording.info.world {
         Some(label) => Some(Arc::new(WorldChoice::parse(label).load()?)),
         None => None,
     };
@@ -382,91 +420,129 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
         .map_or(recording.last_at, Duration::from_secs_f64);
     // A run cut short (killed, or Ctrl-C) is replayed up to where its file ends.
     let duration = recorded_end.min(recording.last_at);
-    let profile = RobotProfile::magellan_pro();
+    let profile = recording
+        .info
+        .profile
+        .clone()
+        .unwrap_or_else(RobotProfile::magellan_pro);
+    let capabilities = recording.capabilities();
+    let has_truth = recording.has_truth();
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_time()
         .start_paused(true)
         .build()
         .map_err(ReplayError::Runtime)?;
-    #[allow(
-        clippy::disallowed_methods,
-        reason = "wall time is measured, not used: it feeds only wall_seconds"
-    )]
-    let wall_start = std::time::Instant::now();
-    let setup = Setup {
-        mission,
-        periods,
-        start,
-        duration,
-        viz: options.viz.clone(),
-        world: world.clone(),
-        grid: recording.info.grid,
-        localize,
-    };
-    let (trajectory, mut report, truth) = runtime.block_on(drive(&profile, setup, &recording))?;
-    let wall_seconds = wall_start.elapsed().as_secs_f64();
-    let landmarks = report
-        .middle
-        .blackboard
-        .products
-        .remove::<mage_landmark::LandmarkStats>()
-        .map(|stats| LandmarkSummary {
-            dropped: stats.dropped,
-            sightings: stats.sightings,
-            accepted: stats.accepted,
-            rejected: stats.rejected,
-            corrections: stats.corrections,
-            mean_correction_m: stats.mean_correction_m(),
-            mean_correction_rad: stats.mean_correction_rad(),
+    let info = recording.info.clone();
+    let truncated = recording.truncated;
+    let mut result = runtime.block_on(async {
+        let (truth_tx, truth_rx) = watch::channel(GroundTruth {
+            pose: start,
+            ..GroundTruth::default()
         });
-    let grid = report.middle.blackboard.products.remove::<EvidenceGrid>();
-    let topo_map = report.middle.blackboard.products.remove::<TopoMap>();
-    let map = match (&grid, &world) {
-        (Some(grid), Some(world)) => crate::sim_run::map_summary(grid, world, start),
-        _ => None,
-    };
-    let topo = topo_map.as_ref().map(|topo| TopoSummary {
-        nodes: topo.node_count(),
-        edges: topo.edge_count(),
-        connected: topo.is_connected(),
-    });
-    let return_home = crate::sim_run::return_home_summary(&report.phases, &trajectory, start);
-    let (pose_error_m, heading_error_rad) = crate::sim_run::pose_errors(&trajectory);
-    let sim_seconds = duration.as_secs_f64();
-    let summary = Summary {
-        world: recording
-            .info
-            .world
-            .clone()
-            .unwrap_or_else(|| "robot".to_owned()),
-        seed: recording.info.seed,
-        start: recording.info.start,
-        sim_seconds,
-        wall_seconds,
-        real_time_factor: if wall_seconds > 0.0 {
-            sim_seconds / wall_seconds
-        } else {
-            f64::INFINITY
-        },
-        distance_m: truth.map_or(0.0, |truth| truth.distance_m),
-        contacts: truth.map_or(0, |truth| truth.contacts),
-        pose_error_m,
-        heading_error_rad,
-        schemas: crate::sim_run::schema_summaries(&report.middle),
-        stuck_escapes: report.middle.stats.stuck_escapes,
-        mission: report.phases.into_iter().map(PhaseSummary::from).collect(),
-        map,
-        topo,
-        return_home,
-        landmarks,
+        let (samples_tx, samples_rx) = tokio::sync::oneshot::channel();
+        let moments = recording.moments;
+        let recorded_samples = recording.samples;
+        let player = BaseSource::with_symbols("the recording", move |link, symbols| {
+            Box::pin(async move {
+                let trajectory = play(
+                    moments,
+                    recorded_samples,
+                    &link,
+                    &truth_tx,
+                    has_truth,
+                    &symbols,
+                    duration,
+                )
+                .await;
+                let _ = samples_tx.send(trajectory);
+                Ok(())
+            })
+        });
+        let sources = RunSources {
+            profile: profile.clone(),
+            base: player,
+            // What the head saw and did, and what the dispenser laid, are in the
+            // recording: the replay's head and dispenser only take the layers' requests.
+            head: capabilities
+                .head
+                .then(|| HeadSource::driver(Listening, capabilities.frames)),
+            camera: (capabilities.frames && !capabilities.head)
+                .then(|| CameraSource::new(|link| Box::pin(listen(link.shutdown)))),
+            dispenser: capabilities
+                .dispenser
+                .then(|| DispenserSource::of(Listening)),
+            measuring: has_truth.then(|| Measuring {
+                truth: truth_rx,
+                rings: None,
+            }),
+        };
+        let record = options.mcap.as_ref().map(|path| RecordPlan {
+            path: path.clone(),
+            info: crate::record::RunInfo {
+                source: "replay".to_owned(),
+                localize: localize.to_string(),
+                mission: mission_spec.clone(),
+                periods: periods.clone(),
+                profile: Some(profile.clone()),
+                capabilities: Some(capabilities),
+                mage_version: env!("CARGO_PKG_VERSION").to_owned(),
+                ..info.clone()
+            },
+        });
+        let settings = RunSettings {
+            source: "replay",
+            label: info.world.clone().unwrap_or_else(|| "robot".to_owned()),
+            seed: info.seed,
+            mission,
+            periods,
+            localize,
+            reactive: mage_reactive::ReactiveParameters::default(),
+            grid: info.grid,
+            start_in_map: start,
+            realtime: false,
+            measure: Measure::ByBase(samples_rx),
+            stop: options.stop_on_signal.then(crate::run::stop_on_signal),
+            record,
+            viz: options.viz.clone(),
+            floor: floor.clone(),
+        };
+        crate::run::run(sources, settings).await
+    })?;
+    // The replay's clock ran to the end of the recording's; its length is the recorded one.
+    result.summary.sim_seconds = duration.as_secs_f64();
+    result.summary.real_time_factor = if result.summary.wall_seconds > 0.0 {
+        result.summary.sim_seconds / result.summary.wall_seconds
+    } else {
+        f64::INFINITY
     };
     Ok(ReplayResult {
-        summary,
-        truncated: recording.truncated,
-        grid,
-        topo: topo_map,
-        info: recording.info,
+        result,
+        truncated,
+        info,
     })
+}
+
+/// The replay's head and dispenser: they take what the layers ask and do nothing, for
+/// what the real ones did is in the recording.
+#[derive(Debug)]
+struct Listening;
+
+impl HeadDriver for Listening {
+    async fn run(self, link: HeadLink) -> Result<(), mage_robot::DriverError> {
+        listen(link.shutdown).await
+    }
+}
+
+impl RingDispenser for Listening {
+    async fn run(self, mut link: DispenserLink) -> Result<(), mage_robot::DriverError> {
+        while link.next_request().await.is_some() {}
+        Ok(())
+    }
+}
+
+async fn listen(shutdown: CancellationToken) -> Result<(), mage_robot::DriverError> {
+    shutdown.cancelled().await;
+    Ok(())
 }
 
 /// `--localize truth` on a recording made without it: the odometry becomes the true pose
@@ -497,137 +573,19 @@ fn substitute_truth_for_odometry(recording: &mut Recording) -> Result<(), Replay
     Ok(())
 }
 
-struct Setup {
-    mission: Mission,
-    periods: Option<String>,
-    start: Pose2D,
-    duration: Duration,
-    #[cfg_attr(not(feature = "rerun"), allow(dead_code))]
-    viz: VizTarget,
-    #[cfg_attr(not(feature = "rerun"), allow(dead_code))]
-    world: Option<Arc<World>>,
-    grid: mage_grid::GridConfig,
-    localize: Localize,
-}
-
-fn joined<T>(result: Result<T, tokio::task::JoinError>) -> Result<T, ReplayError> {
-    result.map_err(|error| ReplayError::TaskPanicked(error.to_string()))
-}
-
-async fn drive(
-    profile: &RobotProfile,
-    setup: Setup,
-    recording: &Recording,
-) -> Result<
-    (
-        Vec<TrajectorySample>,
-        crate::stack::StackReport,
-        Option<GroundTruth>,
-    ),
-    ReplayError,
-> {
-    let clock = RunClock::start();
-    let shutdown = CancellationToken::new();
-    let (state_tx, state_rx) = watch::channel(RobotState::for_profile(profile));
-    // The reactive layer still decides; nothing carries its commands out.
-    let (command_tx, _command_rx) = watch::channel(None);
-    let (truth_tx, truth_rx) = watch::channel(GroundTruth {
-        pose: setup.start,
-        ..GroundTruth::default()
-    });
-
-    let mut stack_options = StackOptions::new(profile, setup.mission, setup.start);
-    stack_options.periods = setup.periods;
-    stack_options.grid = setup.grid;
-    // The landmark schemas as in `mage sim`: the head and the dispenser they command are
-    // the recording's, so their commands go nowhere (the head's moves and the rings'
-    // sightings are in the recorded frames).
-    let (head_command_tx, _head_command_rx) = watch::channel(None);
-    let (drops_tx, mut drops_rx) = tokio::sync::mpsc::channel(RING_DROP_QUEUE);
-    let dispenser = tokio::spawn(async move { while drops_rx.recv().await.is_some() {} });
-    stack_options.extra_schemas =
-        crate::stack::landmark_schemas(setup.localize, Some(head_command_tx), Some(drops_tx));
-    #[cfg(feature = "rerun")]
-    let (maps_seen, landmarks_seen) = crate::viz::observe(&setup.viz, &mut stack_options, None);
-    let stack = Stack::spawn(
-        profile,
-        stack_options,
-        StackLinks {
-            state: state_rx.clone(),
-            commands: command_tx,
-            clock,
-            shutdown: shutdown.clone(),
-        },
-    )?;
-    let player = tokio::spawn(play(
-        recording.moments.clone(),
-        recording.samples.clone(),
-        state_tx,
-        truth_tx,
-        stack.symbols.clone(),
-        clock,
-        setup.duration,
-    ));
-
-    #[cfg(feature = "rerun")]
-    let viz = {
-        let world = match &setup.world {
-            Some(world) => Arc::clone(world),
-            None => Arc::new(
-                crate::viz::blank_floor().map_err(|error| ReplayError::Viz(error.to_string()))?,
-            ),
-        };
-        crate::viz::Viz::open(&setup.viz, &world, profile)
-            .map_err(|error| ReplayError::Viz(error.to_string()))?
-            .map(|viz| {
-                tokio::spawn(viz.run(
-                    crate::viz::Sources {
-                        state: state_rx.clone(),
-                        truth: truth_rx.clone(),
-                        symbols: stack.symbols.clone(),
-                        mode: stack.mode.clone(),
-                        periods: stack.periods.clone(),
-                        schema_stats: stack.schema_stats.clone(),
-                        maps: maps_seen,
-                        // Where the rings truly lie is the simulator's; a recording has
-                        // only what the camera saw.
-                        rings: None,
-                        landmarks: landmarks_seen,
-                    },
-                    clock,
-                    shutdown.clone(),
-                ))
-            })
-    };
-
-    let trajectory = joined(player.await)?;
-    shutdown.cancel();
-    let layers = stack.join().await?;
-    dispenser.abort();
-    #[cfg(feature = "rerun")]
-    if let Some(viz) = viz {
-        joined(viz.await)?;
-    }
-    let has_truth = recording
-        .moments
-        .iter()
-        .any(|moment| moment.updates.iter().any(|u| matches!(u, Update::Truth(_))));
-    let truth = has_truth.then(|| *truth_rx.borrow());
-    Ok((trajectory, layers, truth))
-}
-
 /// The replay driver and the measuring side in one task: it publishes each moment at its
 /// instant and takes a sample every second, before or after that instant's publish as
 /// the original run's measuring side did.
 async fn play(
     moments: Vec<Moment>,
     samples: Vec<TruthSample>,
-    state: watch::Sender<RobotState>,
-    truth: watch::Sender<GroundTruth>,
-    symbols: watch::Receiver<MiddleSymbols>,
-    clock: RunClock,
+    link: &BaseLink,
+    truth: &watch::Sender<GroundTruth>,
+    has_truth: bool,
+    symbols: &watch::Receiver<MiddleSymbols>,
     duration: Duration,
 ) -> Vec<TrajectorySample> {
+    let (state, clock) = (&link.state, link.clock);
     let mut trajectory = Vec::with_capacity(duration.as_secs() as usize + 1);
     let mut moments = moments.into_iter().peekable();
     let mut recorded_samples = samples.into_iter().peekable();
@@ -638,7 +596,11 @@ async fn play(
         if at > duration {
             break;
         }
-        tokio::time::sleep_until(clock.instant_of(at)).await;
+        tokio::select! {
+            biased;
+            () = link.shutdown.cancelled() => break,
+            () = tokio::time::sleep_until(clock.instant_of(at)) => {}
+        }
         let sampling = at == next_sample;
         let publishing = next_moment == Some(at);
         // The original sample: its truth is the truth before or after this publish.
@@ -668,14 +630,11 @@ async fn play(
             sample.truth == truth_before.pose && sample.truth != truth_after.pose
         });
         let take_sample = |trajectory: &mut Vec<TrajectorySample>| {
-            let odometry = state.borrow().odometry;
-            let map_from_odom = symbols.borrow().map_from_odom;
-            let estimate = odometry.map_or(map_from_odom, |odometry| {
-                map_from_odom.compose(&odometry.pose_in_odom)
-            });
+            let estimate = crate::run::estimate_of(state.borrow().odometry, symbols);
             trajectory.push(TrajectorySample {
                 sim_seconds: at.as_secs_f64(),
-                truth: original.map_or(truth.borrow().pose, |sample| sample.truth),
+                truth: has_truth
+                    .then(|| original.map_or(truth.borrow().pose, |sample| sample.truth)),
                 estimate,
             });
         };
@@ -683,7 +642,7 @@ async fn play(
             take_sample(&mut trajectory);
         }
         if let Some(moment) = moment {
-            publish(&state, &truth, &moment);
+            publish(state, truth, &moment);
         }
         if sampling && !sample_first {
             take_sample(&mut trajectory);
@@ -715,6 +674,7 @@ fn publish(state: &watch::Sender<RobotState>, truth: &watch::Sender<GroundTruth>
                 Update::Battery(battery) => state.battery = Some(*battery),
                 Update::Head(head) => state.head = Some(*head),
                 Update::Camera(frame) => state.camera = Some(frame.clone()),
+                Update::Dispenser(report) => state.dispenser = Some(*report),
                 Update::Links(links) => {
                     let frames_ok = state.base_link.frames_ok;
                     state.base_link = links.base;
@@ -740,31 +700,12 @@ fn publish(state: &watch::Sender<RobotState>, truth: &watch::Sender<GroundTruth>
 /// `mage replay`'s flags.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ReplayArgs {
-    /// A recording made with `mage sim --mcap` or `mage robot --mcap`.
+    /// A recording made with `mage sim --mcap`, `mage robot --mcap` or `mage replay --mcap`.
     #[arg(value_name = "FILE.mcap")]
     pub file: PathBuf,
-    /// Also write summary.json here.
-    #[arg(long, value_name = "PATH")]
-    pub summary_json: Option<PathBuf>,
-    /// Save a Rerun recording of the replay to this .rrd file.
-    #[arg(long, value_name = "PATH", conflicts_with = "connect")]
-    pub rrd: Option<PathBuf>,
-    /// Stream the replay to a running Rerun viewer (default rerun+http://127.0.0.1:9876/proxy).
-    #[arg(long, value_name = "URL", num_args = 0..=1, default_missing_value = "")]
-    pub connect: Option<String>,
-    /// Localize otherwise than the recorded run: `off` or `truth` (default: as recorded).
-    #[arg(long, value_name = "MODE", value_parser = parse_localize)]
-    pub localize: Option<Localize>,
-    /// Override schema periods in milliseconds (default: as recorded), e.g. `stalled=0`.
-    #[arg(long, value_name = "NAME=MS,...", allow_hyphen_values = true)]
-    pub periods: Option<String>,
-    /// Another mission than the recorded one.
-    #[arg(long, value_name = "SPEC")]
-    pub mission: Option<String>,
-}
-
-fn parse_localize(text: &str) -> Result<Localize, String> {
-    Localize::parse(text).map_err(|error| error.to_string())
+    /// `--localize`, `--periods` and `--mission` default to the recorded run's.
+    #[command(flatten)]
+    pub run: crate::args::RunArgs,
 }
 
 /// `mage replay`: exit code 2 for a file that cannot be replayed or a bad override.
@@ -774,41 +715,31 @@ fn parse_localize(text: &str) -> Result<Localize, String> {
 pub fn main(args: &ReplayArgs) -> Result<(), (u8, anyhow::Error)> {
     let options = ReplayOptions {
         path: args.file.clone(),
-        localize: args.localize,
-        periods: args.periods.clone(),
-        mission: args.mission.clone(),
-        viz: VizTarget::from_flags(args.rrd.as_ref(), args.connect.as_ref(), false),
+        localize: args.run.localize,
+        periods: args.run.periods.clone(),
+        mission: args.run.mission.clone(),
+        viz: args.run.viz(),
+        mcap: args.run.mcap.clone(),
+        stop_on_signal: true,
     };
-    let result = run_replay(&options).map_err(|error| {
+    let replayed = run_replay(&options).map_err(|error| {
         let code = if error.is_bad_input() { 2 } else { 1 };
         (code, anyhow::anyhow!("{error}"))
     })?;
-    if result.truncated {
+    if replayed.truncated {
         eprintln!(
             "warning: {} ends early; replayed its first {:.1} s",
             args.file.display(),
-            result.summary.sim_seconds
+            replayed.result.summary.sim_seconds
         );
     }
-    if let Some(path) = &args.summary_json {
-        crate::output::write_summary(path, &result.summary)
-            .map_err(|error| (1, anyhow::anyhow!("writing --summary-json: {error}")))?;
-    }
-    let summary = &result.summary;
     println!(
-        "mage replay: {} ({} recording, seed {}) for {:.0} s in {:.2} wall s, {:.0}x real time",
-        summary.world,
-        result.info.source,
-        summary.seed,
-        summary.sim_seconds,
-        summary.wall_seconds,
-        summary.real_time_factor
+        "  (a {} recording made by mage {})",
+        replayed.info.source, replayed.info.mage_version
     );
-    println!(
-        "  pose error final {:.2} m (rms {:.2}, max {:.2})",
-        summary.pose_error_m.final_value, summary.pose_error_m.rms, summary.pose_error_m.max
-    );
-    summary.print_maps();
+    args.run
+        .finish("replay", &replayed.result)
+        .map_err(|error| (1, error))?;
     Ok(())
 }
 

@@ -1,19 +1,25 @@
-//! `mage robot`: the same three layers as `mage sim`, on the real drivers: the rFlex base
-//! on a serial port, and optionally the VC-C4 head and a V4L2 camera. Ctrl-C or SIGTERM
-//! stop the motors and run the base's shutdown sequence before the program ends.
+//! `mage robot`'s sources: the rFlex base on a serial port, and optionally the VC-C4 head
+//! on another, a camera (a V4L2 grabber, or the frames `mage emulate` serves on a Unix
+//! socket) and a ring dispenser (an operator at the terminal, or a digital output of the
+//! rFlex). They go to the same wiring as `mage sim`'s ([`crate::run`]): with a camera
+//! and a head, `lm`, `droplm` and `survey` run here exactly as in the simulator. Ctrl-C
+//! or SIGTERM stop the motors and run the base's shutdown sequence; the run directory
+//! is written as for any run.
 
-use crate::VizTarget;
-use crate::stack::{Stack, StackError, StackLinks, StackOptions};
+use crate::args::RunArgs;
+use crate::dispenser::{DIO_PULSE_WIDTH, DioDispenser, DispenserChoice, PROMPT_TIMEOUT};
+use crate::run::{
+    BaseSource, CameraSource, DispenserSource, HeadSource, Measure, RecordPlan, RunError,
+    RunResult, RunSettings, RunSources,
+};
+use crate::{Localize, VizTarget, WorldChoice};
 use mage_planner::{Mission, MissionError};
 use mage_ptz::{Vcc4Config, Vcc4Head};
 use mage_rflex::{ProfileError, RflexBase, RflexProfile};
-use mage_robot::{
-    BaseDriver, BaseLink, DriverError, HeadDriver, HeadLink, LinkHealth, Pose2D, RobotState,
-    RunClock,
-};
+use mage_robot::{DriverError, Pose2D, RobotProfile};
+use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Duration;
-use tokio::sync::watch;
-use tokio_util::sync::CancellationToken;
 
 /// Everything `mage robot` takes.
 #[derive(Debug, Clone)]
@@ -25,17 +31,28 @@ pub struct RobotOptions {
     /// A built-in rFlex profile name or a TOML path.
     pub profile: String,
     pub ptz_port: Option<String>,
-    /// A V4L2 device (needs the `v4l` feature).
+    /// The head's line speed (the VC-C4's factory setting, 9600, by default).
+    pub ptz_baud: Option<u32>,
+    /// The head hangs upside down (a ceiling mount).
+    pub ptz_inverted: bool,
+    /// `unix:PATH` (frames served by `mage emulate`) or a V4L2 device.
     pub camera: Option<String>,
+    /// The ring dispenser; `None`: an operator's prompt when there is a camera.
+    pub dispenser: Option<DispenserChoice>,
     pub viz: VizTarget,
     /// A floor plan for the viewer (a world name or a map_server YAML); blank if none.
-    pub viz_world: Option<crate::WorldChoice>,
+    pub world: Option<WorldChoice>,
+    /// Where the robot stands on that floor plan when it starts.
+    pub start: Option<Pose2D>,
     pub mission: String,
     pub periods: Option<String>,
+    pub localize: Localize,
     /// Stop after this long; `None` runs until Ctrl-C or SIGTERM.
     pub duration: Option<Duration>,
     /// Record the run to this MCAP file (`--mcap`, see [`crate::record`]).
-    pub mcap: Option<std::path::PathBuf>,
+    pub mcap: Option<PathBuf>,
+    /// Ctrl-C and SIGTERM end the run (off in tests, which end by the duration).
+    pub stop_on_signal: bool,
 }
 
 impl RobotOptions {
@@ -46,14 +63,31 @@ impl RobotOptions {
             baud: None,
             profile: "magellan-pro".to_owned(),
             ptz_port: None,
+            ptz_baud: None,
+            ptz_inverted: false,
             camera: None,
+            dispenser: None,
             viz: VizTarget::None,
-            viz_world: None,
+            world: None,
+            start: None,
             mission: "explore".to_owned(),
             periods: None,
+            localize: Localize::default(),
             duration: None,
             mcap: None,
+            stop_on_signal: true,
         }
+    }
+
+    /// The dispenser this run has: the one asked for, or an operator's prompt when a
+    /// camera can see the rings.
+    #[must_use]
+    pub fn dispenser_choice(&self) -> DispenserChoice {
+        self.dispenser.unwrap_or(if self.camera.is_some() {
+            DispenserChoice::Prompt
+        } else {
+            DispenserChoice::None
+        })
     }
 }
 
@@ -66,27 +100,18 @@ pub enum RobotError {
     Baud,
     #[error("--mission: {0}")]
     Mission(#[from] MissionError),
+    #[error("--camera {given}: {reason}")]
+    Camera { given: String, reason: String },
+    #[error("--ptz-baud: {0}")]
+    PtzBaud(String),
+    #[error("--localize truth: there is no truth on a robot (it is the simulator's oracle)")]
+    TruthOnRobot,
+    #[error("--dispenser: {0}")]
+    Dispenser(String),
     #[error("{0}")]
-    Stack(#[from] StackError),
-    /// The base's port could not be opened at start.
-    #[error("--port: {0}")]
-    Port(DriverError),
-    #[error("--ptz-port: {0}")]
-    PtzPort(DriverError),
-    #[error("--camera: {0}")]
-    Camera(String),
-    #[error("the rFlex driver failed: {0}")]
-    Driver(DriverError),
+    Run(#[from] RunError),
     #[error("cannot start the runtime: {0}")]
     Runtime(#[source] std::io::Error),
-    #[error(transparent)]
-    Record(crate::record::RecordError),
-    #[error("cannot watch for Ctrl-C: {0}")]
-    Signal(#[source] std::io::Error),
-    #[error("the viewer: {0}")]
-    Viz(String),
-    #[error("a task panicked: {0}")]
-    TaskPanicked(String),
 }
 
 impl RobotError {
@@ -94,60 +119,19 @@ impl RobotError {
     #[must_use]
     pub fn is_bad_input(&self) -> bool {
         match self {
-            Self::Stack(error) => error.is_bad_input(),
-            Self::Profile(_)
-            | Self::Baud
-            | Self::Mission(_)
-            | Self::Port(_)
-            | Self::PtzPort(_)
-            | Self::Camera(_)
-            | Self::Viz(_) => true,
-            _ => false,
+            Self::Run(error) => error.is_bad_input(),
+            Self::Runtime(_) => false,
+            _ => true,
         }
-    }
-}
-
-/// What a session on the robot did.
-#[derive(Debug, Clone, PartialEq)]
-pub struct RobotReport {
-    pub seconds: f64,
-    /// The odometry's path length.
-    pub distance_m: f64,
-    pub base_link: LinkHealth,
-    pub head_link: Option<LinkHealth>,
-}
-
-/// Resolves when the process is asked to stop: SIGINT (Ctrl-C) or SIGTERM.
-pub async fn stop_signal() {
-    #[cfg(unix)]
-    {
-        use tokio::signal::unix::{SignalKind, signal};
-        match signal(SignalKind::terminate()) {
-            Ok(mut terminate) => {
-                tokio::select! {
-                    biased;
-                    _ = tokio::signal::ctrl_c() => {}
-                    _ = terminate.recv() => {}
-                }
-            }
-            Err(error) => {
-                tracing::warn!(%error, "cannot watch for SIGTERM; Ctrl-C still stops");
-                let _ = tokio::signal::ctrl_c().await;
-            }
-        }
-    }
-    #[cfg(not(unix))]
-    {
-        let _ = tokio::signal::ctrl_c().await;
     }
 }
 
 /// Runs the layers on the real drivers until a stop signal or the options' duration.
 ///
 /// # Errors
-/// Bad input (profile, mission, periods, a port that cannot be opened at start), or a
-/// failure of a driver or a layer.
-pub fn run_robot(options: &RobotOptions) -> Result<RobotReport, RobotError> {
+/// Bad input (profile, mission, periods, a port or a camera that cannot be opened at
+/// start), or a failure of a driver or a layer.
+pub fn run_robot(options: &RobotOptions) -> Result<RunResult, RobotError> {
     let mut profile = RflexProfile::load(&options.profile)?;
     if let Some(baud) = options.baud {
         if baud == 0 {
@@ -156,266 +140,215 @@ pub fn run_robot(options: &RobotOptions) -> Result<RobotReport, RobotError> {
         profile.link.baud = baud;
     }
     let mission = Mission::parse(&options.mission)?;
+    if options.localize == Localize::Truth {
+        return Err(RobotError::TruthOnRobot);
+    }
     if options.viz != VizTarget::None && !cfg!(feature = "rerun") {
-        return Err(RobotError::Viz(
+        return Err(RobotError::Run(RunError::Viz(
             "this build has no Rerun support; build mage with its default features".to_owned(),
-        ));
+        )));
     }
-    if options.camera.is_some() && !cfg!(feature = "v4l") {
-        return Err(RobotError::Camera(
-            "this build has no camera capture; build mage with `--features v4l`".to_owned(),
-        ));
-    }
+    let floor = match &options.world {
+        Some(choice) => Some(Arc::new(choice.load().map_err(RunError::World)?)),
+        None => None,
+    };
+    let start = options.start.unwrap_or_else(Pose2D::identity);
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .map_err(RobotError::Runtime)?;
-    runtime.block_on(drive(options, profile, mission))
-}
-
-async fn drive(
-    options: &RobotOptions,
-    profile: RflexProfile,
-    mission: Mission,
-) -> Result<RobotReport, RobotError> {
-    let clock = RunClock::start();
-    let robot = profile.robot.clone();
-    let shutdown = CancellationToken::new();
-    let (state_tx, state_rx) = watch::channel(RobotState::for_profile(&robot));
-    let (command_tx, command_rx) = watch::channel(None);
-    let commands_seen = command_rx.clone();
-    // Nothing aims the head until the landmark schemas do; the sender stays open so that
-    // the head driver holds its position rather than ending.
-    let (_head_tx, head_rx) = watch::channel(None);
-
-    // The head's port is opened here, at once, so that a bad path is a start-up error.
-    let head = match &options.ptz_port {
-        Some(path) => {
-            Some(Vcc4Head::open_serial(path, Vcc4Config::default()).map_err(RobotError::PtzPort)?)
-        }
-        None => None,
-    };
-
-    let mut driver = tokio::spawn(
-        RflexBase::serial(profile, options.port.clone()).run(BaseLink {
-            state: state_tx.clone(),
-            commands: command_rx,
-            clock,
-            shutdown: shutdown.clone(),
-        }),
-    );
-    // A port that cannot be opened ends the driver at once; wait for that before
-    // starting the layers, so that the error is the only thing that happens.
-    tokio::select! {
-        biased;
-        ended = &mut driver => {
-            let result = ended.map_err(|error| RobotError::TaskPanicked(error.to_string()))?;
-            return Err(match result {
-                Err(error @ DriverError::Open { .. }) => RobotError::Port(error),
-                Err(error) => RobotError::Driver(error),
-                Ok(()) => RobotError::Driver(DriverError::StateClosed),
-            });
-        }
-        () = tokio::time::sleep(Duration::from_millis(50)) => {}
-    }
-
-    let head_task = head.map(|head| {
-        tokio::spawn(head.run(HeadLink {
-            state: state_tx.clone(),
-            commands: head_rx,
-            clock,
-            shutdown: shutdown.clone(),
-        }))
-    });
-    #[cfg(feature = "v4l")]
-    let camera_task = options.camera.as_ref().map(|device| {
-        let config = mage_ptz::capture::CaptureConfig {
-            device_path: std::path::PathBuf::from(device),
-            ..mage_ptz::capture::CaptureConfig::default()
-        };
-        tokio::spawn(mage_ptz::capture::run_capture(
-            config,
-            state_tx.clone(),
-            clock,
-            shutdown.clone(),
-        ))
-    });
-
-    let mut stack_options = StackOptions::new(&robot, mission, Pose2D::identity());
-    stack_options.periods = options.periods.clone();
-    stack_options.realtime = true;
-    let observed = options
-        .mcap
-        .as_ref()
-        .map(|_| crate::record::SimRecording::observe(&mut stack_options));
-    let stack = Stack::spawn(
-        &robot,
-        stack_options,
-        StackLinks {
-            state: state_rx.clone(),
-            commands: command_tx,
-            clock,
-            shutdown: shutdown.clone(),
-        },
-    );
-    let stack = match stack {
-        Ok(stack) => stack,
-        Err(error) => {
-            shutdown.cancel();
-            let _ = driver.await;
-            return Err(error.into());
-        }
-    };
-
-    let recording = match (&options.mcap, observed) {
-        (Some(path), Some(observed)) => {
-            let started = crate::record::SimRecording::start_robot(
-                path,
-                options,
-                &robot,
-                &stack,
-                &state_rx,
-                commands_seen,
-                observed,
-                clock,
-                &shutdown,
-            );
-            match started {
-                Ok(recording) => Some(recording),
-                Err(error) => {
-                    shutdown.cancel();
-                    let _ = driver.await;
-                    let _ = stack.join().await;
-                    return Err(RobotError::Record(error));
-                }
-            }
-        }
-        _ => None,
-    };
-    #[cfg(feature = "rerun")]
-    let viz = open_viz(options, &robot, &stack, &state_rx, clock, &shutdown)?;
-
-    tokio::select! {
-        biased;
-        () = stop_signal() => tracing::info!("stop requested"),
-        () = sleep_or_forever(options.duration) => {}
-        ended = &mut driver => {
-            // The driver only ends by itself on a fault it cannot recover from.
-            shutdown.cancel();
-            let _ = stack.join().await;
-            let result = ended.map_err(|error| RobotError::TaskPanicked(error.to_string()))?;
-            return Err(RobotError::Driver(result.err().unwrap_or(DriverError::StateClosed)));
-        }
-    }
-    // The driver sees the token, sends a stop and the shutdown sequence, and returns.
-    shutdown.cancel();
-    let driver_result = driver
-        .await
-        .map_err(|error| RobotError::TaskPanicked(error.to_string()))?;
-    if let Some(head) = head_task {
-        let _ = head.await;
-    }
-    #[cfg(feature = "v4l")]
-    if let Some(camera) = camera_task
-        && let Ok(Err(error)) = camera.await
-    {
-        tracing::warn!(%error, "camera capture ended");
-    }
-    stack.join().await?;
-    if let Some(recording) = recording
-        && let Err(error) = recording.join().await
-    {
-        tracing::error!(%error, "the recording could not be finished");
-    }
-    #[cfg(feature = "rerun")]
-    if let Some(viz) = viz {
-        let _ = viz.await;
-    }
-    driver_result.map_err(RobotError::Driver)?;
-    let state = state_rx.borrow().clone();
-    Ok(RobotReport {
-        seconds: clock.now().as_secs_f64(),
-        distance_m: state
-            .odometry
-            .map_or(0.0, |odometry| odometry.distance_travelled_m),
-        base_link: state.base_link,
-        head_link: options.ptz_port.as_ref().map(|_| state.head_link),
+    runtime.block_on(async {
+        let (sources, settings) = sources(options, profile, mission, start, floor)?;
+        crate::run::run(sources, settings)
+            .await
+            .map_err(RobotError::from)
     })
 }
 
-async fn sleep_or_forever(duration: Option<Duration>) {
-    match duration {
-        Some(duration) => tokio::time::sleep(duration).await,
-        None => std::future::pending().await,
+/// The VC-C4's configuration for this robot: its line, its mount and its lens.
+fn head_config(options: &RobotOptions, robot: &RobotProfile) -> Result<Vcc4Config, RobotError> {
+    let mut config = Vcc4Config::default();
+    if let Some(baud) = options.ptz_baud {
+        config.baud = baud;
+        config
+            .validate()
+            .map_err(|error| RobotError::PtzBaud(error.to_string()))?;
     }
+    config.inverted = options.ptz_inverted;
+    if let Some(mount) = &robot.camera {
+        config.zoom.wide_horizontal_fov_rad = mount.wide_horizontal_fov_rad;
+        config.zoom.max_ratio = mount.max_zoom_ratio;
+        config.zoom.aspect_height_over_width = mount.aspect_height_over_width;
+    }
+    Ok(config)
 }
 
-/// The viewer on the robot: there is no truth, so the pose it shows as the robot's is the
-/// robot's own estimate, and the floor plan is the one given (or a blank square).
-#[cfg(feature = "rerun")]
-fn open_viz(
-    options: &RobotOptions,
-    robot: &mage_robot::RobotProfile,
-    stack: &Stack,
-    state: &watch::Receiver<RobotState>,
-    clock: RunClock,
-    shutdown: &CancellationToken,
-) -> Result<Option<tokio::task::JoinHandle<()>>, RobotError> {
-    if options.viz == VizTarget::None {
-        return Ok(None);
+/// The camera `--camera` names: frames on a Unix socket, or a V4L2 device.
+fn camera_source(given: &str) -> Result<CameraSource, RobotError> {
+    if let Some(path) = given.strip_prefix("unix:") {
+        let path = PathBuf::from(path);
+        let device = given.to_owned();
+        return Ok(CameraSource::new(move |link| {
+            Box::pin(async move {
+                mage_ptz::run_socket_camera(path, link.state, link.clock, link.shutdown)
+                    .await
+                    .map_err(|error| {
+                        let mage_ptz::CameraError::Connect { source, .. } = error;
+                        DriverError::Open {
+                            device,
+                            reason: format!("nothing serves frames there ({source})"),
+                        }
+                    })
+            })
+        }));
     }
-    let world = match &options.viz_world {
-        Some(choice) => choice
-            .load()
-            .map_err(|error| RobotError::Viz(error.to_string()))?,
-        None => crate::viz::blank_floor().map_err(|error| RobotError::Viz(error.to_string()))?,
+    v4l_camera(given)
+}
+
+#[cfg(feature = "v4l")]
+fn v4l_camera(given: &str) -> Result<CameraSource, RobotError> {
+    let config = mage_ptz::capture::CaptureConfig {
+        device_path: PathBuf::from(given),
+        ..mage_ptz::capture::CaptureConfig::default()
     };
-    let Some(viz) = crate::viz::Viz::open(&options.viz, &world, robot)
-        .map_err(|error| RobotError::Viz(error.to_string()))?
-    else {
-        return Ok(None);
-    };
-    let (estimate_tx, estimate_rx) = watch::channel(mage_sim::GroundTruth::default());
-    let mut estimate_state = state.clone();
-    let estimate_symbols = stack.symbols.clone();
-    let estimate_shutdown = shutdown.clone();
-    tokio::spawn(async move {
-        loop {
-            tokio::select! {
-                biased;
-                () = estimate_shutdown.cancelled() => break,
-                changed = estimate_state.changed() => if changed.is_err() { break },
-            }
-            let odometry = estimate_state.borrow_and_update().odometry;
-            if let Some(odometry) = odometry {
-                let pose = estimate_symbols
-                    .borrow()
-                    .map_from_odom
-                    .compose(&odometry.pose_in_odom);
-                estimate_tx.send_modify(|truth| {
-                    truth.pose = pose;
-                    truth.velocity = odometry.velocity;
-                    truth.distance_m = odometry.distance_travelled_m;
-                    truth.stamp = odometry.stamp;
+    let device = given.to_owned();
+    Ok(CameraSource::new(move |link| {
+        Box::pin(async move {
+            mage_ptz::capture::run_capture(config, link.state, link.clock, link.shutdown)
+                .await
+                .map_err(|error| DriverError::Open {
+                    device,
+                    reason: error.to_string(),
+                })
+        })
+    }))
+}
+
+#[cfg(not(feature = "v4l"))]
+fn v4l_camera(given: &str) -> Result<CameraSource, RobotError> {
+    Err(RobotError::Camera {
+        given: given.to_owned(),
+        reason: "this build has no V4L2 capture; build mage with `--features v4l`, or use \
+                 unix:PATH for frames served by `mage emulate`"
+            .to_owned(),
+    })
+}
+
+/// The robot's sources and the run's settings.
+fn sources(
+    options: &RobotOptions,
+    profile: RflexProfile,
+    mission: Mission,
+    start: Pose2D,
+    floor: Option<Arc<mage_sim::World>>,
+) -> Result<(RunSources, RunSettings), RobotError> {
+    let robot = profile.robot.clone();
+    let camera = match &options.camera {
+        Some(given) => {
+            if options.ptz_port.is_none() {
+                return Err(RobotError::Camera {
+                    given: given.clone(),
+                    reason: "a camera needs its head (--ptz-port): a ring's place follows from the head's pan and tilt at each frame".to_owned(),
                 });
             }
+            if robot.camera.is_none() {
+                return Err(RobotError::Camera {
+                    given: given.clone(),
+                    reason: format!(
+                        "the profile `{}` has no [camera] section: the landmark geometry needs the lens height and mount (see crates/rflex/profiles/)",
+                        robot.name
+                    ),
+                });
+            }
+            Some(camera_source(given)?)
         }
-    });
-    Ok(Some(tokio::spawn(viz.run(
-        crate::viz::Sources {
-            state: state.clone(),
-            truth: estimate_rx,
-            symbols: stack.symbols.clone(),
-            mode: stack.mode.clone(),
-            periods: stack.periods.clone(),
-            schema_stats: stack.schema_stats.clone(),
-            maps: None,
-            rings: None,
-            landmarks: None,
+        None => None,
+    };
+    // The head's port is opened here, at once, so that a bad path is a start-up error.
+    let head = match &options.ptz_port {
+        Some(path) => {
+            let config = head_config(options, &robot)?;
+            let head = Vcc4Head::open_serial(path, config).map_err(|error| RunError::Driver {
+                name: "--ptz-port".to_owned(),
+                error,
+            })?;
+            Some(HeadSource::driver(head, false))
+        }
+        None => None,
+    };
+    let mut base = RflexBase::serial(profile, options.port.clone());
+    let dispenser = match options.dispenser_choice() {
+        DispenserChoice::None => None,
+        DispenserChoice::Sim => {
+            return Err(RobotError::Dispenser(
+                "sim: only `mage sim` has the simulator's dispenser; on the robot use prompt or dio:ADDR"
+                    .to_owned(),
+            ));
+        }
+        DispenserChoice::Prompt => Some(DispenserSource::of(
+            crate::dispenser::PromptDispenser::on_terminal(PROMPT_TIMEOUT)
+                .map_err(|error| RobotError::Dispenser(format!("prompt: {error}")))?,
+        )),
+        DispenserChoice::Dio(output) => {
+            let (pulses, receiver) = tokio::sync::mpsc::channel(4);
+            base = base.with_digital_outputs(receiver);
+            Some(DispenserSource::of(DioDispenser::new(
+                output,
+                pulses,
+                DIO_PULSE_WIDTH,
+            )))
+        }
+    };
+    let sources = RunSources {
+        profile: robot.clone(),
+        base: BaseSource::driver("--port", base),
+        head,
+        camera,
+        dispenser,
+        measuring: None,
+    };
+    let record = options.mcap.as_ref().map(|path| RecordPlan {
+        path: path.clone(),
+        info: crate::record::RunInfo {
+            source: "robot".to_owned(),
+            world: options.world.as_ref().map(WorldChoice::label),
+            start: [start.x_m, start.y_m, start.theta_rad],
+            seed: 0,
+            duration_s: options.duration.map(|duration| duration.as_secs_f64()),
+            mission: options.mission.clone(),
+            periods: options.periods.clone(),
+            localize: options.localize.to_string(),
+            realtime: true,
+            grid: mage_grid::GridConfig::default(),
+            mage_version: env!("CARGO_PKG_VERSION").to_owned(),
+            profile: Some(robot.clone()),
+            capabilities: Some(sources.capabilities()),
         },
-        clock,
-        shutdown.clone(),
-    ))))
+    });
+    let settings = RunSettings {
+        source: "robot",
+        label: options
+            .world
+            .as_ref()
+            .map_or_else(|| "robot".to_owned(), WorldChoice::label),
+        seed: 0,
+        mission,
+        periods: options.periods.clone(),
+        localize: options.localize,
+        reactive: mage_reactive::ReactiveParameters::default(),
+        grid: mage_grid::GridConfig::default(),
+        start_in_map: start,
+        realtime: true,
+        measure: Measure::Every {
+            duration: options.duration,
+            progress: false,
+        },
+        stop: options.stop_on_signal.then(crate::run::stop_on_signal),
+        record,
+        viz: options.viz.clone(),
+        floor,
+    };
+    Ok((sources, settings))
 }
 
 /// `mage robot`'s flags.
@@ -433,73 +366,69 @@ pub struct RobotArgs {
     /// The Canon VC-C4 head's serial port.
     #[arg(long, value_name = "DEV")]
     pub ptz_port: Option<String>,
-    /// A V4L2 camera device (needs a build with `--features v4l`).
-    #[arg(long, value_name = "DEV")]
+    /// The head's line speed: 4800, 9600 (the camera's factory setting), 14400 or 19200.
+    #[arg(long, value_name = "N")]
+    pub ptz_baud: Option<u32>,
+    /// The head hangs upside down (a ceiling mount): pan and tilt change sign.
+    #[arg(long)]
+    pub ptz_inverted: bool,
+    /// The camera: `unix:PATH` (the frames `mage emulate` serves) or a V4L2 device such as
+    /// /dev/video0 (needs a build with `--features v4l`).
+    #[arg(long, value_name = "unix:PATH|DEV")]
     pub camera: Option<String>,
-    /// Save a Rerun recording to this .rrd file.
-    #[arg(long, value_name = "PATH", conflicts_with = "connect")]
-    pub rrd: Option<std::path::PathBuf>,
-    /// Record every reading and decision to this MCAP file (`mage replay` reads it).
-    #[arg(long, value_name = "PATH")]
-    pub mcap: Option<std::path::PathBuf>,
-    /// Stream to a running Rerun viewer (default rerun+http://127.0.0.1:9876/proxy).
-    #[arg(long, value_name = "URL", num_args = 0..=1, default_missing_value = "")]
-    pub connect: Option<String>,
+    /// The ring dispenser: `prompt` (an operator drops each ring and presses Enter; the
+    /// default with a camera), `dio:ADDR[:BIT]` (a pulse on an rFlex digital output), or
+    /// `none`.
+    #[arg(long, value_name = "KIND")]
+    pub dispenser: Option<String>,
     /// A floor plan to show in the viewer (a built-in world or a map_server YAML).
     #[arg(long, value_name = "NAME|PATH.yaml")]
     pub world: Option<String>,
-    /// The planner's mission, as for `mage sim`.
-    #[arg(long, default_value = "explore", value_name = "SPEC")]
-    pub mission: String,
-    /// Override schema periods in milliseconds (0 turns a schema off), e.g. `stalled=0`.
-    #[arg(long, value_name = "NAME=MS,...", allow_hyphen_values = true)]
-    pub periods: Option<String>,
+    /// Where the robot starts on that floor plan, metres and radians (default: its origin).
+    #[arg(long, value_name = "X,Y,THETA", value_parser = crate::args::parse_pose, allow_hyphen_values = true)]
+    pub start: Option<Pose2D>,
     /// Stop after this many minutes (default: run until Ctrl-C or SIGTERM).
-    #[arg(long, value_name = "M", allow_hyphen_values = true)]
+    #[arg(long, value_name = "M", value_parser = crate::args::parse_minutes, allow_hyphen_values = true)]
     pub minutes: Option<f64>,
+    #[command(flatten)]
+    pub run: RunArgs,
 }
 
-/// `mage robot`: runs, prints a short report, and gives the exit code of a failure.
+/// `mage robot`: runs, writes the run directory, prints the report.
 ///
 /// # Errors
 /// The exit code (2 for bad input) and the error to print.
 pub fn main(args: &RobotArgs) -> Result<(), (u8, anyhow::Error)> {
     let bad_input = |message: String| (2, anyhow::anyhow!(message));
-    let duration = match args.minutes {
-        Some(minutes) if !minutes.is_finite() || minutes < 0.0 => {
-            return Err(bad_input(format!(
-                "--minutes: the duration must be zero or more minutes, got {minutes}"
-            )));
-        }
-        Some(minutes) => Some(Duration::from_secs_f64(minutes * 60.0)),
-        None => None,
-    };
     let mut options = RobotOptions::new(args.port.clone());
     options.baud = args.baud;
     options.profile = args.profile.clone();
     options.ptz_port = args.ptz_port.clone();
+    options.ptz_baud = args.ptz_baud;
+    options.ptz_inverted = args.ptz_inverted;
     options.camera = args.camera.clone();
-    options.mission = args.mission.clone();
-    options.periods = args.periods.clone();
-    options.duration = duration;
-    options.mcap.clone_from(&args.mcap);
-    options.viz_world = args.world.as_deref().map(crate::WorldChoice::parse);
-    options.viz = VizTarget::from_flags(args.rrd.as_ref(), args.connect.as_ref(), false);
-    let report = run_robot(&options).map_err(|error| {
+    options.dispenser = args
+        .dispenser
+        .as_deref()
+        .map(DispenserChoice::parse)
+        .transpose()
+        .map_err(|error| bad_input(error.to_string()))?;
+    options.mission = args.run.mission_or_explore();
+    options.periods = args.run.periods.clone();
+    options.localize = args.run.localize.unwrap_or_default();
+    options.duration = args
+        .minutes
+        .map(|minutes| Duration::from_secs_f64(minutes * 60.0));
+    options.mcap.clone_from(&args.run.mcap);
+    options.world = args.world.as_deref().map(WorldChoice::parse);
+    options.start = args.start;
+    options.viz = args.run.viz();
+    let result = run_robot(&options).map_err(|error| {
         let code = if error.is_bad_input() { 2 } else { 1 };
         (code, anyhow::anyhow!("{error}"))
     })?;
-    let link = report.base_link;
-    println!(
-        "mage robot: {:.0} s on {}, odometry travelled {:.1} m; frames ok {}, bad checksum {}, truncated {}, garbage bytes {}, reconnects {}",
-        report.seconds,
-        options.port,
-        report.distance_m,
-        link.frames_ok,
-        link.frames_bad_checksum,
-        link.frames_truncated,
-        link.garbage_bytes,
-        link.reconnects
-    );
+    args.run
+        .finish("robot", &result)
+        .map_err(|error| (1, error))?;
     Ok(())
 }

@@ -32,7 +32,8 @@ pub struct StackOptions {
     pub realtime: bool,
     pub grid: GridConfig,
     pub topo: TopoConfig,
-    /// Schemas beyond the standard, map and path schemas (the landmark schemas).
+    /// Schemas beyond the standard, map and path schemas (the landmark schemas that the
+    /// run's sources allow: see [`crate::run::schema_names`]).
     pub extra_schemas: Vec<Box<dyn Schema>>,
     /// Read-only taps on the blackboard for the viewer and the recorder.
     pub observers: Vec<mage_schema::Observer>,
@@ -255,30 +256,6 @@ impl Stack {
 
 fn joined<T>(result: Result<T, tokio::task::JoinError>) -> Result<T, StackError> {
     result.map_err(|error| StackError::TaskPanicked(error.to_string()))
-}
-
-/// The landmark schemas of paper 3.6.1–3.6.2 for a run localizing by `mode`: `lm`
-/// (sightings to corrections, steering the head through `head`), `droplm` (a ring every
-/// 3 m, through `dispenser`; without one it only warns) and `survey` (the head's sweep).
-#[must_use]
-pub fn landmark_schemas(
-    mode: mage_landmark::LocalizeMode,
-    head: Option<watch::Sender<Option<mage_robot::HeadCommand>>>,
-    dispenser: Option<tokio::sync::mpsc::Sender<mage_robot::RingDrop>>,
-) -> Vec<Box<dyn Schema>> {
-    let mut landmark =
-        mage_landmark::LandmarkSchema::new(mage_landmark::LandmarkConfig::default(), mode);
-    if let Some(head) = head {
-        landmark = landmark.with_head(head);
-    }
-    vec![
-        Box::new(landmark),
-        Box::new(mage_landmark::DropLandmarkSchema::new(
-            dispenser,
-            RING_SPACING_M,
-        )),
-        Box::new(mage_landmark::SurveySchema),
-    ]
 }
 
 /// `droplm` drops a ring when the nearest known one is farther than this (paper 3.6.2).

@@ -94,8 +94,10 @@ pub struct TopoSummary {
 pub struct ReturnHomeSummary {
     /// The planner saw the goal reached.
     pub reached: bool,
-    /// The true distance from the start pose when the phase ended.
-    pub final_distance_m: f64,
+    /// The true distance from the start pose when the phase ended (absent without a
+    /// truth: on the robot).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub final_distance_m: Option<f64>,
     /// How long the phase took.
     pub seconds: f64,
 }
@@ -116,29 +118,49 @@ pub struct LandmarkSummary {
     /// Mean size of a correction, in position and in heading.
     pub mean_correction_m: f64,
     pub mean_correction_rad: f64,
+    /// Accepted sightings in frames taken while the head still moved (no correction).
+    #[serde(default)]
+    pub head_moving: u64,
+    /// Drop requests the dispenser gave up (an operator who did not confirm in time).
+    #[serde(default)]
+    pub drops_cancelled: u64,
 }
 
 /// What a run did, for people and for scripts. `wall_seconds`, `real_time_factor` and the
 /// schemas' `busy_ms` are the only fields that differ between two runs with the same flags
-/// and seed: they measure this machine, not the run.
+/// and seed: they measure this machine, not the run. The fields that need the truth
+/// (`distance_m`, `contacts`, `pose_error_m`, `heading_error_rad`, `map`, and
+/// `return_home.final_distance_m`) are absent where there is none: on the robot, and in
+/// the replay of a robot's recording.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Summary {
-    /// The world's name (a built-in name, or the YAML file's path).
+    /// The world's name (a built-in name, or the YAML file's path); `robot` on the robot.
     pub world: String,
+    /// What ran: `sim`, `robot` or `replay`.
+    #[serde(default)]
+    pub source: String,
     pub seed: u64,
     /// The start pose in the map frame: [x_m, y_m, theta_rad].
     pub start: [f64; 3],
+    /// The run's length on its clock (simulated seconds under `mage sim`).
     pub sim_seconds: f64,
     pub wall_seconds: f64,
     /// Simulated seconds per wall second.
     pub real_time_factor: f64,
     /// The true path length.
-    pub distance_m: f64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub distance_m: Option<f64>,
+    /// The path length the odometry reports.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub odometry_distance_m: Option<f64>,
     /// Bumper contact events (a contact begins).
-    pub contacts: u64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub contacts: Option<u64>,
     /// The robot's own pose estimate against the truth, sampled every simulated second.
-    pub pose_error_m: ErrorStats,
-    pub heading_error_rad: ErrorStats,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pose_error_m: Option<ErrorStats>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub heading_error_rad: Option<ErrorStats>,
     /// The middle layer's schemas, by name.
     pub schemas: BTreeMap<String, SchemaSummary>,
     /// How many times the boredom schema began an escape.
@@ -157,6 +179,9 @@ pub struct Summary {
     /// The landmark schemas (absent when they never ran).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub landmarks: Option<LandmarkSummary>,
+    /// The base driver's link at the end: frames, bad frames, reconnects.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub base_link: Option<mage_robot::LinkHealth>,
 }
 
 impl Summary {

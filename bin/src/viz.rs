@@ -46,8 +46,9 @@
 //! often (cones, poses, plots) go in columns every [`COLUMN_SEND_PERIOD`] of wall time,
 //! each at its own time on that timeline.
 
+use crate::VizTarget;
 use crate::batch_age::{BatchAge, HAND_OVER_ITEMS, HAND_OVER_PERIOD};
-use crate::sim_run::{RunError, VizTarget};
+use crate::run::RunError;
 use crate::stack::MapSnapshot;
 use crate::wakes::{Wakes, Woke, fresh_readings};
 use mage_planner::CurrentMode;
@@ -93,7 +94,8 @@ pub const CAMERA_LOG_PERIOD: Duration = Duration::from_secs(1);
 /// The channels the view reads.
 pub struct Sources {
     pub state: watch::Receiver<RobotState>,
-    pub truth: watch::Receiver<GroundTruth>,
+    /// The true pose, where there is one (the simulator, or a recording of it).
+    pub truth: Option<watch::Receiver<GroundTruth>>,
     pub symbols: watch::Receiver<MiddleSymbols>,
     pub mode: watch::Receiver<CurrentMode>,
     pub periods: watch::Receiver<PeriodTable>,
@@ -135,10 +137,11 @@ struct Drawn {
 /// What the run's thread read, as it read it: the view's thread does the geometry, the
 /// conversions and the logging.
 enum Draw {
-    /// Each of [`POSES`], in its order, every [`POSE_LOG_PERIOD`].
-    Poses([Pose2D; 3]),
-    /// A sonar reading that fired since the last look, with the true pose to draw its cone
-    /// at (the sensors sit on the real robot).
+    /// Each of [`POSES`], in its order, every [`POSE_LOG_PERIOD`] (no truth on a robot).
+    Poses([Option<Pose2D>; 3]),
+    /// A sonar reading that fired since the last look, with the pose to draw its cone at:
+    /// the true pose (the sensors sit on the real robot), or without a truth the robot's
+    /// own estimate.
     Sonar {
         reading: mage_robot::RangeReading,
         pose: Pose2D,
@@ -156,7 +159,7 @@ enum Draw {
     Periods(PeriodTable),
     /// Every [`TRAIL_PERIOD`]: the trails' next points, and the plotted values.
     Second {
-        poses: [Pose2D; 3],
+        poses: [Option<Pose2D>; 3],
         /// Each schema's name, run count and p99 lateness.
         schemas: Vec<(&'static str, u64, Duration)>,
     },
@@ -543,7 +546,7 @@ impl Gather {
         // Read in place: no await until the next change, and a copy of the state per
         // change would cost the run more than the view.
         let state = sources.state.borrow_and_update();
-        let truth = sources.truth.borrow().pose;
+        let truth = sources.truth.as_ref().map(|truth| truth.borrow().pose);
         let map_from_odom = sources.symbols.borrow().map_from_odom;
         let (odometry, estimate) = state.odometry.map_or((start, map_from_odom), |odometry| {
             (
@@ -551,7 +554,8 @@ impl Gather {
                 map_from_odom.compose(&odometry.pose_in_odom),
             )
         });
-        let poses = [truth, odometry, estimate];
+        let poses = [truth, Some(odometry), Some(estimate)];
+        let at_robot = truth.unwrap_or(estimate);
         if now >= self.next_pose {
             self.next_pose = now + POSE_LOG_PERIOD;
             self.push(now, Draw::Poses(poses));
@@ -582,7 +586,7 @@ impl Gather {
                 at: now,
                 what: Draw::Sonar {
                     reading,
-                    pose: truth,
+                    pose: at_robot,
                 },
             });
         }
@@ -594,7 +598,7 @@ impl Gather {
                 now,
                 Draw::Bumpers {
                     pressed,
-                    pose: truth,
+                    pose: at_robot,
                 },
             );
         }
@@ -640,7 +644,9 @@ impl Painter {
                 match what {
                     Draw::Poses(poses) => {
                         for (index, pose) in poses.iter().enumerate() {
-                            self.gather_pose(&mut columns, index, at, pose);
+                            if let Some(pose) = pose {
+                                self.gather_pose(&mut columns, index, at, pose);
+                            }
                         }
                     }
                     Draw::Sonar { reading, pose } => {
@@ -684,11 +690,16 @@ impl Painter {
                         schemas,
                     } => {
                         let [truth_trail, odometry_trail] = &mut trails;
-                        truth_trail.extend(&self.stream, point(&truth));
-                        odometry_trail.extend(&self.stream, point(&odometry));
-                        columns.scalar("plots/pose_error", at, estimate.distance_to(&truth));
-                        let heading_error = truth.heading_difference(&estimate).abs();
-                        columns.scalar("plots/heading_error", at, heading_error);
+                        if let Some(odometry) = odometry {
+                            odometry_trail.extend(&self.stream, point(&odometry));
+                        }
+                        // Without a truth there is no error to plot, rather than zeros.
+                        if let (Some(truth), Some(estimate)) = (truth, estimate) {
+                            truth_trail.extend(&self.stream, point(&truth));
+                            columns.scalar("plots/pose_error", at, estimate.distance_to(&truth));
+                            let heading_error = truth.heading_difference(&estimate).abs();
+                            columns.scalar("plots/heading_error", at, heading_error);
+                        }
                         for (name, run_count, lateness_p99) in schemas {
                             let runs = run_count as f64;
                             columns.scalar(&format!("plots/schema_runs/{name}"), at, runs);
@@ -1373,7 +1384,7 @@ mod tests {
         let (_mode_sender, mode) = watch::channel(mage_planner::CurrentMode::default());
         let mut sources = super::Sources {
             state,
-            truth: watch::channel(mage_sim::GroundTruth::default()).1,
+            truth: Some(watch::channel(mage_sim::GroundTruth::default()).1),
             symbols: watch::channel(mage_schema::MiddleSymbols::default()).1,
             mode,
             periods: watch::channel(mage_schema::PeriodTable::default()).1,

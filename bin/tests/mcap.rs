@@ -232,7 +232,7 @@ fn a_recorded_run_replays_to_the_same_maps_and_pose_errors() {
                 ..ReplayOptions::default()
             })
             .expect("the replay");
-            let (original, replayed) = (&run.summary, &replay.summary);
+            let (original, replayed) = (&run.summary, &replay.result.summary);
             let case = format!("seed {seed}, --localize {localize}");
             assert!(!replay.truncated, "{case}");
             assert!(original.map.is_some(), "{case}");
@@ -246,6 +246,10 @@ fn a_recorded_run_replays_to_the_same_maps_and_pose_errors() {
             );
             assert_eq!(replayed.stuck_escapes, original.stuck_escapes, "{case}");
             assert_eq!(replayed.mission, original.mission, "{case}");
+            assert!(
+                replayed.schemas.keys().eq(original.schemas.keys()),
+                "{case}: the same schemas"
+            );
             for (name, schema) in &original.schemas {
                 assert_eq!(replayed.schemas[name].runs, schema.runs, "{case}: {name}");
             }
@@ -253,7 +257,7 @@ fn a_recorded_run_replays_to_the_same_maps_and_pose_errors() {
                 grid.as_ref().map(|grid| grid.log_odds_units().to_vec())
             };
             assert_eq!(
-                cells(&replay.grid),
+                cells(&replay.result.grid),
                 cells(&run.grid),
                 "{case}: the very same grid"
             );
@@ -273,8 +277,8 @@ fn replay_with_other_settings_runs_them() {
     })
     .expect("the replay");
     assert!(run.summary.map.is_some());
-    assert_eq!(replay.summary.schemas["map"].runs, 0);
-    assert!(replay.summary.map.is_none(), "no map schema, no map");
+    assert_eq!(replay.result.summary.schemas["map"].runs, 0);
+    assert!(replay.result.summary.map.is_none(), "no map schema, no map");
 }
 
 /// `mage sim --realtime --mcap path` for a minute, its run directory in `dir`, quiet.
@@ -321,8 +325,8 @@ fn a_killed_run_leaves_a_readable_file_up_to_about_a_second_before_the_kill() {
     })
     .expect("a truncated file replays");
     assert!(replay.truncated);
-    assert!(replay.summary.sim_seconds <= last_s + 1e-9);
-    assert!(replay.summary.sim_seconds >= last_s - 0.1);
+    assert!(replay.result.summary.sim_seconds <= last_s + 1e-9);
+    assert!(replay.result.summary.sim_seconds >= last_s - 0.1);
 
     let output = Command::new(env!("CARGO_BIN_EXE_mage"))
         .arg("replay")
@@ -334,24 +338,41 @@ fn a_killed_run_leaves_a_readable_file_up_to_about_a_second_before_the_kill() {
     assert!(stderr.contains("ends early"), "{stderr}");
 }
 
-/// Ctrl-C (SIGINT) in `mage sim --mcap` closes the file with its summary before exiting.
+/// Ctrl-C (SIGINT) and SIGTERM in `mage sim --mcap` end the run as the robot's do: the
+/// file is closed with its summary, the run directory written, and the exit is 0.
 #[test]
 #[allow(
     clippy::disallowed_methods,
     reason = "the child runs in real time; the test waits on the wall clock, outside any runtime"
 )]
 fn ctrl_c_closes_the_recording_properly() {
+    for signal in ["-INT", "-TERM"] {
+        ctrl_c_or_sigterm_closes_the_recording_properly(signal);
+    }
+}
+
+#[allow(
+    clippy::disallowed_methods,
+    reason = "the child runs in real time; the test waits on the wall clock, outside any runtime"
+)]
+fn ctrl_c_or_sigterm_closes_the_recording_properly(signal: &str) {
     let dir = tempfile::tempdir().expect("a temporary directory");
     let path = dir.path().join("interrupted.mcap");
     let mut child = spawn_realtime_recording(&path, dir.path());
     std::thread::sleep(Duration::from_secs(2));
     let status = Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
+        .args([signal, &child.id().to_string()])
         .status()
         .expect("kill runs");
     assert!(status.success());
     let exit = child.wait().expect("reaped");
-    assert_eq!(exit.code(), Some(130), "{exit:?}");
+    assert_eq!(exit.code(), Some(0), "{signal}: {exit:?}");
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("run/summary.json")).expect("summary.json"),
+    )
+    .expect("JSON");
+    let seconds = summary["sim_seconds"].as_f64().expect("sim_seconds");
+    assert!(seconds > 1.0 && seconds < 10.0, "{signal}: {seconds} s");
     let bytes = std::fs::read(&path).expect("the recording");
     assert!(
         bytes.ends_with(mcap::MAGIC),
@@ -368,7 +389,7 @@ fn ctrl_c_closes_the_recording_properly() {
     .expect("the replay");
     assert!(!replay.truncated);
     assert!(
-        replay.summary.sim_seconds < 10.0,
+        replay.result.summary.sim_seconds < 10.0,
         "replayed up to where the interrupted run ended, not its planned minute"
     );
 }
@@ -402,6 +423,8 @@ fn a_robot_run_is_recorded_and_replays() {
         .arg(&port)
         .arg("--mcap")
         .arg(&path)
+        .arg("--out")
+        .arg(dir.path().join("run"))
         .output()
         .expect("mage robot runs");
     let _ = emulator.kill();
@@ -429,12 +452,34 @@ fn a_robot_run_is_recorded_and_replays() {
         ..ReplayOptions::default()
     })
     .expect("a robot recording replays");
-    assert!(replay.summary.sim_seconds > 3.0);
+    assert!(replay.result.summary.sim_seconds > 3.0);
     assert!(
-        replay.summary.map.is_none(),
+        replay.result.summary.map.is_none(),
         "no world to score the map against"
     );
-    assert!(replay.summary.topo.is_some());
+    assert!(replay.result.summary.topo.is_some());
+    // The robot wrote its run directory, with no truth in it.
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("run/summary.json")).expect("summary.json"),
+    )
+    .expect("JSON");
+    assert_eq!(summary["source"], "robot");
+    for truth_only in [
+        "pose_error_m",
+        "heading_error_rad",
+        "distance_m",
+        "contacts",
+        "map",
+    ] {
+        assert!(summary.get(truth_only).is_none(), "{truth_only}: {summary}");
+    }
+    assert!(
+        summary["topo"]["nodes"]
+            .as_u64()
+            .is_some_and(|nodes| nodes > 0)
+    );
+    assert!(dir.path().join("run/map.png").exists());
+    assert!(dir.path().join("run/trajectory.png").exists());
 }
 
 #[test]

@@ -14,9 +14,9 @@ fn the_same_seed_gives_the_same_run() {
     for (a, b) in first.trajectory.iter().zip(&second.trajectory) {
         // Bit for bit: compare the floats' bits, not within a tolerance.
         for (x, y) in [
-            (a.truth.x_m, b.truth.x_m),
-            (a.truth.y_m, b.truth.y_m),
-            (a.truth.theta_rad, b.truth.theta_rad),
+            (a.truth.unwrap().x_m, b.truth.unwrap().x_m),
+            (a.truth.unwrap().y_m, b.truth.unwrap().y_m),
+            (a.truth.unwrap().theta_rad, b.truth.unwrap().theta_rad),
             (a.estimate.x_m, b.estimate.x_m),
             (a.estimate.y_m, b.estimate.y_m),
             (a.estimate.theta_rad, b.estimate.theta_rad),
@@ -25,7 +25,7 @@ fn the_same_seed_gives_the_same_run() {
         }
     }
     assert!(
-        first.summary.distance_m > 1.0,
+        first.summary.distance_m.unwrap() > 1.0,
         "the robot moved: {:?}",
         first.summary
     );

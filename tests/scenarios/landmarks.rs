@@ -16,7 +16,13 @@ fn the_papers_gain_halves_the_pose_error_and_the_ekf_does_as_well() {
     let rms = |localize: &str| -> Vec<f64> {
         seeds
             .iter()
-            .map(|seed| twenty_minutes(*seed, localize).summary.pose_error_m.rms)
+            .map(|seed| {
+                twenty_minutes(*seed, localize)
+                    .summary
+                    .pose_error_m
+                    .unwrap()
+                    .rms
+            })
             .collect()
     };
     let mean = |values: &[f64]| values.iter().sum::<f64>() / values.len() as f64;

@@ -79,7 +79,7 @@ fn the_boredom_schema_gets_the_robot_out_of_a_dead_end() {
     let left_the_corridor = result
         .trajectory
         .iter()
-        .any(|sample| sample.truth.x_m < 4.0);
+        .any(|sample| sample.truth.unwrap().x_m < 4.0);
     assert!(left_the_corridor, "the robot got back into the room");
 
     let mut not_bored = bored.clone();
@@ -89,7 +89,7 @@ fn the_boredom_schema_gets_the_robot_out_of_a_dead_end() {
     let farthest_west = result
         .trajectory
         .iter()
-        .map(|sample| sample.truth.x_m)
+        .map(|sample| sample.truth.unwrap().x_m)
         .fold(f64::INFINITY, f64::min);
     assert!(
         farthest_west > 5.5,
@@ -117,7 +117,13 @@ fn goalpoint_reaches_a_goal_in_open_space() {
         .iter()
         .find(|sample| sample.sim_seconds >= phase.ended_s)
         .expect("a sample after arrival");
-    assert!(at_arrival.truth.distance_to(&Pose2D::new(8.0, 7.0, 0.0)) < 1.0);
+    assert!(
+        at_arrival
+            .truth
+            .unwrap()
+            .distance_to(&Pose2D::new(8.0, 7.0, 0.0))
+            < 1.0
+    );
 }
 
 #[test]
@@ -133,5 +139,5 @@ fn goalpoint_drives_through_a_doorway_of_hicks() {
         "{:?}",
         result.summary.mission
     );
-    assert_eq!(result.summary.contacts, 0);
+    assert_eq!(result.summary.contacts.unwrap(), 0);
 }

@@ -53,8 +53,12 @@ fn an_exported_map_loads_back_as_a_world_and_the_robot_runs_in_it() {
     again.world = WorldChoice::File(dir.path().join("map.yaml"));
     again.start = Some(Pose2D::new(14.7, 7.2, std::f64::consts::PI));
     let rerun = run_with(&again);
-    assert!(rerun.summary.distance_m > 5.0, "{:?}", rerun.summary);
-    assert_eq!(rerun.summary.contacts, 0, "{:?}", rerun.summary);
+    assert!(
+        rerun.summary.distance_m.unwrap() > 5.0,
+        "{:?}",
+        rerun.summary
+    );
+    assert_eq!(rerun.summary.contacts.unwrap(), 0, "{:?}", rerun.summary);
 }
 
 #[test]
@@ -69,7 +73,7 @@ fn return_home_from_the_far_end_of_hicks_over_the_graph() {
         .trajectory
         .iter()
         .filter(|sample| sample.sim_seconds <= explore_end_s)
-        .map(|sample| sample.truth.distance_to(&start))
+        .map(|sample| sample.truth.unwrap().distance_to(&start))
         .fold(0.0, f64::max);
     let at_turn = result
         .trajectory
@@ -81,11 +85,11 @@ fn return_home_from_the_far_end_of_hicks_over_the_graph() {
         "the robot explored only {farthest:.1} m out"
     );
     assert!(
-        at_turn.truth.distance_to(&start) > 4.0,
+        at_turn.truth.unwrap().distance_to(&start) > 4.0,
         "return-home must start away from home, at {:?}",
         at_turn.truth
     );
     let home = result.summary.return_home.expect("a return-home phase");
     assert!(home.reached, "{home:?} {:?}", result.summary.mission);
-    assert!(home.final_distance_m < 0.5, "{home:?}");
+    assert!(home.final_distance_m.unwrap() < 0.5, "{home:?}");
 }

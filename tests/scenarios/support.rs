@@ -84,6 +84,6 @@ pub fn path_length_between(result: &SimRunResult, from_s: f64, to_s: f64) -> f64
         .trajectory
         .windows(2)
         .filter(|pair| pair[0].sim_seconds >= from_s && pair[1].sim_seconds <= to_s)
-        .map(|pair| pair[0].truth.distance_to(&pair[1].truth))
+        .filter_map(|pair| Some(pair[0].truth?.distance_to(&pair[1].truth?)))
         .sum()
 }

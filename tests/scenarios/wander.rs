@@ -10,9 +10,9 @@ use mage_robot::normalize_angle;
 fn thirty_minutes_in_hicks_without_touching_a_wall() {
     let result = run("hicks", 30, 1);
     let summary = &result.summary;
-    assert_eq!(summary.contacts, 0, "{summary:?}");
+    assert_eq!(summary.contacts.unwrap(), 0, "{summary:?}");
     assert!(
-        summary.distance_m > 30.0,
+        summary.distance_m.unwrap() > 30.0,
         "keeps moving, tens of metres: {summary:?}"
     );
     // Still moving in the last five minutes.
@@ -45,9 +45,9 @@ fn odometry_drift_lies_in_the_papers_range() {
         odometry_only.localize = Localize::Off;
         let result = run_with(&odometry_only);
         let last = result.trajectory.last().expect("samples");
-        finals.push(result.summary.pose_error_m.final_value);
+        finals.push(result.summary.pose_error_m.unwrap().final_value);
         signed_heading_drift.push(normalize_angle(
-            last.estimate.theta_rad - last.truth.theta_rad,
+            last.estimate.theta_rad - last.truth.unwrap().theta_rad,
         ));
     }
     let mean = finals.iter().sum::<f64>() / finals.len() as f64;

@@ -71,7 +71,8 @@ pub fn schema_definition(name: &str) -> Option<Value> {
                 "source": string, "world": string, "start": { "type": "array", "items": number },
                 "seed": integer, "duration_s": number, "mission": string, "periods": string,
                 "localize": string, "realtime": boolean, "grid": { "type": "object" },
-                "mage_version": string,
+                "mage_version": string, "profile": { "type": ["object", "null"] },
+                "capabilities": { "type": ["object", "null"] },
             }),
         ),
         "mage.RangeReadings" => object(name, readings(&range_reading)),
@@ -94,6 +95,16 @@ pub fn schema_definition(name: &str) -> Option<Value> {
             }),
         ),
         "mage.Links" => object(name, json!({ "base": link, "head": link })),
+        "mage.DispenserReport" => object(
+            name,
+            json!({
+                "laid": integer, "cancelled": integer, "stamp": stamp,
+                "last_laid": {
+                    "type": ["object", "null"],
+                    "properties": { "pose_in_odom": { "type": ["object", "null"] }, "stamp": stamp },
+                },
+            }),
+        ),
         "mage.GroundTruth" => object(
             name,
             json!({

@@ -427,8 +427,7 @@ impl<W: Write + Seek> Sink<W> {
     }
 }
 
-/// The writer thread's loop, on a small runtime of its own (wall time, and a signal
-/// driver the run's runtime may lack): batches in, each message encoded and written, a
+/// The writer thread's loop, on a small runtime of its own (wall time): batches in, each message encoded and written, a
 /// chunk closed at least every [`FLUSH_PERIOD`], the summary written when the channel
 /// closes, and the count of messages by [`Topic`] returned. Emptied batches go back
 /// through `spare`, so that their memory is reused.
@@ -436,7 +435,6 @@ pub(super) async fn write_loop(
     mut wire: WireWriter<BufWriter<std::fs::File>>,
     mut receiver: mpsc::UnboundedReceiver<Batch>,
     spare: mpsc::Sender<Batch>,
-    exit_on_interrupt: bool,
 ) -> Result<Vec<u64>, String> {
     let write = |wire: &mut WireWriter<_>, mut batch: Batch| -> Result<(), String> {
         for message in batch.drain(..) {
@@ -448,32 +446,10 @@ pub(super) async fn write_loop(
     };
     let mut flush = tokio::time::interval(FLUSH_PERIOD);
     flush.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let interrupt = async {
-        if exit_on_interrupt && tokio::signal::ctrl_c().await.is_ok() {
-            return;
-        }
-        std::future::pending::<()>().await;
-    };
-    tokio::pin!(interrupt);
     let mut unflushed = false;
     loop {
         tokio::select! {
             biased;
-            () = &mut interrupt => {
-                // Take what the run already handed over, then close the file.
-                while let Ok(batch) = receiver.try_recv() {
-                    write(&mut wire, batch)?;
-                }
-                let code = match wire.sink.mcap.finish() {
-                    Ok(_) => 130,
-                    Err(error) => {
-                        eprintln!("error: --mcap: finishing the recording failed: {error}");
-                        1
-                    }
-                };
-                eprintln!("interrupted: the recording is closed");
-                std::process::exit(code);
-            }
             _ = flush.tick() => {
                 if unflushed {
                     wire.sink.mcap.flush().map_err(|error| error.to_string())?;

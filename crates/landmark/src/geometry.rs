@@ -15,39 +15,57 @@
 //!   head's tilt (up positive), `δ = π/2 + tilt`. With these, the paper's
 //!   `distance = tan(β + δ)·H` is the ground distance from the point under the lens.
 //!   It needs `β + δ < π/2` (the pixel below the horizon).
-//! - The lens is taken to be straight above the robot's centre, as the paper does.
+//! - The paper takes the lens to be straight above the robot's centre. Here it is above
+//!   the profile's mount point (`[camera]` `x_m`, `y_m`), which is the centre on the
+//!   built-in profiles; ground distances are measured from the point under the pan axis,
+//!   and [`RingObservation`] gives the ring's range and bearing from the robot's centre
+//!   too. The mount's pan and tilt offsets are added to what the head reports.
 //!
 //! The paper's formulas treat pixel offsets as proportional to angles and ignore the
 //! coupling of α and β through the tilt; [`AngleModel::Pinhole`] inverts an exact
 //! pinhole instead, for comparison.
 
-use mage_robot::{HeadState, Pose2D, normalize_angle};
+use mage_robot::{CameraMount, HeadState, Pose2D, normalize_angle};
 use std::f64::consts::FRAC_PI_2;
 
-/// How pixel offsets become angles.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum AngleModel {
-    /// The paper's equations: angles proportional to pixel offsets, α and β independent.
-    #[default]
-    Paper,
-    /// An exact pinhole camera tilted by the head's tilt (what the simulator renders).
-    Pinhole,
-}
+/// How pixel offsets become angles: the paper's proportional angles, or an exact pinhole.
+pub use mage_robot::CameraAngleModel as AngleModel;
 
-/// Where the camera is on the robot and how its pixels are read.
+/// Where the camera is on the robot and how its pixels are read: the profile's
+/// [`CameraMount`] as the landmark geometry needs it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CameraGeometry {
     /// H: the lens's height above the floor.
     pub height_m: f64,
     pub angle_model: AngleModel,
+    /// The pan axis in `base_link` (the point on the floor under it is where ground
+    /// distances are measured from).
+    pub mount_x_m: f64,
+    pub mount_y_m: f64,
+    /// Added to the head's reported pan and tilt: where its zero points on this mount.
+    pub pan_offset_rad: f64,
+    pub tilt_offset_rad: f64,
+}
+
+impl CameraGeometry {
+    /// The geometry of a profile's camera.
+    #[must_use]
+    pub fn from_mount(mount: &CameraMount) -> Self {
+        Self {
+            height_m: mount.height_m,
+            angle_model: mount.angle_model,
+            mount_x_m: mount.x_m,
+            mount_y_m: mount.y_m,
+            pan_offset_rad: mount.pan_offset_rad,
+            tilt_offset_rad: mount.tilt_offset_rad,
+        }
+    }
 }
 
 impl Default for CameraGeometry {
+    /// A VC-C4 0.45 m up, over the robot's centre ([`CameraMount::vcc4_on_magellan`]).
     fn default() -> Self {
-        Self {
-            height_m: 0.45,
-            angle_model: AngleModel::Paper,
-        }
+        Self::from_mount(&CameraMount::vcc4_on_magellan())
     }
 }
 
@@ -57,10 +75,33 @@ pub struct RingObservation {
     /// α and β of the centroid (see the module's conventions).
     pub alpha_rad: f64,
     pub beta_rad: f64,
-    /// The ring's direction from the robot's heading: ρ + α, counter-clockwise positive.
+    /// The pan of the optical axis from the robot's heading: the head's pan plus the
+    /// mount's offset (ρ).
+    pub pan_rad: f64,
+    /// The ground distance from the point under the pan axis to the ring.
+    pub lens_distance_m: f64,
+    /// The pan axis in `base_link`.
+    pub mount_x_m: f64,
+    pub mount_y_m: f64,
+    /// The ring's direction from the robot's centre and heading, counter-clockwise
+    /// positive: ρ + α for a camera over the centre.
     pub bearing_rad: f64,
     /// The ground distance from the robot's centre to the ring.
     pub range_m: f64,
+}
+
+impl RingObservation {
+    /// Where the ring is in the frame `robot` is given in: the paper's
+    /// `x + cos(α + ρ + θ)·distance`, from the point under the pan axis.
+    #[must_use]
+    pub fn position_from(&self, robot: &Pose2D) -> (f64, f64) {
+        let (x_m, y_m) = ring_position(robot, self.pan_rad, self.alpha_rad, self.lens_distance_m);
+        let (sin, cos) = robot.theta_rad.sin_cos();
+        (
+            x_m + (cos * self.mount_x_m - sin * self.mount_y_m),
+            y_m + (sin * self.mount_x_m + cos * self.mount_y_m),
+        )
+    }
 }
 
 /// The paper's α and β of an image point (pixel coordinates from the top-left corner).
@@ -132,9 +173,10 @@ impl CameraGeometry {
             head.horizontal_fov_rad,
             head.vertical_fov_rad,
         );
-        let (alpha_rad, range_m) = match self.angle_model {
+        let tilt_rad = head.tilt_rad + self.tilt_offset_rad;
+        let (alpha_rad, lens_distance_m) = match self.angle_model {
             AngleModel::Paper => {
-                let declination = FRAC_PI_2 + head.tilt_rad;
+                let declination = FRAC_PI_2 + tilt_rad;
                 (
                     alpha_rad,
                     ground_distance_m(self.height_m, declination, beta_rad)?,
@@ -145,7 +187,7 @@ impl CameraGeometry {
                 let ny = (height_px / 2.0 - y_px) / (height_px / 2.0);
                 let side = -nx * (head.horizontal_fov_rad / 2.0).tan();
                 let lift = ny * (head.vertical_fov_rad / 2.0).tan();
-                let (sin_tilt, cos_tilt) = head.tilt_rad.sin_cos();
+                let (sin_tilt, cos_tilt) = tilt_rad.sin_cos();
                 let forward = cos_tilt - lift * sin_tilt;
                 let down = -(sin_tilt + lift * cos_tilt);
                 if down <= 1e-9 {
@@ -157,10 +199,26 @@ impl CameraGeometry {
                 )
             }
         };
+        let pan_rad = head.pan_rad + self.pan_offset_rad;
+        let over_the_centre = self.mount_x_m == 0.0 && self.mount_y_m == 0.0;
+        let (range_m, bearing_rad) = if over_the_centre {
+            (lens_distance_m, normalize_angle(pan_rad + alpha_rad))
+        } else {
+            let (sin, cos) = (pan_rad + alpha_rad).sin_cos();
+            range_bearing(
+                &Pose2D::identity(),
+                self.mount_x_m + cos * lens_distance_m,
+                self.mount_y_m + sin * lens_distance_m,
+            )
+        };
         Some(RingObservation {
             alpha_rad,
             beta_rad,
-            bearing_rad: normalize_angle(head.pan_rad + alpha_rad),
+            pan_rad,
+            lens_distance_m,
+            mount_x_m: self.mount_x_m,
+            mount_y_m: self.mount_y_m,
+            bearing_rad,
             range_m,
         })
     }
@@ -236,6 +294,53 @@ mod tests {
             (corner.0.range_m - corner.1.range_m).abs() > 0.01,
             "{corner:?}"
         );
+    }
+
+    #[test]
+    fn a_mount_ahead_of_the_centre_ranges_from_the_centre() {
+        let over_centre = CameraGeometry::default();
+        let ahead = CameraGeometry {
+            mount_x_m: 0.2,
+            ..over_centre
+        };
+        let head = head(0.0, (-25.0_f64).to_radians());
+        let centre_seen = over_centre
+            .observe(80.0, 60.0, 160.0, 120.0, &head)
+            .unwrap();
+        let ahead_seen = ahead.observe(80.0, 60.0, 160.0, 120.0, &head).unwrap();
+        // The same pixel on the axis: 0.2 m farther from the robot's centre.
+        assert!((ahead_seen.range_m - centre_seen.range_m - 0.2).abs() < 1e-9);
+        assert!(ahead_seen.bearing_rad.abs() < 1e-12);
+        let robot = Pose2D::new(1.0, 1.0, std::f64::consts::FRAC_PI_2);
+        let (x, y) = ahead_seen.position_from(&robot);
+        assert!((x - 1.0).abs() < 1e-9 && (y - 1.0 - ahead_seen.range_m).abs() < 1e-9);
+        // Off the axis, range and bearing from the centre point at the same spot.
+        let off = ahead.observe(30.0, 40.0, 160.0, 120.0, &head).unwrap();
+        let (x, y) = off.position_from(&robot);
+        let (range, bearing) = range_bearing(&robot, x, y);
+        assert!((range - off.range_m).abs() < 1e-9);
+        assert!(normalize_angle(bearing - off.bearing_rad).abs() < 1e-9);
+    }
+
+    #[test]
+    fn the_mount_offsets_add_to_the_head() {
+        let geometry = CameraGeometry {
+            pan_offset_rad: 0.1,
+            tilt_offset_rad: -0.05,
+            ..CameraGeometry::default()
+        };
+        let seen = geometry
+            .observe(
+                80.0,
+                60.0,
+                160.0,
+                120.0,
+                &head(0.2, (-25.0_f64).to_radians()),
+            )
+            .unwrap();
+        assert!((seen.bearing_rad - 0.3).abs() < 1e-12);
+        let depression = (25.0_f64 + 0.05_f64.to_degrees()).to_radians();
+        assert!((seen.range_m - 0.45 / depression.tan()).abs() < 1e-9);
     }
 
     proptest! {

@@ -10,7 +10,7 @@ use crate::LandmarkConfig;
 use crate::correction::{GrowingState, blend, correction_size, minimum_correction};
 use crate::detect::RingDetector;
 use crate::ekf::PoseFilter;
-use crate::geometry::{RingObservation, ring_position};
+use crate::geometry::RingObservation;
 use crate::mode::LocalizeMode;
 use mage_robot::{CameraFrame, HeadCommand, Odometry, Pose2D, RingDrop, Stamp};
 use mage_schema::{Blackboard, Schema, SchemaContext, names};
@@ -70,6 +70,9 @@ pub enum SightingOutcome {
     Observed,
     /// Matched a ring already used less than a second ago.
     Throttled,
+    /// Matched a known ring, but the head was still moving when the frame was taken: its
+    /// angles are not the frame's, so it corrects nothing.
+    HeadMoving,
     /// No known ring within the guard (or the EKF's gate): taken for a false sighting.
     Rejected,
 }
@@ -136,7 +139,11 @@ pub struct LandmarkStats {
     pub accepted: u64,
     pub rejected: u64,
     pub throttled: u64,
+    /// Accepted sightings in frames taken while the head moved (no correction).
+    pub head_moving: u64,
     pub corrections: u64,
+    /// Drop requests the dispenser gave up (an operator who did not confirm in time).
+    pub drops_cancelled: u64,
     /// Sums of |position change| and |heading change| over the corrections.
     pub correction_sum_m: f64,
     pub correction_sum_rad: f64,
@@ -392,12 +399,7 @@ impl LandmarkSchema {
             return;
         };
         let estimate = blackboard.map_from_odom.compose(&odometry_then);
-        let (perceived_x_m, perceived_y_m) = ring_position(
-            &estimate,
-            frame.head.pan_rad,
-            observation.alpha_rad,
-            observation.range_m,
-        );
+        let (perceived_x_m, perceived_y_m) = observation.position_from(&estimate);
         let cap = self.config.max_log_entries;
         let known = blackboard
             .products
@@ -444,7 +446,9 @@ impl LandmarkSchema {
                 let recently = self.ring_last_used[ring.id].is_some_and(|used| {
                     frame.stamp.saturating_sub(used) < self.config.reuse_interval
                 });
-                if recently {
+                if frame.head.moving {
+                    SightingOutcome::HeadMoving
+                } else if recently {
                     SightingOutcome::Throttled
                 } else if !self.mode.corrects() {
                     self.ring_last_used[ring.id] = Some(frame.stamp);
@@ -492,6 +496,10 @@ impl LandmarkSchema {
                 SightingOutcome::Throttled => {
                     stats.accepted += 1;
                     stats.throttled += 1;
+                }
+                SightingOutcome::HeadMoving => {
+                    stats.accepted += 1;
+                    stats.head_moving += 1;
                 }
                 SightingOutcome::Observed | SightingOutcome::Corrected => stats.accepted += 1,
             }
@@ -599,26 +607,90 @@ impl Schema for LandmarkSchema {
     }
 }
 
-/// The `droplm` schema: drops a ring when the nearest known ring is more than
-/// `spacing_m` (3 m, the paper's) from the pose estimate, and records the estimated drop
-/// point in [`KnownRings`]. The ring lands under the robot's centre, so the recorded
-/// point is the estimate's position.
+/// The `droplm` schema: asks the dispenser for a ring when the nearest known ring is
+/// more than `spacing_m` (3 m, the paper's) from the pose estimate, one request at a time,
+/// and records each ring the dispenser reports laid ([`mage_robot::DispenserReport`]) in
+/// [`KnownRings`], at the estimate of the moment it was laid: the odometry pose the
+/// dispenser reported, carried into the map by the latest `map_from_odom`. The ring lands
+/// under the robot's centre, so that is the estimate's position.
+///
+/// Rings are recorded from the report whatever asked for them, so a recording replayed
+/// with another localization lays the same rings at the same moments.
 #[derive(Debug)]
 pub struct DropLandmarkSchema {
     dispenser: Option<mpsc::Sender<RingDrop>>,
     spacing_m: f64,
+    /// The dispenser's counters as last seen.
+    laid_seen: u64,
+    cancelled_seen: u64,
+    /// When the request not yet laid nor cancelled went out.
+    pending_since: Option<Stamp>,
     warned: bool,
 }
 
+/// A request the dispenser neither laid nor cancelled within this is forgotten (the
+/// dispensers all answer sooner; this only keeps a lost answer from stopping the drops).
+pub const DROP_REQUEST_TIMEOUT: Duration = Duration::from_secs(120);
+
 impl DropLandmarkSchema {
-    /// A schema that asks `dispenser` for rings (the sender `mage_sim::SimHead::new`
-    /// returns; `None` where the robot has no dispenser: nothing is dropped).
+    /// A schema that asks `dispenser` for rings (`None` where the robot has no
+    /// dispenser: it only records the rings a recording's dispenser reports).
     #[must_use]
     pub fn new(dispenser: Option<mpsc::Sender<RingDrop>>, spacing_m: f64) -> Self {
         Self {
             dispenser,
             spacing_m,
+            laid_seen: 0,
+            cancelled_seen: 0,
+            pending_since: None,
             warned: false,
+        }
+    }
+
+    /// Records the rings laid since the last run.
+    fn take_laid(&mut self, context: &mut SchemaContext<'_>) {
+        let Some(report) = context.state.dispenser else {
+            return;
+        };
+        if report.cancelled > self.cancelled_seen {
+            let cancelled = report.cancelled - self.cancelled_seen;
+            self.cancelled_seen = report.cancelled;
+            self.pending_since = None;
+            with_stats(context.blackboard, |stats| {
+                stats.drops_cancelled += cancelled;
+            });
+        }
+        if report.laid <= self.laid_seen {
+            return;
+        }
+        let laid = report.laid - self.laid_seen;
+        self.laid_seen = report.laid;
+        self.pending_since = None;
+        let at = report.last_laid.map_or(context.now, |ring| ring.stamp);
+        let estimate = report
+            .last_laid
+            .and_then(|ring| ring.pose_in_odom)
+            .map(|pose_in_odom| context.blackboard.map_from_odom.compose(&pose_in_odom))
+            .or_else(|| context.blackboard.pose_estimate(context.state));
+        let Some(estimate) = estimate else {
+            return;
+        };
+        // Two rings laid between two runs (a replay under other settings) share the
+        // last one's pose: the report keeps only the last.
+        for _ in 0..laid {
+            let ring = context
+                .blackboard
+                .products
+                .get_or_insert_with(KnownRings::default)
+                .add(estimate.x_m, estimate.y_m, at);
+            with_stats(context.blackboard, |stats| {
+                stats.dropped += 1;
+                stats.drop_log.push(DropRecord {
+                    stamp: at,
+                    ring,
+                    estimate,
+                });
+            });
         }
     }
 }
@@ -629,9 +701,17 @@ impl Schema for DropLandmarkSchema {
     }
 
     fn run(&mut self, context: &mut SchemaContext<'_>) {
+        self.take_laid(context);
         let Some(dispenser) = &self.dispenser else {
             return;
         };
+        if let Some(since) = self.pending_since {
+            if context.now.saturating_sub(since) < DROP_REQUEST_TIMEOUT {
+                return;
+            }
+            tracing::warn!("the ring dispenser never answered a request; asking again");
+            self.pending_since = None;
+        }
         let Some(estimate) = context.blackboard.pose_estimate(context.state) else {
             return;
         };
@@ -649,26 +729,7 @@ impl Schema for DropLandmarkSchema {
             requested_at: context.now,
         };
         match dispenser.try_send(request) {
-            Ok(()) => {
-                if context.blackboard.products.get::<KnownRings>().is_none() {
-                    context.blackboard.products.insert(KnownRings::default());
-                }
-                let ring = context
-                    .blackboard
-                    .products
-                    .get_mut::<KnownRings>()
-                    .map_or(0, |known| {
-                        known.add(estimate.x_m, estimate.y_m, context.now)
-                    });
-                with_stats(context.blackboard, |stats| {
-                    stats.dropped += 1;
-                    stats.drop_log.push(DropRecord {
-                        stamp: context.now,
-                        ring,
-                        estimate,
-                    });
-                });
-            }
+            Ok(()) => self.pending_since = Some(context.now),
             // The dispenser is busy: try again next period.
             Err(mpsc::error::TrySendError::Full(_)) => {}
             Err(mpsc::error::TrySendError::Closed(_)) => {

@@ -49,6 +49,7 @@ fn measure(
     let geometry = CameraGeometry {
         height_m: config.height_m,
         angle_model: model,
+        ..CameraGeometry::default()
     };
     let mut detector = RingDetector::default();
     let head = head_state(config, pose);

@@ -256,32 +256,83 @@ fn the_ekf_corrects_toward_the_truth_and_gates_out_a_far_sighting() {
 }
 
 #[test]
-fn rings_are_dropped_when_the_nearest_known_one_is_over_three_metres_away() {
+fn rings_are_asked_for_when_the_nearest_known_one_is_over_three_metres_away_and_known_once_laid() {
     let (sender, mut receiver) = mpsc::channel(4);
     let mut bench = Bench::new(hicks(), TRUTH, &[]);
     bench.blackboard.products.remove::<KnownRings>();
     let mut schema = DropLandmarkSchema::new(Some(sender), 3.0);
-    let mut at_odometry = |bench: &mut Bench, x_m: f64, at: Duration| {
+    let odometry_at = |bench: &mut Bench, x_m: f64, at: Duration| {
         bench.state.odometry = Some(Odometry {
             pose_in_odom: Pose2D::new(x_m, 0.0, 0.0),
             velocity: Velocity2D::zero(),
             distance_travelled_m: x_m,
             stamp: at,
         });
-        bench.run(&mut schema, at);
     };
-    at_odometry(&mut bench, 0.0, Duration::ZERO);
-    at_odometry(&mut bench, 2.5, Duration::from_secs(2));
-    at_odometry(&mut bench, 3.2, Duration::from_secs(4));
-    let first = receiver.try_recv().expect("dropped at the start");
+    let known = |bench: &Bench| {
+        bench
+            .blackboard
+            .products
+            .get::<KnownRings>()
+            .map_or(0, |known| known.rings.len())
+    };
+    bench.state.dispenser_ready(Duration::ZERO);
+    odometry_at(&mut bench, 0.0, Duration::ZERO);
+    bench.run(&mut schema, Duration::ZERO);
+    let first = receiver.try_recv().expect("asked for at the start");
     assert_eq!(first.estimated_in_map, TRUTH);
-    let second = receiver.try_recv().expect("dropped after 3.2 m");
-    assert!((second.estimated_in_map.x_m - 8.2).abs() < 1e-9);
-    assert!(receiver.try_recv().is_err(), "nothing at 2.5 m");
-    let known = bench.blackboard.products.get::<KnownRings>().unwrap();
-    assert_eq!(known.rings.len(), 2);
-    assert_eq!(bench.stats().dropped, 2);
-    assert_eq!(bench.stats().drop_log[1].ring, 1);
+    assert_eq!(known(&bench), 0, "not known before it is laid");
+    // The dispenser lays it when the robot has gone 0.5 m; until then, nothing more is
+    // asked, however far the robot goes.
+    odometry_at(&mut bench, 3.5, Duration::from_secs(2));
+    bench.run(&mut schema, Duration::from_secs(2));
+    assert!(receiver.try_recv().is_err(), "one request at a time");
+    odometry_at(&mut bench, 0.5, Duration::from_secs(3));
+    bench.state.ring_laid(Duration::from_secs(3));
+    odometry_at(&mut bench, 2.5, Duration::from_secs(4));
+    bench.run(&mut schema, Duration::from_secs(4));
+    assert_eq!(known(&bench), 1);
+    let ring = bench.blackboard.products.get::<KnownRings>().unwrap().rings[0];
+    assert!(
+        (ring.x_m - 5.5).abs() < 1e-9,
+        "at the estimate when laid: {ring:?}"
+    );
+    assert_eq!(ring.dropped_at, Duration::from_secs(3));
+    assert!(receiver.try_recv().is_err(), "2 m from the ring: nothing");
+    odometry_at(&mut bench, 3.6, Duration::from_secs(6));
+    bench.run(&mut schema, Duration::from_secs(6));
+    let second = receiver.try_recv().expect("asked for 3.1 m from the ring");
+    assert!((second.estimated_in_map.x_m - 8.6).abs() < 1e-9);
+    // The operator did not confirm: the request is given up, and asked again.
+    bench.state.ring_cancelled(Duration::from_secs(7));
+    bench.run(&mut schema, Duration::from_secs(8));
+    assert!(receiver.try_recv().is_ok(), "asked again after the cancel");
+    assert_eq!(bench.stats().drops_cancelled, 1);
+    assert_eq!(bench.stats().dropped, 1);
+    assert_eq!(bench.stats().drop_log[0].ring, 0);
+}
+
+#[test]
+fn rings_a_dispenser_reports_are_known_even_unasked() {
+    // A replay: the recorded dispenser's rings, with no dispenser to ask.
+    let mut bench = Bench::new(hicks(), TRUTH, &[]);
+    bench.blackboard.products.remove::<KnownRings>();
+    let mut schema = DropLandmarkSchema::new(None, 3.0);
+    bench.state.odometry = Some(Odometry {
+        pose_in_odom: Pose2D::new(1.0, 0.0, 0.0),
+        velocity: Velocity2D::zero(),
+        distance_travelled_m: 1.0,
+        stamp: Duration::from_secs(1),
+    });
+    bench.state.ring_laid(Duration::from_secs(1));
+    bench.run(&mut schema, Duration::from_secs(2));
+    assert_eq!(bench.stats().dropped, 1);
+    let known = bench
+        .blackboard
+        .products
+        .get::<KnownRings>()
+        .expect("known");
+    assert!((known.rings[0].x_m - 6.0).abs() < 1e-9);
 }
 
 #[test]

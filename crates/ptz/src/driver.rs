@@ -1,14 +1,12 @@
 //! The VC-C4 driver task: one command in flight, answers awaited up to a deadline,
-//! busy answers retried, mode errors recovered by running the start-up again.
+//! busy answers retried, mode errors recovered by running the start-up again, and a
+//! serial port that failed reopened with backoff.
 
 use crate::codec::{
     Answer, AnswerError, Axis, Command, Decoder, DeviceNumber, EncodeError, Frame, InitialiseMode,
     OperationStatus, Rejection, Reply,
 };
-use crate::units::{
-    CountRange, ZoomModel, pan_counts_from_rep103, rep103_pan_rad_from_counts,
-    tilt_counts_from_rad, tilt_rad_from_counts,
-};
+use crate::units::{CountRange, Mount, ZoomModel};
 use mage_robot::{DriverError, HeadCommand, HeadDriver, HeadLink, HeadState, LinkHealth};
 use std::time::Duration;
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
@@ -29,8 +27,19 @@ pub struct Vcc4Config {
     /// Busy answers are retried this long; an initialise or camera power-up takes
     /// several seconds, during which moves and position requests are busy.
     pub busy_give_up_after: Duration,
-    /// Pause before trying again after the link was lost or host mode was refused.
+    /// Pause before trying again after the camera stopped answering or refused host mode.
     pub reconnect_delay: Duration,
+    /// A serial port that failed is reopened after this pause, doubled after each failed
+    /// attempt up to `reopen_backoff_max` (as the rFlex driver does for the base).
+    pub reopen_backoff_min: Duration,
+    pub reopen_backoff_max: Duration,
+    /// The link speed chosen in the camera's menu: 4800, 9600 (the factory default),
+    /// 14400 or 19200 (vcc4.md §1). Used by [`Vcc4Head::open_serial`].
+    pub baud: u32,
+    /// A normal head hangs upside down: pan and tilt signs flip at the boundary (as
+    /// ARIA's `inverted` flag does); the pedestal keeps its ranges in its own counts, so
+    /// the robot's tilt runs −90° … +30° (see [`crate::Mount`]).
+    pub inverted: bool,
     /// Poll period while the head moves (the HeadDriver contract asks for ≥ 5 Hz).
     pub moving_poll_period: Duration,
     pub idle_poll_period: Duration,
@@ -42,10 +51,12 @@ pub struct Vcc4Config {
     /// Initialise the pedestal at start even if the camera says it is initialised.
     pub initialise_at_start: bool,
     pub initialise_mode: InitialiseMode,
-    /// Targets are clamped to these, in camera counts (pan right positive).
-    pub pan_range: CountRange,
-    /// Sent to the camera at start to widen its ±30° power-on tilt range.
-    pub tilt_range: CountRange,
+    /// Targets are clamped to this, in camera counts (pan right positive); `None` is the
+    /// pedestal's hardware range (±100°). Always kept within it.
+    pub pan_range: Option<CountRange>,
+    /// Sent to the camera at start to widen its ±30° power-on tilt range; `None` is the
+    /// pedestal's hardware range (−30° … +90° in its own counts).
+    pub tilt_range: Option<CountRange>,
     /// Attempts at the tilt range assignment (ARIA reports it sometimes fails).
     pub tilt_range_attempts: u32,
     pub pan_speed_pulses_per_s: u16,
@@ -64,14 +75,18 @@ impl Default for Vcc4Config {
             busy_retry_delay: Duration::from_millis(50),
             busy_give_up_after: Duration::from_secs(6),
             reconnect_delay: Duration::from_secs(1),
+            reopen_backoff_min: Duration::from_millis(250),
+            reopen_backoff_max: Duration::from_secs(5),
+            baud: crate::serial::SERIAL_BAUD_RATE,
+            inverted: false,
             moving_poll_period: Duration::from_millis(100),
             idle_poll_period: Duration::from_secs(1),
             initialise_timeout: Duration::from_secs(15),
             camera_on_at_start: true,
             initialise_at_start: true,
             initialise_mode: InitialiseMode::EndAtHome,
-            pan_range: CountRange::PAN_HARDWARE,
-            tilt_range: CountRange::TILT_HARDWARE,
+            pan_range: None,
+            tilt_range: None,
             tilt_range_attempts: 3,
             pan_speed_pulses_per_s: 800,
             tilt_speed_pulses_per_s: 622,
@@ -81,21 +96,140 @@ impl Default for Vcc4Config {
     }
 }
 
+/// A configuration the driver cannot work with.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum Vcc4ConfigError {
+    #[error("VC-C4 baud rate {0} is not one of 4800, 9600, 14400, 19200 (the camera's menu)")]
+    UnsupportedBaud(u32),
+    #[error(
+        "VC-C4 {axis} range {min_counts} … {max_counts} counts is empty, or outside what the pedestal reaches"
+    )]
+    EmptyRange {
+        axis: &'static str,
+        min_counts: i16,
+        max_counts: i16,
+    },
+}
+
+impl Vcc4Config {
+    /// Checks what the camera could not be told or could not do.
+    ///
+    /// # Errors
+    /// [`Vcc4ConfigError`] naming the first bad field.
+    pub fn validate(&self) -> Result<(), Vcc4ConfigError> {
+        if !crate::serial::SUPPORTED_BAUD_RATES.contains(&self.baud) {
+            return Err(Vcc4ConfigError::UnsupportedBaud(self.baud));
+        }
+        let hardware = [
+            ("pan", self.pan_range, self.mount().pan_hardware()),
+            ("tilt", self.tilt_range, self.mount().tilt_hardware()),
+        ];
+        for (axis, range, hardware) in hardware {
+            // A range given, empty in itself or outside what the pedestal can reach.
+            if let Some(range) = range
+                && (range.min_counts > range.max_counts
+                    || range.max_counts < hardware.min_counts
+                    || range.min_counts > hardware.max_counts)
+            {
+                return Err(Vcc4ConfigError::EmptyRange {
+                    axis,
+                    min_counts: range.min_counts,
+                    max_counts: range.max_counts,
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// How the head is mounted.
+    #[must_use]
+    pub fn mount(&self) -> Mount {
+        Mount {
+            inverted: self.inverted,
+        }
+    }
+
+    /// The pan range targets are clamped to: the configured one within the hardware's.
+    #[must_use]
+    pub fn effective_pan_range(&self) -> CountRange {
+        let hardware = self.mount().pan_hardware();
+        self.pan_range
+            .map_or(hardware, |range| range.intersect(&hardware))
+    }
+
+    /// The tilt range asked of the camera at start, within the hardware's.
+    #[must_use]
+    pub fn effective_tilt_range(&self) -> CountRange {
+        let hardware = self.mount().tilt_hardware();
+        self.tilt_range
+            .map_or(hardware, |range| range.intersect(&hardware))
+    }
+}
+
+/// Opens a serial port as the driver's byte stream: `(path, baud)`.
+pub(crate) type Opener<S> = fn(&str, u32) -> Result<S, DriverError>;
+
+/// Where the driver's byte stream comes from.
+enum Source<S> {
+    /// A stream handed in by the caller: when it ends, it cannot be reopened.
+    Stream(S),
+    /// A serial port, already open, that is reopened whenever the link fails.
+    Serial {
+        stream: S,
+        path: String,
+        baud: u32,
+        open: Opener<S>,
+    },
+}
+
 /// The Canon VC-C4 head over any byte stream: a serial port (see
-/// [`Vcc4Head::open_serial`]), or an in-memory pipe to an emulator in tests.
-#[derive(Debug)]
+/// [`Vcc4Head::open_serial`], reopened after a failure), or an in-memory pipe to an
+/// emulator in tests (not reopened).
 pub struct Vcc4Head<S> {
-    stream: S,
+    source: Source<S>,
     config: Vcc4Config,
+}
+
+impl<S> std::fmt::Debug for Vcc4Head<S> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let source = match &self.source {
+            Source::Stream(_) => "stream".to_owned(),
+            Source::Serial { path, baud, .. } => format!("{path} at {baud} Bd"),
+        };
+        f.debug_struct("Vcc4Head")
+            .field("source", &source)
+            .field("config", &self.config)
+            .finish()
+    }
 }
 
 impl<S> Vcc4Head<S>
 where
     S: AsyncRead + AsyncWrite + Unpin + Send + 'static,
 {
+    /// The head over a stream that cannot be reopened: once it ends, the link stays
+    /// down until shutdown.
     #[must_use]
     pub fn new(stream: S, config: Vcc4Config) -> Self {
-        Self { stream, config }
+        Self {
+            source: Source::Stream(stream),
+            config,
+        }
+    }
+
+    /// The head on a port already opened by `open`, which the driver calls again (with
+    /// backoff) to reopen `path` after the link failed.
+    pub(crate) fn reopenable(stream: S, path: String, open: Opener<S>, config: Vcc4Config) -> Self {
+        let baud = config.baud;
+        Self {
+            source: Source::Serial {
+                stream,
+                path,
+                baud,
+                open,
+            },
+            config,
+        }
     }
 }
 
@@ -104,8 +238,27 @@ where
     S: AsyncRead + AsyncWrite + Unpin + Send + 'static,
 {
     async fn run(self, link: HeadLink) -> Result<(), DriverError> {
-        Session::new(self.stream, self.config, link).run().await
+        self.config
+            .validate()
+            .map_err(|error| DriverError::Config(error.to_string()))?;
+        let (stream, reopen) = match self.source {
+            Source::Stream(stream) => (stream, None),
+            Source::Serial {
+                stream,
+                path,
+                baud,
+                open,
+            } => (stream, Some(Reopen { path, baud, open })),
+        };
+        Session::new(stream, reopen, self.config, link).run().await
     }
+}
+
+/// How to reopen a serial port that failed.
+struct Reopen<S> {
+    path: String,
+    baud: u32,
+    open: Opener<S>,
 }
 
 /// Why a step of the conversation with the camera did not complete.
@@ -140,8 +293,13 @@ struct Target {
 }
 
 struct Session<S> {
-    stream: S,
+    /// `None` while a failed port is being reopened.
+    stream: Option<S>,
+    reopen: Option<Reopen<S>>,
+    reopen_backoff: Duration,
     config: Vcc4Config,
+    mount: Mount,
+    pan_range: CountRange,
     link: HeadLink,
     decoder: Decoder,
     outgoing: Vec<u8>,
@@ -166,10 +324,14 @@ impl<S> Session<S>
 where
     S: AsyncRead + AsyncWrite + Unpin + Send,
 {
-    fn new(stream: S, config: Vcc4Config, link: HeadLink) -> Self {
+    fn new(stream: S, reopen: Option<Reopen<S>>, config: Vcc4Config, link: HeadLink) -> Self {
         let zoom = config.zoom;
         Self {
-            stream,
+            stream: Some(stream),
+            reopen,
+            reopen_backoff: config.reopen_backoff_min,
+            mount: config.mount(),
+            pan_range: config.effective_pan_range(),
             config,
             link,
             decoder: Decoder::new(),
@@ -242,13 +404,25 @@ where
                     }
                 }
                 Err(Fault::LinkClosed) => {
-                    warn!("VC-C4 stream closed; the head stays unavailable until shutdown");
                     self.health.connected = false;
                     self.health.stale = true;
                     self.publish_health()
                         .map_err(|_| DriverError::StateClosed)?;
-                    self.link.shutdown.cancelled().await;
-                    return Ok(());
+                    // Let go of the old port before opening it again: its pump threads
+                    // end, and release the port, once the driver's end is gone.
+                    self.stream = None;
+                    if self.reopen.is_none() {
+                        warn!(
+                            "VC-C4 stream closed; it cannot be reopened, the head stays unavailable until shutdown"
+                        );
+                        self.link.shutdown.cancelled().await;
+                        return Ok(());
+                    }
+                    match self.reopen_port().await {
+                        Ok(()) => needs_start_up = true,
+                        Err(Fault::StateClosed) => return Err(DriverError::StateClosed),
+                        Err(_) => return Ok(()),
+                    }
                 }
                 Err(Fault::StateClosed) => return Err(DriverError::StateClosed),
                 Err(Fault::Encode(error)) => return Err(DriverError::Config(error.to_string())),
@@ -360,7 +534,7 @@ where
     }
 
     async fn widen_tilt_range(&mut self) -> Result<(), Fault> {
-        let wanted = self.config.tilt_range;
+        let wanted = self.config.effective_tilt_range();
         if wanted == CountRange::TILT_POWER_ON {
             self.tilt_range = wanted;
             return Ok(());
@@ -488,6 +662,9 @@ where
     }
 
     async fn wait_for_work(&mut self) -> Result<(), Fault> {
+        let Some(stream) = self.stream.as_mut() else {
+            return Err(Fault::LinkClosed);
+        };
         tokio::select! {
             biased;
             () = self.link.shutdown.cancelled() => Err(Fault::Shutdown),
@@ -498,7 +675,7 @@ where
                 }
                 Ok(())
             }
-            read = self.stream.read(&mut self.incoming) => match read {
+            read = stream.read(&mut self.incoming) => match read {
                 Ok(0) | Err(_) => Err(Fault::LinkClosed),
                 Ok(len) => {
                     // Nothing is in flight, so whatever arrives is unsolicited.
@@ -518,13 +695,10 @@ where
             return None;
         }
         Some(Target {
-            pan_counts: self
-                .config
-                .pan_range
-                .clamp(pan_counts_from_rep103(command.pan_rad)),
+            pan_counts: self.pan_range.clamp(self.mount.pan_counts(command.pan_rad)),
             tilt_counts: self
                 .tilt_range
-                .clamp(tilt_counts_from_rad(command.tilt_rad)),
+                .clamp(self.mount.tilt_counts(command.tilt_rad)),
             zoom_counts: self.zoom.counts_for_ratio(command.zoom_ratio),
         })
     }
@@ -583,9 +757,12 @@ where
         for attempt in 0..=self.config.resends_on_timeout {
             // A half frame left over from before must not complete with this answer.
             self.decoder.reset();
+            let Some(stream) = self.stream.as_mut() else {
+                return Err(Fault::LinkClosed);
+            };
             let written = async {
-                self.stream.write_all(&self.outgoing).await?;
-                self.stream.flush().await
+                stream.write_all(&self.outgoing).await?;
+                stream.flush().await
             };
             if written.await.is_err() {
                 return Err(Fault::LinkClosed);
@@ -607,9 +784,12 @@ where
     /// The first answer from our device before `deadline`, or `None`.
     async fn await_answer(&mut self, deadline: Instant) -> Result<Option<Answer>, Fault> {
         loop {
+            let Some(stream) = self.stream.as_mut() else {
+                return Err(Fault::LinkClosed);
+            };
             tokio::select! {
                 biased;
-                read = self.stream.read(&mut self.incoming) => {
+                read = stream.read(&mut self.incoming) => {
                     let len = match read {
                         Ok(0) | Err(_) => return Err(Fault::LinkClosed),
                         Ok(len) => len,
@@ -644,8 +824,33 @@ where
             info!("VC-C4 answers again");
         }
         self.answered_once = true;
+        self.reopen_backoff = self.config.reopen_backoff_min;
         self.health.connected = true;
         self.publish_health()
+    }
+
+    /// Reopens the failed serial port with growing pauses, until it opens or the run ends.
+    async fn reopen_port(&mut self) -> Result<(), Fault> {
+        let Some(reopen) = &self.reopen else {
+            return Err(Fault::LinkClosed);
+        };
+        let (path, baud, open) = (reopen.path.clone(), reopen.baud, reopen.open);
+        warn!(path, "VC-C4 link lost; reopening the port");
+        loop {
+            let pause = self.reopen_backoff;
+            self.reopen_backoff = (pause * 2).min(self.config.reopen_backoff_max);
+            self.pause(pause).await?;
+            match open(&path, baud) {
+                Ok(stream) => {
+                    info!(path, "VC-C4 port reopened");
+                    self.stream = Some(stream);
+                    // A fresh line: no half frame from the old one may complete.
+                    self.decoder.reset();
+                    return Ok(());
+                }
+                Err(error) => debug!(path, %error, "VC-C4 port still unavailable"),
+            }
+        }
     }
 
     /// Waits, unless the run ends first.
@@ -659,6 +864,9 @@ where
 
     /// Leaves the head still at shutdown; a dead link has nothing to stop.
     async fn park(&mut self) {
+        if self.stream.is_none() {
+            return;
+        }
         for stop in [Command::PanTiltStop, Command::ZoomStop] {
             if let Err(fault) = self.exchange(stop).await {
                 debug!(?fault, "VC-C4 stop at shutdown not answered");
@@ -674,8 +882,8 @@ where
         let zoom_counts = self.zoom_counts.unwrap_or(0);
         let stamp = self.link.clock.now();
         let head = HeadState {
-            pan_rad: rep103_pan_rad_from_counts(pan_counts),
-            tilt_rad: tilt_rad_from_counts(tilt_counts),
+            pan_rad: self.mount.pan_rad(pan_counts),
+            tilt_rad: self.mount.tilt_rad(tilt_counts),
             zoom_ratio: self.zoom.ratio_at(zoom_counts),
             horizontal_fov_rad: self.zoom.horizontal_fov_rad(zoom_counts),
             vertical_fov_rad: self.zoom.vertical_fov_rad(zoom_counts),
@@ -744,6 +952,10 @@ mod tests {
     }
 
     fn rig_on(stream: tokio::io::DuplexStream, emulator: Emulator) -> Rig {
+        rig_with(stream, emulator, Vcc4Config::default())
+    }
+
+    fn rig_with(stream: tokio::io::DuplexStream, emulator: Emulator, config: Vcc4Config) -> Rig {
         let (state_sender, state) = watch::channel(RobotState::default());
         let (commands, command_receiver) = watch::channel(None);
         let shutdown = CancellationToken::new();
@@ -754,7 +966,7 @@ mod tests {
             clock,
             shutdown: shutdown.clone(),
         };
-        let driver = tokio::spawn(Vcc4Head::new(stream, Vcc4Config::default()).run(link));
+        let driver = tokio::spawn(Vcc4Head::new(stream, config).run(link));
         // Every head state the driver publishes, in order.
         let history = Arc::new(Mutex::new(Vec::new()));
         let (mut watcher, record) = (state.clone(), Arc::clone(&history));
@@ -991,6 +1203,110 @@ mod tests {
         let head = rig.head();
         assert_near(degrees(head.pan_rad), 100.0);
         assert_near(degrees(head.tilt_rad), -30.0);
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn an_inverted_head_flips_both_signs_and_keeps_its_pedestal_ranges() {
+        let (driver_end, camera_end) = tokio::io::duplex(256);
+        let emulator = Emulator::spawn(camera_end);
+        let config = Vcc4Config {
+            inverted: true,
+            ..Vcc4Config::default()
+        };
+        let rig = rig_with(driver_end, emulator, config);
+        tokio::time::sleep(INITIALISE_DURATION + Duration::from_secs(1)).await;
+        assert!(rig.received().contains(&Command::MovableRange {
+            axis: Axis::Tilt,
+            range: CountRange::TILT_HARDWARE
+        }));
+        // 45° counter-clockwise and 20° up, seen from the robot: right and down, seen
+        // from the head hanging upside down.
+        rig.aim(45.0, 20.0, 1.0);
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        assert!(rig.received().contains(&Command::PanTiltAbsolute {
+            pan_counts: 400,
+            tilt_counts: -178
+        }));
+        let head = rig.head();
+        assert_near(degrees(head.pan_rad), 45.0);
+        assert_near(degrees(head.tilt_rad), 20.0);
+        // Looking down at the floor, 80° below the robot's horizon, is the pedestal's
+        // 80° up; 40° up is past its 30° down, and is clamped there.
+        rig.aim(-120.0, -80.0, 1.0);
+        tokio::time::sleep(Duration::from_secs(4)).await;
+        assert!(rig.received().contains(&Command::PanTiltAbsolute {
+            pan_counts: -889,
+            tilt_counts: 711
+        }));
+        let head = rig.head();
+        assert_near(degrees(head.pan_rad), -100.0);
+        assert_near(degrees(head.tilt_rad), -80.0);
+        rig.aim(0.0, 40.0, 1.0);
+        tokio::time::sleep(Duration::from_secs(4)).await;
+        let head = rig.head();
+        assert_near(degrees(head.tilt_rad), 30.0375);
+    }
+
+    #[test]
+    fn ranges_default_to_the_mounts_hardware_and_stay_within_it() {
+        let normal = Vcc4Config::default();
+        assert_eq!(normal.effective_pan_range(), CountRange::PAN_HARDWARE);
+        assert_eq!(normal.effective_tilt_range(), CountRange::TILT_HARDWARE);
+        let inverted = Vcc4Config {
+            inverted: true,
+            pan_range: Some(CountRange {
+                min_counts: -2000,
+                max_counts: 100,
+            }),
+            ..Vcc4Config::default()
+        };
+        assert_eq!(
+            inverted.effective_pan_range(),
+            CountRange {
+                min_counts: -889,
+                max_counts: 100
+            }
+        );
+        assert_eq!(inverted.effective_tilt_range(), CountRange::TILT_HARDWARE);
+        let empty = Vcc4Config {
+            tilt_range: Some(CountRange {
+                min_counts: 10,
+                max_counts: -10,
+            }),
+            ..Vcc4Config::default()
+        };
+        assert_eq!(
+            empty.validate(),
+            Err(Vcc4ConfigError::EmptyRange {
+                axis: "tilt",
+                min_counts: 10,
+                max_counts: -10
+            })
+        );
+        // Beyond the pedestal's ±100°: nothing left to aim at.
+        let beyond = Vcc4Config {
+            pan_range: Some(CountRange {
+                min_counts: 1000,
+                max_counts: 1200,
+            }),
+            ..Vcc4Config::default()
+        };
+        assert!(matches!(
+            beyond.validate(),
+            Err(Vcc4ConfigError::EmptyRange { axis: "pan", .. })
+        ));
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_bad_config_ends_the_driver_with_a_config_error() {
+        let (driver_end, camera_end) = tokio::io::duplex(256);
+        let config = Vcc4Config {
+            baud: 300,
+            ..Vcc4Config::default()
+        };
+        let rig = rig_with(driver_end, Emulator::spawn(camera_end), config);
+        let result = rig.driver.await.expect("not panicked");
+        assert!(matches!(result, Err(DriverError::Config(ref message)) if message.contains("300")));
     }
 
     #[tokio::test(start_paused = true)]

@@ -96,6 +96,9 @@ pub struct Camera {
     pub mute: bool,
     /// Send garbage bytes before every answer.
     pub noisy: bool,
+    /// The pedestal is the inverse (ceiling) model: its hardware ranges are ±170° pan and
+    /// −90° … +10° tilt (PM §11.19–11.22).
+    pub inverse_mount: bool,
 }
 
 impl Camera {
@@ -116,6 +119,7 @@ impl Camera {
             busy_answers: 0,
             mute: false,
             noisy: false,
+            inverse_mount: false,
         }
     }
 
@@ -255,7 +259,7 @@ impl Camera {
                 axis: Axis::Tilt,
                 range,
             } => {
-                let hardware = CountRange::TILT_HARDWARE;
+                let hardware = CountRange::tilt_hardware(self.inverse_mount);
                 if range.min_counts > range.max_counts
                     || !hardware.contains(range.min_counts)
                     || !hardware.contains(range.max_counts)
@@ -272,7 +276,7 @@ impl Camera {
                 if self.pan.moving(now) || self.tilt.moving(now) {
                     return reject(ErrorFlags::BUSY, out);
                 }
-                if !CountRange::PAN_HARDWARE.contains(pan_counts)
+                if !CountRange::pan_hardware(self.inverse_mount).contains(pan_counts)
                     || !self.tilt_range.contains(tilt_counts)
                 {
                     return reject(ErrorFlags::PARAMETER_ERROR, out);

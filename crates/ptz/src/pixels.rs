@@ -1,21 +1,46 @@
-//! Pixel work for camera capture: packed YUYV (what analog grabbers deliver) to RGB, one
-//! field only, and scaling to the configured size.
+//! Pixel work for camera capture: what grabbers deliver (packed YUYV or UYVY 4:2:2, or
+//! MJPEG) to RGB, one field only, and scaling to the configured size.
 
-use image::RgbImage;
 use image::imageops::{FilterType, resize};
+use image::{ImageFormat, ImageReader, Limits, RgbImage};
+use std::io::Cursor;
+
+/// The largest MJPEG frame side decoded; a grabber's frames are at most 720 × 576.
+const MAX_JPEG_SIDE_PX: u32 = 4096;
 
 /// Why a buffer is not the frame it claims to be.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum PixelError {
-    #[error("a {width}×{height} YUYV frame needs {needed} bytes, got {got}")]
+    #[error("a {width}×{height} packed 4:2:2 frame needs {needed} bytes, got {got}")]
     ShortBuffer {
         width: u32,
         height: u32,
         needed: usize,
         got: usize,
     },
-    #[error("YUYV frame width {0} is odd or zero")]
+    #[error("packed 4:2:2 frame width {0} is odd or zero")]
     BadWidth(u32),
+    #[error("MJPEG frame does not decode: {0}")]
+    Jpeg(String),
+}
+
+/// Where the luma and chroma bytes sit in each four-byte group of two pixels.
+#[derive(Debug, Clone, Copy)]
+enum Packing {
+    /// Y0 U Y1 V (V4L2 `YUYV`).
+    Yuyv,
+    /// U Y0 V Y1 (V4L2 `UYVY`, what `stk1160` delivers).
+    Uyvy,
+}
+
+impl Packing {
+    /// (Y0, Y1, U, V) of one group.
+    fn split(self, group: &[u8]) -> (u8, u8, u8, u8) {
+        match self {
+            Self::Yuyv => (group[0], group[2], group[1], group[3]),
+            Self::Uyvy => (group[1], group[3], group[0], group[2]),
+        }
+    }
 }
 
 /// Converts a packed YUYV 4:2:2 frame (BT.601, limited range) to RGB. With
@@ -27,17 +52,112 @@ pub fn rgb_from_yuyv(
     yuyv: &[u8],
     first_field_only: bool,
 ) -> Result<RgbImage, PixelError> {
+    rgb_from_packed(Packing::Yuyv, width, height, yuyv, first_field_only)
+}
+
+/// Converts a packed UYVY 4:2:2 frame (BT.601, limited range) to RGB; otherwise as
+/// [`rgb_from_yuyv`].
+pub fn rgb_from_uyvy(
+    width: u32,
+    height: u32,
+    uyvy: &[u8],
+    first_field_only: bool,
+) -> Result<RgbImage, PixelError> {
+    rgb_from_packed(Packing::Uyvy, width, height, uyvy, first_field_only)
+}
+
+/// Decodes one MJPEG frame to RGB. UVC grabbers may leave out the Huffman tables
+/// (V4L2 `MJPG`); such a frame gets the standard tables of the AVI MJPEG convention.
+/// With `first_field_only`, only the even lines are kept, as for the packed formats.
+pub fn rgb_from_mjpeg(jpeg: &[u8], first_field_only: bool) -> Result<RgbImage, PixelError> {
+    let with_tables;
+    let bytes = if needs_default_tables(jpeg) {
+        with_tables = with_avi1_marker(jpeg);
+        with_tables.as_slice()
+    } else {
+        jpeg
+    };
+    let mut reader = ImageReader::with_format(Cursor::new(bytes), ImageFormat::Jpeg);
+    let mut limits = Limits::default();
+    limits.max_image_width = Some(MAX_JPEG_SIDE_PX);
+    limits.max_image_height = Some(MAX_JPEG_SIDE_PX);
+    reader.limits(limits);
+    let image = reader
+        .decode()
+        .map_err(|error| PixelError::Jpeg(error.to_string()))?
+        .into_rgb8();
+    Ok(if first_field_only {
+        even_lines(&image)
+    } else {
+        image
+    })
+}
+
+/// True for a JPEG whose scan starts before any Huffman table was defined.
+fn needs_default_tables(jpeg: &[u8]) -> bool {
+    let mut at = 2;
+    // Walk the marker segments up to the start of scan; only their lengths are read.
+    while let (Some(&0xFF), Some(&marker)) = (jpeg.get(at), jpeg.get(at + 1)) {
+        match marker {
+            0xC4 => return false,
+            0xDA => return true,
+            // Fill bytes, and markers without a length.
+            0xFF => at += 1,
+            0x01 | 0xD0..=0xD8 => at += 2,
+            _ => {
+                let (Some(&high), Some(&low)) = (jpeg.get(at + 2), jpeg.get(at + 3)) else {
+                    return false;
+                };
+                at += 2 + usize::from(u16::from_be_bytes([high, low]));
+            }
+        }
+    }
+    false
+}
+
+/// The frame with an `APP0 "AVI1"` segment after its start marker: the decoder then
+/// fills in the standard Huffman tables that Motion JPEG leaves out.
+fn with_avi1_marker(jpeg: &[u8]) -> Vec<u8> {
+    const AVI1_APP0: [u8; 9] = [0xFF, 0xE0, 0x00, 0x07, b'A', b'V', b'I', b'1', 0x00];
+    let mut out = Vec::with_capacity(jpeg.len() + AVI1_APP0.len());
+    let (start, rest) = jpeg.split_at(2.min(jpeg.len()));
+    out.extend_from_slice(start);
+    out.extend_from_slice(&AVI1_APP0);
+    out.extend_from_slice(rest);
+    out
+}
+
+fn even_lines(image: &RgbImage) -> RgbImage {
+    let (width, height) = image.dimensions();
+    let row_len = width as usize * 3;
+    let rows = image
+        .as_raw()
+        .chunks_exact(row_len.max(1))
+        .step_by(2)
+        .flatten()
+        .copied()
+        .collect();
+    RgbImage::from_raw(width, height.div_ceil(2), rows).unwrap_or_else(|| image.clone())
+}
+
+fn rgb_from_packed(
+    packing: Packing,
+    width: u32,
+    height: u32,
+    packed: &[u8],
+    first_field_only: bool,
+) -> Result<RgbImage, PixelError> {
     if width == 0 || !width.is_multiple_of(2) {
         return Err(PixelError::BadWidth(width));
     }
     let row_len = width as usize * 2;
     let needed = row_len * height as usize;
-    if yuyv.len() < needed {
+    if packed.len() < needed {
         return Err(PixelError::ShortBuffer {
             width,
             height,
             needed,
-            got: yuyv.len(),
+            got: packed.len(),
         });
     }
     let (step, out_height) = if first_field_only {
@@ -46,11 +166,11 @@ pub fn rgb_from_yuyv(
         (1, height)
     };
     let mut rgb = Vec::with_capacity(width as usize * out_height as usize * 3);
-    for row in yuyv[..needed].chunks_exact(row_len).step_by(step) {
-        for quad in row.chunks_exact(4) {
-            let (u, v) = (quad[1], quad[3]);
-            rgb.extend_from_slice(&rgb_of(quad[0], u, v));
-            rgb.extend_from_slice(&rgb_of(quad[2], u, v));
+    for row in packed[..needed].chunks_exact(row_len).step_by(step) {
+        for group in row.chunks_exact(4) {
+            let (y0, y1, u, v) = packing.split(group);
+            rgb.extend_from_slice(&rgb_of(y0, u, v));
+            rgb.extend_from_slice(&rgb_of(y1, u, v));
         }
     }
     // The buffer has exactly width × out_height pixels by construction.
@@ -58,7 +178,7 @@ pub fn rgb_from_yuyv(
         width,
         height,
         needed,
-        got: yuyv.len(),
+        got: packed.len(),
     })
 }
 
@@ -100,6 +220,105 @@ mod tests {
         );
         let red = image.get_pixel(1, 1).0;
         assert!(red[0] > 200 && red[1] < 40 && red[2] < 40, "{red:?}");
+    }
+
+    #[test]
+    fn uyvy_is_yuyv_with_the_bytes_swapped_in_pairs() {
+        // Black, white; then BT.601 limited-range pure blue (Y 41, U 240, V 110) twice.
+        let uyvy = [128, 16, 128, 235, 240, 41, 110, 41];
+        let image = rgb_from_uyvy(2, 2, &uyvy, false).expect("valid frame");
+        assert_eq!(image.get_pixel(0, 0).0, [0, 0, 0]);
+        assert_eq!(image.get_pixel(1, 0).0, [255, 255, 255]);
+        let blue = image.get_pixel(0, 1).0;
+        assert!(blue[0] < 10 && blue[1] < 10 && blue[2] > 245, "{blue:?}");
+        // The same pixels packed as YUYV convert the same.
+        let yuyv: Vec<u8> = uyvy
+            .chunks_exact(2)
+            .flat_map(|pair| [pair[1], pair[0]])
+            .collect();
+        assert_eq!(rgb_from_yuyv(2, 2, &yuyv, false), Ok(image));
+        assert_eq!(
+            rgb_from_uyvy(2, 2, &uyvy[..6], false),
+            Err(PixelError::ShortBuffer {
+                width: 2,
+                height: 2,
+                needed: 8,
+                got: 6
+            })
+        );
+    }
+
+    fn green_jpeg(width: u32, height: u32) -> Vec<u8> {
+        let image = RgbImage::from_pixel(width, height, image::Rgb([40, 200, 60]));
+        let mut jpeg = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 90)
+            .encode_image(&image)
+            .expect("encodes");
+        jpeg
+    }
+
+    fn assert_roughly_green(image: &RgbImage) {
+        for pixel in image.pixels() {
+            let [r, g, b] = pixel.0;
+            assert!(
+                r.abs_diff(40) < 12 && g.abs_diff(200) < 12 && b.abs_diff(60) < 12,
+                "{r} {g} {b}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_jpeg_decodes_to_its_size_and_colour() {
+        let jpeg = green_jpeg(32, 24);
+        let image = rgb_from_mjpeg(&jpeg, false).expect("decodes");
+        assert_eq!(image.dimensions(), (32, 24));
+        assert_roughly_green(&image);
+        let field = rgb_from_mjpeg(&jpeg, true).expect("decodes");
+        assert_eq!(field.dimensions(), (32, 12));
+    }
+
+    #[test]
+    fn mjpeg_without_huffman_tables_gets_the_standard_ones() {
+        let jpeg = green_jpeg(16, 16);
+        // Cut every DHT segment out, as UVC cameras send them.
+        let mut stripped = jpeg[..2].to_vec();
+        let mut at = 2;
+        while jpeg[at] == 0xFF && jpeg[at + 1] != 0xDA {
+            let len = 2 + usize::from(u16::from_be_bytes([jpeg[at + 2], jpeg[at + 3]]));
+            if jpeg[at + 1] != 0xC4 {
+                stripped.extend_from_slice(&jpeg[at..at + len]);
+            }
+            at += len;
+        }
+        stripped.extend_from_slice(&jpeg[at..]);
+        assert!(stripped.len() < jpeg.len(), "the encoder wrote tables");
+        assert!(needs_default_tables(&stripped) && !needs_default_tables(&jpeg));
+        let image = rgb_from_mjpeg(&stripped, false).expect("decodes with default tables");
+        assert_eq!(image.dimensions(), (16, 16));
+        assert_roughly_green(&image);
+    }
+
+    #[test]
+    fn broken_jpegs_are_errors_not_panics() {
+        let jpeg = green_jpeg(16, 16);
+        for broken in [
+            &b""[..],
+            &jpeg[..jpeg.len() / 2],
+            &jpeg[..3],
+            b"\xFF\xD8\xFF\xDA",
+        ] {
+            assert!(
+                matches!(
+                    rgb_from_mjpeg(broken, false),
+                    Err(PixelError::Jpeg(_)) | Ok(_)
+                ),
+                "never a panic"
+            );
+        }
+        assert!(matches!(
+            rgb_from_mjpeg(b"not a jpeg", false),
+            Err(PixelError::Jpeg(_))
+        ));
     }
 
     #[test]

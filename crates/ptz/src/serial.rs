@@ -18,6 +18,9 @@ use tracing::warn;
 /// The factory-default link speed (PM §3.1, §13.26).
 pub const SERIAL_BAUD_RATE: u32 = 9600;
 
+/// The speeds the camera's on-screen menu offers (PM §3.1).
+pub const SUPPORTED_BAUD_RATES: [u32; 4] = [4800, 9600, 14400, 19200];
+
 /// How long the reading thread blocks before checking whether the driver is gone.
 const READ_POLL: Duration = Duration::from_millis(50);
 const PIPE_CAPACITY: usize = 256;
@@ -99,6 +102,9 @@ fn pump_port_to_driver(
             Err(error) if error.kind() == std::io::ErrorKind::TimedOut => {}
             Err(error) => {
                 warn!(%error, "serial read failed; closing the link");
+                // The driver reads end-of-stream now, not only at its next write, and
+                // reopens the port.
+                let _ = runtime.block_on(to_driver.shutdown());
                 return;
             }
         }
@@ -127,10 +133,23 @@ fn pump_driver_to_port(
 }
 
 impl Vcc4Head<DuplexStream> {
-    /// The head on a real serial port (e.g. `/dev/ttyS1`) at [`SERIAL_BAUD_RATE`].
+    /// The head on a real serial port (e.g. `/dev/ttyS1`) at `config.baud`. The port is
+    /// opened now, so a bad path is an error at start; when the link fails later (a read
+    /// error, a USB adapter pulled out) the driver reopens it with backoff. Must be called
+    /// inside a tokio runtime.
+    ///
+    /// # Errors
+    /// [`DriverError::Config`] for a configuration the camera cannot use (a baud rate its
+    /// menu does not offer), [`DriverError::Open`] naming the port if it cannot be opened.
     pub fn open_serial(path: &str, config: Vcc4Config) -> Result<Self, DriverError> {
-        Ok(Self::new(
-            open_serial_stream(path, SERIAL_BAUD_RATE)?,
+        config
+            .validate()
+            .map_err(|error| DriverError::Config(error.to_string()))?;
+        let stream = open_serial_stream(path, config.baud)?;
+        Ok(Self::reopenable(
+            stream,
+            path.to_owned(),
+            open_serial_stream,
             config,
         ))
     }
@@ -139,7 +158,127 @@ impl Vcc4Head<DuplexStream> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::emulator::Emulator;
+    use mage_robot::{HeadDriver, HeadLink, LinkHealth, RobotState, RunClock};
     use serialport::TTYPort;
+    use std::path::Path;
+    use tokio::sync::watch;
+    use tokio_util::sync::CancellationToken;
+
+    /// A virtual VC-C4 behind a pseudo-terminal whose terminal side `link` points at.
+    struct PtyCamera {
+        emulator: Emulator,
+        /// Held so the terminal stays usable while no driver has it open.
+        _terminal: TTYPort,
+        bridge: tokio::task::JoinHandle<()>,
+    }
+
+    impl PtyCamera {
+        fn serve(link: &Path) -> Self {
+            let (mut master, terminal) = TTYPort::pair().expect("a pty pair");
+            let path = terminal.name().expect("the terminal has a path");
+            master.set_timeout(READ_POLL).expect("timeout settable");
+            let mut master_end = stream_of_port(Box::new(master)).expect("adapter starts");
+            let (camera_end, mut bridge_end) = tokio::io::duplex(256);
+            let emulator = Emulator::spawn(camera_end);
+            {
+                // Already in host mode and initialised: the test is about the link.
+                let mut camera = emulator.camera();
+                camera.host_mode = true;
+                camera.initialised = true;
+            }
+            let bridge = tokio::spawn(async move {
+                let _ = tokio::io::copy_bidirectional(&mut master_end, &mut bridge_end).await;
+            });
+            let _ = std::fs::remove_file(link);
+            std::os::unix::fs::symlink(&path, link).expect("link placed");
+            Self {
+                emulator,
+                _terminal: terminal,
+                bridge,
+            }
+        }
+
+        /// Closes the pseudo-terminal's master: the line hangs up under the driver.
+        fn pull_the_cable(self) {
+            self.bridge.abort();
+        }
+    }
+
+    async fn wait_for(
+        state: &mut watch::Receiver<RobotState>,
+        what: &str,
+        wanted: impl Fn(&LinkHealth) -> bool,
+    ) {
+        let waited = tokio::time::timeout(
+            Duration::from_secs(10),
+            state.wait_for(|state| wanted(&state.head_link) && state.head.is_some()),
+        )
+        .await
+        .map(|found| found.is_ok());
+        assert_eq!(waited, Ok(true), "{what}: {:?}", state.borrow().head_link);
+    }
+
+    /// Real threads and a real pseudo-terminal, so real (bounded) waits.
+    #[tokio::test]
+    async fn a_port_that_hangs_up_is_reopened_and_the_head_comes_back() {
+        let dir = tempfile::tempdir().expect("a temporary directory");
+        let link = dir.path().join("vcc4");
+        let first = PtyCamera::serve(&link);
+        let config = Vcc4Config {
+            initialise_at_start: false,
+            idle_poll_period: Duration::from_millis(200),
+            ..Vcc4Config::default()
+        };
+        let path = link.to_str().expect("a UTF-8 path");
+        let head = Vcc4Head::open_serial(path, config).expect("the port opens");
+        let (state_sender, mut state) = watch::channel(RobotState::default());
+        let (_commands, command_receiver) = watch::channel(None);
+        let shutdown = CancellationToken::new();
+        let driver = tokio::spawn(head.run(HeadLink {
+            state: state_sender,
+            commands: command_receiver,
+            clock: RunClock::start(),
+            shutdown: shutdown.clone(),
+        }));
+        wait_for(&mut state, "first camera answers", |link| link.connected).await;
+        assert!(
+            first
+                .emulator
+                .camera()
+                .commands()
+                .contains(&crate::Command::PanTiltPositionRequest)
+        );
+        let first_head = state.borrow().head.map(|head| head.stamp);
+
+        first.pull_the_cable();
+        wait_for(&mut state, "the hang-up is noticed", |link| {
+            !link.connected && link.stale
+        })
+        .await;
+        // The camera is plugged in again (a new terminal behind the same path).
+        let second = PtyCamera::serve(&link);
+        wait_for(&mut state, "the head comes back", |link| {
+            link.connected && !link.stale && link.reconnects == 1
+        })
+        .await;
+        assert!(state.borrow().head.map(|head| head.stamp) > first_head);
+        assert!(
+            second
+                .emulator
+                .camera()
+                .commands()
+                .contains(&crate::Command::HostControlMode),
+            "the start-up ran again on the new line"
+        );
+        assert!(!driver.is_finished());
+        shutdown.cancel();
+        let ended = tokio::time::timeout(Duration::from_secs(5), driver)
+            .await
+            .expect("the driver ends at shutdown")
+            .expect("not panicked");
+        assert_eq!(ended, Ok(()));
+    }
 
     /// Through a pseudo-terminal pair: what the driver writes reaches the port, and what
     /// the camera side writes reaches the driver. Real threads, so real (bounded) waits.
@@ -172,6 +311,33 @@ mod tests {
             .expect("the answer arrives")
             .expect("pipe open");
         assert_eq!(answer, ack);
+    }
+
+    #[test]
+    fn a_baud_rate_the_menu_does_not_offer_is_a_config_error() {
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .build()
+            .expect("runtime");
+        let _guard = runtime.enter();
+        let config = Vcc4Config {
+            baud: 115_200,
+            ..Vcc4Config::default()
+        };
+        let error = Vcc4Head::open_serial("/dev/no-such-vcc4", config).expect_err("bad baud");
+        assert_eq!(
+            error,
+            DriverError::Config(
+                "VC-C4 baud rate 115200 is not one of 4800, 9600, 14400, 19200 (the camera's menu)"
+                    .to_owned()
+            )
+        );
+        for baud in SUPPORTED_BAUD_RATES {
+            let config = Vcc4Config {
+                baud,
+                ..Vcc4Config::default()
+            };
+            assert_eq!(config.validate(), Ok(()));
+        }
     }
 
     #[test]

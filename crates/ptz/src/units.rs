@@ -64,6 +64,62 @@ pub fn tilt_rad_from_counts(counts: i16) -> f64 {
     degrees_from_counts(counts).to_radians()
 }
 
+/// How the head is mounted, for the one place where its signs meet REP-103.
+///
+/// A normal VC-C4 hung upside down turns the other way for the same counts, seen from
+/// above, and tilts down for "up" counts: both signs flip, as ARIA's `inverted` flag does.
+/// Its pedestal keeps its own ranges in its own counts (tilt −30° … +90° of the camera's
+/// up, which is −90° … +30° of the robot's). An inverse-model pedestal (vcc4.md §7 item
+/// 10: it answers `00 9A 30` with 1) is another thing: it reports in the world's senses
+/// with ranges of its own ([`CountRange::PAN_INVERSE_MOUNT`],
+/// [`CountRange::TILT_INVERSE_MOUNT`]), so it needs no flip.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub struct Mount {
+    pub inverted: bool,
+}
+
+impl Mount {
+    fn sign(self) -> f64 {
+        if self.inverted { -1.0 } else { 1.0 }
+    }
+
+    /// Camera pan counts for a REP-103 pan.
+    #[must_use]
+    pub fn pan_counts(self, pan_rad: f64) -> i16 {
+        pan_counts_from_rep103(self.sign() * pan_rad)
+    }
+
+    /// REP-103 pan of camera pan counts.
+    #[must_use]
+    pub fn pan_rad(self, counts: i16) -> f64 {
+        self.sign() * rep103_pan_rad_from_counts(counts)
+    }
+
+    /// Camera tilt counts for a tilt (up positive, as the robot sees it).
+    #[must_use]
+    pub fn tilt_counts(self, tilt_rad: f64) -> i16 {
+        tilt_counts_from_rad(self.sign() * tilt_rad)
+    }
+
+    /// Tilt (up positive, as the robot sees it) of camera tilt counts.
+    #[must_use]
+    pub fn tilt_rad(self, counts: i16) -> f64 {
+        self.sign() * tilt_rad_from_counts(counts)
+    }
+
+    /// The pedestal's pan range in its own counts (the same, hung either way up).
+    #[must_use]
+    pub const fn pan_hardware(self) -> CountRange {
+        CountRange::PAN_HARDWARE
+    }
+
+    /// The pedestal's tilt range in its own counts (the same, hung either way up).
+    #[must_use]
+    pub const fn tilt_hardware(self) -> CountRange {
+        CountRange::TILT_HARDWARE
+    }
+}
+
 /// An inclusive range of pan or tilt counts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct CountRange {
@@ -87,6 +143,48 @@ impl CountRange {
         min_counts: -267,
         max_counts: 267,
     };
+    /// Pan of an inverse (ceiling) mount: ±170° (PM §11.19–11.20; 85E7h, not the
+    /// misprinted 85F7h).
+    pub const PAN_INVERSE_MOUNT: Self = Self {
+        min_counts: -1511,
+        max_counts: 1511,
+    };
+    /// Tilt of an inverse mount: −90° … +10° (PM §11.21–11.22: 7CE0h … 8059h).
+    pub const TILT_INVERSE_MOUNT: Self = Self {
+        min_counts: -800,
+        max_counts: 89,
+    };
+
+    /// The pan range of the head's hardware for a normal or an inverse mount.
+    #[must_use]
+    pub const fn pan_hardware(inverted: bool) -> Self {
+        if inverted {
+            Self::PAN_INVERSE_MOUNT
+        } else {
+            Self::PAN_HARDWARE
+        }
+    }
+
+    /// The tilt range of the head's hardware for a normal or an inverse mount.
+    #[must_use]
+    pub const fn tilt_hardware(inverted: bool) -> Self {
+        if inverted {
+            Self::TILT_INVERSE_MOUNT
+        } else {
+            Self::TILT_HARDWARE
+        }
+    }
+
+    /// The counts in both ranges; an empty intersection collapses to `self`'s nearest end.
+    #[must_use]
+    pub fn intersect(&self, other: &Self) -> Self {
+        let min_counts = self.min_counts.max(other.min_counts);
+        let max_counts = self.max_counts.min(other.max_counts).max(min_counts);
+        Self {
+            min_counts,
+            max_counts,
+        }
+    }
 
     #[must_use]
     pub fn clamp(&self, counts: i16) -> i16 {
@@ -115,14 +213,17 @@ pub enum ZoomCurve {
 /// The lens model: zoom counts ↔ zoom ratio ↔ field of view.
 ///
 /// The zoom ratio is a focal-length ratio, `tan(wide/2) / tan(fov/2)`, so ratio 1 is the
-/// wide end. The default follows ARIA: 45° wide, 1.97° tele.
+/// wide end. The default is 45° wide (ARIA's figure) and 16× optical, the camera's own
+/// answer to the zoom ratio request (`00 AB` → `10`, PM §12.50), so about 2.9° at the
+/// tele end; ARIA's 1.97° would be a 24× lens.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ZoomModel {
     /// The unit's tele end in counts (the driver replaces it with the camera's own
     /// answer to `00 B4 33` when it gets one).
     pub max_counts: u16,
     pub wide_horizontal_fov_rad: f64,
-    pub tele_horizontal_fov_rad: f64,
+    /// Focal length at the tele end over the wide end; the tele field of view follows.
+    pub max_ratio: f64,
     /// Image height over width, for the vertical field of view (4:3 analog video).
     pub aspect_height_over_width: f64,
     pub curve: ZoomCurve,
@@ -133,7 +234,7 @@ impl Default for ZoomModel {
         Self {
             max_counts: 1960,
             wide_horizontal_fov_rad: 45.0_f64.to_radians(),
-            tele_horizontal_fov_rad: 1.97_f64.to_radians(),
+            max_ratio: 16.0,
             aspect_height_over_width: 0.75,
             curve: ZoomCurve::Geometric,
         }
@@ -141,10 +242,20 @@ impl Default for ZoomModel {
 }
 
 impl ZoomModel {
-    /// The ratio at the tele end.
+    /// The ratio at the tele end (never below 1: a lens cannot zoom out past its wide end).
     #[must_use]
     pub fn max_ratio(&self) -> f64 {
-        half_tan(self.wide_horizontal_fov_rad) / half_tan(self.tele_horizontal_fov_rad)
+        if self.max_ratio.is_finite() {
+            self.max_ratio.max(1.0)
+        } else {
+            1.0
+        }
+    }
+
+    /// The horizontal field of view at the tele end.
+    #[must_use]
+    pub fn tele_horizontal_fov_rad(&self) -> f64 {
+        2.0 * (half_tan(self.wide_horizontal_fov_rad) / self.max_ratio()).atan()
     }
 
     /// Zoom position as a fraction of the lens travel, 0 (wide) … 1 (tele).
@@ -166,7 +277,7 @@ impl ZoomModel {
             }
             ZoomCurve::LinearFieldOfView => {
                 self.wide_horizontal_fov_rad
-                    + (self.tele_horizontal_fov_rad - self.wide_horizontal_fov_rad) * travel
+                    + (self.tele_horizontal_fov_rad() - self.wide_horizontal_fov_rad) * travel
             }
         }
     }
@@ -196,7 +307,7 @@ impl ZoomModel {
             ZoomCurve::LinearFieldOfView => {
                 let fov = 2.0 * (half_tan(self.wide_horizontal_fov_rad) / ratio).atan();
                 (self.wide_horizontal_fov_rad - fov)
-                    / (self.wide_horizontal_fov_rad - self.tele_horizontal_fov_rad)
+                    / (self.wide_horizontal_fov_rad - self.tele_horizontal_fov_rad())
             }
         };
         (travel.clamp(0.0, 1.0) * f64::from(self.max_counts)).round() as u16
@@ -248,10 +359,15 @@ mod tests {
     }
 
     #[test]
-    fn default_zoom_model_spans_aria_fields_of_view() {
+    fn default_zoom_model_is_45_degrees_wide_and_16x() {
         let model = ZoomModel::default();
+        assert_eq!(model.max_ratio(), 16.0);
         assert!((model.horizontal_fov_rad(0).to_degrees() - 45.0).abs() < 1e-9);
-        assert!((model.horizontal_fov_rad(model.max_counts).to_degrees() - 1.97).abs() < 1e-9);
+        // tan(22.5°)/16 → 2.97° at the tele end.
+        let tele_deg = model.horizontal_fov_rad(model.max_counts).to_degrees();
+        assert!((tele_deg - 2.9658).abs() < 1e-3, "{tele_deg}");
+        assert!((tele_deg - model.tele_horizontal_fov_rad().to_degrees()).abs() < 1e-9);
+        assert!((model.ratio_at(model.max_counts) - 16.0).abs() < 1e-9);
         assert!((model.ratio_at(0) - 1.0).abs() < 1e-12);
         assert!(model.vertical_fov_rad(0) < model.horizontal_fov_rad(0));
         assert_eq!(model.counts_for_ratio(1.0), 0);
@@ -261,11 +377,67 @@ mod tests {
     }
 
     #[test]
+    fn a_nonsense_max_ratio_is_a_fixed_lens_not_a_panic() {
+        for max_ratio in [0.5, f64::NAN, f64::NEG_INFINITY] {
+            let model = ZoomModel {
+                max_ratio,
+                ..ZoomModel::default()
+            };
+            assert_eq!(model.max_ratio(), 1.0);
+            assert_eq!(model.counts_for_ratio(4.0), 0);
+            assert!((model.ratio_at(1000) - 1.0).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn an_inverted_mount_flips_both_signs_and_keeps_the_pedestal_ranges() {
+        let inverted = Mount { inverted: true };
+        let normal = Mount::default();
+        // 45° counter-clockwise: left on a normal head, right (positive counts) upside down.
+        assert_eq!(normal.pan_counts(45.0_f64.to_radians()), -400);
+        assert_eq!(inverted.pan_counts(45.0_f64.to_radians()), 400);
+        assert_eq!(inverted.tilt_counts(20.0_f64.to_radians()), -178);
+        assert!((inverted.pan_rad(400) - 45.0_f64.to_radians()).abs() < 1e-12);
+        assert!((inverted.tilt_rad(-178) - 178.0 * DEGREES_PER_COUNT.to_radians()).abs() < 1e-12);
+        // Hung upside down, the head looks down to −90° and up to +30° of the robot's.
+        assert_eq!(inverted.tilt_hardware(), CountRange::TILT_HARDWARE);
+        let lowest = inverted
+            .tilt_rad(inverted.tilt_hardware().max_counts)
+            .to_degrees();
+        assert!((lowest + 90.0).abs() < 0.1, "{lowest}");
+        assert_eq!(inverted.pan_hardware(), normal.pan_hardware());
+        // The inverse-mount limits are the PM's codes.
+        assert_eq!(
+            position_code(CountRange::PAN_INVERSE_MOUNT.min_counts),
+            0x7A19
+        );
+        assert_eq!(
+            position_code(CountRange::PAN_INVERSE_MOUNT.max_counts),
+            0x85E7
+        );
+        assert_eq!(
+            position_code(CountRange::TILT_INVERSE_MOUNT.min_counts),
+            0x7CE0
+        );
+        assert_eq!(
+            position_code(CountRange::TILT_INVERSE_MOUNT.max_counts),
+            0x8059
+        );
+    }
+
+    #[test]
     fn count_range_clamps() {
         assert_eq!(CountRange::TILT_HARDWARE.clamp(900), 800);
         assert_eq!(CountRange::TILT_HARDWARE.clamp(-900), -267);
         assert!(CountRange::TILT_POWER_ON.contains(267));
         assert!(!CountRange::TILT_POWER_ON.contains(268));
+        assert_eq!(
+            CountRange::TILT_INVERSE_MOUNT.intersect(&CountRange::TILT_POWER_ON),
+            CountRange {
+                min_counts: -267,
+                max_counts: 89
+            }
+        );
     }
 
     proptest! {

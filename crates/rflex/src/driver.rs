@@ -1,6 +1,7 @@
 //! The driver task: runs the init sequence, publishes every decoded report into the state
-//! vector, keeps the controller's watchdog fed with velocity pairs, and survives a lost
-//! link (rflex.md §4.10, §4.9, §7).
+//! vector, keeps the controller's watchdog fed with velocity pairs, pulses digital
+//! outputs on request (a ring dispenser), and survives a lost link (rflex.md §4.10, §4.9,
+//! §7).
 
 use crate::decoder::Decoder;
 use crate::message::{Command, RUN_MODE_OFF, RUN_MODE_ON, Report};
@@ -13,11 +14,72 @@ use mage_robot::{
 };
 use std::time::Duration;
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
+use tokio::sync::{mpsc, oneshot};
 use tokio::time::{Instant, MissedTickBehavior, interval, sleep, sleep_until};
 
 /// Both axes in the odometry stream request.
 const BOTH_AXES: u32 = 0b11;
 const READ_BUFFER_BYTES: usize = 1024;
+/// DIO_SET's offset byte is undocumented (rflex.md §3.2); 0 addresses the output byte
+/// itself, as far as anyone can tell.
+const DIO_SET_OFFSET: u8 = 0;
+
+/// A request to pulse digital outputs: the bits of `mask` at DIO `address` go on, and
+/// `width` later off again. `done` hears when the "on" frame was written (its [`Stamp`]
+/// on the run clock), or why the pulse was not sent.
+///
+/// A pulse that cannot go out at once is refused, never queued for later: a dispenser
+/// that fired late would lay its ring somewhere else.
+#[derive(Debug)]
+pub struct DioPulse {
+    pub address: u8,
+    pub mask: u8,
+    pub width: Duration,
+    pub done: Option<oneshot::Sender<Result<Stamp, DioError>>>,
+}
+
+impl DioPulse {
+    /// A pulse of one output bit, with the receiver of its answer.
+    #[must_use]
+    pub fn of(
+        output: crate::message::DioOutput,
+        width: Duration,
+    ) -> (Self, oneshot::Receiver<Result<Stamp, DioError>>) {
+        let (done, answer) = oneshot::channel();
+        let pulse = Self {
+            address: output.address,
+            mask: output.mask(),
+            width,
+            done: Some(done),
+        };
+        (pulse, answer)
+    }
+}
+
+/// Why a [`DioPulse`] was not sent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+pub enum DioError {
+    /// No frame from the controller lately (or the line is gone): nothing says the pulse
+    /// would reach it.
+    #[error("the rflex link is down; the digital output was not pulsed")]
+    LinkDown,
+    /// Some of the bits are still on from an earlier pulse; pulsing them again would
+    /// make no edge.
+    #[error("digital output {address:#04x} mask {mask:#04x} is still on from an earlier pulse")]
+    Busy { address: u8, mask: u8 },
+    #[error("a pulse with an empty mask sets no output")]
+    EmptyMask,
+    #[error("the rflex driver is shutting down")]
+    ShutDown,
+}
+
+/// An "off" still to be written for a pulse whose "on" went out.
+#[derive(Debug, Clone, Copy)]
+struct PendingOff {
+    address: u8,
+    mask: u8,
+    at: Instant,
+}
 
 /// Any byte stream the driver can talk to the controller over.
 pub trait ByteStream: AsyncRead + AsyncWrite + Unpin + Send {}
@@ -35,6 +97,7 @@ enum Source {
 pub struct RflexBase {
     profile: RflexProfile,
     source: Source,
+    pulses: Option<mpsc::Receiver<DioPulse>>,
 }
 
 impl std::fmt::Debug for RflexBase {
@@ -46,6 +109,7 @@ impl std::fmt::Debug for RflexBase {
         f.debug_struct("RflexBase")
             .field("profile", &self.profile.name)
             .field("source", &source)
+            .field("digital_outputs", &self.pulses.is_some())
             .finish()
     }
 }
@@ -61,6 +125,7 @@ impl RflexBase {
         Self {
             profile,
             source: Source::Stream(Some(Box::new(stream))),
+            pulses: None,
         }
     }
 
@@ -70,7 +135,19 @@ impl RflexBase {
         Self {
             profile,
             source: Source::Serial { path: path.into() },
+            pulses: None,
         }
+    }
+
+    /// Takes pulse requests for the controller's digital outputs (DIO_SET, rflex.md
+    /// §3.2): each writes the mask's bits on, and its width later off, between the
+    /// velocity pairs, which keep their pace meanwhile. A pulse that arrives while the
+    /// link is down is answered [`DioError::LinkDown`] and dropped. At shutdown an "off"
+    /// still due goes out before the shutdown sequence.
+    #[must_use]
+    pub fn with_digital_outputs(mut self, pulses: mpsc::Receiver<DioPulse>) -> Self {
+        self.pulses = Some(pulses);
+        self
     }
 
     #[must_use]
@@ -85,34 +162,49 @@ impl BaseDriver for RflexBase {
     }
 
     async fn run(self, link: BaseLink) -> Result<(), DriverError> {
-        let Self { profile, source } = self;
+        let Self {
+            profile,
+            source,
+            mut pulses,
+        } = self;
         let reopen_path = match &source {
             Source::Serial { path } => Some(path.clone()),
             Source::Stream(_) => None,
         };
-        let first_stream: Box<dyn ByteStream> = match source {
+        let opened: Result<Box<dyn ByteStream>, DriverError> = match source {
             Source::Stream(stream) => stream.ok_or_else(|| {
                 DriverError::Config("the driver's stream was already used".to_owned())
-            })?,
-            Source::Serial { path } => {
-                Box::new(open_serial(&path, profile.link.baud).map_err(|reason| {
-                    DriverError::Open {
-                        device: path.clone(),
-                        reason,
-                    }
-                })?)
+            }),
+            Source::Serial { path } => open_serial(&path, profile.link.baud)
+                .map(|stream| Box::new(stream) as Box<dyn ByteStream>)
+                .map_err(|reason| DriverError::Open {
+                    device: path.clone(),
+                    reason,
+                }),
+        };
+        let first_stream = match opened {
+            Ok(stream) => stream,
+            Err(error) => {
+                refuse_queued(pulses.as_mut(), DioError::ShutDown);
+                return Err(error);
             }
         };
         let mut stream = Some(first_stream);
-        let mut session = Session::new(profile, link);
+        let mut session = Session::new(profile, link, pulses);
         session.publish_health();
         while let Some(current) = stream.as_mut() {
             match session
                 .run_connected(current.as_mut(), reopen_path.is_some())
                 .await
             {
-                Ended::Shutdown => return Ok(()),
-                Ended::StateClosed => return Err(DriverError::StateClosed),
+                Ended::Shutdown => {
+                    session.close_pulses();
+                    return Ok(());
+                }
+                Ended::StateClosed => {
+                    session.close_pulses();
+                    return Err(DriverError::StateClosed);
+                }
                 Ended::Lost => {}
             }
             session.link_lost();
@@ -126,11 +218,12 @@ impl BaseDriver for RflexBase {
                     .map(|reopened| Box::new(reopened) as Box<dyn ByteStream>);
             } else {
                 tracing::warn!("rflex stream ended; it cannot be reopened");
-                session.link.shutdown.cancelled().await;
+                session.refuse_pulses_until_shutdown().await;
             }
         }
         // Shutdown came while the link was down: there is no device to leave safe.
         session.mark_shut_down();
+        session.close_pulses();
         Ok(())
     }
 }
@@ -152,10 +245,21 @@ struct Session {
     backoff: Duration,
     last_motion_sent: Option<Instant>,
     commands_closed: bool,
+    /// `None` without digital outputs, or once every sender is gone.
+    pulses: Option<mpsc::Receiver<DioPulse>>,
+    /// Kept across a lost link: the output is still on at the controller, and the "off"
+    /// goes out when the line is back.
+    pending_offs: Vec<PendingOff>,
+    /// When the last frame went out, for the gap before a DIO frame.
+    last_write_at: Option<Instant>,
 }
 
 impl Session {
-    fn new(profile: RflexProfile, link: BaseLink) -> Self {
+    fn new(
+        profile: RflexProfile,
+        link: BaseLink,
+        pulses: Option<mpsc::Receiver<DioPulse>>,
+    ) -> Self {
         Self {
             decoder: Decoder::new(profile.link.stuffing),
             odometry: OdometryIntegrator::new(profile.odometry.clone()),
@@ -168,6 +272,9 @@ impl Session {
             ever_connected: false,
             last_motion_sent: None,
             commands_closed: false,
+            pulses,
+            pending_offs: Vec::new(),
+            last_write_at: None,
             profile,
             link,
         }
@@ -181,11 +288,8 @@ impl Session {
     async fn run_connected(&mut self, stream: &mut dyn ByteStream, reopenable: bool) -> Ended {
         self.decoder.reset();
         self.odometry.forget_counters();
-        if self
-            .send_sequence(stream, &self.init_sequence())
-            .await
-            .is_err()
-        {
+        let init = self.init_sequence();
+        if self.send_sequence(stream, &init).await.is_err() {
             return Ended::Lost;
         }
         let resend = Duration::from_millis(self.profile.motion.resend_period_ms);
@@ -198,7 +302,10 @@ impl Session {
         let mut silence_deadline = Instant::now() + silence;
         let mut buffer = [0_u8; READ_BUFFER_BYTES];
         let shutdown = self.link.shutdown.clone();
+        let far = || Instant::now() + Duration::from_secs(3600);
         loop {
+            let next_off_at = self.pending_offs.iter().map(|off| off.at).min();
+            let pulses_open = self.pulses.is_some();
             tokio::select! {
                 biased;
                 () = shutdown.cancelled() => {
@@ -231,8 +338,21 @@ impl Session {
                         return Ended::Lost;
                     }
                 }
+                () = sleep_until(next_off_at.unwrap_or_else(far)), if next_off_at.is_some() => {
+                    if self.send_offs(stream, false).await.is_err() {
+                        return Ended::Lost;
+                    }
+                }
+                pulse = next_pulse(&mut self.pulses), if pulses_open => match pulse {
+                    None => self.pulses = None,
+                    Some(pulse) => {
+                        if self.start_pulse(stream, pulse).await.is_err() {
+                            return Ended::Lost;
+                        }
+                    }
+                },
                 _ = status_tick.tick() => {
-                    if send(stream, &[Command::SystemStatusRequest]).await.is_err() {
+                    if self.write(stream, &[Command::SystemStatusRequest]).await.is_err() {
                         return Ended::Lost;
                     }
                 }
@@ -260,7 +380,8 @@ impl Session {
                     // may have restarted and forgotten its streams: ask again, less often
                     // each time.
                     self.link_lost();
-                    if self.send_sequence(stream, &self.init_sequence()).await.is_err() {
+                    let init = self.init_sequence();
+                    if self.send_sequence(stream, &init).await.is_err() {
                         return Ended::Lost;
                     }
                     silence_deadline = Instant::now() + self.next_backoff();
@@ -324,28 +445,183 @@ impl Session {
     }
 
     async fn run_shutdown_sequence(&mut self, stream: &mut dyn ByteStream) {
+        // An output left on could keep a device going after the robot is parked.
+        if let Err(error) = self.send_offs(stream, true).await {
+            tracing::warn!(%error, "rflex digital outputs not switched off");
+        }
         // The device may already be gone; there is nothing more to do about it here.
-        if let Err(error) = self.send_sequence(stream, &self.shutdown_sequence()).await {
+        let sequence = self.shutdown_sequence();
+        if let Err(error) = self.send_sequence(stream, &sequence).await {
             tracing::warn!(%error, "rflex shutdown sequence not delivered");
         }
         self.mark_shut_down();
     }
 
-    /// Sends commands one at a time with the profile's gap between them: the controller
-    /// loses commands sent back to back (rflex.md §7.5).
-    async fn send_sequence(
-        &self,
+    fn command_gap(&self) -> Duration {
+        Duration::from_millis(self.profile.link.command_gap_ms)
+    }
+
+    /// Writes commands as one burst, noting when.
+    async fn write(
+        &mut self,
         stream: &mut dyn ByteStream,
         commands: &[Command],
     ) -> std::io::Result<()> {
-        let gap = Duration::from_millis(self.profile.link.command_gap_ms);
+        let written = send(stream, commands).await;
+        self.last_write_at = Some(Instant::now());
+        written
+    }
+
+    /// Sends commands one at a time with the profile's gap between them: the controller
+    /// loses commands sent back to back (rflex.md §7.5).
+    async fn send_sequence(
+        &mut self,
+        stream: &mut dyn ByteStream,
+        commands: &[Command],
+    ) -> std::io::Result<()> {
+        let gap = self.command_gap();
         for command in commands {
-            send(stream, std::slice::from_ref(command)).await?;
+            self.write(stream, std::slice::from_ref(command)).await?;
             if !gap.is_zero() {
                 sleep(gap).await;
             }
         }
         Ok(())
+    }
+
+    /// Writes one DIO frame with the command gap on both sides, as [`Self::send_sequence`]
+    /// spaces its frames: a velocity pair may have gone out just before, and another may
+    /// follow. `written` runs as soon as the frame is out, before the trailing gap.
+    async fn write_spaced(
+        &mut self,
+        stream: &mut dyn ByteStream,
+        command: Command,
+        written: impl FnOnce(&mut Self),
+    ) -> std::io::Result<()> {
+        let gap = self.command_gap();
+        if let Some(last) = self.last_write_at {
+            sleep_until(last + gap).await;
+        }
+        self.write(stream, &[command]).await?;
+        written(self);
+        if !gap.is_zero() {
+            sleep(gap).await;
+        }
+        Ok(())
+    }
+
+    /// Writes the "on" of a pulse and schedules its "off", or refuses it. An error is the
+    /// line's: the link is lost.
+    async fn start_pulse(
+        &mut self,
+        stream: &mut dyn ByteStream,
+        pulse: DioPulse,
+    ) -> std::io::Result<()> {
+        let DioPulse {
+            address,
+            mask,
+            width,
+            done,
+        } = pulse;
+        let still_on = self
+            .pending_offs
+            .iter()
+            .any(|off| off.address == address && off.mask & mask != 0);
+        let refusal = if !self.health.connected {
+            Some(DioError::LinkDown)
+        } else if mask == 0 {
+            Some(DioError::EmptyMask)
+        } else if still_on {
+            Some(DioError::Busy { address, mask })
+        } else {
+            None
+        };
+        if let Some(error) = refusal {
+            tracing::debug!(address, mask, %error, "digital output pulse refused");
+            answer(done, Err(error));
+            return Ok(());
+        }
+        let on = Command::DioSet {
+            address,
+            offset: DIO_SET_OFFSET,
+            state: mask,
+            mask,
+        };
+        let mut done = done;
+        let sent = self
+            .write_spaced(stream, on, |session| {
+                let stamp = session.now();
+                session.pending_offs.push(PendingOff {
+                    address,
+                    mask,
+                    at: Instant::now() + width,
+                });
+                tracing::debug!(address, mask, ?width, "digital output on");
+                answer(done.take(), Ok(stamp));
+            })
+            .await;
+        if sent.is_err() {
+            // Part of the frame may have reached the controller: an "off" for an output
+            // that never went on is harmless, one missed is not, so it goes as soon as
+            // there is a line again.
+            self.pending_offs.push(PendingOff {
+                address,
+                mask,
+                at: Instant::now(),
+            });
+            answer(done, Err(DioError::LinkDown));
+        }
+        sent
+    }
+
+    /// Writes the "off" of every pulse whose width is over (or of all, at shutdown). An
+    /// "off" that fails to go out stays pending.
+    async fn send_offs(
+        &mut self,
+        stream: &mut dyn ByteStream,
+        everything: bool,
+    ) -> std::io::Result<()> {
+        let now = Instant::now();
+        while let Some(index) = self
+            .pending_offs
+            .iter()
+            .position(|off| everything || off.at <= now)
+        {
+            let PendingOff { address, mask, .. } = self.pending_offs[index];
+            let off = Command::DioSet {
+                address,
+                offset: DIO_SET_OFFSET,
+                state: 0,
+                mask,
+            };
+            self.write_spaced(stream, off, |session| {
+                session.pending_offs.remove(index);
+                tracing::debug!(address, mask, "digital output off");
+            })
+            .await?;
+        }
+        Ok(())
+    }
+
+    /// While there is no line, and until shutdown: every pulse is answered at once.
+    async fn refuse_pulses_until_shutdown(&mut self) {
+        loop {
+            let pulses_open = self.pulses.is_some();
+            tokio::select! {
+                biased;
+                () = self.link.shutdown.cancelled() => return,
+                pulse = next_pulse(&mut self.pulses), if pulses_open => match pulse {
+                    None => self.pulses = None,
+                    Some(pulse) => answer(pulse.done, Err(DioError::LinkDown)),
+                },
+            }
+        }
+    }
+
+    /// The driver is done: pulses still queued, or sent from now on, are refused.
+    fn close_pulses(&mut self) {
+        refuse_queued(self.pulses.as_mut(), DioError::ShutDown);
+        self.pulses = None;
     }
 
     /// The velocity pair for the latest command, or a stop when it is stale or missing.
@@ -360,7 +636,7 @@ impl Session {
         };
         let [translation, rotation] = self.profile.velocity_commands(translate, rotate);
         self.last_motion_sent = Some(Instant::now());
-        send(
+        self.write(
             stream,
             &[
                 Command::SetVelocity(translation),
@@ -465,7 +741,10 @@ impl Session {
                     state.updated_at = state.updated_at.max(stamp);
                 });
             }
-            Report::Joystick { .. } | Report::LcdDump { .. } | Report::DioReportsAck { .. } => {
+            Report::Joystick { .. }
+            | Report::LcdDump { .. }
+            | Report::DioReportsAck { .. }
+            | Report::DioSetAck { .. } => {
                 tracing::trace!(?report, "rflex report not used");
             }
         }
@@ -511,13 +790,21 @@ impl Session {
     }
 
     /// Reopens the serial port with growing pauses; `None` if shutdown came first.
+    /// Pulses that come meanwhile are refused.
     async fn reopen(&mut self, path: &str) -> Option<tokio::io::DuplexStream> {
         loop {
-            let pause = self.next_backoff();
-            tokio::select! {
-                biased;
-                () = self.link.shutdown.cancelled() => return None,
-                () = sleep(pause) => {}
+            let retry_at = Instant::now() + self.next_backoff();
+            loop {
+                let pulses_open = self.pulses.is_some();
+                tokio::select! {
+                    biased;
+                    () = self.link.shutdown.cancelled() => return None,
+                    () = sleep_until(retry_at) => break,
+                    pulse = next_pulse(&mut self.pulses), if pulses_open => match pulse {
+                        None => self.pulses = None,
+                        Some(pulse) => answer(pulse.done, Err(DioError::LinkDown)),
+                    },
+                }
             }
             match open_serial(path, self.profile.link.baud) {
                 Ok(stream) => {
@@ -526,6 +813,31 @@ impl Session {
                 }
                 Err(reason) => tracing::debug!(path, %reason, "rflex port still unavailable"),
             }
+        }
+    }
+}
+
+/// The next pulse request; never ready without a receiver.
+async fn next_pulse(pulses: &mut Option<mpsc::Receiver<DioPulse>>) -> Option<DioPulse> {
+    match pulses {
+        Some(pulses) => pulses.recv().await,
+        None => std::future::pending().await,
+    }
+}
+
+fn answer(done: Option<oneshot::Sender<Result<Stamp, DioError>>>, result: Result<Stamp, DioError>) {
+    if let Some(done) = done {
+        // The asker may have stopped waiting; the pulse happened (or not) all the same.
+        let _ = done.send(result);
+    }
+}
+
+/// Closes the queue and refuses what is in it.
+fn refuse_queued(pulses: Option<&mut mpsc::Receiver<DioPulse>>, error: DioError) {
+    if let Some(pulses) = pulses {
+        pulses.close();
+        while let Ok(pulse) = pulses.try_recv() {
+            answer(pulse.done, Err(error));
         }
     }
 }

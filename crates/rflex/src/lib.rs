@@ -63,12 +63,12 @@ mod properties;
 mod serial;
 
 pub use decoder::{Decoder, DecoderStats, FrameError, Stuffing};
-pub use driver::{ByteStream, RflexBase};
+pub use driver::{ByteStream, DioError, DioPulse, RflexBase};
 pub use frame::{Frame, MAX_PAYLOAD_BYTES, PayloadTooLong, port};
 pub use message::{
-    Axis, AxisVelocity, Command, DioKind, DioReport, IrBank, IrReport, MessageError, MotorReport,
-    RUN_MODE_OFF, RUN_MODE_ON, Report, SonarEcho, SonarReport, avoid_escape_in_rotation_speed,
-    opcode,
+    Axis, AxisVelocity, Command, DioKind, DioOutput, DioReport, DioSpecError, IrBank, IrReport,
+    MessageError, MotorReport, RUN_MODE_OFF, RUN_MODE_ON, Report, SonarEcho, SonarReport,
+    avoid_escape_in_rotation_speed, opcode,
 };
 pub use odometry::OdometryIntegrator;
 pub use profile::{

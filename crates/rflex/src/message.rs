@@ -20,6 +20,7 @@ pub mod opcode {
     pub const DIO_REPORTS_REQ: u8 = 0x00;
     pub const DIO_REPORT: u8 = 0x01;
     pub const DIO_UPDATE: u8 = 0x03;
+    pub const DIO_SET: u8 = 0x04;
     pub const IR_RUN: u8 = 0x00;
     pub const IR_REPORT: u8 = 0x01;
 }
@@ -121,6 +122,16 @@ pub enum Command {
     IrRun {
         parameters: [u32; 5],
         mode: u8,
+    },
+    /// Sets the digital outputs at `address` (P-txt's "net id"): the bits of `mask` take
+    /// their value from `state`, the others keep theirs. `offset` is undocumented
+    /// (rflex.md §3.2 lists the opcode from P-txt only); it presumably picks a byte of a
+    /// wider port, and mage sends 0. The controller answers with [`Report::DioSetAck`].
+    DioSet {
+        address: u8,
+        offset: u8,
+        state: u8,
+        mask: u8,
     },
 }
 
@@ -271,6 +282,17 @@ impl Command {
                     .u8(mode);
                 (port::IR, HOST_ID, IR_RUN, payload)
             }
+            Self::DioSet {
+                address,
+                offset,
+                state,
+                mask,
+            } => (
+                port::DIO,
+                HOST_ID,
+                DIO_SET,
+                Payload::new().u8(address).u8(offset).u8(state).u8(mask),
+            ),
         };
         Frame::from_parts(port, id, opcode, &payload.0)
     }
@@ -350,6 +372,15 @@ impl Command {
                 Ok(Self::IrRun {
                     parameters: [0, 4, 8, 12, 16].map(|offset| read.u32(offset)),
                     mode: read.u8(20),
+                })
+            }
+            (port::DIO, DIO_SET) => {
+                let read = expect_length(frame, length == 4, "4")?;
+                Ok(Self::DioSet {
+                    address: read.u8(0),
+                    offset: read.u8(1),
+                    state: read.u8(2),
+                    mask: read.u8(3),
                 })
             }
             (port, opcode) => Err(MessageError::Unknown { port, opcode }),
@@ -449,6 +480,11 @@ pub enum Report {
         timestamp: u32,
     },
     Dio(DioReport),
+    /// The controller's answer to [`Command::DioSet`]; `retval`'s meaning is unknown.
+    DioSetAck {
+        retval: u32,
+        timestamp: u32,
+    },
     Ir(IrReport),
 }
 
@@ -532,6 +568,11 @@ impl Report {
                     .u32(report.timestamp)
                     .u8(report.address)
                     .u16(report.data),
+            ),
+            Self::DioSetAck { retval, timestamp } => (
+                port::DIO,
+                DIO_SET,
+                Payload::new().u32(*retval).u32(*timestamp),
             ),
             Self::Ir(report) => (
                 port::IR,
@@ -636,6 +677,13 @@ impl Report {
                     data: read.u16(5),
                 }))
             }
+            (port::DIO, DIO_SET) => {
+                let read = expect_length(frame, length == 8, "8")?;
+                Ok(Self::DioSetAck {
+                    retval: read.u32(0),
+                    timestamp: read.u32(4),
+                })
+            }
             (port::IR, IR_REPORT) => {
                 let read = expect_length(
                     frame,
@@ -681,6 +729,120 @@ pub fn avoid_escape_in_rotation_speed(speed_raw: u32) -> u32 {
     let upper = nudge_half(speed_raw >> 16);
     let lower = nudge_half(speed_raw & 0xFFFF);
     (upper << 16) | lower
+}
+
+/// One bit of the controller's digital outputs, as `--dispenser dio:ADDRESS[:BIT]` names
+/// it: `dio:0x50:0` is bit 0 at DIO address 0x50. The address is decimal or `0x` hex,
+/// 0–255; the bit 0–7, bit 0 when left out. Which address a device is wired to is the
+/// robot's business: no source documents the rFlex's output addresses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct DioOutput {
+    pub address: u8,
+    /// 0–7 from [`DioOutput::parse`] and [`DioOutput::new`]; a larger bit set by hand
+    /// gives an empty [`DioOutput::mask`], which the driver refuses to pulse.
+    pub bit: u8,
+}
+
+/// A digital output that [`DioOutput::parse`] cannot read; it names the bad part.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum DioSpecError {
+    #[error("digital output `{spec}`: expected dio:ADDRESS[:BIT], e.g. dio:0x50:0")]
+    NotDio { spec: String },
+    #[error("digital output `{spec}`: address `{part}` is not a number 0-255 (decimal or 0x hex)")]
+    BadAddress { spec: String, part: String },
+    #[error("digital output `{spec}`: bit `{part}` is not a number 0-7")]
+    BadBit { spec: String, part: String },
+    #[error("digital output `{spec}`: unexpected `{part}` after the bit")]
+    TrailingPart { spec: String, part: String },
+}
+
+impl DioOutput {
+    /// Bits per DIO address.
+    pub const BITS: u8 = 8;
+
+    /// Bit `bit` at `address`.
+    ///
+    /// # Errors
+    /// [`DioSpecError::BadBit`] for a bit past 7.
+    pub fn new(address: u8, bit: u8) -> Result<Self, DioSpecError> {
+        if bit < Self::BITS {
+            Ok(Self { address, bit })
+        } else {
+            Err(DioSpecError::BadBit {
+                spec: format!("dio:{address:#04x}:{bit}"),
+                part: bit.to_string(),
+            })
+        }
+    }
+
+    /// Reads `dio:ADDRESS[:BIT]`.
+    ///
+    /// # Errors
+    /// A [`DioSpecError`] naming the part that is wrong.
+    pub fn parse(spec: &str) -> Result<Self, DioSpecError> {
+        let owned = || spec.to_owned();
+        let mut parts = spec.trim().split(':');
+        let scheme = parts.next().unwrap_or_default();
+        let address_text = match parts.next() {
+            Some(text) if scheme.eq_ignore_ascii_case("dio") => text,
+            _ => return Err(DioSpecError::NotDio { spec: owned() }),
+        };
+        let address = parse_small_number(address_text)
+            .and_then(|value| u8::try_from(value).ok())
+            .ok_or_else(|| DioSpecError::BadAddress {
+                spec: owned(),
+                part: address_text.to_owned(),
+            })?;
+        let bit = match parts.next() {
+            None => 0,
+            Some(bit_text) => parse_small_number(bit_text)
+                .and_then(|value| u8::try_from(value).ok())
+                .filter(|bit| *bit < Self::BITS)
+                .ok_or_else(|| DioSpecError::BadBit {
+                    spec: owned(),
+                    part: bit_text.to_owned(),
+                })?,
+        };
+        if let Some(extra) = parts.next() {
+            return Err(DioSpecError::TrailingPart {
+                spec: owned(),
+                part: extra.to_owned(),
+            });
+        }
+        Ok(Self { address, bit })
+    }
+
+    /// The mask of [`Command::DioSet`] that touches this bit alone (empty past bit 7).
+    #[must_use]
+    pub fn mask(self) -> u8 {
+        1_u8.checked_shl(u32::from(self.bit)).unwrap_or(0)
+    }
+}
+
+impl std::fmt::Display for DioOutput {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "dio:{:#04x}:{}", self.address, self.bit)
+    }
+}
+
+impl std::str::FromStr for DioOutput {
+    type Err = DioSpecError;
+    fn from_str(spec: &str) -> Result<Self, Self::Err> {
+        Self::parse(spec)
+    }
+}
+
+/// A decimal or `0x`-hex number of a few digits; `None` for anything else. Signs and
+/// blanks are refused, which `u32::from_str` would let through (`+5`).
+fn parse_small_number(text: &str) -> Option<u32> {
+    let (digits, radix) = match text.strip_prefix("0x").or_else(|| text.strip_prefix("0X")) {
+        Some(hex) => (hex, 16),
+        None => (text, 10),
+    };
+    if digits.is_empty() || digits.len() > 8 || !digits.chars().all(|c| c.is_digit(radix)) {
+        return None;
+    }
+    u32::from_str_radix(digits, radix).ok()
 }
 
 #[cfg(test)]
@@ -881,6 +1043,120 @@ mod tests {
         );
         assert_eq!(report.banks[1].values[7], 0x73);
         assert_eq!(report.banks[1].reserved, 0x80);
+    }
+
+    #[test]
+    fn dio_set_and_its_answer_byte_for_byte() {
+        // Computed by hand from §2.1 (no §6 example exists for DIO_SET). Bit 0 on at
+        // address 0x50: port 05, id 00, opcode 04, N 04, payload 50 00 01 01 (address,
+        // offset, state, mask). XOR: 05^00 = 05, ^04 = 01, ^04 = 05, ^50 = 55, ^00 = 55,
+        // ^01 = 54, ^01 = 55.
+        let on = Command::DioSet {
+            address: 0x50,
+            offset: 0,
+            state: 0x01,
+            mask: 0x01,
+        };
+        let on_bytes = hex("1B 02 | 05 00 04 04 | 50 00 01 01 | 55 | 1B 03");
+        // The same bit off: state 00, so the last XOR step (^01) is gone: 54.
+        let off = Command::DioSet {
+            address: 0x50,
+            offset: 0,
+            state: 0x00,
+            mask: 0x01,
+        };
+        let off_bytes = hex("1B 02 | 05 00 04 04 | 50 00 00 01 | 54 | 1B 03");
+        // Address 0x1B, bit 7: the host sends it verbatim as every host driver does
+        // (§2.2), so the controller sees `1B 00`, which a stuffing reader would take for
+        // one byte; the decoder's second, verbatim reading keeps the length right.
+        // XOR: 05^00^04^04 = 05, ^1B = 1E, ^00 = 1E, ^80 = 9E, ^80 = 1E.
+        let escape = Command::DioSet {
+            address: 0x1B,
+            offset: 0,
+            state: 0x80,
+            mask: 0x80,
+        };
+        let escape_bytes = hex("1B 02 | 05 00 04 04 | 1B 00 80 80 | 1E | 1B 03");
+        for (command, bytes) in [(on, on_bytes), (off, off_bytes), (escape, escape_bytes)] {
+            assert_eq!(command.to_frame().to_bytes(), bytes, "{command:?}");
+            assert_eq!(Command::from_frame(&decode_one(&bytes)), Ok(command));
+        }
+
+        // The controller's 8-byte answer, frame id 07, retval 0, timestamp 0x1B2A: the
+        // timestamp's 1B is stuffed as `1B 00` on the wire, while N and the XOR cover
+        // the logical bytes. XOR: 05^07 = 02, ^04 = 06, ^08 = 0E, six zeros, ^1B = 15,
+        // ^2A = 3F.
+        let ack = Report::DioSetAck {
+            retval: 0,
+            timestamp: 0x1B2A,
+        };
+        let wire = hex("1B 02 | 05 07 04 08 | 00 00 00 00 00 00 1B 00 2A | 3F | 1B 03");
+        let mut stuffed = Vec::new();
+        ack.to_frame(0x07).write_to(&mut stuffed, true);
+        assert_eq!(stuffed, wire);
+        let frame = decode_one(&wire);
+        assert_eq!(frame.payload().len(), 8);
+        assert_eq!(Report::from_frame(&frame), Ok(ack));
+
+        let short = Frame::new(port::DIO, 0, opcode::DIO_SET, &[0x50, 0, 1]).unwrap();
+        assert!(matches!(
+            Command::from_frame(&short),
+            Err(MessageError::WrongLength { got: 3, .. })
+        ));
+        assert!(matches!(
+            Report::from_frame(&short),
+            Err(MessageError::WrongLength { got: 3, .. })
+        ));
+    }
+
+    #[test]
+    fn digital_outputs_parse_from_their_spec() {
+        let output = DioOutput::parse("dio:0x50:0").unwrap();
+        assert_eq!((output.address, output.bit, output.mask()), (0x50, 0, 0x01));
+        assert_eq!(output.to_string(), "dio:0x50:0");
+        assert_eq!(DioOutput::parse("dio:0x50"), Ok(output));
+        assert_eq!(DioOutput::parse("DIO:80:0"), Ok(output));
+        assert_eq!("dio:0X50".parse::<DioOutput>(), Ok(output));
+        let top = DioOutput::parse("dio:255:7").unwrap();
+        assert_eq!((top.address, top.mask()), (0xFF, 0x80));
+        assert_eq!(top.to_string(), "dio:0xff:7");
+        assert_eq!(DioOutput::parse(&top.to_string()), Ok(top));
+        assert_eq!(
+            DioOutput::parse("dio:5:3").unwrap().to_string(),
+            "dio:0x05:3"
+        );
+
+        let part = |spec: &str| match DioOutput::parse(spec) {
+            Err(
+                DioSpecError::BadAddress { part, .. }
+                | DioSpecError::BadBit { part, .. }
+                | DioSpecError::TrailingPart { part, .. },
+            ) => format!("part {part}"),
+            Err(DioSpecError::NotDio { .. }) => "not dio".to_owned(),
+            Ok(output) => format!("accepted {output}"),
+        };
+        assert_eq!(part("dio:256"), "part 256");
+        assert_eq!(part("dio:0x100:0"), "part 0x100");
+        assert_eq!(part("dio:+5"), "part +5");
+        assert_eq!(part("dio:"), "part ");
+        assert_eq!(part("dio:0x"), "part 0x");
+        assert_eq!(part("dio:-1"), "part -1");
+        assert_eq!(part("dio:0x50:8"), "part 8");
+        assert_eq!(part("dio:0x50:"), "part ");
+        assert_eq!(part("dio:0x50:x"), "part x");
+        assert_eq!(part("dio:0x50:0:1"), "part 1");
+        assert_eq!(part("gpio:0x50"), "not dio");
+        assert_eq!(part("0x50"), "not dio");
+        assert_eq!(part(""), "not dio");
+        let message = DioOutput::parse("dio:0x50:9").unwrap_err().to_string();
+        assert!(message.contains("bit `9`"), "{message}");
+        assert!(DioOutput::new(0x50, 8).is_err());
+        let by_hand = DioOutput {
+            address: 0x50,
+            bit: 8,
+        };
+        assert_eq!(by_hand.mask(), 0);
+        assert_eq!(DioOutput::new(0x50, 0), Ok(output));
     }
 
     #[test]

@@ -6,7 +6,10 @@
 
 use crate::decoder::Stuffing;
 use crate::message::{Axis, AxisVelocity, avoid_escape_in_rotation_speed};
-use mage_robot::{BumperPanel, MotionLimits, RangeSensorSpec, RobotProfile, TransducerPose};
+use mage_robot::{
+    BumperPanel, CameraAngleModel, CameraMount, MotionLimits, RangeSensorSpec, RobotProfile,
+    TransducerPose,
+};
 use serde::Deserialize;
 use std::path::Path;
 use std::time::Duration;
@@ -183,6 +186,43 @@ pub struct BodyConfig {
     pub wheel_base_m: f64,
 }
 
+/// The camera on its pan-tilt head (`[camera]`): every field must be given, since a
+/// guessed lens height or mount puts every ring in the wrong place.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraSection {
+    /// The lens's height above the floor.
+    pub height_m: f64,
+    /// The pan axis in `base_link`: forward and left of the robot's centre.
+    pub x_m: f64,
+    pub y_m: f64,
+    /// The mount's own error: where zero pan points (counter-clockwise positive) and how
+    /// far zero tilt is tilted up.
+    pub pan_offset_deg: f64,
+    pub tilt_offset_deg: f64,
+    pub wide_horizontal_fov_deg: f64,
+    pub max_zoom_ratio: f64,
+    pub aspect_height_over_width: f64,
+    /// `paper` (the paper's linear angle formulas) or `pinhole`.
+    pub angle_model: CameraAngleModel,
+}
+
+impl CameraSection {
+    fn mount(&self) -> CameraMount {
+        CameraMount {
+            height_m: self.height_m,
+            x_m: self.x_m,
+            y_m: self.y_m,
+            pan_offset_rad: self.pan_offset_deg.to_radians(),
+            tilt_offset_rad: self.tilt_offset_deg.to_radians(),
+            wide_horizontal_fov_rad: self.wide_horizontal_fov_deg.to_radians(),
+            max_zoom_ratio: self.max_zoom_ratio,
+            aspect_height_over_width: self.aspect_height_over_width,
+            angle_model: self.angle_model,
+        }
+    }
+}
+
 /// Everything the driver needs to know about one robot.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -198,9 +238,27 @@ pub struct RflexProfile {
     pub bumpers: BumperConfig,
     pub body: BodyConfig,
     pub limits: MotionLimits,
+    /// The camera, if the robot carries one.
+    #[serde(default)]
+    pub camera: Option<CameraSection>,
     /// The geometry for the layers, derived from the sections above.
     #[serde(skip)]
     pub robot: RobotProfile,
+}
+
+/// A TOML error on one line: its message and where it is (the crate's own text draws
+/// the offending line underneath, over several).
+fn one_line(error: &toml::de::Error, text: &str) -> String {
+    let message = error.message().trim().replace('\n', "; ");
+    match error.span() {
+        Some(span) => {
+            let line = text
+                .get(..span.start)
+                .map_or(1, |before| before.matches('\n').count() + 1);
+            format!("line {line}: {message}")
+        }
+        None => message,
+    }
 }
 
 /// Bumpers per address in the "bit" style.
@@ -250,7 +308,7 @@ impl RflexProfile {
     pub fn from_toml_str(text: &str, source_name: &str) -> Result<Self, ProfileError> {
         let mut profile: Self = toml::from_str(text).map_err(|error| ProfileError::Parse {
             source_name: source_name.to_owned(),
-            reason: error.to_string(),
+            reason: one_line(&error, text),
         })?;
         profile.robot = profile.derive_robot();
         profile.validate()?;
@@ -294,6 +352,7 @@ impl RflexProfile {
             },
             bumpers,
             limits: self.limits,
+            camera: self.camera.as_ref().map(CameraSection::mount),
         }
     }
 
@@ -529,6 +588,36 @@ fn to_raw(value: f64) -> u32 {
     #[allow(clippy::cast_possible_truncation, clippy::cast_sign_loss)]
     let raw = value as u32;
     raw
+}
+
+#[cfg(test)]
+mod camera_section_tests {
+    use super::*;
+
+    #[test]
+    fn a_camera_section_missing_a_field_is_one_line_naming_it() {
+        let (_, text) = BUILTIN_PROFILES[0];
+        let broken = text.replace("height_m = 0.45\n", "");
+        let error = RflexProfile::from_toml_str(&broken, "mine.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(error.contains("height_m"), "{error}");
+        assert!(error.contains("mine.toml"), "{error}");
+        assert!(!error.contains('\n'), "one line: {error}");
+    }
+
+    #[test]
+    fn every_built_in_profile_has_a_camera_and_a_robot_without_one_loads() {
+        for (name, text) in BUILTIN_PROFILES {
+            let profile = RflexProfile::from_toml_str(text, name).expect("loads");
+            let mount = profile.robot.camera.expect("a camera");
+            assert!((mount.max_zoom_ratio - 16.0).abs() < 1e-12, "{name}");
+        }
+        let (_, text) = BUILTIN_PROFILES[0];
+        let start = text.find("[camera]").expect("a camera section");
+        let without = RflexProfile::from_toml_str(&text[..start], "bare").expect("loads");
+        assert_eq!(without.robot.camera, None);
+    }
 }
 
 #[cfg(test)]

@@ -5,13 +5,13 @@
 #![allow(clippy::unwrap_used)]
 
 use mage_rflex::{
-    Axis, Command, Decoder, DioKind, DioReport, IrBank, IrReport, MotorReport, Report, RflexBase,
-    RflexProfile, SonarEcho, SonarReport, Stuffing,
+    Axis, Command, Decoder, DioError, DioKind, DioOutput, DioPulse, DioReport, IrBank, IrReport,
+    MotorReport, Report, RflexBase, RflexProfile, SonarEcho, SonarReport, Stuffing,
 };
 use mage_robot::{BaseDriver, BaseLink, DriverError, MotionCommand, RobotState, RunClock};
 use std::time::Duration;
 use tokio::io::{AsyncReadExt, AsyncWriteExt, DuplexStream};
-use tokio::sync::watch;
+use tokio::sync::{mpsc, watch};
 use tokio::task::JoinHandle;
 use tokio::time::timeout;
 use tokio_util::sync::CancellationToken;
@@ -40,6 +40,16 @@ struct Rig {
 
 impl Rig {
     fn start(profile: &str) -> Self {
+        Self::start_with(profile, None)
+    }
+
+    /// A rig whose driver takes digital output pulses from the returned sender.
+    fn with_outputs(profile: &str) -> (Self, mpsc::Sender<DioPulse>) {
+        let (pulses, receiver) = mpsc::channel(4);
+        (Self::start_with(profile, Some(receiver)), pulses)
+    }
+
+    fn start_with(profile: &str, pulses: Option<mpsc::Receiver<DioPulse>>) -> Self {
         let profile = RflexProfile::load(profile).unwrap();
         let (driver_end, controller) = tokio::io::duplex(1 << 16);
         let (state_sender, state) = watch::channel(RobotState::for_profile(&profile.robot));
@@ -52,7 +62,11 @@ impl Rig {
             clock,
             shutdown: shutdown.clone(),
         };
-        let driver = tokio::spawn(RflexBase::over_stream(profile, driver_end).run(link));
+        let mut base = RflexBase::over_stream(profile, driver_end);
+        if let Some(pulses) = pulses {
+            base = base.with_digital_outputs(pulses);
+        }
+        let driver = tokio::spawn(base.run(link));
         Self {
             controller,
             host_frames: Decoder::new(Stuffing::Verbatim),
@@ -89,10 +103,34 @@ impl Rig {
     }
 
     async fn next_command(&mut self) -> Command {
+        self.next_command_and_bytes().await.0
+    }
+
+    async fn next_command_and_bytes(&mut self) -> (Command, Vec<u8>) {
         let bytes = self.read_frame_bytes(1).await;
         let mut decoder = Decoder::new(Stuffing::Verbatim);
         decoder.push(&bytes);
-        Command::from_frame(&decoder.next_frame().unwrap().unwrap()).unwrap()
+        let command = Command::from_frame(&decoder.next_frame().unwrap().unwrap()).unwrap();
+        (command, bytes)
+    }
+
+    /// Every command the driver sends within `window`.
+    async fn commands_for(&mut self, window: Duration) -> Vec<Command> {
+        let mut seen = Vec::new();
+        // A frame cut off by the end of the window is simply not counted.
+        let _ = timeout(window, async {
+            loop {
+                seen.push(self.next_command().await);
+            }
+        })
+        .await;
+        seen
+    }
+
+    /// A frame from the controller, so that the driver counts the link as up.
+    async fn link_up(&mut self) {
+        self.send(&motor(Axis::Translation, 0)).await;
+        self.wait_for(|state| state.base_link.connected).await;
     }
 
     /// Reads commands until one matches, returning it and everything before it.
@@ -416,19 +454,15 @@ async fn ir_and_battery_are_published() {
     assert_eq!(state.ir.iter().flatten().count(), 16);
 }
 
-#[tokio::test(start_paused = true)]
-async fn the_shutdown_sequence_is_sent_byte_for_byte() {
-    let mut rig = Rig::start("magellan-pro");
-    rig.skip_init().await;
-    rig.shutdown.cancel();
-    // Stop pair, sonar off, IR off, odometry off, bumper reports off, brake on.
+/// Stop pair, sonar off, IR off, odometry off, bumper reports off, brake on.
+fn magellan_pro_shutdown_bytes() -> Vec<u8> {
     let mut sonar_off = hex("1B 02 04 04 00 0D");
     sonar_off.extend([0; 13]);
     sonar_off.extend(hex("0D 1B 03"));
     let mut ir_off = hex("1B 02 06 00 00 15");
     ir_off.extend([0; 21]);
     ir_off.extend(hex("13 1B 03"));
-    let expected = [
+    [
         hex("1B 02 02 00 07 0E 00 00 00 00 00 00 00 3D 13 00 00 75 30 01 61 1B 03"),
         hex("1B 02 02 00 07 0E 01 00 00 00 00 00 01 86 A0 00 00 88 B8 01 1C 1B 03"),
         sonar_off,
@@ -437,7 +471,15 @@ async fn the_shutdown_sequence_is_sent_byte_for_byte() {
         hex("1B 02 05 00 00 04 00 00 00 00 01 1B 03"),
         hex("1B 02 02 00 0B 00 09 1B 03"),
     ]
-    .concat();
+    .concat()
+}
+
+#[tokio::test(start_paused = true)]
+async fn the_shutdown_sequence_is_sent_byte_for_byte() {
+    let mut rig = Rig::start("magellan-pro");
+    rig.skip_init().await;
+    rig.shutdown.cancel();
+    let expected = magellan_pro_shutdown_bytes();
     let mut sent = Vec::new();
     timeout(PATIENCE, rig.controller.read_to_end(&mut sent))
         .await
@@ -558,4 +600,223 @@ async fn a_serial_port_that_cannot_be_opened_at_start_is_an_error() {
         matches!(&result, Err(DriverError::Open { device, .. }) if device == "/dev/mage-no-such-port"),
         "{result:?}"
     );
+}
+
+/// DIO_SET, bit 0 of address 0x50 on and off (message.rs derives the checksums by hand).
+const DISPENSER_ON: &str = "1B 02 05 00 04 04 50 00 01 01 55 1B 03";
+const DISPENSER_OFF: &str = "1B 02 05 00 04 04 50 00 00 01 54 1B 03";
+
+fn dispenser() -> DioOutput {
+    DioOutput::parse("dio:0x50:0").unwrap()
+}
+
+fn is_dio_set(command: &Command) -> bool {
+    matches!(command, Command::DioSet { .. })
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_pulse_is_on_then_off_after_its_width_while_the_velocity_pairs_go_on() {
+    let (mut rig, pulses) = Rig::with_outputs("magellan-pro");
+    rig.skip_init().await;
+    rig.link_up().await;
+    // Ask right after a velocity pair went out: the pulse waits the command gap (2 ms).
+    let (_, _) = rig
+        .command_matching(
+            |command| matches!(command, Command::SetVelocity(axis) if axis.axis == Axis::Rotation),
+        )
+        .await;
+    let pair_at = rig.clock.now();
+    let width = Duration::from_millis(300);
+    let (pulse, answer) = DioPulse::of(dispenser(), width);
+    pulses.send(pulse).await.unwrap();
+
+    let (on, on_bytes) = rig.next_command_and_bytes().await;
+    let on_at = rig.clock.now();
+    assert_eq!(on_bytes, hex(DISPENSER_ON), "{on:?}");
+    assert_eq!(on_at - pair_at, Duration::from_millis(2));
+    let stamp = timeout(PATIENCE, answer).await.unwrap().unwrap();
+    assert_eq!(
+        stamp,
+        Ok(on_at),
+        "answered with the instant the on-frame went out"
+    );
+
+    // The controller's answer is a known report: it counts as a good frame and keeps
+    // the link up.
+    let frames_before = rig.state.borrow().base_link.frames_ok;
+    rig.send(&Report::DioSetAck {
+        retval: 0,
+        timestamp: 0x1B2A,
+    })
+    .await;
+    rig.wait_for(|state| state.base_link.frames_ok == frames_before + 1)
+        .await;
+
+    // The watchdog's pairs keep their 100 ms pace through the width; then the off.
+    let mut between = Vec::new();
+    let off_bytes = loop {
+        let (command, bytes) = rig.next_command_and_bytes().await;
+        if is_dio_set(&command) {
+            break bytes;
+        }
+        between.push(command);
+    };
+    let off_at = rig.clock.now();
+    assert_eq!(off_bytes, hex(DISPENSER_OFF));
+    assert!(
+        off_at - on_at >= width && off_at - on_at <= width + Duration::from_millis(4),
+        "off {:?} after on",
+        off_at - on_at
+    );
+    let pairs = between
+        .chunks(2)
+        .filter(|pair| velocity_pair(pair).is_some())
+        .count();
+    assert!(pairs >= 2, "{between:?}");
+    assert!(between.iter().all(|command| !is_dio_set(command)));
+    rig.shutdown.cancel();
+    assert_eq!(rig.driver.await.unwrap(), Ok(()));
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_pulse_while_the_link_is_down_is_refused_and_never_sent_later() {
+    let (mut rig, pulses) = Rig::with_outputs("magellan-pro");
+    rig.skip_init().await;
+    // Nothing has come from the controller yet.
+    let (pulse, answer) = DioPulse::of(dispenser(), Duration::from_millis(200));
+    pulses.send(pulse).await.unwrap();
+    assert_eq!(
+        timeout(PATIENCE, answer).await.unwrap().unwrap(),
+        Err(DioError::LinkDown)
+    );
+    rig.link_up().await;
+    let sent = rig.commands_for(Duration::from_millis(500)).await;
+    assert!(sent.len() >= 8, "{sent:?}");
+    assert!(
+        !sent.iter().any(is_dio_set),
+        "a refused pulse stays refused"
+    );
+
+    // A silent controller makes the link stale: refused again.
+    rig.wait_for(|state| state.base_link.stale).await;
+    let (pulse, answer) = DioPulse::of(dispenser(), Duration::from_millis(200));
+    pulses.send(pulse).await.unwrap();
+    assert_eq!(
+        timeout(PATIENCE, answer).await.unwrap().unwrap(),
+        Err(DioError::LinkDown)
+    );
+
+    // A stream that ended cannot be reopened: pulses are refused until shutdown.
+    let Rig {
+        controller,
+        shutdown,
+        driver,
+        ..
+    } = rig;
+    drop(controller);
+    // Long enough for the driver to find the line gone (its next write fails).
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let (pulse, answer) = DioPulse::of(dispenser(), Duration::from_millis(200));
+    pulses.send(pulse).await.unwrap();
+    assert_eq!(
+        timeout(PATIENCE, answer).await.unwrap().unwrap(),
+        Err(DioError::LinkDown)
+    );
+    shutdown.cancel();
+    assert_eq!(driver.await.unwrap(), Ok(()));
+    let (pulse, _answer) = DioPulse::of(dispenser(), Duration::from_millis(200));
+    assert!(pulses.try_send(pulse).is_err(), "the driver is gone");
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_bit_still_on_is_busy_and_other_bits_pulse_on_their_own() {
+    let (mut rig, pulses) = Rig::with_outputs("magellan-pro");
+    rig.skip_init().await;
+    rig.link_up().await;
+    let ask = |output: DioOutput| {
+        let pulses = pulses.clone();
+        async move {
+            let (pulse, answer) = DioPulse::of(output, Duration::from_millis(500));
+            pulses.send(pulse).await.unwrap();
+            timeout(PATIENCE, answer).await.unwrap().unwrap()
+        }
+    };
+    assert!(ask(dispenser()).await.is_ok());
+    assert_eq!(
+        ask(dispenser()).await,
+        Err(DioError::Busy {
+            address: 0x50,
+            mask: 0x01
+        })
+    );
+    assert!(ask(DioOutput::new(0x50, 1).unwrap()).await.is_ok());
+    let (empty, answer) = DioPulse::of(dispenser(), Duration::ZERO);
+    pulses.send(DioPulse { mask: 0, ..empty }).await.unwrap();
+    assert_eq!(
+        timeout(PATIENCE, answer).await.unwrap().unwrap(),
+        Err(DioError::EmptyMask)
+    );
+    let (command, _) = rig.command_matching(is_dio_set).await;
+    assert_eq!(
+        command,
+        Command::DioSet {
+            address: 0x50,
+            offset: 0,
+            state: 0x01,
+            mask: 0x01
+        }
+    );
+    let (command, _) = rig.command_matching(is_dio_set).await;
+    assert_eq!(
+        command,
+        Command::DioSet {
+            address: 0x50,
+            offset: 0,
+            state: 0x02,
+            mask: 0x02
+        }
+    );
+    // Each bit goes off by its own mask, leaving the other alone.
+    for mask in [0x01, 0x02] {
+        let (command, _) = rig.command_matching(is_dio_set).await;
+        assert_eq!(
+            command,
+            Command::DioSet {
+                address: 0x50,
+                offset: 0,
+                state: 0,
+                mask
+            }
+        );
+    }
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_pending_off_goes_out_before_the_shutdown_sequence() {
+    let (mut rig, pulses) = Rig::with_outputs("magellan-pro");
+    rig.skip_init().await;
+    rig.link_up().await;
+    let (pulse, answer) = DioPulse::of(dispenser(), Duration::from_secs(10));
+    pulses.send(pulse).await.unwrap();
+    assert!(timeout(PATIENCE, answer).await.unwrap().unwrap().is_ok());
+    rig.shutdown.cancel();
+    // Asked after shutdown: refused, not fired.
+    let (late, late_answer) = DioPulse::of(DioOutput::new(0x50, 3).unwrap(), Duration::ZERO);
+    pulses.send(late).await.unwrap();
+    let mut sent = Vec::new();
+    timeout(PATIENCE, rig.controller.read_to_end(&mut sent))
+        .await
+        .expect("the driver ends")
+        .unwrap();
+    let expected = [hex(DISPENSER_OFF), magellan_pro_shutdown_bytes()].concat();
+    assert!(sent.ends_with(&expected), "{sent:02X?}");
+    let on = hex(DISPENSER_ON);
+    assert_eq!(
+        sent.windows(on.len())
+            .filter(|window| *window == on)
+            .count(),
+        1
+    );
+    assert_eq!(rig.driver.await.unwrap(), Ok(()));
+    assert_eq!(late_answer.await.unwrap(), Err(DioError::ShutDown));
 }

@@ -2,13 +2,13 @@
 //! simulator's physics), publishes what the device reports into the one `watch` channel of
 //! [`RobotState`], and carries out the commands the layers above send it.
 
-use crate::command::{HeadCommand, MotionCommand};
+use crate::command::{HeadCommand, MotionCommand, RingDrop};
 use crate::profile::RobotProfile;
 use crate::state::RobotState;
 use crate::time::{RunClock, Stamp};
 use std::future::Future;
 use std::time::Duration;
-use tokio::sync::watch;
+use tokio::sync::{mpsc, watch};
 use tokio_util::sync::CancellationToken;
 
 /// A motion command older than this is a stale command stream: the base stops.
@@ -45,6 +45,35 @@ pub struct HeadLink {
     pub commands: watch::Receiver<Option<HeadCommand>>,
     pub clock: RunClock,
     pub shutdown: CancellationToken,
+}
+
+/// What a ring dispenser is handed when it starts.
+#[derive(Debug)]
+pub struct DispenserLink {
+    /// The state vector, for the dispenser's [`crate::DispenserReport`].
+    pub state: watch::Sender<RobotState>,
+    /// `droplm`'s requests, one at a time (it waits for each to be laid or cancelled).
+    pub requests: mpsc::Receiver<RingDrop>,
+    pub clock: RunClock,
+    pub shutdown: CancellationToken,
+}
+
+impl DispenserLink {
+    /// The next request, or `None` once the run ends. A request channel that closes (no
+    /// `droplm` any more) waits for the end of the run.
+    pub async fn next_request(&mut self) -> Option<RingDrop> {
+        tokio::select! {
+            biased;
+            () = self.shutdown.cancelled() => None,
+            request = self.requests.recv() => match request {
+                Some(request) => Some(request),
+                None => {
+                    self.shutdown.cancelled().await;
+                    None
+                }
+            },
+        }
+    }
 }
 
 /// Why a driver ended before it was asked to.
@@ -108,6 +137,25 @@ pub trait BaseDriver: Send + 'static {
 pub trait HeadDriver: Send + 'static {
     /// Runs the driver until `link.shutdown` is cancelled.
     fn run(self, link: HeadLink) -> impl Future<Output = Result<(), DriverError>> + Send;
+}
+
+/// A ring dispenser: the simulator's, an operator at a prompt, or a mechanism on a
+/// digital output.
+///
+/// # Every implementation MUST
+///
+/// 1. **Announce itself** at start with [`RobotState::dispenser_ready`], so the layers
+///    know rings can come.
+/// 2. **Report each ring** the moment it lies on the floor, with
+///    [`RobotState::ring_laid`] (which takes the odometry pose of that moment): a ring
+///    not reported is a ring the robot does not know.
+/// 3. **Report each request it gives up** with [`RobotState::ring_cancelled`], and never
+///    lay a ring for a request it has given up (a ring laid late lies somewhere else).
+/// 4. **Take all time from `tokio::time`**; on `link.shutdown`, give up any request in
+///    progress and return `Ok(())`.
+pub trait RingDispenser: Send + 'static {
+    /// Runs the dispenser until `link.shutdown` is cancelled.
+    fn run(self, link: DispenserLink) -> impl Future<Output = Result<(), DriverError>> + Send;
 }
 
 #[cfg(test)]

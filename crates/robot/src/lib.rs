@@ -16,9 +16,10 @@
 //! - **commands**: [`MotionCommand`] from the reactive layer to a base, [`HeadCommand`] to
 //!   a camera head, and [`MotorBias`] from the middle layer to the reactive layer;
 //! - **the robot's geometry**: [`RobotProfile`], with the Magellan Pro layout as default;
-//! - **the driver seams**: [`BaseDriver`] (rFlex and the simulator implement it) and
-//!   [`HeadDriver`] (the VC-C4 and the simulated head), whose documentation lists what
-//!   every implementation MUST guarantee.
+//! - **the driver seams**: [`BaseDriver`] (rFlex and the simulator implement it),
+//!   [`HeadDriver`] (the VC-C4 and the simulated head) and [`RingDispenser`] (the
+//!   simulator's, an operator's prompt, a digital output), whose documentation lists what
+//!   every implementation MUST guarantee; the dispenser reports in [`DispenserReport`].
 //!
 //! ## Where it sits
 //!
@@ -51,12 +52,17 @@ mod time;
 
 pub use command::{HeadCommand, MotionCommand, MotorBias, RingDrop};
 pub use driver::{
-    BaseDriver, BaseLink, COMMAND_TIMEOUT, DriverError, HeadDriver, HeadLink, command_is_fresh,
+    BaseDriver, BaseLink, COMMAND_TIMEOUT, DispenserLink, DriverError, HeadDriver, HeadLink,
+    RingDispenser, command_is_fresh,
 };
 pub use geometry::{Pose2D, Velocity2D, normalize_angle};
 pub use profile::{
-    BumperPanel, MotionLimits, ProfileError, RangeSensorSpec, RobotProfile, TransducerPose,
+    BumperPanel, CameraAngleModel, CameraMount, MotionLimits, ProfileError, RangeSensorSpec,
+    RobotProfile, TransducerPose,
 };
-pub use readings::{Battery, BumperReading, CameraFrame, HeadState, Odometry, RangeReading};
+pub use readings::{
+    Battery, BumperReading, CameraFrame, DispenserReport, HeadState, LaidRing, Odometry,
+    RangeReading,
+};
 pub use state::{LinkHealth, RobotState};
 pub use time::{RunClock, Stamp};

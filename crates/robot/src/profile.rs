@@ -59,6 +59,149 @@ pub struct MotionLimits {
     pub max_rotate_accel_rad_per_s2: f64,
 }
 
+/// How the landmark geometry turns a pixel into angles (paper 3.9.1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CameraAngleModel {
+    /// The paper's equations: angles proportional to pixel offsets, α and β independent.
+    #[default]
+    Paper,
+    /// An exact pinhole camera tilted by the head's tilt.
+    Pinhole,
+}
+
+/// Where the camera sits on the robot and what its lens sees. The simulator renders with
+/// these values and the landmark geometry reads them, so a mount that is not over the
+/// robot's centre is modelled on both sides.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct CameraMount {
+    /// H: the lens's height above the floor.
+    pub height_m: f64,
+    /// The pan axis in `base_link` (x forward, y left).
+    pub x_m: f64,
+    pub y_m: f64,
+    /// Where the head's zero pan points, counter-clockwise from the robot's forward, and
+    /// how far its zero tilt is tilted up from level: the mount's own error.
+    pub pan_offset_rad: f64,
+    pub tilt_offset_rad: f64,
+    /// The horizontal field of view at the zoom's wide end.
+    pub wide_horizontal_fov_rad: f64,
+    /// Focal length at the tele end over the wide end (the VC-C4's 16×).
+    pub max_zoom_ratio: f64,
+    /// Image height over width (4:3 video: 0.75), for the vertical field of view.
+    pub aspect_height_over_width: f64,
+    pub angle_model: CameraAngleModel,
+}
+
+impl CameraMount {
+    /// A Canon VC-C4 on top of a Magellan Pro: the lens 0.45 m above the floor, over the
+    /// centre, 45° wide at the wide end (ARIA's figure), 16× optical zoom (vcc4.md §3.4).
+    #[must_use]
+    pub fn vcc4_on_magellan() -> Self {
+        Self {
+            height_m: 0.45,
+            x_m: 0.0,
+            y_m: 0.0,
+            pan_offset_rad: 0.0,
+            tilt_offset_rad: 0.0,
+            wide_horizontal_fov_rad: 45.0_f64.to_radians(),
+            max_zoom_ratio: 16.0,
+            aspect_height_over_width: 0.75,
+            angle_model: CameraAngleModel::Paper,
+        }
+    }
+
+    /// The horizontal field of view at the zoom's tele end.
+    #[must_use]
+    pub fn tele_horizontal_fov_rad(&self) -> f64 {
+        2.0 * ((self.wide_horizontal_fov_rad / 2.0).tan() / self.max_zoom_ratio).atan()
+    }
+
+    /// The pan axis's position in the `map` frame for a robot at `robot`.
+    #[must_use]
+    pub fn position_in(&self, robot: &crate::Pose2D) -> (f64, f64) {
+        let (sin, cos) = robot.theta_rad.sin_cos();
+        (
+            robot.x_m + cos * self.x_m - sin * self.y_m,
+            robot.y_m + sin * self.x_m + cos * self.y_m,
+        )
+    }
+
+    fn validate(&self, profile: &str) -> Result<(), ProfileError> {
+        let positive = [
+            ("camera.height_m", self.height_m),
+            (
+                "camera.wide_horizontal_fov_rad",
+                self.wide_horizontal_fov_rad,
+            ),
+            (
+                "camera.aspect_height_over_width",
+                self.aspect_height_over_width,
+            ),
+        ];
+        for (field, value) in positive {
+            if !(value.is_finite() && value > 0.0) {
+                return Err(ProfileError::NotPositive {
+                    profile: profile.to_owned(),
+                    field,
+                    value,
+                });
+            }
+        }
+        let checks = [
+            (
+                "camera.wide_horizontal_fov_rad",
+                self.wide_horizontal_fov_rad,
+                self.wide_horizontal_fov_rad < std::f64::consts::PI,
+                "must be under 180°",
+            ),
+            (
+                "camera.max_zoom_ratio",
+                self.max_zoom_ratio,
+                self.max_zoom_ratio.is_finite() && self.max_zoom_ratio >= 1.0,
+                "must be at least 1",
+            ),
+            (
+                "camera.x_m",
+                self.x_m,
+                self.x_m.is_finite() && self.x_m.abs() < 5.0,
+                "must be finite and on the robot",
+            ),
+            (
+                "camera.y_m",
+                self.y_m,
+                self.y_m.is_finite() && self.y_m.abs() < 5.0,
+                "must be finite and on the robot",
+            ),
+            (
+                "camera.pan_offset_rad",
+                self.pan_offset_rad,
+                self.pan_offset_rad.is_finite()
+                    && self.pan_offset_rad.abs() <= std::f64::consts::PI,
+                "must be within ±180°",
+            ),
+            (
+                "camera.tilt_offset_rad",
+                self.tilt_offset_rad,
+                self.tilt_offset_rad.is_finite()
+                    && self.tilt_offset_rad.abs() < std::f64::consts::FRAC_PI_2,
+                "must be within ±90°",
+            ),
+        ];
+        for (field, value, ok, rule) in checks {
+            if !ok {
+                return Err(ProfileError::Invalid {
+                    profile: profile.to_owned(),
+                    field,
+                    value,
+                    rule,
+                });
+            }
+        }
+        Ok(())
+    }
+}
+
 /// A robot's geometry and limits, shared by the drivers, the simulator and the layers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RobotProfile {
@@ -73,6 +216,9 @@ pub struct RobotProfile {
     pub ir_spec: RangeSensorSpec,
     pub bumpers: Vec<BumperPanel>,
     pub limits: MotionLimits,
+    /// The camera on its pan-tilt head; `None` for a base without one.
+    #[serde(default)]
+    pub camera: Option<CameraMount>,
 }
 
 /// A profile that cannot describe a robot.
@@ -83,6 +229,13 @@ pub enum ProfileError {
         profile: String,
         field: &'static str,
         value: f64,
+    },
+    #[error("robot profile `{profile}`: {field} {rule}, got {value}")]
+    Invalid {
+        profile: String,
+        field: &'static str,
+        value: f64,
+        rule: &'static str,
     },
     #[error("robot profile `{profile}`: the sonar range {min_m} m .. {max_m} m is empty")]
     EmptyRange {
@@ -141,6 +294,7 @@ impl RobotProfile {
                 max_translate_accel_m_per_s2: 0.6,
                 max_rotate_accel_rad_per_s2: 2.0,
             },
+            camera: Some(CameraMount::vcc4_on_magellan()),
         }
     }
 
@@ -188,6 +342,9 @@ impl RobotProfile {
                 max_m: self.sonar_spec.max_range_m,
             });
         }
+        if let Some(camera) = &self.camera {
+            camera.validate(&self.name)?;
+        }
         Ok(())
     }
 }
@@ -219,6 +376,34 @@ mod tests {
         // IR 15 faces forward, IR 12 at 67.5° (§5.3's reordered second bank).
         assert!(profile.ir[15].heading_rad.abs() < 1e-12);
         assert!((profile.ir[12].heading_rad - 67.5_f64.to_radians()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_vcc4_zooms_sixteen_times() {
+        let mount = CameraMount::vcc4_on_magellan();
+        let ratio = (mount.wide_horizontal_fov_rad / 2.0).tan()
+            / (mount.tele_horizontal_fov_rad() / 2.0).tan();
+        assert!((ratio - 16.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_mount_ahead_of_the_centre_turns_with_the_robot() {
+        let mount = CameraMount {
+            x_m: 0.1,
+            ..CameraMount::vcc4_on_magellan()
+        };
+        let (x, y) = mount.position_in(&crate::Pose2D::new(1.0, 2.0, PI / 2.0));
+        assert!((x - 1.0).abs() < 1e-12 && (y - 2.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_bad_camera_field_is_named() {
+        let mut profile = RobotProfile::magellan_pro();
+        if let Some(camera) = profile.camera.as_mut() {
+            camera.max_zoom_ratio = 0.5;
+        }
+        let message = profile.validate().unwrap_err().to_string();
+        assert!(message.contains("camera.max_zoom_ratio"), "{message}");
     }
 
     #[test]

@@ -63,3 +63,27 @@ pub struct CameraFrame {
     pub head: HeadState,
     pub stamp: Stamp,
 }
+
+/// What the ring dispenser has done (paper 3.6.2): `droplm` asks for a ring, the dispenser
+/// (the simulator's, an operator at a prompt, a pulse on a digital output) lays it and
+/// says so here, and `droplm` records the ring where the robot believed it was when it
+/// was laid. Counters only grow, so a reader that missed a publish still sees every ring.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct DispenserReport {
+    /// Rings laid since the run started.
+    pub laid: u64,
+    /// Requests given up: an operator who did not confirm in time, an output that could
+    /// not be pulsed.
+    pub cancelled: u64,
+    /// The last ring laid.
+    pub last_laid: Option<LaidRing>,
+    pub stamp: Stamp,
+}
+
+/// When a ring was laid, and the odometry pose of that moment (`None` before the base
+/// first reported): the ring lies under the robot's centre there.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct LaidRing {
+    pub pose_in_odom: Option<Pose2D>,
+    pub stamp: Stamp,
+}

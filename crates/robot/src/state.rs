@@ -1,7 +1,10 @@
 //! The state vector: the latest of every reading.
 
 use crate::profile::RobotProfile;
-use crate::readings::{Battery, BumperReading, CameraFrame, HeadState, Odometry, RangeReading};
+use crate::readings::{
+    Battery, BumperReading, CameraFrame, DispenserReport, HeadState, LaidRing, Odometry,
+    RangeReading,
+};
 use crate::time::Stamp;
 use serde::{Deserialize, Serialize};
 
@@ -37,6 +40,8 @@ pub struct RobotState {
     pub battery: Option<Battery>,
     pub head: Option<HeadState>,
     pub camera: Option<CameraFrame>,
+    /// The ring dispenser's report; `None` where the robot has no dispenser.
+    pub dispenser: Option<DispenserReport>,
     /// The base driver's link.
     pub base_link: LinkHealth,
     /// The camera head's link (stays default where there is no head).
@@ -88,6 +93,38 @@ impl RobotState {
         put(&mut self.bumpers, reading.index, reading);
         self.updated_at = self.updated_at.max(reading.stamp);
     }
+
+    /// A dispenser announces itself: an empty report, so that readers know rings can come.
+    pub fn dispenser_ready(&mut self, stamp: Stamp) {
+        if self.dispenser.is_none() {
+            self.dispenser = Some(DispenserReport {
+                stamp,
+                ..DispenserReport::default()
+            });
+        }
+    }
+
+    /// The dispenser laid a ring now, under the robot's centre: counted, with the latest
+    /// odometry pose, which is where the ring lies in the `odom` frame.
+    pub fn ring_laid(&mut self, stamp: Stamp) {
+        let pose_in_odom = self.odometry.map(|odometry| odometry.pose_in_odom);
+        let report = self.dispenser.get_or_insert_with(DispenserReport::default);
+        report.laid += 1;
+        report.last_laid = Some(LaidRing {
+            pose_in_odom,
+            stamp,
+        });
+        report.stamp = stamp;
+        self.updated_at = self.updated_at.max(stamp);
+    }
+
+    /// The dispenser gave up a request (nobody confirmed it, the output failed).
+    pub fn ring_cancelled(&mut self, stamp: Stamp) {
+        let report = self.dispenser.get_or_insert_with(DispenserReport::default);
+        report.cancelled += 1;
+        report.stamp = stamp;
+        self.updated_at = self.updated_at.max(stamp);
+    }
 }
 
 fn put<T: Copy>(slots: &mut Vec<Option<T>>, index: usize, value: T) {
@@ -119,6 +156,25 @@ mod tests {
         assert_eq!(slot.range_m, None);
         assert_eq!(slot.stamp, Duration::from_millis(40));
         assert_eq!(state.updated_at, Duration::from_millis(40));
+    }
+
+    #[test]
+    fn a_laid_ring_carries_the_odometry_of_its_moment() {
+        let mut state = RobotState::for_profile(&RobotProfile::magellan_pro());
+        state.ring_laid(Duration::from_secs(1));
+        state.odometry = Some(Odometry {
+            pose_in_odom: crate::Pose2D::new(2.0, 1.0, 0.5),
+            velocity: crate::Velocity2D::default(),
+            distance_travelled_m: 2.0,
+            stamp: Duration::from_secs(2),
+        });
+        state.ring_laid(Duration::from_secs(3));
+        state.ring_cancelled(Duration::from_secs(4));
+        let report = state.dispenser.expect("a report");
+        assert_eq!((report.laid, report.cancelled), (2, 1));
+        let last = report.last_laid.expect("a ring");
+        assert_eq!(last.stamp, Duration::from_secs(3));
+        assert_eq!(last.pose_in_odom, Some(crate::Pose2D::new(2.0, 1.0, 0.5)));
     }
 
     #[test]

@@ -141,6 +141,15 @@ impl Products {
             .and_then(|value| value.downcast_mut::<T>())
     }
 
+    /// The product of type `T`, made by `make` if there is none yet.
+    pub fn get_or_insert_with<T: Any + Send>(&mut self, make: impl FnOnce() -> T) -> &mut T {
+        self.by_type
+            .entry(TypeId::of::<T>())
+            .or_insert_with(|| Box::new(make()))
+            .downcast_mut::<T>()
+            .expect("a product's slot is keyed by its own TypeId")
+    }
+
     pub fn remove<T: Any + Send>(&mut self) -> Option<T> {
         self.by_type
             .remove(&TypeId::of::<T>())

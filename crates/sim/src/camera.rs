@@ -35,13 +35,13 @@ use crate::simulation::GroundTruth;
 use crate::world::World;
 use image::RgbImage;
 use mage_robot::{
-    CameraFrame, DriverError, HeadCommand, HeadDriver, HeadLink, HeadState, LinkHealth, Pose2D,
-    RingDrop, Stamp,
+    CameraFrame, CameraMount, DispenserLink, DriverError, HeadCommand, HeadDriver, HeadLink,
+    HeadState, LinkHealth, Pose2D, RingDispenser, Stamp,
 };
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use std::time::Duration;
-use tokio::sync::{mpsc, watch};
+use tokio::sync::watch;
 use tokio::time::MissedTickBehavior;
 
 /// Everything about the simulated head and camera, with documented defaults.
@@ -54,6 +54,13 @@ pub struct CameraConfig {
     pub height_px: u32,
     /// Lens height H above the floor. Default 0.45 m (a VC-C4 on a Magellan Pro's top).
     pub height_m: f64,
+    /// The pan axis in `base_link` (x forward, y left). Default over the centre.
+    pub mount_x_m: f64,
+    pub mount_y_m: f64,
+    /// Where the head's zero pan and zero tilt truly point on this mount, added to the
+    /// head's angles. Default 0.
+    pub pan_offset_rad: f64,
+    pub tilt_offset_rad: f64,
     /// Time between frames. Default 200 ms (5 Hz).
     pub frame_period: Duration,
     /// Time between head-state updates while the head moves. Default 100 ms.
@@ -72,8 +79,9 @@ pub struct CameraConfig {
     pub tilt_speed_rad_per_s: f64,
     /// Wide end to tele end at zoom speed 7. No Canon figure exists; default 2.5 s.
     pub zoom_full_travel_s: f64,
-    /// Horizontal field of view at the wide and tele ends (ARIA's 45° and 1.97°); the
-    /// vertical one follows from the image's aspect ratio, as for one focal length.
+    /// Horizontal field of view at the wide and tele ends (ARIA's 45°, and the VC-C4's
+    /// 16× zoom: 2.97°); the vertical one follows from the image's aspect ratio, as for
+    /// one focal length.
     pub wide_horizontal_fov_rad: f64,
     pub tele_horizontal_fov_rad: f64,
     /// Rings and distractors farther than this are not drawn. Default 6 m.
@@ -93,17 +101,20 @@ pub struct CameraConfig {
     pub speckles_per_frame: f64,
     /// Rings already on the floor at start, in the map frame (none by default).
     pub initial_rings: Vec<(f64, f64)>,
-    /// How many drop requests may wait for the dispenser. Default 4.
-    pub drop_queue: usize,
 }
 
 impl Default for CameraConfig {
     fn default() -> Self {
+        let mount = CameraMount::vcc4_on_magellan();
         Self {
             seed: 1,
             width_px: 160,
             height_px: 120,
-            height_m: 0.45,
+            height_m: mount.height_m,
+            mount_x_m: mount.x_m,
+            mount_y_m: mount.y_m,
+            pan_offset_rad: mount.pan_offset_rad,
+            tilt_offset_rad: mount.tilt_offset_rad,
             frame_period: Duration::from_millis(200),
             head_period: Duration::from_millis(100),
             initial_pan_rad: 0.0,
@@ -115,8 +126,8 @@ impl Default for CameraConfig {
             pan_speed_rad_per_s: 90.0_f64.to_radians(),
             tilt_speed_rad_per_s: 70.0_f64.to_radians(),
             zoom_full_travel_s: 2.5,
-            wide_horizontal_fov_rad: 45.0_f64.to_radians(),
-            tele_horizontal_fov_rad: 1.97_f64.to_radians(),
+            wide_horizontal_fov_rad: mount.wide_horizontal_fov_rad,
+            tele_horizontal_fov_rad: mount.tele_horizontal_fov_rad(),
             max_view_m: 6.0,
             ring_outer_radius_m: 0.08,
             ring_inner_radius_m: 0.04,
@@ -125,7 +136,6 @@ impl Default for CameraConfig {
             brightness_spread: 0.12,
             speckles_per_frame: 1.5,
             initial_rings: Vec::new(),
-            drop_queue: 4,
         }
     }
 }
@@ -138,6 +148,21 @@ pub enum CameraError {
 }
 
 impl CameraConfig {
+    /// The camera of a robot profile: its lens height, mount and lens, the rest default.
+    #[must_use]
+    pub fn for_mount(mount: &CameraMount) -> Self {
+        Self {
+            height_m: mount.height_m,
+            mount_x_m: mount.x_m,
+            mount_y_m: mount.y_m,
+            pan_offset_rad: mount.pan_offset_rad,
+            tilt_offset_rad: mount.tilt_offset_rad,
+            wide_horizontal_fov_rad: mount.wide_horizontal_fov_rad,
+            tele_horizontal_fov_rad: mount.tele_horizontal_fov_rad(),
+            ..Self::default()
+        }
+    }
+
     /// The zoom ratio at the tele end.
     #[must_use]
     pub fn max_zoom_ratio(&self) -> f64 {
@@ -186,7 +211,6 @@ impl CameraConfig {
         positive("max_view_m", self.max_view_m)?;
         positive("ring_inner_radius_m", self.ring_inner_radius_m)?;
         positive("distractor_width_m", self.distractor_width_m)?;
-        positive("drop_queue", self.drop_queue as f64)?;
         if !(self.ring_outer_radius_m.is_finite()
             && self.ring_outer_radius_m > self.ring_inner_radius_m)
         {
@@ -291,12 +315,13 @@ struct View {
 impl View {
     fn new(config: &CameraConfig, pose: &CameraPose) -> Self {
         let (h_fov, v_fov) = config.fields_of_view_rad(pose.zoom_ratio);
-        let yaw = pose.robot.theta_rad + pose.pan_rad;
+        let yaw = pose.robot.theta_rad + (pose.pan_rad + config.pan_offset_rad);
         let (sin_yaw, cos_yaw) = yaw.sin_cos();
-        let (sin_tilt, cos_tilt) = pose.tilt_rad.sin_cos();
+        let (sin_tilt, cos_tilt) = (pose.tilt_rad + config.tilt_offset_rad).sin_cos();
+        let (sin_theta, cos_theta) = pose.robot.theta_rad.sin_cos();
         Self {
-            eye_x_m: pose.robot.x_m,
-            eye_y_m: pose.robot.y_m,
+            eye_x_m: pose.robot.x_m + (cos_theta * config.mount_x_m - sin_theta * config.mount_y_m),
+            eye_y_m: pose.robot.y_m + (sin_theta * config.mount_x_m + cos_theta * config.mount_y_m),
             height_m: config.height_m,
             forward: [cos_tilt * cos_yaw, cos_tilt * sin_yaw, sin_tilt],
             left: [-sin_yaw, cos_yaw, 0.0],
@@ -982,45 +1007,38 @@ impl HeadMechanics {
     }
 }
 
-/// The simulated camera head: a [`HeadDriver`] that moves at the VC-C4's speeds, renders
-/// a frame every `frame_period` from the robot's true pose, and lays rings on request.
+/// The simulated camera head: a [`HeadDriver`] that moves at the VC-C4's speeds and
+/// renders a frame every `frame_period` from the robot's true pose, with the rings its
+/// [`SimDispenser`] has laid.
 ///
 /// Frames go into `RobotState::camera` with the head state at the moment they were
 /// taken; the head state into `RobotState::head` at every head tick and frame.
-///
-/// The dispenser lays each requested ring at the robot's **true centre** (it drops the
-/// ring through the body's middle), whatever the robot believes; the true positions are
-/// published on the `watch` channel [`SimHead::new`] returns, for the measuring side only.
 #[derive(Debug)]
 pub struct SimHead {
     world: Arc<World>,
     config: CameraConfig,
     truth: watch::Receiver<GroundTruth>,
-    drops: mpsc::Receiver<RingDrop>,
-    rings: watch::Sender<Vec<PlacedRing>>,
+    rings: watch::Receiver<Vec<PlacedRing>>,
 }
 
-/// The channels a [`SimHead`] comes with.
+/// What comes with a [`SimHead`]: the dispenser that lays the rings it sees.
 #[derive(Debug)]
 pub struct SimHeadChannels {
-    /// Ask the dispenser for a ring (bounded: `try_send` fails while `drop_queue`
-    /// requests wait).
-    pub drops: mpsc::Sender<RingDrop>,
-    /// The rings on the floor, where they truly are.
+    pub dispenser: SimDispenser,
+    /// The rings on the floor, where they truly are (for the measuring side only).
     pub rings: watch::Receiver<Vec<PlacedRing>>,
 }
 
 impl SimHead {
     /// A head in `world` that reads the robot's true pose from `truth` (the receiver
-    /// [`crate::SimBase::new`] returns). The configuration is checked when the driver
-    /// starts.
+    /// [`crate::SimBase::new`] returns), with its ring dispenser. The configuration is
+    /// checked when the driver starts.
     #[must_use]
     pub fn new(
         world: Arc<World>,
         config: CameraConfig,
         truth: watch::Receiver<GroundTruth>,
     ) -> (SimHead, SimHeadChannels) {
-        let (drop_sender, drops) = mpsc::channel(config.drop_queue.max(1));
         let initial: Vec<PlacedRing> = config
             .initial_rings
             .iter()
@@ -1036,15 +1054,54 @@ impl SimHead {
             SimHead {
                 world,
                 config,
-                truth,
-                drops,
-                rings,
+                truth: truth.clone(),
+                rings: ring_receiver.clone(),
             },
             SimHeadChannels {
-                drops: drop_sender,
+                dispenser: SimDispenser { truth, rings },
                 rings: ring_receiver,
             },
         )
+    }
+}
+
+/// The simulated ring dispenser: a [`RingDispenser`] that lays each requested ring at
+/// the robot's **true centre** (it drops the ring through the body's middle), whatever
+/// the robot believes, at once.
+#[derive(Debug)]
+pub struct SimDispenser {
+    truth: watch::Receiver<GroundTruth>,
+    rings: watch::Sender<Vec<PlacedRing>>,
+}
+
+impl RingDispenser for SimDispenser {
+    async fn run(self, mut link: DispenserLink) -> Result<(), DriverError> {
+        link.state
+            .send_modify(|state| state.dispenser_ready(link.clock.now()));
+        while let Some(request) = link.next_request().await {
+            if link.state.is_closed() {
+                return Err(DriverError::StateClosed);
+            }
+            let now = link.clock.now();
+            let truth = *self.truth.borrow();
+            self.rings.send_modify(|rings| {
+                rings.push(PlacedRing {
+                    x_m: truth.pose.x_m,
+                    y_m: truth.pose.y_m,
+                    dropped_at: now,
+                    estimated_in_map: Some(request.estimated_in_map),
+                });
+            });
+            tracing::debug!(
+                true_x_m = truth.pose.x_m,
+                true_y_m = truth.pose.y_m,
+                believed_x_m = request.estimated_in_map.x_m,
+                believed_y_m = request.estimated_in_map.y_m,
+                "ring dropped"
+            );
+            link.state.send_modify(|state| state.ring_laid(now));
+        }
+        Ok(())
     }
 }
 
@@ -1083,7 +1140,7 @@ impl SimHead {
 }
 
 impl HeadDriver for SimHead {
-    async fn run(mut self, link: HeadLink) -> Result<(), DriverError> {
+    async fn run(self, link: HeadLink) -> Result<(), DriverError> {
         self.config
             .validate()
             .map_err(|error| DriverError::Config(error.to_string()))?;
@@ -1100,7 +1157,6 @@ impl HeadDriver for SimHead {
             zoom_travel: 0.0,
             target: (start_pan, start_tilt, 0.0),
         };
-        let mut rings = self.rings.borrow().clone();
         let renderer = CameraRenderer::new(config.clone());
         let mut last_command: Option<HeadCommand> = None;
         let mut last_advance = link.clock.now();
@@ -1121,13 +1177,11 @@ impl HeadDriver for SimHead {
             enum Event {
                 Head,
                 Frame,
-                Drop(RingDrop),
             }
             // Biased: the order of readiness must not depend on a random draw.
             let event = tokio::select! {
                 biased;
                 () = link.shutdown.cancelled() => break,
-                Some(request) = self.drops.recv() => Event::Drop(request),
                 _ = frame_ticks.tick() => Event::Frame,
                 _ = head_ticks.tick() => Event::Head,
             };
@@ -1146,23 +1200,6 @@ impl HeadDriver for SimHead {
                 head.target = self.clamp_target(&command);
             }
             match event {
-                Event::Drop(request) => {
-                    let truth = *self.truth.borrow();
-                    rings.push(PlacedRing {
-                        x_m: truth.pose.x_m,
-                        y_m: truth.pose.y_m,
-                        dropped_at: now,
-                        estimated_in_map: Some(request.estimated_in_map),
-                    });
-                    tracing::debug!(
-                        true_x_m = truth.pose.x_m,
-                        true_y_m = truth.pose.y_m,
-                        believed_x_m = request.estimated_in_map.x_m,
-                        believed_y_m = request.estimated_in_map.y_m,
-                        "ring dropped"
-                    );
-                    self.rings.send_replace(rings.clone());
-                }
                 Event::Head => {
                     if was_moving || head.moving() {
                         let state_now = head_state(&config, &head, now);
@@ -1179,8 +1216,13 @@ impl HeadDriver for SimHead {
                     };
                     // With no free frame, an empty one: the renderer sizes it.
                     let recycled = frames.take_free().unwrap_or_default();
-                    let (image, _) =
-                        renderer.render_into(&self.world, &pose, &rings, frame_index, recycled);
+                    let (image, _) = renderer.render_into(
+                        &self.world,
+                        &pose,
+                        &self.rings.borrow(),
+                        frame_index,
+                        recycled,
+                    );
                     frame_index += 1;
                     let state_now = head_state(&config, &head, now);
                     let frame = CameraFrame {
@@ -1206,7 +1248,7 @@ impl HeadDriver for SimHead {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use mage_robot::{RobotState, RunClock};
+    use mage_robot::{DispenserLink, RobotState, RunClock};
     use tokio_util::sync::CancellationToken;
 
     #[test]
@@ -1288,15 +1330,24 @@ mod tests {
         let (head, channels) = SimHead::new(world, CameraConfig::default(), truth);
         let (state_sender, state) = watch::channel(RobotState::default());
         let (commands_sender, commands) = watch::channel(None);
+        let (drops, requests) = tokio::sync::mpsc::channel(4);
         let shutdown = CancellationToken::new();
+        let clock = RunClock::start();
+        let dispenser = tokio::spawn(channels.dispenser.run(DispenserLink {
+            state: state_sender.clone(),
+            requests,
+            clock,
+            shutdown: shutdown.clone(),
+        }));
         let link = HeadLink {
             state: state_sender,
             commands,
-            clock: RunClock::start(),
+            clock,
             shutdown: shutdown.clone(),
         };
         let task = tokio::spawn(head.run(link));
         tokio::time::sleep(Duration::from_millis(1)).await;
+        assert_eq!(state.borrow().dispenser.map(|report| report.laid), Some(0));
         let parked = state.borrow().head.expect("published at start");
         assert!((parked.tilt_rad - (-25.0_f64).to_radians()).abs() < 1e-9);
         assert!(state.borrow().head_link.connected);
@@ -1325,9 +1376,8 @@ mod tests {
         assert_eq!(frame.head.pan_rad, there.pan_rad);
 
         let believed = Pose2D::new(4.0, 4.0, 0.1);
-        channels
-            .drops
-            .send(RingDrop {
+        drops
+            .send(mage_robot::RingDrop {
                 estimated_in_map: believed,
                 requested_at: Duration::ZERO,
             })
@@ -1341,9 +1391,49 @@ mod tests {
             (truth_pose.x_m, truth_pose.y_m)
         );
         assert_eq!(rings[0].estimated_in_map, Some(believed));
+        let report = state.borrow().dispenser.expect("the dispenser reports");
+        assert_eq!(report.laid, 1);
 
         shutdown.cancel();
         assert_eq!(task.await.expect("no panic"), Ok(()));
+        assert_eq!(dispenser.await.expect("no panic"), Ok(()));
+    }
+
+    #[test]
+    fn a_mount_ahead_of_the_centre_sees_what_a_camera_moved_ahead_sees() {
+        let world = World::builtin("hicks").expect("built in");
+        let ring = PlacedRing {
+            x_m: 6.2,
+            y_m: 4.6,
+            dropped_at: Duration::ZERO,
+            estimated_in_map: None,
+        };
+        let ahead = CameraConfig {
+            mount_x_m: 0.3,
+            pan_offset_rad: 0.1,
+            ..CameraConfig::default()
+        };
+        let pose = |x_m: f64, pan_rad: f64| CameraPose {
+            robot: Pose2D::new(x_m, 4.45, 0.0),
+            pan_rad,
+            tilt_rad: -0.4,
+            zoom_ratio: 1.0,
+        };
+        let (mounted, _) = CameraRenderer::new(ahead).render(&world, &pose(5.0, 0.0), &[ring], 0);
+        let (moved, _) = CameraRenderer::new(CameraConfig::default()).render(
+            &world,
+            &pose(5.3, 0.1),
+            &[ring],
+            0,
+        );
+        assert_eq!(mounted, moved);
+        let (centred, _) = CameraRenderer::new(CameraConfig::default()).render(
+            &world,
+            &pose(5.0, 0.0),
+            &[ring],
+            0,
+        );
+        assert_ne!(mounted, centred);
     }
 
     #[tokio::test(start_paused = true)]
@@ -1373,7 +1463,13 @@ mod tests {
         let (wide_h, wide_v) = config.fields_of_view_rad(1.0);
         assert!((wide_h - 45.0_f64.to_radians()).abs() < 1e-12);
         assert!(wide_v < wide_h);
+        // The VC-C4's 16× optical zoom (vcc4.md §3.4).
+        assert!((config.max_zoom_ratio() - 16.0).abs() < 1e-9);
         let (tele_h, _) = config.fields_of_view_rad(config.max_zoom_ratio());
-        assert!((tele_h - 1.97_f64.to_radians()).abs() < 1e-9);
+        assert!(
+            (tele_h - 2.966_f64.to_radians()).abs() < 1e-4,
+            "{}",
+            tele_h.to_degrees()
+        );
     }
 }

@@ -19,8 +19,9 @@
 //! - [`SimHead`]: the camera head as a [`mage_robot::HeadDriver`]: VC-C4 pan, tilt and
 //!   zoom at the device's speeds, 160 × 120 frames rendered from the true pose at 5 Hz
 //!   ([`CameraRenderer`], about 25 µs a frame: floor, walls, the green rings hidden behind
-//!   walls, noise, brightness changes, speckles, the world's green [`Distractor`]s), and
-//!   the ring dispenser, which lays a ring at the robot's true centre on a
+//!   walls, noise, brightness changes, speckles, the world's green [`Distractor`]s) from
+//!   the profile's camera mount, and [`SimDispenser`], the ring dispenser as a
+//!   [`mage_robot::RingDispenser`], which lays a ring at the robot's true centre on a
 //!   [`mage_robot::RingDrop`] and publishes where the rings truly are ([`PlacedRing`]).
 //! - [`emulator`]: the same simulation behind the real bytes: a virtual rFlex controller
 //!   ([`RflexEmulator`]) and a virtual VC-C4, over a pseudo-terminal or an in-memory pipe.
@@ -72,8 +73,8 @@ mod simulation;
 mod world;
 
 pub use camera::{
-    CameraConfig, CameraError, CameraPose, CameraRenderer, FrameContents, PlacedRing, SimHead,
-    SimHeadChannels, render_frame,
+    CameraConfig, CameraError, CameraPose, CameraRenderer, FrameContents, PlacedRing, SimDispenser,
+    SimHead, SimHeadChannels, render_frame,
 };
 pub use driver::SimBase;
 pub use emulator::{ControllerOptions, RflexEmulator, RflexFaults, RflexHandle};

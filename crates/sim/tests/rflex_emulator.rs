@@ -7,15 +7,17 @@
 )]
 
 use mage_reactive::{ReactiveLayer, ReactiveParameters};
-use mage_rflex::{Command, Decoder, Report, RflexBase, RflexProfile};
+use mage_rflex::{Command, Decoder, DioOutput, DioPulse, Report, RflexBase, RflexProfile};
 use mage_robot::{BaseDriver, BaseLink, DriverError, RobotState, RunClock};
 use mage_schema::{GoalRequest, PeriodTable, Scheduler, SchedulerConfig, SchedulerLinks};
-use mage_sim::emulator::{ControllerOptions, ControllerStatus, FaultRates, RflexHandle};
+use mage_sim::emulator::{
+    ControllerOptions, ControllerStatus, DispenserOutput, FaultRates, RflexHandle,
+};
 use mage_sim::{GroundTruth, RflexEmulator, SimConfig, World};
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use tokio::sync::watch;
+use tokio::sync::{mpsc, watch};
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
@@ -31,6 +33,26 @@ struct Rig {
 
 impl Rig {
     async fn start(profile_name: &str, seed: u64, options: ControllerOptions) -> Self {
+        Self::start_with(profile_name, seed, options, None).await
+    }
+
+    /// A rig whose driver pulses digital outputs on request.
+    async fn with_outputs(
+        profile_name: &str,
+        seed: u64,
+        options: ControllerOptions,
+    ) -> (Self, mpsc::Sender<DioPulse>) {
+        let (pulses, receiver) = mpsc::channel(4);
+        let rig = Self::start_with(profile_name, seed, options, Some(receiver)).await;
+        (rig, pulses)
+    }
+
+    async fn start_with(
+        profile_name: &str,
+        seed: u64,
+        options: ControllerOptions,
+        pulses: Option<mpsc::Receiver<DioPulse>>,
+    ) -> Self {
         let world = Arc::new(World::builtin("hicks").unwrap());
         let profile = RflexProfile::load(profile_name).unwrap();
         let start = world.default_start();
@@ -87,7 +109,11 @@ impl Rig {
             ReactiveLayer::new(&robot, ReactiveParameters::default()),
             layers_shutdown.clone(),
         ));
-        let driver = tokio::spawn(RflexBase::over_stream(profile, driver_end).run(BaseLink {
+        let mut base = RflexBase::over_stream(profile, driver_end);
+        if let Some(pulses) = pulses {
+            base = base.with_digital_outputs(pulses);
+        }
+        let driver = tokio::spawn(base.run(BaseLink {
             state: state_tx,
             commands: command_rx,
             clock,
@@ -444,4 +470,134 @@ async fn the_same_seed_gives_the_same_run_through_the_bytes() {
     }
     assert_eq!(outcomes[0], outcomes[1]);
     assert!(outcomes[0].1 > 3.0);
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_pulse_on_the_dispenser_output_lays_one_ring_where_the_robot_truly_is() {
+    let (rig, pulses) = Rig::with_outputs("magellan-pro", 12, ControllerOptions::default()).await;
+    let mut rings = rig.handle.rings.clone();
+    // Wander a while, so that the true pose is far from the start and from the
+    // odometry's own frame.
+    rig.run_for(Duration::from_secs(20)).await;
+    assert!(rig.truth().distance_m > 1.0, "{:?}", rig.truth());
+    assert!(rings.borrow().is_empty());
+
+    // The host pulses the output the emulator's dispenser listens on, by its spec.
+    let dispenser = DispenserOutput::default();
+    let output = DioOutput::parse(&dispenser.spec_string()).unwrap();
+    let (pulse, answer) = DioPulse::of(output, Duration::from_millis(200));
+    pulses.send(pulse).await.unwrap();
+    assert!(answer.await.unwrap().is_ok());
+    let laid = tokio::time::timeout(Duration::from_secs(1), rings.wait_for(|r| !r.is_empty()))
+        .await
+        .unwrap()
+        .unwrap()
+        .clone();
+    let truth = rig.truth();
+    let odometry = rig.state.borrow().odometry.unwrap().pose_in_odom;
+    assert_eq!(laid.len(), 1);
+    let ring = laid[0];
+    assert!(ring.estimated_in_map.is_none());
+    let off_truth_m = (ring.x_m - truth.pose.x_m).hypot(ring.y_m - truth.pose.y_m);
+    let off_odometry_m = (ring.x_m - odometry.x_m).hypot(ring.y_m - odometry.y_m);
+    eprintln!("{ring:?}\n{truth:?}\nodometry {odometry:?}");
+    assert!(off_truth_m < 0.01, "{off_truth_m} m from the true pose");
+    assert!(off_odometry_m > 1.0, "the truth, not the odometry");
+
+    // Through the "off" and beyond: still one ring.
+    rig.run_for(Duration::from_secs(1)).await;
+    // Another address, or another bit of the dispenser's address, lays nothing.
+    for other in ["dio:0x51:0", "dio:0x50:1"] {
+        let (pulse, answer) =
+            DioPulse::of(DioOutput::parse(other).unwrap(), Duration::from_millis(200));
+        pulses.send(pulse).await.unwrap();
+        assert!(answer.await.unwrap().is_ok(), "{other}");
+    }
+    rig.run_for(Duration::from_secs(1)).await;
+    assert_eq!(rings.borrow().len(), 1);
+    let link = rig.link();
+    assert!(link.connected && link.frames_bad_checksum == 0, "{link:?}");
+
+    let status = rig.stop().await;
+    // Three pulses, on and off each, every one acknowledged.
+    assert_eq!(status.dio_sets, 6, "{status:?}");
+    assert_eq!(status.rings_laid, 1);
+    assert_eq!(status.frames_rejected, 0);
+    assert_eq!(rings.borrow().len(), 1);
+}
+
+#[tokio::test(start_paused = true)]
+async fn every_dio_set_is_acknowledged_and_only_a_rising_edge_lays_a_ring() {
+    let (mut host, handle, shutdown, _profile) = raw_controller().await;
+    let set = |state: u8, mask: u8| Command::DioSet {
+        address: 0x50,
+        offset: 0,
+        state,
+        mask,
+    };
+    // On, on again (no edge), off, on through another bit's set (bit 0 untouched), on.
+    for command in [
+        set(0x01, 0x01),
+        set(0x01, 0x01),
+        set(0x00, 0x01),
+        set(0x02, 0x03),
+        set(0xFF, 0x01),
+    ] {
+        send(&mut host, command).await;
+    }
+    let seen = reports(&mut host, Duration::from_millis(50)).await;
+    let acks = seen
+        .iter()
+        .filter(|report| matches!(report, Report::DioSetAck { .. }))
+        .count();
+    assert_eq!(acks, 5, "{seen:?}");
+    let status = *handle.status.borrow();
+    assert_eq!((status.dio_sets, status.rings_laid), (5, 2));
+    let truth = *handle.truth.borrow();
+    let rings = handle.rings.borrow().clone();
+    assert_eq!(rings.len(), 2);
+    assert!(
+        rings
+            .iter()
+            .all(|ring| (ring.x_m, ring.y_m) == (truth.pose.x_m, truth.pose.y_m))
+    );
+    shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_controller_without_a_dispenser_only_acknowledges() {
+    let world = Arc::new(World::builtin("hicks").unwrap());
+    let profile = RflexProfile::load("magellan-pro").unwrap();
+    let start = world.default_start();
+    let (emulator, handle) = RflexEmulator::new(
+        world,
+        profile,
+        SimConfig::new(9, start),
+        ControllerOptions {
+            dispenser: None,
+            ..ControllerOptions::default()
+        },
+    )
+    .unwrap();
+    let (mut host, emulator_end) = tokio::io::duplex(64 * 1024);
+    let shutdown = CancellationToken::new();
+    tokio::spawn(emulator.serve(emulator_end, shutdown.clone()));
+    send(
+        &mut host,
+        Command::DioSet {
+            address: 0x50,
+            offset: 0,
+            state: 0x01,
+            mask: 0x01,
+        },
+    )
+    .await;
+    let seen = reports(&mut host, Duration::from_millis(50)).await;
+    assert!(
+        matches!(seen.as_slice(), [Report::DioSetAck { .. }]),
+        "{seen:?}"
+    );
+    assert!(handle.rings.borrow().is_empty());
+    assert_eq!(handle.status.borrow().dio_sets, 1);
+    shutdown.cancel();
 }

@@ -7,8 +7,8 @@ use mage_landmark::{
     DropLandmarkSchema, LandmarkConfig, LandmarkSchema, LandmarkStats, LocalizeMode,
 };
 use mage_robot::{
-    BaseDriver, BaseLink, HeadDriver, HeadLink, MotionCommand, Pose2D, RobotState, RunClock,
-    normalize_angle,
+    BaseDriver, BaseLink, DispenserLink, HeadDriver, HeadLink, MotionCommand, Pose2D,
+    RingDispenser, RobotState, RunClock, normalize_angle,
 };
 use mage_schema::{
     GoalRequest, PeriodTable, Scheduler, SchedulerConfig, SchedulerLinks, Schema, names,
@@ -49,6 +49,13 @@ pub async fn drive_the_hallway(mode: LocalizeMode, seed: u64, seconds: u64) -> O
         clock,
         shutdown: shutdown.clone(),
     }));
+    let (drops, requests) = tokio::sync::mpsc::channel(4);
+    let dispenser_task = tokio::spawn(channels.dispenser.run(DispenserLink {
+        state: state_sender.clone(),
+        requests,
+        clock,
+        shutdown: shutdown.clone(),
+    }));
     let head_task = tokio::spawn(head.run(HeadLink {
         state: state_sender.clone(),
         commands: head_commands,
@@ -57,7 +64,7 @@ pub async fn drive_the_hallway(mode: LocalizeMode, seed: u64, seconds: u64) -> O
     }));
     let schemas: Vec<Box<dyn Schema>> = vec![
         Box::new(LandmarkSchema::new(LandmarkConfig::default(), mode).with_head(head_sender)),
-        Box::new(DropLandmarkSchema::new(Some(channels.drops.clone()), 3.0)),
+        Box::new(DropLandmarkSchema::new(Some(drops), 3.0)),
     ];
     let mut periods = PeriodTable::new();
     periods.set(names::LANDMARK, 200);
@@ -110,6 +117,10 @@ pub async fn drive_the_hallway(mode: LocalizeMode, seed: u64, seconds: u64) -> O
     let report = scheduler_task.await.expect("no panic");
     base_task.await.expect("no panic").expect("base ran");
     head_task.await.expect("no panic").expect("head ran");
+    dispenser_task
+        .await
+        .expect("no panic")
+        .expect("dispenser ran");
     let truth_now = truth.borrow().pose;
     let odometry = state_sender.borrow().odometry.expect("odometry");
     let estimate = report

@@ -5,10 +5,17 @@
 //!   [`Simulation`](crate::Simulation): it decodes the host's command frames, drives the
 //!   simulated base with them (and stops it when they stop: the watchdog), and streams
 //!   odometry, sonar, IR, bumper and status reports in the byte format of the chosen
-//!   [`mage_rflex::RflexProfile`]. [`RflexFaults`] injects line faults on demand: garbage,
-//!   bad checksums, truncated frames, a stalled output, a pulled and replugged cable.
+//!   [`mage_rflex::RflexProfile`]. A ring dispenser sits on one of its digital outputs
+//!   ([`DispenserOutput`], `dio:0x50:0` by default): a DIO set pulse lays a ring at the
+//!   robot's true centre, published on [`RflexHandle::rings`]. [`RflexFaults`] injects
+//!   line faults on demand: garbage, bad checksums, truncated frames, a stalled output, a
+//!   pulled and replugged cable.
 //! - [`Vcc4Emulator`]: the camera head of vcc4.md §8, which lives with its driver in
 //!   `mage-ptz` and is re-exported here.
+//! - [`EmulatedCamera`]: the simulated camera, rendered from the robot's true pose and the
+//!   virtual VC-C4's angles ([`Vcc4Angles`]) with the rings the dispenser laid, its
+//!   frames served on a Unix socket in `mage_ptz::socket`'s format (`mage robot --camera
+//!   unix:PATH`).
 //! - [`Pty`]: a pseudo-terminal to serve either on, for `mage emulate` and `mage robot`.
 //!   Tests join driver and emulator with a `tokio::io::duplex` pipe instead.
 //!
@@ -21,11 +28,15 @@
 //! Time comes from `tokio::time`: under a paused runtime minutes of protocol run in
 //! seconds, and the seed fixes the world's noise and the faults alike.
 
+mod camera;
 mod faults;
 mod pty;
 mod rflex;
 
+pub use camera::{CameraServeStats, EmulatedCamera, HeadAngleSource, HeadAngles, Vcc4Angles};
 pub use faults::{FaultCounters, FaultRates, RflexFaults};
 pub use mage_ptz::emulator::{Camera as Vcc4Camera, Emulator as Vcc4Emulator};
 pub use pty::{Pty, PtyError};
-pub use rflex::{ControllerOptions, ControllerStatus, RflexEmulator, RflexHandle, TimingMark};
+pub use rflex::{
+    ControllerOptions, ControllerStatus, DispenserOutput, RflexEmulator, RflexHandle, TimingMark,
+};

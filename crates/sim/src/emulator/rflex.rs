@@ -1,14 +1,16 @@
 //! The virtual rFlex controller: a [`Simulation`] behind the controller's byte protocol
 //! (rflex.md §3, §8). It decodes the host's command frames, drives the simulated base
 //! with them, and streams odometry, sonar, IR, bumper and status reports in the real
-//! format of the chosen [`RflexProfile`].
+//! format of the chosen [`RflexProfile`]. A ring dispenser on one of its digital outputs
+//! lays rings in the world when the host pulses it.
 
 use super::faults::{FaultState, RflexFaults};
+use crate::camera::PlacedRing;
 use crate::simulation::{GroundTruth, SimConfig, SimError, Simulation};
 use crate::world::World;
 use mage_rflex::{
-    Axis, AxisVelocity, BumperStyle, Command, Decoder, DioKind, DioReport, IrBank, IrReport,
-    MotorReport, Report, RflexProfile, SonarEcho, SonarReport, Stuffing,
+    Axis, AxisVelocity, BumperStyle, Command, Decoder, DioKind, DioOutput, DioReport, IrBank,
+    IrReport, MotorReport, Report, RflexProfile, SonarEcho, SonarReport, Stuffing,
 };
 use mage_robot::{MotionCommand, RobotState, Stamp, normalize_angle};
 use rand::{Rng, SeedableRng};
@@ -38,6 +40,9 @@ pub struct ControllerOptions {
     /// Record when each sonar report left and each velocity frame arrived, for the
     /// latency benchmark ([`RflexHandle::take_timings`]).
     pub record_timings: bool,
+    /// The ring dispenser wired to a digital output; `None` for a robot without one.
+    /// Default: bit 0 of DIO address 0x50 ([`DispenserOutput::default`]).
+    pub dispenser: Option<DispenserOutput>,
 }
 
 impl Default for ControllerOptions {
@@ -48,6 +53,69 @@ impl Default for ControllerOptions {
             min_stream_period: Duration::from_millis(10),
             encoder_origin_raw: [0, 0],
             record_timings: false,
+            dispenser: Some(DispenserOutput::default()),
+        }
+    }
+}
+
+/// Where the virtual ring dispenser listens: it lays one ring, at the robot's true
+/// centre, each time a host DIO_SET (port 5, opcode 4, offset 0) turns any bit of `mask`
+/// at `address` from off to on. A set that leaves the bits on, or turns them off, lays
+/// nothing; a `mask` of 0 never fires.
+///
+/// The default, bit 0 of address 0x50, is an address no built-in profile reads bumpers
+/// from (Magellan 0x40–0x41, B21r 0x40–0x4D and the heading-home switch at 0x31). Which
+/// output a real robot's dispenser is wired to, no source says (rflex.md §9).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DispenserOutput {
+    pub address: u8,
+    pub mask: u8,
+}
+
+impl Default for DispenserOutput {
+    fn default() -> Self {
+        Self {
+            address: 0x50,
+            mask: 0x01,
+        }
+    }
+}
+
+impl DispenserOutput {
+    /// The `--dispenser` form a host passes to pulse this output: `dio:0x50:0`
+    /// (address:bit), as [`DioOutput::parse`] reads it. A mask of several bits (or
+    /// none) has no such form and prints as `dio:0x50 mask 0x03`.
+    #[must_use]
+    pub fn spec_string(&self) -> String {
+        self.to_string()
+    }
+
+    /// The single output bit the mask names; `None` for a mask of several bits or none.
+    #[must_use]
+    pub fn dio_output(&self) -> Option<DioOutput> {
+        if self.mask.is_power_of_two() {
+            let bit = u8::try_from(self.mask.trailing_zeros()).ok()?;
+            DioOutput::new(self.address, bit).ok()
+        } else {
+            None
+        }
+    }
+}
+
+impl From<DioOutput> for DispenserOutput {
+    fn from(output: DioOutput) -> Self {
+        Self {
+            address: output.address,
+            mask: output.mask(),
+        }
+    }
+}
+
+impl std::fmt::Display for DispenserOutput {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.dio_output() {
+            Some(output) => write!(f, "{output}"),
+            None => write!(f, "dio:{:#04x} mask {:#04x}", self.address, self.mask),
         }
     }
 }
@@ -69,6 +137,10 @@ pub struct ControllerStatus {
     pub sonar_on: bool,
     pub ir_on: bool,
     pub dio_on: bool,
+    /// DIO_SET commands obeyed (each answered with its ack).
+    pub dio_sets: u64,
+    /// Rings the dispenser laid.
+    pub rings_laid: u64,
     /// The body velocity the host last commanded, m/s and rad/s.
     pub commanded_m_per_s: f64,
     pub commanded_rad_per_s: f64,
@@ -86,12 +158,18 @@ pub enum TimingMark {
 /// Marks kept at most; older ones are dropped.
 const MAX_TIMING_MARKS: usize = 1 << 20;
 
-/// The caller's side of a running controller: faults, truth, status.
+/// The caller's side of a running controller: faults, truth, status, and the rings its
+/// dispenser laid.
 #[derive(Debug, Clone)]
 pub struct RflexHandle {
     pub faults: RflexFaults,
     pub truth: watch::Receiver<GroundTruth>,
     pub status: watch::Receiver<ControllerStatus>,
+    /// Every ring laid so far, oldest first, where it truly lies (`estimated_in_map`
+    /// is `None`: the controller cannot know what the host believed), stamped on the
+    /// controller's clock, which starts when it starts serving. For the emulated camera
+    /// to render, and for measuring; the layers never see it.
+    pub rings: watch::Receiver<Vec<PlacedRing>>,
     timings: Arc<Mutex<Vec<TimingMark>>>,
 }
 
@@ -120,7 +198,9 @@ impl RflexHandle {
 /// - **IR**: every bank, at every reading of the simulated ring (every third tick, about
 ///   10 Hz), as the raw bytes the profile's `coefficient / raw²` curve reads back;
 /// - **bumpers**: on every change and at the DIO period, in the profile's bit or address
-///   style; **status** and **joystick** replies when asked.
+///   style; **status** and **joystick** replies when asked;
+/// - **DIO_SET**: an 8-byte ack for each, and a ring laid in the world when it switches
+///   the [`ControllerOptions::dispenser`] output on.
 ///
 /// The base starts braked; brake release lets velocity commands drive it, and the
 /// watchdog stops it when they stop coming.
@@ -132,6 +212,7 @@ pub struct RflexEmulator {
     faults: RflexFaults,
     truth: watch::Sender<GroundTruth>,
     status_tx: watch::Sender<ControllerStatus>,
+    rings: watch::Sender<Vec<PlacedRing>>,
     timings: Arc<Mutex<Vec<TimingMark>>>,
     rng: ChaCha8Rng,
     /// Ring index → rFlex sonar id.
@@ -156,6 +237,8 @@ struct Controller {
     last_odometry_pose: mage_robot::Pose2D,
     last_odometry_distance_m: f64,
     bumpers: Vec<bool>,
+    /// The digital outputs as the host last set them, one byte per DIO address.
+    outputs: [u8; 256],
     scratch: RobotState,
     /// Output held back by a stall, and when it goes.
     held: Vec<u8>,
@@ -187,6 +270,7 @@ impl RflexEmulator {
             brake_engaged: true,
             ..ControllerStatus::default()
         });
+        let (rings, rings_rx) = watch::channel(Vec::new());
         let faults = RflexFaults::default();
         let timings = Arc::new(Mutex::new(Vec::new()));
         let sonar_ids = sonar_ids_of(&profile);
@@ -194,6 +278,7 @@ impl RflexEmulator {
             faults: faults.clone(),
             truth: truth_rx,
             status: status_rx,
+            rings: rings_rx,
             timings: Arc::clone(&timings),
         };
         Ok((
@@ -204,6 +289,7 @@ impl RflexEmulator {
                 faults,
                 truth,
                 status_tx,
+                rings,
                 timings,
                 rng,
                 sonar_ids,
@@ -241,6 +327,7 @@ impl RflexEmulator {
             last_odometry_pose: odometry.pose_in_odom,
             last_odometry_distance_m: odometry.distance_travelled_m,
             bumpers: vec![false; self.profile.robot.bumpers.len()],
+            outputs: [0; 256],
             scratch: RobotState::for_profile(&self.profile.robot),
             held: Vec::new(),
             held_until: None,
@@ -656,7 +743,48 @@ impl RflexEmulator {
             }
             // Its effect is undocumented (§3.3); the emulator leaves the encoders alone.
             Command::SetPosition { .. } => {}
+            Command::DioSet {
+                address,
+                offset,
+                state,
+                mask,
+            } => {
+                status.dio_sets += 1;
+                // The offset is undocumented (§3.2): only offset 0 is taken to be the
+                // output byte itself; other offsets are acknowledged and change nothing.
+                if offset == 0 {
+                    let output = &mut controller.outputs[usize::from(address)];
+                    let before = *output;
+                    let after = (before & !mask) | (state & mask);
+                    *output = after;
+                    let fired = self.options.dispenser.is_some_and(|dispenser| {
+                        dispenser.address == address && after & !before & dispenser.mask != 0
+                    });
+                    if fired {
+                        self.lay_ring(controller);
+                    }
+                }
+                let ack = Report::DioSetAck {
+                    retval: 0,
+                    timestamp: Self::timestamp(controller),
+                };
+                self.frame(controller, &ack, out);
+            }
         }
+    }
+
+    /// The dispenser drops a ring under the robot's true centre, now.
+    fn lay_ring(&mut self, controller: &mut Controller) {
+        let truth = self.simulation.ground_truth();
+        let ring = PlacedRing {
+            x_m: truth.pose.x_m,
+            y_m: truth.pose.y_m,
+            dropped_at: Self::now(controller),
+            estimated_in_map: None,
+        };
+        controller.status.rings_laid += 1;
+        tracing::debug!(x_m = ring.x_m, y_m = ring.y_m, "rflex emulator: ring laid");
+        self.rings.send_modify(|rings| rings.push(ring));
     }
 
     /// Appends one report's bytes, with whatever line faults are due.
@@ -779,6 +907,35 @@ fn holds_velocity_start(bytes: &[u8]) -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_dispenser_output_prints_the_form_a_host_parses() {
+        let default = DispenserOutput::default();
+        assert_eq!(default.spec_string(), "dio:0x50:0");
+        let parsed = DioOutput::parse(&default.spec_string()).unwrap();
+        assert_eq!(DispenserOutput::from(parsed), default);
+        let high = DispenserOutput {
+            address: 0x07,
+            mask: 0x80,
+        };
+        assert_eq!(high.to_string(), "dio:0x07:7");
+        assert_eq!(high.dio_output(), DioOutput::new(0x07, 7).ok());
+        let wide = DispenserOutput {
+            address: 0x50,
+            mask: 0x03,
+        };
+        assert_eq!(wide.dio_output(), None);
+        assert_eq!(wide.to_string(), "dio:0x50 mask 0x03");
+        // Clear of every built-in profile's bumper and switch addresses.
+        for (name, _) in mage_rflex::BUILTIN_PROFILES {
+            let profile = RflexProfile::load(name).unwrap();
+            for address in 0..=u8::MAX {
+                if !profile.bumpers_of(address, 0xFFFF).is_empty() {
+                    assert_ne!(address, default.address, "{name}");
+                }
+            }
+        }
+    }
 
     #[test]
     fn sonar_ids_follow_the_boards() {

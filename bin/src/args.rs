@@ -1,0 +1,234 @@
+//! The flags every command that runs the layers shares (`mage sim`, `mage robot`,
+//! `mage replay`), and what every such command does after its run: write the run
+//! directory and `--summary-json`, and print the same report.
+
+use crate::VizTarget;
+use crate::run::RunResult;
+use mage_robot::Pose2D;
+use std::path::{Path, PathBuf};
+
+/// The flags of a run: how the robot localizes, what its layers run, and where its
+/// recordings and files go. `None` means the command's default (for `mage replay`: as
+/// recorded).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct RunArgs {
+    /// How the robot knows where it is: `off` (odometry alone), `truth` (the
+    /// simulator's true pose, an oracle), or a landmark gain: `jump`, `const:KXY,KTHETA`
+    /// (default: the paper's 0.3/0.1), `distance:NEAR..FAR`, `peraxis`, `growing`, `ekf`.
+    #[arg(long, value_name = "MODE", value_parser = parse_localize)]
+    pub localize: Option<crate::Localize>,
+    /// The planner's mission: phases with lengths (s, m) or end conditions, e.g.
+    /// `explore:10m,survey:1m,explore:4m`, `goto:X,Y`, `return-home` (default `explore`).
+    #[arg(long, value_name = "SPEC")]
+    pub mission: Option<String>,
+    /// Override schema periods in milliseconds (0 turns a schema off), e.g. `stalled=0`.
+    #[arg(long, value_name = "NAME=MS,...", allow_hyphen_values = true)]
+    pub periods: Option<String>,
+    /// Record every reading and decision to this MCAP file (opens in Foxglove; `mage replay`).
+    #[arg(long, value_name = "PATH")]
+    pub mcap: Option<PathBuf>,
+    /// Save a Rerun recording to this .rrd file.
+    #[arg(long, value_name = "PATH", conflicts_with = "connect")]
+    pub rrd: Option<PathBuf>,
+    /// Stream to a running Rerun viewer (default rerun+http://127.0.0.1:9876/proxy).
+    #[arg(long, value_name = "URL", num_args = 0..=1, default_missing_value = "")]
+    pub connect: Option<String>,
+    /// Start the `rerun` viewer found on PATH and stream to it.
+    #[arg(long, conflicts_with_all = ["rrd", "connect"])]
+    pub spawn: bool,
+    /// Directory for the run's files (default: a new folder in runs/ named by the UTC time).
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+    /// Also write summary.json here.
+    #[arg(long, value_name = "PATH")]
+    pub summary_json: Option<PathBuf>,
+}
+
+impl RunArgs {
+    /// Where the view goes.
+    #[must_use]
+    pub fn viz(&self) -> VizTarget {
+        VizTarget::from_flags(self.rrd.as_ref(), self.connect.as_ref(), self.spawn)
+    }
+
+    /// The mission, or `explore`.
+    #[must_use]
+    pub fn mission_or_explore(&self) -> String {
+        self.mission.clone().unwrap_or_else(|| "explore".to_owned())
+    }
+
+    /// The run directory: `--out`, or a new folder in `runs/` named by the wall clock.
+    #[must_use]
+    pub fn out_dir(&self) -> PathBuf {
+        match &self.out {
+            Some(dir) => dir.clone(),
+            None => {
+                crate::output::timestamped_run_dir(Path::new("runs"), crate::unix_seconds_now())
+            }
+        }
+    }
+
+    /// Writes the run directory and `--summary-json`, then prints the report; returns
+    /// the directory.
+    ///
+    /// # Errors
+    /// A file that could not be written, or the fault that ended the run early (exit code
+    /// 1: the run itself is over, and what it did is written).
+    pub fn finish(&self, command: &str, result: &RunResult) -> anyhow::Result<PathBuf> {
+        let dir = self.out_dir();
+        crate::output::write_run_dir(&dir, result)
+            .map_err(|error| anyhow::anyhow!("writing the run directory: {error}"))?;
+        if let Some(path) = &self.summary_json {
+            crate::output::write_summary(path, &result.summary)
+                .map_err(|error| anyhow::anyhow!("writing --summary-json: {error}"))?;
+        }
+        report(command, result);
+        println!("  files in {}", dir.display());
+        if let Some(fault) = &result.fault {
+            anyhow::bail!(
+                "the run ended early: {fault} (what it did is in {})",
+                dir.display()
+            );
+        }
+        Ok(dir)
+    }
+}
+
+/// The report every run prints: what ran and how fast, what it did, how it ended.
+pub fn report(command: &str, result: &RunResult) {
+    let summary = &result.summary;
+    println!(
+        "mage {command}: {} for {:.0} s (seed {}) in {:.2} wall s, {:.0}x real time",
+        summary.world,
+        summary.sim_seconds,
+        summary.seed,
+        summary.wall_seconds,
+        summary.real_time_factor
+    );
+    let travelled = summary
+        .distance_m
+        .map(|distance_m| format!("travelled {distance_m:.1} m"))
+        .or_else(|| {
+            summary
+                .odometry_distance_m
+                .map(|distance_m| format!("odometry travelled {distance_m:.1} m"))
+        })
+        .unwrap_or_else(|| "did not move".to_owned());
+    let contacts = summary
+        .contacts
+        .map(|contacts| format!(" with {contacts} contact(s)"))
+        .unwrap_or_default();
+    match (summary.pose_error_m, summary.heading_error_rad) {
+        (Some(position), Some(heading)) => println!(
+            "  {travelled}{contacts}; pose error final {:.2} m (rms {:.2}, max {:.2}), heading error final {:.3} rad",
+            position.final_value, position.rms, position.max, heading.final_value
+        ),
+        _ => println!("  {travelled}; no truth to measure the estimate against"),
+    }
+    if summary.mission.len() > 1 {
+        for phase in &summary.mission {
+            println!(
+                "  phase {:12} {:7.1} s .. {:7.1} s  {}",
+                phase.mode, phase.started_s, phase.ended_s, phase.outcome
+            );
+        }
+    }
+    summary.print_maps();
+    if let Some(landmarks) = &summary.landmarks {
+        println!(
+            "  rings: {} dropped, {} sightings ({} accepted, {} rejected), {} corrections",
+            landmarks.dropped,
+            landmarks.sightings,
+            landmarks.accepted,
+            landmarks.rejected,
+            landmarks.corrections
+        );
+    }
+    if let Some(home) = &summary.return_home {
+        let distance = home
+            .final_distance_m
+            .map(|distance_m| format!(", {distance_m:.2} m from the start"))
+            .unwrap_or_default();
+        println!(
+            "  return home: {} after {:.0} s{distance}",
+            if home.reached {
+                "reached"
+            } else {
+                "not reached"
+            },
+            home.seconds,
+        );
+    }
+    if summary.stuck_escapes > 0 {
+        println!(
+            "  the boredom schema escaped {} time(s)",
+            summary.stuck_escapes
+        );
+    }
+    if let Some(link) = &summary.base_link {
+        println!(
+            "  base link: frames ok {}, bad checksum {}, truncated {}, garbage bytes {}, reconnects {}",
+            link.frames_ok,
+            link.frames_bad_checksum,
+            link.frames_truncated,
+            link.garbage_bytes,
+            link.reconnects
+        );
+    }
+}
+
+/// `--localize`'s parser.
+///
+/// # Errors
+/// The mode's own message.
+pub fn parse_localize(text: &str) -> Result<crate::Localize, String> {
+    crate::Localize::parse(text).map_err(|error| error.to_string())
+}
+
+/// `--start X,Y,THETA`.
+///
+/// # Errors
+/// Names the part that is not a finite number.
+pub fn parse_pose(text: &str) -> Result<Pose2D, String> {
+    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
+    let [x, y, theta] = parts.as_slice() else {
+        return Err(format!("expected X,Y,THETA (three numbers), got `{text}`"));
+    };
+    let number = |name: &str, value: &str| -> Result<f64, String> {
+        value
+            .parse::<f64>()
+            .ok()
+            .filter(|number| number.is_finite())
+            .ok_or_else(|| format!("{name} must be a finite number, got `{value}`"))
+    };
+    Ok(Pose2D::new(
+        number("X", x)?,
+        number("Y", y)?,
+        number("THETA", theta)?,
+    ))
+}
+
+/// The longest run a command takes: a year of run time, far past any robot's battery,
+/// and a bound that keeps every duration's arithmetic finite.
+pub const MAX_MINUTES: f64 = 365.0 * 24.0 * 60.0;
+
+/// `--minutes M`.
+///
+/// # Errors
+/// Not a number, negative, or over [`MAX_MINUTES`].
+pub fn parse_minutes(text: &str) -> Result<f64, String> {
+    let minutes: f64 = text
+        .parse()
+        .map_err(|_| format!("expected a number of minutes, got `{text}`"))?;
+    if !minutes.is_finite() || minutes < 0.0 {
+        return Err(format!(
+            "the duration must be zero or more minutes, got `{text}`"
+        ));
+    }
+    if minutes > MAX_MINUTES {
+        return Err(format!(
+            "the duration must be at most {MAX_MINUTES} minutes (a year), got `{text}`"
+        ));
+    }
+    Ok(minutes)
+}
