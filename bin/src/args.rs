@@ -165,12 +165,51 @@ pub fn report(command: &str, result: &RunResult) {
             summary.stuck_escapes
         );
     }
+    if let Some(streams) = &summary.streams {
+        let gaps: Vec<String> = streams
+            .iter()
+            .filter(|(_, stream)| stream.gaps > 0)
+            .map(|(name, stream)| {
+                format!(
+                    "{name} {} time(s), longest {:.1} s",
+                    stream.gaps, stream.longest_gap_s
+                )
+            })
+            .collect();
+        if !gaps.is_empty() {
+            println!("  streams fell silent: {}", gaps.join("; "));
+        }
+    }
+    if let Some(reactive) = &summary.reactive {
+        let stops: Vec<String> = [
+            (reactive.silent_stops, "a silent stream"),
+            (reactive.blind_stops, "a stale link"),
+        ]
+        .iter()
+        .filter(|(count, _)| *count > 0)
+        .map(|(count, cause)| format!("{count} decision(s) for {cause}"))
+        .collect();
+        if !stops.is_empty() {
+            println!(
+                "  the reactive layer stopped the motors: {}",
+                stops.join("; ")
+            );
+        }
+        if reactive.unfollowed_faults > 0 {
+            println!(
+                "  the base did not follow the commanded motion {} time(s) (brake, motors?)",
+                reactive.unfollowed_faults
+            );
+        }
+    }
     if let Some(link) = &summary.base_link {
         println!(
-            "  base link: frames ok {}, bad checksum {}, truncated {}, garbage bytes {}, reconnects {}",
+            "  base link: frames ok {}, bad checksum {}, truncated {}, bad length {}, unknown {}, garbage bytes {}, reconnects {}",
             link.frames_ok,
             link.frames_bad_checksum,
             link.frames_truncated,
+            link.frames_bad_length,
+            link.frames_unknown,
             link.garbage_bytes,
             link.reconnects
         );

@@ -385,6 +385,10 @@ pub fn all_figures(only: Option<&str>) -> anyhow::Result<Figures> {
             "rflex.sonar_to_command_us_p99".into(),
             crate::bench_rflex::sonar_to_command_us_p99(20)?,
         );
+        figures.insert(
+            "rflex.bias_to_wire_us_p99".into(),
+            crate::bench_rflex::bias_to_wire_us_p99(20)?,
+        );
     }
     Ok(figures)
 }

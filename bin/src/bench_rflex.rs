@@ -4,7 +4,8 @@
 //!
 //! Measured 2026-12-14 (release build, the shared 2-core machine under other builds):
 //! `rflex.decode_mb_per_s` 102 (frames decoded and typed into reports; target ≥ 100),
-//! `rflex.sonar_to_command_us_p99` 54 µs (target < 1 ms).
+//! `rflex.sonar_to_command_us_p99` 54 µs (target < 1 ms). `rflex.bias_to_wire_us_p99`
+//! (target ≤ 1000 µs) is quoted in the README.
 
 use mage_reactive::{ReactiveLayer, ReactiveParameters};
 use mage_rflex::{Command, Decoder, RflexBase, RflexProfile};
@@ -144,10 +145,99 @@ pub fn sonar_to_command_us_p99(seconds: u64) -> anyhow::Result<f64> {
 
 /// The latencies in seconds, sorted.
 fn sonar_to_command_latencies(duration: Duration) -> anyhow::Result<Vec<f64>> {
+    let marks = on_the_emulator(async |_, handle| {
+        // The init sequence and the first second are not measured.
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        let _warm_up = handle.take_timings();
+        tokio::time::sleep(duration).await;
+        handle.take_timings()
+    })?;
+    Ok(latencies_of(&marks))
+}
+
+/// The 99th percentile, in microseconds, of the time from a new bias handed to the
+/// reactive layer to the last byte of the velocity pair that obeys it arriving at the
+/// emulated controller, through the reactive layer, the command channel and the rFlex
+/// driver, in real time for `seconds`. Biases that come inside the driver's rate limit
+/// (under 55 ms after the last pair) wait for the limit by design and are not counted.
+///
+/// # Errors
+/// The built-in world or profile failed to load, or no bias could be measured.
+pub fn bias_to_wire_us_p99(seconds: u64) -> anyhow::Result<f64> {
+    let duration = Duration::from_secs(seconds);
+    let (biases, marks) = on_the_emulator(async |bias_tx, handle| {
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        let _warm_up = handle.take_timings();
+        let clock = RunClock::start();
+        let end = Instant::now() + duration;
+        let mut biases = Vec::new();
+        let mut step = 0_u64;
+        while Instant::now() < end {
+            // 120–179 ms apart, so the biases fall at every phase of the 100 ms resend.
+            tokio::time::sleep(Duration::from_millis(120 + (step * 37) % 60)).await;
+            // Turning on the spot at 1.2 rad/s, one way then the other: a rotation no
+            // obstacle near the start can cancel, and the robot stays where it is.
+            let left = step.is_multiple_of(2);
+            let at = Instant::now();
+            bias_tx.send_replace(Some(mage_robot::MotorBias {
+                translate_m_per_s: 0.0,
+                rotate_rad_per_s: if left { 1.2 } else { -1.2 },
+                produced_at: clock.now(),
+            }));
+            biases.push((at, left));
+            step += 1;
+        }
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        (biases, handle.take_timings())
+    })?;
+    let mut latencies = bias_latencies_of(&biases, &marks);
+    anyhow::ensure!(!latencies.is_empty(), "no bias was measured");
+    latencies.sort_by(f64::total_cmp);
+    Ok(percentile(&latencies, 0.99) * 1e6)
+}
+
+/// For each bias sent while the rate limit was open, the time to the first rotation
+/// command turning its way.
+fn bias_latencies_of(biases: &[(Instant, bool)], marks: &[TimingMark]) -> Vec<f64> {
+    let rotations: Vec<(Instant, bool)> = marks
+        .iter()
+        .filter_map(|mark| match *mark {
+            TimingMark::RotationCommandReceived {
+                at,
+                speed_raw,
+                non_negative,
+            } => Some((at, non_negative && speed_raw > 0)),
+            _ => None,
+        })
+        .collect();
+    biases
+        .iter()
+        .filter_map(|&(at, left)| {
+            let previous = rotations.iter().rev().find(|(arrived, _)| *arrived <= at);
+            let open = previous.is_none_or(|(arrived, _)| at >= *arrived + RATE_LIMIT_CLEARANCE);
+            if !open {
+                return None;
+            }
+            rotations
+                .iter()
+                .find(|(arrived, turns_left)| *arrived > at && *turns_left == left)
+                .map(|(arrived, _)| arrived.saturating_duration_since(at).as_secs_f64())
+        })
+        .collect()
+}
+
+/// Runs the rFlex driver and the reactive layer against the in-memory emulator, in real
+/// time, with the other streams quieted so that most events find the driver's rate limit
+/// open: odometry and bumpers once a second, no IR, one sonar every 60 ms. `measure` gets
+/// the bias channel and the emulator's handle and returns what it measured.
+fn on_the_emulator<T>(
+    measure: impl AsyncFnOnce(
+        &watch::Sender<Option<mage_robot::MotorBias>>,
+        &mage_sim::RflexHandle,
+    ) -> T,
+) -> anyhow::Result<T> {
     let world = Arc::new(World::builtin("hicks")?);
     let mut profile = RflexProfile::magellan_pro()?;
-    // Quiet the other streams, so that most sonar reports find the driver's rate limit
-    // open: odometry and bumpers once a second, no IR.
     profile.odometry.report_period_us = 1_000_000;
     profile.dio.report_period_us = 1_000_000;
     profile.ir.enabled = false;
@@ -176,7 +266,7 @@ fn sonar_to_command_latencies(duration: Duration) -> anyhow::Result<Vec<f64>> {
         let robot = profile.robot.clone();
         let (state_tx, state_rx) = watch::channel(RobotState::for_profile(&robot));
         let (command_tx, command_rx) = watch::channel(None);
-        let (_bias_tx, bias_rx) = watch::channel(None);
+        let (bias_tx, bias_rx) = watch::channel(None);
         let reactive = tokio::spawn(mage_reactive::run(
             state_rx,
             bias_rx,
@@ -191,17 +281,13 @@ fn sonar_to_command_latencies(duration: Duration) -> anyhow::Result<Vec<f64>> {
             clock,
             shutdown: shutdown.clone(),
         }));
-        // The init sequence and the first second are not measured.
-        tokio::time::sleep(Duration::from_secs(1)).await;
-        let _warm_up = handle.take_timings();
-        tokio::time::sleep(duration).await;
-        let marks = handle.take_timings();
+        let measured = measure(&bias_tx, &handle).await;
         shutdown.cancel();
         driver.await??;
         reactive.await?;
         emulator_shutdown.cancel();
         served.await??;
-        Ok(latencies_of(&marks))
+        Ok(measured)
     })
 }
 
@@ -225,6 +311,7 @@ fn latencies_of(marks: &[TimingMark]) -> Vec<f64> {
                 }
                 last_velocity = Some(at);
             }
+            TimingMark::RotationCommandReceived { .. } => {}
         }
     }
     latencies.sort_by(f64::total_cmp);
@@ -256,6 +343,34 @@ mod tests {
         assert_eq!(latencies.len(), 1);
         assert!((latencies[0] - 0.001).abs() < 1e-9);
         assert!((percentile(&[1.0, 2.0, 3.0, 4.0], 0.99) - 4.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn only_biases_past_the_rate_limit_are_counted_to_the_command_that_obeys_them() {
+        let base = Instant::now();
+        let at = |ms: u64| base + Duration::from_millis(ms);
+        let rotation = |ms: u64, left: bool| TimingMark::RotationCommandReceived {
+            at: at(ms),
+            speed_raw: 1000,
+            non_negative: left,
+        };
+        let marks = [
+            rotation(0, false),
+            rotation(100, false),
+            // Obeys the bias at 130 ms after a resend still turning right.
+            rotation(131, false),
+            rotation(132, true),
+            rotation(232, true),
+        ];
+        // 130 ms is 30 ms after a pair, inside the limit; at 300 ms the limit is open but
+        // no command turns right afterwards.
+        let latencies = bias_latencies_of(&[(at(130), true), (at(300), false)], &marks);
+        assert!(latencies.is_empty(), "{latencies:?}");
+        // 60 ms after a pair: counted, to the first command turning its way.
+        let marks_open = [rotation(0, false), rotation(65, false), rotation(70, true)];
+        let latencies = bias_latencies_of(&[(at(60), true)], &marks_open);
+        assert_eq!(latencies.len(), 1);
+        assert!((latencies[0] - 0.010).abs() < 1e-9, "{latencies:?}");
     }
 
     #[test]

@@ -9,7 +9,7 @@ use crate::WorldChoice;
 use mage_rflex::{ProfileError, RflexProfile};
 use mage_robot::{CameraMount, Pose2D};
 use mage_sim::emulator::{
-    ControllerOptions, EmulatedCamera, Pty, PtyError, Vcc4Angles, Vcc4Emulator,
+    ControllerOptions, EmulatedCamera, FaultPlan, Pty, PtyError, Vcc4Angles, Vcc4Emulator,
 };
 use mage_sim::{CameraConfig, RflexEmulator, SimConfig, SimError, WorldError};
 use std::path::{Path, PathBuf};
@@ -36,6 +36,8 @@ pub struct EmulateOptions {
     pub camera_socket: Option<PathBuf>,
     /// Stop after this long (tests); `None` runs until Ctrl-C or SIGTERM.
     pub duration: Option<Duration>,
+    /// Faults the virtual rFlex controller injects at planned moments (`--faults`).
+    pub faults: FaultPlan,
 }
 
 /// Where the emulator can be reached, for the host.
@@ -62,6 +64,7 @@ impl EmulateOptions {
             link_ptz: None,
             camera_socket: None,
             duration: None,
+            faults: FaultPlan::default(),
         }
     }
 }
@@ -124,7 +127,10 @@ pub fn run_emulate(
         ..camera_config
     };
     let config = SimConfig::new(options.seed, start);
-    let controller_options = ControllerOptions::default();
+    let controller_options = ControllerOptions {
+        faults: options.faults.clone(),
+        ..ControllerOptions::default()
+    };
     let dispenser = controller_options
         .dispenser
         .map(|output| output.to_string());
@@ -276,6 +282,25 @@ pub struct EmulateArgs {
     /// The seed of every random number of the simulation.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Faults the virtual rFlex controller injects, at times on its clock (from when it
+    /// starts serving): comma-separated items `KIND[@AT[+FOR]][:P]`.
+    ///
+    /// AT and FOR are a number and a unit (ms, s, min); AT defaults to 0s. P is a
+    /// probability from 0 to 1.
+    ///
+    ///   noise[@AT[+FOR]]:P   each byte, both ways, corrupted with probability P
+    ///   garbage:P            random bytes before a report, P per report
+    ///   bad-checksum:P       a report with a wrong checksum, P per report
+    ///   truncate:P           a report cut short, P per report
+    ///   drop-sonar@AT        sonar reports stop until the host sends SONAR_RUN again
+    ///   stall@AT+FOR         the controller's output stops for FOR
+    ///   brake-on@AT          the brake engages until the host sends BRAKE_RELEASE
+    ///                        (brake-on@0s: a controller that boots braked)
+    ///   unplug@AT+FOR        the line is cut for FOR
+    ///
+    /// Example: --faults noise:0.001,stall@20s+3s,drop-sonar@30s,brake-on@40s,unplug@60s+5s
+    #[arg(long, value_name = "SPEC", verbatim_doc_comment)]
+    pub faults: Option<FaultPlan>,
 }
 
 /// `mage emulate`: prints the two device paths and serves them until Ctrl-C.
@@ -290,6 +315,7 @@ pub fn main(args: &EmulateArgs) -> Result<(), (u8, anyhow::Error)> {
     options.link_ptz = args.link_ptz.clone();
     options.camera_socket = args.camera_socket.clone();
     options.start = args.start;
+    options.faults = args.faults.clone().unwrap_or_default();
     run_emulate(&options, |devices| {
         let shown = |path: &str, link: &Option<PathBuf>| match link {
             Some(link) => format!("{path} (linked at {})", link.display()),
@@ -306,6 +332,9 @@ pub fn main(args: &EmulateArgs) -> Result<(), (u8, anyhow::Error)> {
         println!("rflex {}", shown(&devices.rflex, &options.link_rflex));
         println!("ptz   {}", shown(&devices.ptz, &options.link_ptz));
         println!("camera {}", devices.camera);
+        if !options.faults.is_empty() {
+            println!("faults {}", options.faults);
+        }
         let dispenser = match &devices.dispenser {
             Some(dispenser) => {
                 println!("dispenser {dispenser}");

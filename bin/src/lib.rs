@@ -34,6 +34,7 @@ mod batch_age;
 pub mod bench;
 mod bench_record;
 mod bench_rflex;
+pub mod calibrate;
 pub mod dispenser;
 pub mod emulate;
 pub mod experiment;
@@ -71,5 +72,5 @@ pub fn unix_seconds_now() -> u64 {
 }
 pub use summary::{
     ErrorStats, LandmarkSummary, MapSummary, PhaseSummary, ReturnHomeSummary, SchemaSummary,
-    Summary, TopoSummary,
+    StreamSummary, Summary, TopoSummary,
 };

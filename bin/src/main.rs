@@ -54,6 +54,8 @@ enum Command {
     Emulate(Box<mage_app::emulate::EmulateArgs>),
     /// Feed a `--mcap` recording back through the middle and top layers and summarise it.
     Replay(Box<mage_app::replay::ReplayArgs>),
+    /// Calibrate a sensor on the robot (`ir`: the IR ring's curve, against a wall).
+    Calibrate(Box<mage_app::calibrate::CalibrateArgs>),
     /// Reproduce one of the paper's experiments in the simulator (`kalman`: section 4).
     Experiment(Box<mage_app::experiment::ExperimentArgs>),
     /// List the worlds built into the binary.
@@ -127,6 +129,9 @@ fn main() -> ExitCode {
         }
         Some(Command::Replay(args)) => {
             mage_app::replay::main(&args).map_err(|(code, error)| Failure { code, error })
+        }
+        Some(Command::Calibrate(args)) => {
+            mage_app::calibrate::main(&args).map_err(|(code, error)| Failure { code, error })
         }
         Some(Command::Experiment(args)) => {
             mage_app::experiment::main(&args).map_err(|(code, error)| Failure { code, error })

@@ -191,12 +191,45 @@ pub struct Readings<T> {
     pub readings: Vec<T>,
 }
 
-/// The links of the drivers (`/robot/link`), recorded when anything but the frame counter
-/// changes.
+/// The links of the drivers (`/robot/link`), with the base's streams and brake, recorded
+/// when anything but the frame counter and the streams' last report changes.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Links {
     pub base: LinkHealth,
     pub head: LinkHealth,
+    #[serde(default)]
+    pub streams: mage_robot::StreamsHealth,
+    #[serde(default)]
+    pub brake_engaged: Option<bool>,
+}
+
+impl Links {
+    /// What is worth a message: the links without what changes with every frame.
+    fn of(state: &RobotState) -> Self {
+        let mut streams = state.streams;
+        for stream in [
+            &mut streams.odometry,
+            &mut streams.sonar,
+            &mut streams.ir,
+            &mut streams.bumpers,
+            &mut streams.status,
+        ] {
+            stream.last_at = None;
+            stream.longest_gap_s = 0.0;
+        }
+        Self {
+            base: LinkHealth {
+                frames_ok: 0,
+                ..state.base_link
+            },
+            head: LinkHealth {
+                frames_ok: 0,
+                ..state.head_link
+            },
+            streams,
+            brake_engaged: state.brake_engaged,
+        }
+    }
 }
 
 /// The planner's mode (`/planner/mode`).
@@ -664,23 +697,16 @@ impl Recorder {
             };
             self.send_body(Topic::CameraImage, now, image);
         }
-        let links = Links {
-            base: LinkHealth {
-                frames_ok: 0,
-                ..state.base_link
-            },
-            head: LinkHealth {
-                frames_ok: 0,
-                ..state.head_link
-            },
-        };
+        let links = Links::of(state);
         if seen.links != Some(links) {
             seen.links = Some(links);
             let links = Links {
                 base: state.base_link,
                 head: state.head_link,
+                streams: state.streams,
+                brake_engaged: state.brake_engaged,
             };
-            self.send(Topic::Link, now, JsonBody::Links(links));
+            self.send(Topic::Link, now, JsonBody::Links(Box::new(links)));
         }
     }
 

@@ -117,7 +117,7 @@ enum Update {
     Battery(Battery),
     Head(HeadState),
     Camera(CameraFrame),
-    Links(Links),
+    Links(Box<Links>),
     Dispenser(DispenserReport),
     Truth(GroundTruth),
 }
@@ -680,6 +680,8 @@ fn publish(state: &watch::Sender<RobotState>, truth: &watch::Sender<GroundTruth>
                     state.base_link = links.base;
                     state.base_link.frames_ok = frames_ok;
                     state.head_link = links.head;
+                    state.streams = links.streams;
+                    state.brake_engaged = links.brake_engaged;
                 }
                 Update::Truth(truth) => {
                     new_truth = Some(*truth);

@@ -339,6 +339,7 @@ struct RunOutcome {
     pub trajectory: Vec<TrajectorySample>,
     pub middle: SchedulerReport,
     pub phases: Vec<PhaseRecord>,
+    pub reactive: mage_reactive::ReactiveReport,
     /// The state vector at the end (link health, the odometry's own distance).
     pub final_state: RobotState,
     pub truth: Option<GroundTruth>,
@@ -686,6 +687,7 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
         trajectory,
         middle: layers.middle,
         phases: layers.phases,
+        reactive: layers.reactive,
         final_state,
         truth: measuring
             .as_ref()
@@ -935,6 +937,7 @@ fn summarize(
         heading_error_rad,
         schemas: schema_summaries(&outcome.middle),
         stuck_escapes: outcome.middle.stats.stuck_escapes,
+        reactive: Some(outcome.reactive),
         mission: outcome.phases.into_iter().map(PhaseSummary::from).collect(),
         map,
         topo,
@@ -942,6 +945,8 @@ fn summarize(
         landmarks,
         // A simulated link says nothing; a robot's (or its recording's) is worth reading.
         base_link: (!has_truth).then_some(outcome.final_state.base_link),
+        streams: crate::summary::StreamSummary::of(&outcome.final_state.streams),
+        battery_v: outcome.final_state.battery.map(|battery| battery.voltage_v),
     };
     RunResult {
         summary,

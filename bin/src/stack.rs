@@ -205,9 +205,11 @@ impl Stack {
         let symbols = scheduler.symbols();
         let schema_stats = scheduler.stats();
         let periods_seen = periods_tx.subscribe();
+        let mut planner_config = PlannerConfig::new(base_periods, Waypoint::of_pose(&start_in_map));
+        planner_config.battery = profile.battery;
         let planner = Planner::new(
             mission,
-            PlannerConfig::new(base_periods, Waypoint::of_pose(&start_in_map)),
+            planner_config,
             PlannerLinks {
                 periods: periods_tx,
                 goals: goals_tx,

@@ -165,6 +165,10 @@ pub struct Summary {
     pub schemas: BTreeMap<String, SchemaSummary>,
     /// How many times the boredom schema began an escape.
     pub stuck_escapes: u64,
+    /// What the bottom layer decided: its stops for a stale link, a silent stream, a
+    /// bumper, and the commanded motions the base did not follow.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reactive: Option<mage_reactive::ReactiveReport>,
     /// The planner's phases, in order.
     pub mission: Vec<PhaseSummary>,
     /// The evidence grid's quality (absent when the map schema never ran).
@@ -182,6 +186,53 @@ pub struct Summary {
     /// The base driver's link at the end: frames, bad frames, reconnects.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub base_link: Option<mage_robot::LinkHealth>,
+    /// Each of the base's streams over the run: its gaps (absent where no driver judged
+    /// them: the simulator's base never falls silent).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub streams: Option<BTreeMap<String, StreamSummary>>,
+    /// The battery's last voltage.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub battery_v: Option<f64>,
+}
+
+/// One of the base's streams over a run (`streams` in `summary.json`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct StreamSummary {
+    /// At the end: `unknown`, `fresh`, `late` or `silent`.
+    pub state: mage_robot::StreamState,
+    /// Times it fell silent, and the longest time without a report.
+    pub gaps: u64,
+    pub longest_gap_s: f64,
+    /// Times the driver asked for it again.
+    pub rerequests: u64,
+}
+
+impl StreamSummary {
+    /// The summaries of a run's streams; `None` if none was ever judged.
+    #[must_use]
+    pub fn of(streams: &mage_robot::StreamsHealth) -> Option<BTreeMap<String, Self>> {
+        let judged = streams
+            .named()
+            .iter()
+            .any(|(_, health)| health.state != mage_robot::StreamState::Unknown || health.gaps > 0);
+        judged.then(|| {
+            streams
+                .named()
+                .iter()
+                .map(|(name, health)| {
+                    (
+                        (*name).to_owned(),
+                        Self {
+                            state: health.state,
+                            gaps: health.gaps,
+                            longest_gap_s: health.longest_gap_s,
+                            rerequests: health.rerequests,
+                        },
+                    )
+                })
+                .collect()
+        })
+    }
 }
 
 impl Summary {

@@ -23,6 +23,8 @@
 //! - `planner/mode`: the planner's mode as coloured lanes over time (`StateChange`), and
 //!   `planner/log` a line at each change;
 //! - `planner/periods/<schema>`: each schema's period as lanes ("1000 ms", "off");
+//! - `robot/streams/<stream>`: each of the base's streams as lanes (fresh, late, silent,
+//!   unknown), odometry, sonar, IR, bumpers and status;
 //! - `plots/schema_runs/<schema>`: each schema's run count over time;
 //! - `plots/pose_error`: the distance between the robot's estimate and the truth;
 //! - `world/robot/estimate`: the middle layer's pose estimate (odometry corrected);
@@ -157,6 +159,8 @@ enum Draw {
     Maps(MapSnapshot),
     Mode(String),
     Periods(PeriodTable),
+    /// The base's streams' states, when one changes.
+    Streams([mage_robot::StreamState; 5]),
     /// Every [`TRAIL_PERIOD`]: the trails' next points, and the plotted values.
     Second {
         poses: [Option<Pose2D>; 3],
@@ -502,6 +506,8 @@ struct Gather {
     last_sonar: Vec<Option<Stamp>>,
     /// Whether no bumper was pressed at the last look (`None` before the first).
     none_pressed: Option<bool>,
+    /// The streams' states at the last look.
+    streams: Option<[mage_robot::StreamState; 5]>,
     /// A batch was dropped: the next look draws again what only changes now and then (the
     /// bumpers, the mode, the periods, the maps and the rings), so that the view does not
     /// keep a lost change's stale picture.
@@ -519,6 +525,7 @@ impl Gather {
             // `fresh_readings` grows it to the state's sonar slots.
             last_sonar: Vec::new(),
             none_pressed: None,
+            streams: None,
             redraw: false,
             next_pose: Duration::ZERO,
             next_camera: Duration::ZERO,
@@ -534,6 +541,7 @@ impl Gather {
     fn look(&mut self, sources: &mut Sources, start: Pose2D, now: Stamp) {
         if std::mem::take(&mut self.redraw) {
             self.none_pressed = None;
+            self.streams = None;
             sources.mode.mark_changed();
             sources.periods.mark_changed();
             if let Some(maps) = sources.maps.as_mut() {
@@ -601,6 +609,11 @@ impl Gather {
                     pose: at_robot,
                 },
             );
+        }
+        let streams = state.streams.named().map(|(_, health)| health.state);
+        if self.streams != Some(streams) {
+            self.streams = Some(streams);
+            self.push(now, Draw::Streams(streams));
         }
         drop(state);
         if sources.mode.has_changed().unwrap_or(false) {
@@ -671,6 +684,23 @@ impl Painter {
                             self.stream
                                 .log("planner/log", &rerun::TextLog::new(format!("mode: {mode}"))),
                         );
+                    }
+                    Draw::Streams(states) => {
+                        let names = mage_robot::StreamsHealth::default()
+                            .named()
+                            .map(|(name, _)| name);
+                        for (name, state) in names.iter().zip(states) {
+                            let text = match state {
+                                mage_robot::StreamState::Unknown => "unknown",
+                                mage_robot::StreamState::Fresh => "fresh",
+                                mage_robot::StreamState::Late => "late",
+                                mage_robot::StreamState::Silent => "silent",
+                            };
+                            warn_on_error(self.stream.log(
+                                format!("robot/streams/{name}"),
+                                &rerun::StateChange::single(text),
+                            ));
+                        }
                     }
                     Draw::Periods(table) => {
                         for (name, period_ms) in table.iter() {

@@ -328,9 +328,12 @@ fn a_killed_run_leaves_a_readable_file_up_to_about_a_second_before_the_kill() {
     assert!(replay.result.summary.sim_seconds <= last_s + 1e-9);
     assert!(replay.result.summary.sim_seconds >= last_s - 0.1);
 
+    // The run directory goes beside the recording, not into the source tree.
     let output = Command::new(env!("CARGO_BIN_EXE_mage"))
         .arg("replay")
         .arg(&path)
+        .arg("--out")
+        .arg(path.with_extension("run"))
         .output()
         .expect("mage replay runs");
     assert!(output.status.success(), "{output:?}");

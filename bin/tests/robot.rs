@@ -88,9 +88,18 @@ impl Drop for Emulator {
     reason = "the emulator runs in real time; the test waits on the wall clock"
 )]
 fn emulate(world: &Path, dir: &Path) -> Emulator {
+    emulate_with(world, dir, &[])
+}
+
+#[allow(
+    clippy::disallowed_methods,
+    reason = "the emulator runs in real time; the test waits on the wall clock"
+)]
+fn emulate_with(world: &Path, dir: &Path, extra: &[&str]) -> Emulator {
     let child = mage()
         .args(["emulate", "--start", START, "--world"])
         .arg(world)
+        .args(extra)
         .arg("--link-rflex")
         .arg(dir.join("rflex"))
         .arg("--link-ptz")
@@ -224,6 +233,40 @@ fn assert_bad_input(output: &Output, must_name: &str) {
     assert_eq!(output.status.code(), Some(2), "stderr: {stderr}");
     assert!(stderr.contains(must_name), "names `{must_name}`: {stderr}");
     assert_eq!(stderr.trim().lines().count(), 1, "one line: {stderr}");
+}
+
+#[test]
+fn over_the_pseudo_terminal_a_lost_sonar_and_a_set_brake_are_noticed_and_survived() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let world = corridor(dir.path());
+    let emulator = emulate_with(
+        &world,
+        dir.path(),
+        &["--faults", "drop-sonar@4s,brake-on@10s"],
+    );
+    let robot_dir = dir.path().join("robot");
+    let output = mage()
+        .args(["robot", "--minutes", "0.3", "--port"])
+        .arg(dir.path().join("rflex"))
+        .arg("--out")
+        .arg(&robot_dir)
+        .current_dir(dir.path())
+        .output()
+        .expect("mage robot runs");
+    drop(emulator);
+    succeeded(&output);
+    let robot = summary(&robot_dir);
+    let sonar = &robot["streams"]["sonar"];
+    assert!(sonar["gaps"].as_u64() >= Some(1), "{robot}");
+    assert!(sonar["rerequests"].as_u64() >= Some(1), "{robot}");
+    let reactive = &robot["reactive"];
+    assert!(reactive["silent_stops"].as_u64() >= Some(1), "{reactive}");
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(stdout.contains("streams fell silent: sonar"), "{stdout}");
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(stderr.contains("brake"), "the set brake is said: {stderr}");
+    // It drove before, between and after both faults.
+    assert!(robot["odometry_distance_m"].as_f64() > Some(2.0), "{robot}");
 }
 
 #[test]

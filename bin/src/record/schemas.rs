@@ -94,7 +94,17 @@ pub fn schema_definition(name: &str) -> Option<Value> {
                 "moving": boolean, "stamp": stamp,
             }),
         ),
-        "mage.Links" => object(name, json!({ "base": link, "head": link })),
+        "mage.Links" => object(
+            name,
+            json!({
+                "base": link, "head": link,
+                "streams": {
+                    "type": "object",
+                    "description": "each of the base's streams: state (unknown, fresh, late, silent), last_at, gaps, longest_gap_s, rerequests",
+                },
+                "brake_engaged": { "type": ["boolean", "null"] },
+            }),
+        ),
         "mage.DispenserReport" => object(
             name,
             json!({

@@ -76,7 +76,7 @@ pub(super) enum JsonBody {
     Bumpers(Readings<BumperReading>),
     Battery(Battery),
     Head(HeadState),
-    Links(Links),
+    Links(Box<Links>),
     Pose(PoseInFrame),
     Command(MotionCommand),
     Bias(MotorBias),

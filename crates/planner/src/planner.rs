@@ -25,6 +25,9 @@ pub struct PlannerConfig {
     pub goalpoint_period_ms: u64,
     /// The landmark schema's period while surveying.
     pub survey_landmark_period_ms: u64,
+    /// A low battery inserts a return home, a critical one stops the robot; `None`: the
+    /// battery is not watched.
+    pub battery: Option<mage_robot::BatteryThresholds>,
 }
 
 impl PlannerConfig {
@@ -36,6 +39,7 @@ impl PlannerConfig {
             home,
             goalpoint_period_ms: 500,
             survey_landmark_period_ms: 50,
+            battery: None,
         }
     }
 
@@ -150,6 +154,10 @@ enum Outcome {
     Unreachable,
     RunEnded,
     MiddleLayerEnded,
+    /// The battery fell under the return-home threshold.
+    BatteryLow,
+    /// The battery fell under the stop threshold.
+    BatteryCritical,
 }
 
 impl Outcome {
@@ -161,12 +169,17 @@ impl Outcome {
             Self::Unreachable => "unreachable",
             Self::RunEnded => "run ended",
             Self::MiddleLayerEnded => "middle layer ended",
+            Self::BatteryLow => "battery low",
+            Self::BatteryCritical => "battery critical",
         }
     }
 
     /// True if the mission cannot go on after this.
     const fn is_final(self) -> bool {
-        matches!(self, Self::RunEnded | Self::MiddleLayerEnded)
+        matches!(
+            self,
+            Self::RunEnded | Self::MiddleLayerEnded | Self::BatteryCritical
+        )
     }
 }
 
@@ -233,11 +246,21 @@ impl Planner {
 
     /// Runs the mission until its last phase ends or `shutdown` is cancelled, and returns
     /// what happened in each phase begun.
+    ///
+    /// With battery thresholds, the battery can end a phase: under `return_home_v` the
+    /// phase ends ("battery low") and a return home is inserted in place of the rest of
+    /// the mission (where the schemas for it exist); under `stop_v` the phase ends
+    /// ("battery critical") and the mission with it: every schema off, so the robot
+    /// stands still. Both are logged.
     pub async fn run(mut self, shutdown: CancellationToken) -> Vec<PhaseRecord> {
         let mut records = Vec::with_capacity(self.mission.phases.len());
         let mut goal_id = self.links.goals.borrow().id;
-        let phases = std::mem::take(&mut self.mission.phases);
-        for (index, phase) in phases.iter().enumerate() {
+        let mut phases: std::collections::VecDeque<Phase> =
+            std::mem::take(&mut self.mission.phases).into();
+        let mut battery = BatteryWatch::default();
+        let mut number = 0;
+        while let Some(phase) = phases.pop_front() {
+            number += 1;
             let started = self.links.clock.now();
             let mode = phase.mode.to_string();
             goal_id += 1;
@@ -251,16 +274,18 @@ impl Planner {
                 .periods
                 .send_replace(self.config.periods_for(&phase.mode));
             self.mode_sender.send_replace(CurrentMode {
-                phase_number: Some(index + 1),
+                phase_number: Some(number),
                 mode: mode.clone(),
                 since: started,
             });
-            tracing::info!(phase = index + 1, %mode, at_s = started.as_secs_f64(), "phase begins");
+            tracing::info!(phase = number, %mode, at_s = started.as_secs_f64(), "phase begins");
 
-            let outcome = self.wait_for_end(phase, started, goal_id, &shutdown).await;
+            let outcome = self
+                .wait_for_end(&phase, started, goal_id, &mut battery, &shutdown)
+                .await;
             let ended = self.links.clock.now();
             tracing::info!(
-                phase = index + 1,
+                phase = number,
                 %mode,
                 at_s = ended.as_secs_f64(),
                 outcome = outcome.describe(),
@@ -272,8 +297,33 @@ impl Planner {
                 ended_s: ended.as_secs_f64(),
                 outcome: outcome.describe().to_owned(),
             });
-            if outcome.is_final() {
+            match outcome {
+                Outcome::BatteryLow => {
+                    phases.clear();
+                    if self.config.base_periods.contains(names::GOALPOINT) {
+                        tracing::warn!(
+                            "battery low: returning home, and the rest of the mission is dropped"
+                        );
+                        phases.push_back(Phase {
+                            mode: Mode::ReturnHome,
+                            end: PhaseEnd::Arrival { timeout: None },
+                        });
+                    } else {
+                        tracing::warn!(
+                            "battery low, and no goalpoint schema to return home with: the mission ends"
+                        );
+                    }
+                }
+                Outcome::BatteryCritical => {
+                    tracing::error!("battery critical: the robot stops for good");
+                }
+                _ => {}
+            }
+            if outcome.is_final() && outcome != Outcome::BatteryCritical {
                 return records;
+            }
+            if outcome == Outcome::BatteryCritical {
+                break;
             }
         }
         self.links.periods.send_modify(PeriodTable::turn_all_off);
@@ -296,6 +346,7 @@ impl Planner {
         phase: &Phase,
         started: Stamp,
         goal_id: u64,
+        battery: &mut BatteryWatch,
         shutdown: &CancellationToken,
     ) -> Outcome {
         let (deadline, on_deadline) = match phase.end {
@@ -305,10 +356,15 @@ impl Planner {
         };
         let deadline = deadline.map(|stamp| self.links.clock.instant_of(stamp));
         let awaits_goal = phase.mode.has_goal();
+        let thresholds = self.config.battery;
+        // Going home already: only a critical battery ends the phase.
+        let going_home = phase.mode == Mode::ReturnHome;
+        let mut battery_symbols = self.links.symbols.clone();
         let symbols = &mut self.links.symbols;
         tokio::select! {
             biased;
             () = shutdown.cancelled() => Outcome::RunEnded,
+            outcome = battery.next_crossing(&mut battery_symbols, thresholds, going_home), if thresholds.is_some() => outcome,
             finished = symbols.wait_for(|symbols| symbols.finished(goal_id)), if awaits_goal => {
                 match finished {
                     Ok(symbols) if symbols.reached(goal_id) => Outcome::GoalReached,
@@ -317,6 +373,55 @@ impl Planner {
                 }
             }
             () = sleep_until_or_forever(deadline) => on_deadline,
+        }
+    }
+}
+
+/// Which battery thresholds have been crossed.
+#[derive(Debug, Default)]
+struct BatteryWatch {
+    warned: bool,
+    low: bool,
+}
+
+impl BatteryWatch {
+    /// Waits until the battery crosses the next threshold that ends a phase (warning on
+    /// the way, once); pending for ever if the symbols close.
+    async fn next_crossing(
+        &mut self,
+        symbols: &mut watch::Receiver<MiddleSymbols>,
+        thresholds: Option<mage_robot::BatteryThresholds>,
+        going_home: bool,
+    ) -> Outcome {
+        let Some(thresholds) = thresholds else {
+            return std::future::pending().await;
+        };
+        loop {
+            let voltage = {
+                let Ok(symbols) = symbols
+                    .wait_for(|symbols| symbols.battery_v.is_some())
+                    .await
+                else {
+                    return std::future::pending().await;
+                };
+                symbols.battery_v.unwrap_or(f64::INFINITY)
+            };
+            if voltage <= thresholds.stop_v {
+                return Outcome::BatteryCritical;
+            }
+            if voltage <= thresholds.return_home_v && !self.low && !going_home {
+                self.low = true;
+                self.warned = true;
+                return Outcome::BatteryLow;
+            }
+            if voltage <= thresholds.warn_v && !self.warned {
+                self.warned = true;
+                tracing::warn!(voltage_v = voltage, "battery low");
+            }
+            symbols.borrow_and_update();
+            if symbols.changed().await.is_err() {
+                return std::future::pending().await;
+            }
         }
     }
 }
@@ -393,6 +498,85 @@ mod tests {
                 .periods_for(&Mode::Explore)
                 .period_ms(names::GOALPOINT),
             0
+        );
+    }
+
+    /// A planner on the paper's table with the 24 V thresholds, and the sender of its
+    /// symbols.
+    fn battery_rig(
+        mission: &str,
+    ) -> (
+        Planner,
+        watch::Sender<MiddleSymbols>,
+        watch::Receiver<PeriodTable>,
+    ) {
+        let (periods, periods_seen) = watch::channel(PeriodTable::new());
+        let (goals, _) = watch::channel(GoalRequest::default());
+        let (symbols_sender, symbols) = watch::channel(MiddleSymbols {
+            battery_v: Some(24.0),
+            ..MiddleSymbols::default()
+        });
+        let links = PlannerLinks {
+            periods,
+            goals,
+            symbols,
+            clock: RunClock::start(),
+        };
+        let mut config = PlannerConfig::new(PeriodTable::paper_default(), Waypoint::default());
+        config.battery = Some(mage_robot::BatteryThresholds::for_24_v());
+        let planner = Planner::new(Mission::parse(mission).expect("valid"), config, links)
+            .expect("the schemas exist");
+        (planner, symbols_sender, periods_seen)
+    }
+
+    fn battery(symbols: &watch::Sender<MiddleSymbols>, voltage_v: f64) {
+        symbols.send_modify(|symbols| symbols.battery_v = Some(voltage_v));
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_low_battery_ends_the_phase_and_inserts_a_return_home_in_place_of_the_rest() {
+        let (planner, symbols, _) = battery_rig("explore:10m,survey:5m");
+        let task = tokio::spawn(planner.run(CancellationToken::new()));
+        tokio::time::sleep(std::time::Duration::from_secs(30)).await;
+        battery(&symbols, 22.0);
+        tokio::time::sleep(std::time::Duration::from_secs(30)).await;
+        battery(&symbols, 21.4);
+        tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+        // Home: the goal is reported reached.
+        symbols.send_modify(|symbols| {
+            symbols.goal_id = 2;
+            symbols.goal_status = mage_schema::GoalStatus::Reached;
+        });
+        let records = task.await.expect("no panic");
+        let summary: Vec<(&str, &str)> = records
+            .iter()
+            .map(|record| (record.mode.as_str(), record.outcome.as_str()))
+            .collect();
+        assert_eq!(
+            summary,
+            [("explore", "battery low"), ("return-home", "goal reached")]
+        );
+        assert!((records[0].ended_s - 60.0).abs() < 0.01, "{records:?}");
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_critical_battery_stops_everything_even_on_the_way_home() {
+        let (planner, symbols, periods) = battery_rig("explore");
+        let task = tokio::spawn(planner.run(CancellationToken::new()));
+        tokio::time::sleep(std::time::Duration::from_secs(5)).await;
+        battery(&symbols, 21.0);
+        tokio::time::sleep(std::time::Duration::from_secs(5)).await;
+        battery(&symbols, 20.4);
+        let records = task.await.expect("no panic");
+        let outcomes: Vec<&str> = records
+            .iter()
+            .map(|record| record.outcome.as_str())
+            .collect();
+        assert_eq!(outcomes, ["battery low", "battery critical"]);
+        assert_eq!(records[1].mode, "return-home");
+        assert!(
+            periods.borrow().iter().all(|(_, period_ms)| period_ms == 0),
+            "every schema off"
         );
     }
 

@@ -57,8 +57,8 @@
 //! ```
 
 use mage_robot::{
-    MotionCommand, MotionLimits, MotorBias, RangeReading, RobotProfile, RobotState, RunClock,
-    Stamp, normalize_angle,
+    MotionCommand, MotionLimits, MotorBias, Odometry, RangeReading, RobotProfile, RobotState,
+    RunClock, Stamp, StreamState, normalize_angle,
 };
 use serde::{Deserialize, Serialize};
 use std::f64::consts::{FRAC_PI_2, PI};
@@ -75,8 +75,11 @@ pub const READING_MAX_AGE: Duration = Duration::from_secs(1);
 
 /// How much wider than the body the band is in which an echo ahead (or behind) blocks the
 /// way. Echoes outside it still push the robot sideways through the left and right
-/// meta-sensors.
-pub const PATH_MARGIN_M: f64 = 0.1;
+/// meta-sensors. 15 cm: when the Magellan Pro's body was (wrongly) 5 cm wider than its
+/// sonar ring, 10 cm gave a band 0.35 m each side of the path; with the body on the ring
+/// the same band needs 15 cm, and with 10 cm the simulated robot met the walls of the
+/// `lab` 70 times in three 20-minute runs against 19 (and 25 with this margin).
+pub const PATH_MARGIN_M: f64 = 0.15;
 
 /// The four directions of the meta-sensors, as body-frame headings.
 const DIRECTIONS_RAD: [f64; 4] = [0.0, FRAC_PI_2, PI, -FRAC_PI_2];
@@ -297,6 +300,11 @@ pub enum Decision {
     BumperOverride,
     /// The driver's link is stale or no sensor has reported: stop.
     Blind,
+    /// The driver says the sonar or the odometry stream is silent: stop, whatever the IR
+    /// says, until it is back. The sonar is the one sensor that sees every direction
+    /// beyond the IR's half metre, and without odometry nothing can tell whether the base
+    /// follows.
+    StreamSilent,
 }
 
 /// The bottom layer: stateless, a function of the latest readings and biases.
@@ -349,6 +357,11 @@ impl ReactiveLayer {
             .any(Option::is_some);
         if state.base_link.stale || !any_sensor {
             return (MotionCommand::stop(now), Decision::Blind);
+        }
+        if state.streams.sonar.state == StreamState::Silent
+            || state.streams.odometry.state == StreamState::Silent
+        {
+            return (MotionCommand::stop(now), Decision::StreamSilent);
         }
         let (translate_in, rotate_in) = match bias {
             Some(bias) if now.saturating_sub(bias.produced_at) <= BIAS_TIMEOUT => {
@@ -421,19 +434,117 @@ pub struct ReactiveReport {
     pub decisions: u64,
     pub bumper_overrides: u64,
     pub blind_stops: u64,
+    /// Decisions that stopped because the sonar or the odometry stream was silent.
+    #[serde(default)]
+    pub silent_stops: u64,
+    /// Times the base did not follow a commanded motion (each a fault and a pause).
+    #[serde(default)]
+    pub unfollowed_faults: u64,
 }
 
-/// The bottom layer's task: at every new state, decide and send a command. On shutdown,
-/// or when the state channel closes, it sends a stop and returns its counts.
+/// Smaller commands than these are not expected to show in the odometry: the reactive
+/// layer's own balance of forces hovers there, and a base may not move for them at all.
+const FOLLOW_MIN_TRANSLATE_M_PER_S: f64 = 0.05;
+const FOLLOW_MIN_ROTATE_RAD_PER_S: f64 = 0.15;
+/// The least odometry change that counts as following: well above the encoders'
+/// resolution, well below what a creep covers in `unfollowed_motion_s`.
+const FOLLOW_MOVED_M: f64 = 0.01;
+const FOLLOW_TURNED_RAD: f64 = 0.02;
+
+/// Watches that the base follows what the layer commands: the odometry must change while
+/// motion is commanded. Bumper contacts do not count (the bumper override backs the
+/// robot off anyway, and a pressed panel explains a still base).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FollowWatch {
+    limit: Duration,
+    /// Since when motion has been commanded without the odometry moving, and the pose it
+    /// had then.
+    still_since: Option<(Stamp, mage_robot::Pose2D)>,
+    /// A fault holds the motors until then.
+    hold_until: Option<Stamp>,
+}
+
+/// What [`FollowWatch::check`] says of a command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FollowVerdict {
+    /// Send it.
+    Follows,
+    /// The base has not followed for the profile's time: a new fault; stop.
+    Fault,
+    /// Inside the pause after a fault: stop.
+    Holding,
+}
+
+impl FollowWatch {
+    #[must_use]
+    pub fn new(limits: &MotionLimits) -> Self {
+        let limit_s = if limits.unfollowed_motion_s.is_finite() && limits.unfollowed_motion_s > 0.0
+        {
+            limits.unfollowed_motion_s
+        } else {
+            MotionLimits::DEFAULT_UNFOLLOWED_MOTION_S
+        };
+        Self {
+            limit: Duration::from_secs_f64(limit_s),
+            still_since: None,
+            hold_until: None,
+        }
+    }
+
+    /// Judges `command`, decided at `now` from a state with this odometry.
+    pub fn check(
+        &mut self,
+        command: &MotionCommand,
+        odometry: Option<&Odometry>,
+        bumped: bool,
+        now: Stamp,
+    ) -> FollowVerdict {
+        if let Some(until) = self.hold_until {
+            if now < until {
+                return FollowVerdict::Holding;
+            }
+            self.hold_until = None;
+        }
+        let commanding = command.translate_m_per_s.abs() >= FOLLOW_MIN_TRANSLATE_M_PER_S
+            || command.rotate_rad_per_s.abs() >= FOLLOW_MIN_ROTATE_RAD_PER_S;
+        let Some(odometry) = odometry.filter(|_| commanding && !bumped) else {
+            self.still_since = None;
+            return FollowVerdict::Follows;
+        };
+        let pose = odometry.pose_in_odom;
+        match self.still_since {
+            None => self.still_since = Some((now, pose)),
+            Some((since, anchor)) => {
+                let moved = (pose.x_m - anchor.x_m).hypot(pose.y_m - anchor.y_m) >= FOLLOW_MOVED_M
+                    || normalize_angle(pose.theta_rad - anchor.theta_rad).abs()
+                        >= FOLLOW_TURNED_RAD;
+                if moved {
+                    self.still_since = Some((now, pose));
+                } else if now.saturating_sub(since) >= self.limit {
+                    self.still_since = None;
+                    self.hold_until = Some(now + self.limit);
+                    return FollowVerdict::Fault;
+                }
+            }
+        }
+        FollowVerdict::Follows
+    }
+}
+
+/// The bottom layer's task: at every new state and every new bias, decide and send a
+/// command (a new bias is acted on at once, not at the next reading). On shutdown, or
+/// when the state channel closes, it sends a stop and returns its counts.
 pub async fn run(
     mut state: watch::Receiver<RobotState>,
-    biases: watch::Receiver<Option<MotorBias>>,
+    mut biases: watch::Receiver<Option<MotorBias>>,
     commands: watch::Sender<Option<MotionCommand>>,
     clock: RunClock,
     layer: ReactiveLayer,
     shutdown: CancellationToken,
 ) -> ReactiveReport {
     let mut report = ReactiveReport::default();
+    let mut follow = FollowWatch::new(&layer.limits);
+    let mut biases_open = true;
     loop {
         tokio::select! {
             biased;
@@ -442,18 +553,43 @@ pub async fn run(
                 if changed.is_err() {
                     break;
                 }
-                let now = clock.now();
-                let bias = *biases.borrow();
-                let (command, decision) = layer.decide(&state.borrow_and_update(), bias.as_ref(), now);
-                report.decisions += 1;
-                match decision {
-                    Decision::Avoid | Decision::Idle => {}
-                    Decision::BumperOverride => report.bumper_overrides += 1,
-                    Decision::Blind => report.blind_stops += 1,
+            }
+            changed = biases.changed(), if biases_open => {
+                if changed.is_err() {
+                    // The middle layer has gone: its last bias times out on its own.
+                    biases_open = false;
+                    continue;
                 }
-                commands.send_replace(Some(command));
             }
         }
+        let now = clock.now();
+        let bias = *biases.borrow_and_update();
+        let current = state.borrow_and_update();
+        let (mut command, decision) = layer.decide(&current, bias.as_ref(), now);
+        report.decisions += 1;
+        match decision {
+            Decision::Avoid | Decision::Idle => {}
+            Decision::BumperOverride => report.bumper_overrides += 1,
+            Decision::Blind => report.blind_stops += 1,
+            Decision::StreamSilent => report.silent_stops += 1,
+        }
+        let bumped = current.any_bumper_pressed();
+        match follow.check(&command, current.odometry.as_ref(), bumped, now) {
+            FollowVerdict::Follows => {}
+            FollowVerdict::Fault => {
+                report.unfollowed_faults += 1;
+                tracing::warn!(
+                    translate_m_per_s = command.translate_m_per_s,
+                    rotate_rad_per_s = command.rotate_rad_per_s,
+                    brake_engaged = ?current.brake_engaged,
+                    "the base does not follow the commanded motion: stopping for a while"
+                );
+                command = MotionCommand::stop(now);
+            }
+            FollowVerdict::Holding => command = MotionCommand::stop(now),
+        }
+        drop(current);
+        commands.send_replace(Some(command));
     }
     commands.send_replace(Some(MotionCommand::stop(clock.now())));
     report

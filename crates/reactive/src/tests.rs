@@ -176,7 +176,7 @@ fn repulsion_grows_as_an_obstacle_nears() {
 }
 
 #[tokio::test(start_paused = true)]
-async fn the_task_decides_at_every_reading_and_stops_on_shutdown() {
+async fn the_task_decides_at_every_reading_and_every_bias_and_stops_on_shutdown() {
     let profile = profile();
     let clock = RunClock::start();
     let (state_tx, state_rx) = watch::channel(RobotState::for_profile(&profile));
@@ -191,7 +191,6 @@ async fn the_task_decides_at_every_reading_and_stops_on_shutdown() {
         ReactiveLayer::new(&profile, ReactiveParameters::default()),
         shutdown.clone(),
     ));
-    bias_tx.send_replace(Some(bias(0.2, 0.0, clock.now())));
     for step in 0..3 {
         state_tx.send_modify(|state| {
             state.set_sonar(RangeReading {
@@ -202,12 +201,201 @@ async fn the_task_decides_at_every_reading_and_stops_on_shutdown() {
         });
         command_rx.changed().await.unwrap();
         let command = command_rx.borrow_and_update().unwrap();
-        assert!((command.translate_m_per_s - 0.2).abs() < 1e-12);
+        assert!(command.is_stop(), "no bias yet: {command:?}");
+    }
+    // A new bias is obeyed at once, with no new reading to wake the layer.
+    bias_tx.send_replace(Some(bias(0.2, 0.0, clock.now())));
+    command_rx.changed().await.unwrap();
+    let command = command_rx.borrow_and_update().unwrap();
+    assert!(
+        (command.translate_m_per_s - 0.2).abs() < 1e-12,
+        "{command:?}"
+    );
+    assert_eq!(command.issued_at, clock.now());
+    shutdown.cancel();
+    let report = task.await.unwrap();
+    assert_eq!(report.decisions, 4);
+    assert!(command_rx.borrow().unwrap().is_stop());
+}
+
+#[test]
+fn a_silent_sonar_or_odometry_stops_whatever_the_ir_says() {
+    let mut state = open_state(NOW);
+    for index in 0..16 {
+        state.set_ir(RangeReading {
+            index,
+            range_m: None,
+            stamp: NOW,
+        });
+    }
+    let go = Some(bias(0.25, 0.0, NOW));
+    let (_, decision) = layer().decide(&state, go.as_ref(), NOW);
+    assert_eq!(decision, Decision::Avoid);
+    // Late is not yet silent: the readings of a late ring are still young.
+    state.streams.sonar.state = StreamState::Late;
+    let (command, decision) = layer().decide(&state, go.as_ref(), NOW);
+    assert_eq!(decision, Decision::Avoid);
+    assert!(command.translate_m_per_s > 0.2);
+    state.streams.sonar.state = StreamState::Silent;
+    let (command, decision) = layer().decide(&state, go.as_ref(), NOW);
+    assert_eq!(decision, Decision::StreamSilent);
+    assert!(command.is_stop());
+    state.streams.sonar.state = StreamState::Fresh;
+    state.streams.odometry.state = StreamState::Silent;
+    let (command, decision) = layer().decide(&state, go.as_ref(), NOW);
+    assert_eq!(decision, Decision::StreamSilent);
+    assert!(command.is_stop());
+    // The IR and the bumpers falling silent leave the sonar to see: no stop.
+    state.streams.odometry.state = StreamState::Fresh;
+    state.streams.ir.state = StreamState::Silent;
+    state.streams.bumpers.state = StreamState::Silent;
+    let (_, decision) = layer().decide(&state, go.as_ref(), NOW);
+    assert_eq!(decision, Decision::Avoid);
+}
+
+fn odometry_at(x_m: f64, theta_rad: f64, stamp: Stamp) -> Odometry {
+    Odometry {
+        pose_in_odom: mage_robot::Pose2D::new(x_m, 0.0, theta_rad),
+        velocity: mage_robot::Velocity2D::default(),
+        distance_travelled_m: x_m,
+        stamp,
+    }
+}
+
+fn forward(now: Stamp) -> MotionCommand {
+    MotionCommand {
+        translate_m_per_s: 0.3,
+        rotate_rad_per_s: 0.0,
+        issued_at: now,
+    }
+}
+
+#[test]
+fn a_base_that_does_not_follow_is_a_fault_then_a_pause_then_a_new_try() {
+    let limits = profile().limits;
+    let limit = Duration::from_secs_f64(limits.unfollowed_motion_s);
+    let mut watch = FollowWatch::new(&limits);
+    let still = odometry_at(1.0, 0.0, NOW);
+    let tick = Duration::from_millis(100);
+    let mut now = NOW;
+    while now < NOW + limit {
+        assert_eq!(
+            watch.check(&forward(now), Some(&still), false, now),
+            FollowVerdict::Follows,
+            "at {now:?}"
+        );
+        now += tick;
+    }
+    assert_eq!(
+        watch.check(&forward(now), Some(&still), false, now),
+        FollowVerdict::Fault
+    );
+    let pause_ends = now + limit;
+    now += tick;
+    while now < pause_ends {
+        assert_eq!(
+            watch.check(&forward(now), Some(&still), false, now),
+            FollowVerdict::Holding
+        );
+        now += tick;
+    }
+    // After the pause the layer tries again, and a base that now moves is followed.
+    for step in 0..40_u32 {
+        let moving = odometry_at(1.0 + 0.03 * f64::from(step), 0.0, now);
+        assert_eq!(
+            watch.check(&forward(now), Some(&moving), false, now),
+            FollowVerdict::Follows
+        );
+        now += tick;
+    }
+}
+
+#[test]
+fn turning_on_the_spot_a_pressed_bumper_or_a_creep_is_no_fault() {
+    let limits = profile().limits;
+    let mut watch = FollowWatch::new(&limits);
+    let tick = Duration::from_millis(100);
+    let turn = MotionCommand {
+        translate_m_per_s: 0.0,
+        rotate_rad_per_s: 0.5,
+        issued_at: NOW,
+    };
+    let creep = MotionCommand {
+        translate_m_per_s: 0.02,
+        rotate_rad_per_s: 0.05,
+        issued_at: NOW,
+    };
+    let still = odometry_at(1.0, 0.0, NOW);
+    for step in 0..100_u32 {
+        let now = NOW + tick * step;
+        let turning = odometry_at(1.0, 0.05 * f64::from(step), now);
+        assert_eq!(
+            watch.check(&turn, Some(&turning), false, now),
+            FollowVerdict::Follows
+        );
+    }
+    for step in 100..200_u32 {
+        let now = NOW + tick * step;
+        assert_eq!(
+            watch.check(&forward(now), Some(&still), true, now),
+            FollowVerdict::Follows
+        );
+    }
+    for step in 200..300_u32 {
+        let now = NOW + tick * step;
+        assert_eq!(
+            watch.check(&creep, Some(&still), false, now),
+            FollowVerdict::Follows
+        );
+    }
+}
+
+#[tokio::test(start_paused = true)]
+async fn the_task_reports_a_base_that_does_not_follow_and_stops_commanding() {
+    let profile = profile();
+    let clock = RunClock::start();
+    let (state_tx, state_rx) = watch::channel(open_state(clock.now()));
+    let (bias_tx, bias_rx) = watch::channel(None);
+    let (command_tx, command_rx) = watch::channel(None);
+    let shutdown = CancellationToken::new();
+    let task = tokio::spawn(run(
+        state_rx,
+        bias_rx,
+        command_tx,
+        clock,
+        ReactiveLayer::new(&profile, ReactiveParameters::default()),
+        shutdown.clone(),
+    ));
+    let mut moving_commands = 0;
+    let mut stops_after_fault = 0;
+    // Three seconds of a still base told to drive: the fault falls at two.
+    for _ in 0..30 {
+        let now = clock.now();
+        bias_tx.send_replace(Some(bias(0.3, 0.0, now)));
+        state_tx.send_modify(|state| {
+            for index in 0..16 {
+                state.set_sonar(RangeReading {
+                    index,
+                    range_m: None,
+                    stamp: now,
+                });
+            }
+            state.odometry = Some(odometry_at(0.0, 0.0, now));
+        });
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let command = command_rx.borrow().unwrap();
+        if command.is_stop() {
+            stops_after_fault += 1;
+        } else {
+            assert_eq!(stops_after_fault, 0, "motion resumed inside the pause");
+            moving_commands += 1;
+        }
     }
     shutdown.cancel();
     let report = task.await.unwrap();
-    assert_eq!(report.decisions, 3);
-    assert!(command_rx.borrow().unwrap().is_stop());
+    assert_eq!(report.unfollowed_faults, 1);
+    assert!((19..=21).contains(&moving_commands), "{moving_commands}");
+    assert!(stops_after_fault >= 9, "{stops_after_fault}");
 }
 
 #[test]

@@ -4,7 +4,8 @@
 //! §7).
 
 use crate::decoder::Decoder;
-use crate::message::{Command, RUN_MODE_OFF, RUN_MODE_ON, Report};
+use crate::liveness::{Liveness, Stream};
+use crate::message::{Command, MessageError, RUN_MODE_OFF, RUN_MODE_ON, Report};
 use crate::odometry::OdometryIntegrator;
 use crate::profile::RflexProfile;
 use crate::serial::open_serial;
@@ -18,7 +19,12 @@ use tokio::sync::{mpsc, oneshot};
 use tokio::time::{Instant, MissedTickBehavior, interval, sleep, sleep_until};
 
 /// Both axes in the odometry stream request.
-const BOTH_AXES: u32 = 0b11;
+pub(crate) const BOTH_AXES: u32 = 0b11;
+/// How often the streams' pace is judged: a silent stream stops the robot within this
+/// of its third missed period.
+const LIVENESS_PERIOD: Duration = Duration::from_millis(100);
+/// A brake reported set while motion is commanded is released again at most this often.
+const BRAKE_RELEASE_PERIOD: Duration = Duration::from_secs(1);
 const READ_BUFFER_BYTES: usize = 1024;
 /// DIO_SET's offset byte is undocumented (rflex.md §3.2); 0 addresses the output byte
 /// itself, as far as anyone can tell.
@@ -252,14 +258,43 @@ struct Session {
     pending_offs: Vec<PendingOff>,
     /// When the last frame went out, for the gap before a DIO frame.
     last_write_at: Option<Instant>,
+    /// Each stream's pace.
+    liveness: Liveness,
+    /// A command that came inside the rate limit goes out then (never a stop: a stop goes
+    /// at once).
+    motion_due: Option<Instant>,
+    /// What the controller last said of its brake, and when the driver last released it.
+    brake_engaged: Option<bool>,
+    last_brake_release: Option<Instant>,
+    /// Frames dropped for a cause already said once.
+    dropped_unknown_said: bool,
+    dropped_length_said: bool,
 }
 
 impl Session {
     fn new(
-        profile: RflexProfile,
+        mut profile: RflexProfile,
         link: BaseLink,
         pulses: Option<mpsc::Receiver<DioPulse>>,
     ) -> Self {
+        let negotiated = crate::budget::negotiate(&mut profile);
+        if let Some(negotiated) = &negotiated {
+            let level = if negotiated.still_overloaded() {
+                "still more than the line carries"
+            } else {
+                "now within the line"
+            };
+            tracing::warn!(
+                baud = profile.link.baud,
+                capacity_bytes_per_s = negotiated.asked.capacity_bytes_per_s,
+                asked_bytes_per_s = negotiated.asked.demand_bytes_per_s(),
+                chosen_bytes_per_s = negotiated.chosen.demand_bytes_per_s(),
+                odometry_period_ms = negotiated.odometry_period.as_millis(),
+                dio_period_ms = negotiated.dio_period.as_millis(),
+                "rflex streams too many for the line: odometry and DIO reports slowed, {level}"
+            );
+        }
+        let budget = crate::budget::LineBudget::of(&profile);
         Self {
             decoder: Decoder::new(profile.link.stuffing),
             odometry: OdometryIntegrator::new(profile.odometry.clone()),
@@ -267,6 +302,8 @@ impl Session {
             health: LinkHealth {
                 connected: false,
                 stale: true,
+                line_capacity_bytes_per_s: budget.capacity_bytes_per_s.round() as u32,
+                line_demand_bytes_per_s: budget.demand_bytes_per_s().round() as u32,
                 ..LinkHealth::default()
             },
             ever_connected: false,
@@ -275,6 +312,12 @@ impl Session {
             pulses,
             pending_offs: Vec::new(),
             last_write_at: None,
+            liveness: Liveness::for_profile(&profile),
+            motion_due: None,
+            brake_engaged: None,
+            last_brake_release: None,
+            dropped_unknown_said: false,
+            dropped_length_said: false,
             profile,
             link,
         }
@@ -292,6 +335,10 @@ impl Session {
         if self.send_sequence(stream, &init).await.is_err() {
             return Ended::Lost;
         }
+        self.liveness.start(Instant::now());
+        self.motion_due = None;
+        let mut liveness_tick = interval(LIVENESS_PERIOD);
+        liveness_tick.set_missed_tick_behavior(MissedTickBehavior::Delay);
         let resend = Duration::from_millis(self.profile.motion.resend_period_ms);
         let mut motion_tick = interval(resend);
         motion_tick.set_missed_tick_behavior(MissedTickBehavior::Delay);
@@ -317,17 +364,30 @@ impl Session {
                 changed = self.link.commands.changed(), if !self.commands_closed => {
                     if changed.is_err() {
                         self.commands_closed = true;
-                    } else if self
-                        .last_motion_sent
-                        .is_none_or(|sent| sent.elapsed() >= resend / 2)
-                    {
-                        // A new command goes out at once, but no faster than twice the
-                        // resend rate: a 9600-baud line carries about 20 pairs a second.
-                        if self.send_motion(stream).await.is_err() {
-                            return Ended::Lost;
-                        }
-                        motion_tick.reset();
+                        continue;
                     }
+                    // A new command goes out at once, but no faster than twice the resend
+                    // rate (a 9600-baud line carries about 20 pairs a second): one that
+                    // comes sooner goes out when the limit allows, and a stop always at
+                    // once.
+                    let limit_ends = self.last_motion_sent.map(|sent| sent + resend / 2);
+                    match limit_ends {
+                        Some(at) if at > Instant::now() && !self.commanded_stop() => {
+                            self.motion_due = Some(at);
+                        }
+                        _ => {
+                            if self.send_motion(stream).await.is_err() {
+                                return Ended::Lost;
+                            }
+                            motion_tick.reset();
+                        }
+                    }
+                }
+                () = sleep_until(self.motion_due.unwrap_or_else(far)), if self.motion_due.is_some() => {
+                    if self.send_motion(stream).await.is_err() {
+                        return Ended::Lost;
+                    }
+                    motion_tick.reset();
                 }
                 _ = motion_tick.tick() => {
                     if self.link.state.is_closed() {
@@ -353,6 +413,13 @@ impl Session {
                 },
                 _ = status_tick.tick() => {
                     if self.write(stream, &[Command::SystemStatusRequest]).await.is_err() {
+                        return Ended::Lost;
+                    }
+                }
+                _ = liveness_tick.tick() => {
+                    let requests = self.liveness.judge(Instant::now(), &self.profile);
+                    self.publish_streams();
+                    if !requests.is_empty() && self.send_sequence(stream, &requests).await.is_err() {
                         return Ended::Lost;
                     }
                 }
@@ -411,7 +478,7 @@ impl Session {
                 mode: RUN_MODE_ON,
             });
         }
-        if profile.ir.enabled {
+        if profile.ir_in_use() {
             commands.push(Command::IrRun {
                 parameters: profile.ir.run_parameters,
                 mode: RUN_MODE_ON,
@@ -624,16 +691,37 @@ impl Session {
         self.pulses = None;
     }
 
-    /// The velocity pair for the latest command, or a stop when it is stale or missing.
-    async fn send_motion(&mut self, stream: &mut dyn ByteStream) -> std::io::Result<()> {
+    /// The latest command's speeds, or a stop when it is stale or missing.
+    fn commanded(&self) -> (f64, f64) {
         let now = self.now();
         let latest: Option<MotionCommand> = *self.link.commands.borrow();
-        let (translate, rotate) = match latest {
+        match latest {
             Some(command) if command_is_fresh(&command, now) => {
                 (command.translate_m_per_s, command.rotate_rad_per_s)
             }
             _ => (0.0, 0.0),
-        };
+        }
+    }
+
+    fn commanded_stop(&self) -> bool {
+        self.commanded() == (0.0, 0.0)
+    }
+
+    /// The velocity pair for the latest command, or a stop when it is stale or missing.
+    /// A brake the controller says is set while motion is commanded (a controller that
+    /// booted braked, a release that was lost) is released first, at most once a second.
+    async fn send_motion(&mut self, stream: &mut dyn ByteStream) -> std::io::Result<()> {
+        let (translate, rotate) = self.commanded();
+        self.motion_due = None;
+        let moving = (translate, rotate) != (0.0, 0.0);
+        let release_due = self
+            .last_brake_release
+            .is_none_or(|released| released.elapsed() >= BRAKE_RELEASE_PERIOD);
+        if moving && self.brake_engaged == Some(true) && release_due {
+            tracing::warn!("the rflex reports its brake set while motion is commanded; releasing");
+            self.last_brake_release = Some(Instant::now());
+            self.send_sequence(stream, &[Command::BrakeRelease]).await?;
+        }
         let [translation, rotation] = self.profile.velocity_commands(translate, rotate);
         self.last_motion_sent = Some(Instant::now());
         self.write(
@@ -656,7 +744,7 @@ impl Session {
                     any_frame = true;
                     match Report::from_frame(&frame) {
                         Ok(report) => self.publish(&report),
-                        Err(error) => tracing::debug!(%error, "rflex frame not understood"),
+                        Err(error) => self.count_dropped(&error),
                     }
                 }
                 Err(error) => tracing::debug!(%error, "rflex frame rejected"),
@@ -676,8 +764,40 @@ impl Session {
         any_frame
     }
 
+    /// A good frame that says nothing this driver knows: counted by cause, and said once
+    /// per cause at warning level (a firmware variant's report shows up this way).
+    fn count_dropped(&mut self, error: &MessageError) {
+        let said = match error {
+            MessageError::WrongLength { .. } => {
+                self.health.frames_bad_length += 1;
+                std::mem::replace(&mut self.dropped_length_said, true)
+            }
+            MessageError::Unknown { .. } | MessageError::UnknownAxis(_) => {
+                self.health.frames_unknown += 1;
+                std::mem::replace(&mut self.dropped_unknown_said, true)
+            }
+        };
+        if said {
+            tracing::debug!(%error, "rflex frame dropped");
+        } else {
+            tracing::warn!(%error, "rflex frame dropped (such frames are counted in the link's health)");
+        }
+    }
+
     fn publish(&mut self, report: &Report) {
         let stamp = self.now();
+        let arrived = Instant::now();
+        let stream = match report {
+            Report::Motor(_) => Some(Stream::Odometry),
+            Report::Sonar(_) => Some(Stream::Sonar),
+            Report::Ir(_) => Some(Stream::Ir),
+            Report::Dio(_) => Some(Stream::Bumpers),
+            Report::SystemStatus { .. } => Some(Stream::Status),
+            _ => None,
+        };
+        if let Some(stream) = stream {
+            self.liveness.arrived(stream, arrived, stamp);
+        }
         let profile = &self.profile;
         match report {
             Report::Motor(motor) => {
@@ -700,6 +820,10 @@ impl Session {
                     }
                 }
             }),
+            // An uncalibrated ring's values mean nothing (and it was not asked for).
+            Report::Ir(_) if !profile.ir_in_use() => {
+                tracing::debug!("an IR report from a ring not in use; ignored");
+            }
             Report::Ir(ir) => self.link.state.send_modify(|state| {
                 for (bank_index, bank) in ir.banks.iter().enumerate() {
                     for (sensor, &raw) in bank.values.iter().enumerate() {
@@ -736,8 +860,14 @@ impl Session {
             } => {
                 let voltage_v = profile.battery_v(*battery_raw);
                 tracing::trace!(voltage_v, brake_engaged, "rflex status");
+                if *brake_engaged && self.brake_engaged != Some(true) {
+                    tracing::info!("the rflex reports its brake set");
+                }
+                self.brake_engaged = Some(*brake_engaged);
+                let brake_engaged = *brake_engaged;
                 self.link.state.send_modify(|state| {
                     state.battery = Some(Battery { voltage_v, stamp });
+                    state.brake_engaged = Some(brake_engaged);
                     state.updated_at = state.updated_at.max(stamp);
                 });
             }
@@ -766,6 +896,16 @@ impl Session {
         });
     }
 
+    /// Copies the streams' health into the state vector, when it changed.
+    fn publish_streams(&mut self) {
+        let streams = self.liveness.health();
+        self.link.state.send_if_modified(|state| {
+            let changed = state.streams != streams;
+            state.streams = streams;
+            changed
+        });
+    }
+
     fn link_lost(&mut self) {
         if self.health.connected || !self.health.stale {
             tracing::warn!("rflex link lost");
@@ -773,7 +913,10 @@ impl Session {
         self.health.connected = false;
         self.health.stale = true;
         self.odometry.forget_counters();
+        self.liveness.stop();
+        self.brake_engaged = None;
         self.publish_health();
+        self.publish_streams();
     }
 
     fn mark_shut_down(&mut self) {

@@ -52,9 +52,12 @@
 //! # Ok::<(), mage_rflex::ProfileError>(())
 //! ```
 
+pub mod budget;
+pub mod calibrate;
 mod decoder;
 mod driver;
 mod frame;
+mod liveness;
 mod message;
 mod odometry;
 mod profile;
@@ -68,7 +71,7 @@ pub use frame::{Frame, MAX_PAYLOAD_BYTES, PayloadTooLong, port};
 pub use message::{
     Axis, AxisVelocity, Command, DioKind, DioOutput, DioReport, DioSpecError, IrBank, IrReport,
     MessageError, MotorReport, RUN_MODE_OFF, RUN_MODE_ON, Report, SonarEcho, SonarReport,
-    avoid_escape_in_rotation_speed, opcode,
+    escape_free_below, escape_free_nearest, opcode,
 };
 pub use odometry::OdometryIntegrator;
 pub use profile::{
@@ -76,3 +79,4 @@ pub use profile::{
     DioConfig, IrConfig, LinkConfig, MotionConfig, OdometryConfig, ProfileError, RflexProfile,
     RingConfig, SonarConfig,
 };
+pub use serial::open_serial;

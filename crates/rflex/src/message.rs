@@ -294,7 +294,26 @@ impl Command {
                 Payload::new().u8(address).u8(offset).u8(state).u8(mask),
             ),
         };
-        Frame::from_parts(port, id, opcode, &payload.0)
+        let frame = Frame::from_parts(port, id, opcode, &payload.0);
+        if frame.checksum() == crate::frame::ESCAPE {
+            // No host stuffs its frames (rflex.md §2.2), so a checksum of 0x1B would read
+            // as a frame marker. The controller checks no host id (§2.1: "not checked by
+            // any driver"; Player sends 4 for sonar commands): the next id moves the
+            // checksum off it without changing what the command says. [design]
+            return Frame::from_parts(port, id ^ 1, opcode, &payload.0);
+        }
+        frame
+    }
+
+    /// True if the frame's bytes between its markers hold no 0x1B (rflex.md §2.2: the
+    /// controller would read one as a marker): what every frame a host sends must be.
+    #[must_use]
+    pub fn is_escape_free(&self) -> bool {
+        let frame = self.to_frame();
+        let bytes = frame.to_bytes();
+        bytes
+            .get(2..bytes.len().saturating_sub(2))
+            .is_some_and(|inner| !inner.contains(&crate::frame::ESCAPE))
     }
 
     /// The command a frame from a host carries (for controller emulators and tests).
@@ -665,7 +684,9 @@ impl Report {
                 })
             }
             (port::DIO, DIO_REPORT | DIO_UPDATE) => {
-                let read = expect_length(frame, length == 7, "7")?;
+                // The drivers reject only shorter reports (rflex.md §3.3: N < 6, or
+                // N < 7): a firmware's longer one is read for its first seven bytes.
+                let read = expect_length(frame, length >= 7, "at least 7")?;
                 Ok(Self::Dio(DioReport {
                     kind: if frame.opcode == DIO_REPORT {
                         DioKind::Report
@@ -711,24 +732,64 @@ impl Report {
     }
 }
 
-/// The rFlex misbehaves when a rotation speed has 0x1B in the upper byte of either 16-bit
-/// half (rflex.md §4.3); every driver nudges such a speed to the nearest value without
-/// it. Translation speeds are not patched by any source, so only rotation goes through
-/// here.
+/// The value nearest `raw` (the lower on a tie) none of whose four bytes is 0x1B.
+///
+/// The rFlex misbehaves when a commanded value holds 0x1B (rflex.md §4.3, §7.1: the
+/// drivers patched the rotation's speed only, when its 16-bit halves' upper byte was
+/// 0x1B); no host stuffs its frames, so here no byte of a speed, an acceleration or a
+/// torque may be 0x1B. The nearest such value is at most 2²⁴ away, for a value whose top
+/// byte is 0x1B, and 1 for one whose lowest byte is: a speed moves by a hair's breadth.
 #[must_use]
-pub fn avoid_escape_in_rotation_speed(speed_raw: u32) -> u32 {
-    let nudge_half = |half: u32| -> u32 {
-        if (half >> 8) & 0xFF != 0x1B {
-            half
-        } else if half & 0xFF > 127 {
-            0x1C00
-        } else {
-            0x1AFF
+pub fn escape_free_nearest(raw: u32) -> u32 {
+    let (below, above) = (escape_free_below(raw), escape_free_above(raw));
+    if above - raw < raw - below {
+        above
+    } else {
+        below
+    }
+}
+
+/// The largest value at or under `raw` none of whose bytes is 0x1B (for an acceleration
+/// or a torque: a little gentler, never harsher).
+#[must_use]
+pub fn escape_free_below(raw: u32) -> u32 {
+    let mut bytes = raw.to_be_bytes();
+    if let Some(first) = bytes.iter().position(|&byte| byte == ESCAPE_BYTE) {
+        bytes[first] = ESCAPE_BYTE - 1;
+        for byte in &mut bytes[first + 1..] {
+            *byte = 0xFF;
         }
-    };
-    let upper = nudge_half(speed_raw >> 16);
-    let lower = nudge_half(speed_raw & 0xFFFF);
-    (upper << 16) | lower
+    }
+    u32::from_be_bytes(bytes)
+}
+
+/// The smallest value at or over `raw` none of whose bytes is 0x1B (the top byte of a
+/// value holding 0x1B is at most 0x1B, so there is always one).
+pub(crate) fn escape_free_above(raw: u32) -> u32 {
+    let mut bytes = raw.to_be_bytes();
+    if let Some(first) = bytes.iter().position(|&byte| byte == ESCAPE_BYTE) {
+        bytes[first] = ESCAPE_BYTE + 1;
+        for byte in &mut bytes[first + 1..] {
+            *byte = 0x00;
+        }
+    }
+    u32::from_be_bytes(bytes)
+}
+
+const ESCAPE_BYTE: u8 = crate::frame::ESCAPE;
+
+impl AxisVelocity {
+    /// The same command with no 0x1B in its speed, acceleration or torque: the speed
+    /// moved to the nearest value without one, the acceleration and the torque down.
+    #[must_use]
+    pub fn escape_free(self) -> Self {
+        Self {
+            speed_raw: escape_free_nearest(self.speed_raw),
+            acceleration_raw: escape_free_below(self.acceleration_raw),
+            torque: escape_free_below(self.torque),
+            ..self
+        }
+    }
 }
 
 /// One bit of the controller's digital outputs, as `--dispenser dio:ADDRESS[:BIT]` names
@@ -754,6 +815,10 @@ pub enum DioSpecError {
     BadBit { spec: String, part: String },
     #[error("digital output `{spec}`: unexpected `{part}` after the bit")]
     TrailingPart { spec: String, part: String },
+    #[error(
+        "digital output `{spec}`: address 0x1b would go out as a byte 0x1B, which the controller takes for a frame marker; wire the output to another address"
+    )]
+    EscapeAddress { spec: String },
 }
 
 impl DioOutput {
@@ -765,7 +830,11 @@ impl DioOutput {
     /// # Errors
     /// [`DioSpecError::BadBit`] for a bit past 7.
     pub fn new(address: u8, bit: u8) -> Result<Self, DioSpecError> {
-        if bit < Self::BITS {
+        if address == ESCAPE_BYTE {
+            Err(DioSpecError::EscapeAddress {
+                spec: format!("dio:{address:#04x}:{bit}"),
+            })
+        } else if bit < Self::BITS {
             Ok(Self { address, bit })
         } else {
             Err(DioSpecError::BadBit {
@@ -808,6 +877,9 @@ impl DioOutput {
                 spec: owned(),
                 part: extra.to_owned(),
             });
+        }
+        if address == ESCAPE_BYTE {
+            return Err(DioSpecError::EscapeAddress { spec: owned() });
         }
         Ok(Self { address, bit })
     }
@@ -1133,8 +1205,11 @@ mod tests {
                 | DioSpecError::TrailingPart { part, .. },
             ) => format!("part {part}"),
             Err(DioSpecError::NotDio { .. }) => "not dio".to_owned(),
+            Err(DioSpecError::EscapeAddress { .. }) => "escape".to_owned(),
             Ok(output) => format!("accepted {output}"),
         };
+        assert_eq!(part("dio:0x1b:2"), "escape");
+        assert_eq!(part("dio:27"), "escape");
         assert_eq!(part("dio:256"), "part 256");
         assert_eq!(part("dio:0x100:0"), "part 0x100");
         assert_eq!(part("dio:+5"), "part +5");
@@ -1160,12 +1235,43 @@ mod tests {
     }
 
     #[test]
-    fn rotation_speeds_never_carry_an_escape_in_a_high_byte() {
-        assert_eq!(avoid_escape_in_rotation_speed(7000), 0x1AFF);
-        assert_eq!(avoid_escape_in_rotation_speed(0x1B80), 0x1C00);
-        assert_eq!(avoid_escape_in_rotation_speed(1425), 1425);
-        assert_eq!(avoid_escape_in_rotation_speed(0x1B05_0000), 0x1AFF_0000);
-        assert_eq!(avoid_escape_in_rotation_speed(0x1B90_1B01), 0x1C00_1AFF);
+    fn commanded_values_never_carry_an_escape_byte() {
+        // 7000 = 0x1B58: its upper byte; the nearest clean value below is 0x1AFF.
+        assert_eq!(escape_free_nearest(7000), 0x1AFF);
+        assert_eq!(escape_free_nearest(0x1B80), 0x1C00);
+        assert_eq!(escape_free_nearest(1425), 1425);
+        // The lowest byte: one raw unit away.
+        assert_eq!(escape_free_nearest(0x0000_011B), 0x0000_011A);
+        assert_eq!(escape_free_nearest(0x1B05_0000), 0x1AFF_FFFF);
+        assert_eq!(escape_free_below(0x1B90_1B01), 0x1AFF_FFFF);
+        assert_eq!(escape_free_below(0x0000_1B00), 0x0000_1AFF);
+        for raw in (0..=0x3_0000_u32).chain([u32::MAX, 0x1B1B_1B1B, 0xFF1B_FFFF]) {
+            for clean in [escape_free_nearest(raw), escape_free_below(raw)] {
+                assert!(
+                    !clean.to_be_bytes().contains(&0x1B),
+                    "{raw:#x} → {clean:#x}"
+                );
+            }
+            assert!(escape_free_below(raw) <= raw);
+        }
+    }
+
+    #[test]
+    fn a_checksum_of_0x1b_moves_to_the_next_host_id() {
+        // A translation at speed 0x11 with accel 0 and torque 0 has the checksum
+        // 02 ^ 00 ^ 07 ^ 0E ^ 00 ^ 11 ^ 01 = 0x1B: sent with id 1 its checksum is 0x1A.
+        let command = Command::SetVelocity(AxisVelocity {
+            axis: Axis::Translation,
+            speed_raw: 0x11,
+            acceleration_raw: 0,
+            torque: 0,
+            forward: true,
+        });
+        let frame = command.to_frame();
+        assert_eq!(frame.id, 1);
+        assert_eq!(frame.checksum(), 0x1A);
+        assert!(command.is_escape_free());
+        assert_eq!(Command::from_frame(&frame), Ok(command));
     }
 
     #[test]

@@ -5,10 +5,10 @@
 //! driver publishes against and the geometry the reactive layer reasons with are one.
 
 use crate::decoder::Stuffing;
-use crate::message::{Axis, AxisVelocity, avoid_escape_in_rotation_speed};
+use crate::message::{Axis, AxisVelocity};
 use mage_robot::{
-    BumperPanel, CameraAngleModel, CameraMount, MotionLimits, RangeSensorSpec, RobotProfile,
-    TransducerPose,
+    BatteryThresholds, BumperPanel, CameraAngleModel, CameraMount, MotionLimits, RangeSensorSpec,
+    RobotProfile, TransducerPose,
 };
 use serde::Deserialize;
 use std::path::Path;
@@ -77,6 +77,13 @@ pub struct BatteryConfig {
     pub volts_per_raw: f64,
     pub offset_v: f64,
     pub status_period_ms: u64,
+    /// The planner's thresholds (all three, or none: no battery reactions).
+    #[serde(default)]
+    pub warn_v: Option<f64>,
+    #[serde(default)]
+    pub return_home_v: Option<f64>,
+    #[serde(default)]
+    pub stop_v: Option<f64>,
 }
 
 /// Transducers evenly spaced on a ring, or at listed headings.
@@ -133,7 +140,12 @@ pub struct SonarConfig {
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct IrConfig {
+    /// Whether the driver turns the IR ring on; it does so only for a calibrated ring.
     pub enabled: bool,
+    /// The conversion below was measured on this robot (`mage calibrate ir`). An
+    /// uncalibrated ring stays off: its readings would feed the reactive layer nonsense.
+    #[serde(default)]
+    pub calibrated: bool,
     pub run_parameters: [u32; 5],
     pub base_bank: usize,
     /// Sensors used on each board, board 0 first (at most 8).
@@ -353,10 +365,22 @@ impl RflexProfile {
             bumpers,
             limits: self.limits,
             camera: self.camera.as_ref().map(CameraSection::mount),
+            battery: match (
+                self.battery.warn_v,
+                self.battery.return_home_v,
+                self.battery.stop_v,
+            ) {
+                (Some(warn_v), Some(return_home_v), Some(stop_v)) => Some(BatteryThresholds {
+                    warn_v,
+                    return_home_v,
+                    stop_v,
+                }),
+                _ => None,
+            },
         }
     }
 
-    fn validate(&self) -> Result<(), ProfileError> {
+    pub(crate) fn validate(&self) -> Result<(), ProfileError> {
         self.robot.validate()?;
         let invalid = |reason: String| {
             Err(ProfileError::Invalid {
@@ -391,6 +415,38 @@ impl RflexProfile {
         }
         if self.link.baud == 0 {
             return invalid("link.baud must not be 0".to_owned());
+        }
+        let thresholds = [
+            self.battery.warn_v,
+            self.battery.return_home_v,
+            self.battery.stop_v,
+        ];
+        if thresholds.iter().any(Option::is_some) && thresholds.iter().any(Option::is_none) {
+            return invalid(
+                "battery: give warn_v, return_home_v and stop_v together, or none".to_owned(),
+            );
+        }
+        // No host driver stuffs its frames (rflex.md §2.2, §7.1): a 0x1B among the bytes
+        // of a command the driver sends as configured would read as a frame marker.
+        let ir = self.ir.run_parameters;
+        let sent_as_configured = [
+            ("odometry.report_period_us", self.odometry.report_period_us),
+            ("dio.report_period_us", self.dio.report_period_us),
+            ("sonar.echo_delay_us", self.sonar.echo_delay_us),
+            ("sonar.ping_delay_us", self.sonar.ping_delay_us),
+            ("sonar.set_delay_us", self.sonar.set_delay_us),
+            ("ir.run_parameters[0]", ir[0]),
+            ("ir.run_parameters[1]", ir[1]),
+            ("ir.run_parameters[2]", ir[2]),
+            ("ir.run_parameters[3]", ir[3]),
+            ("ir.run_parameters[4]", ir[4]),
+        ];
+        for (field, value) in sent_as_configured {
+            if value.to_be_bytes().contains(&crate::frame::ESCAPE) {
+                return invalid(format!(
+                    "{field} = {value} ({value:#010x}) holds a byte 0x1B, which the controller takes for a frame marker; change it by one"
+                ));
+            }
         }
         let periods_ms = [
             ("link.silence_timeout_ms", self.link.silence_timeout_ms),
@@ -478,7 +534,18 @@ impl RflexProfile {
             return None;
         }
         let range_m = f64::from(raw) / self.sonar.raw_per_m;
-        (range_m <= self.sonar.max_range_m).then_some(range_m)
+        // Under the minimum range the transducer is still ringing from its own ping: what
+        // it hears then is itself, not an echo (the simulator reports the same).
+        (self.sonar.min_range_m..=self.sonar.max_range_m)
+            .contains(&range_m)
+            .then_some(range_m)
+    }
+
+    /// Whether the driver turns the IR ring on: only a calibrated ring's ranges mean
+    /// anything.
+    #[must_use]
+    pub fn ir_in_use(&self) -> bool {
+        self.ir.enabled && self.ir.calibrated
     }
 
     /// The ring index of sensor `sensor` in the IR report's bank `report_bank`.
@@ -552,8 +619,7 @@ impl RflexProfile {
         };
         let translate = clamp(translate_m_per_s, self.limits.max_translate_m_per_s);
         let rotate = clamp(rotate_rad_per_s, self.limits.max_rotate_rad_per_s);
-        let rotate_speed = to_raw(rotate.abs() * self.odometry.angle_raw_per_rad);
-        [
+        let pair = [
             AxisVelocity {
                 axis: Axis::Translation,
                 speed_raw: to_raw(translate.abs() * self.odometry.distance_raw_per_m),
@@ -565,16 +631,17 @@ impl RflexProfile {
             },
             AxisVelocity {
                 axis: Axis::Rotation,
-                speed_raw: if self.motion.avoid_escape_in_rotation {
-                    avoid_escape_in_rotation_speed(rotate_speed)
-                } else {
-                    rotate_speed
-                },
+                speed_raw: to_raw(rotate.abs() * self.odometry.angle_raw_per_rad),
                 acceleration_raw: self.motion.rotate_accel_raw,
                 torque: self.motion.rotate_torque,
                 forward: rotate >= 0.0,
             },
-        ]
+        ];
+        if self.motion.avoid_escape_in_rotation {
+            pair.map(AxisVelocity::escape_free)
+        } else {
+            pair
+        }
     }
 
     pub(crate) fn silence_timeout(&self) -> Duration {

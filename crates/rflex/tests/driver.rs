@@ -8,12 +8,14 @@ use mage_rflex::{
     Axis, Command, Decoder, DioError, DioKind, DioOutput, DioPulse, DioReport, IrBank, IrReport,
     MotorReport, Report, RflexBase, RflexProfile, SonarEcho, SonarReport, Stuffing,
 };
-use mage_robot::{BaseDriver, BaseLink, DriverError, MotionCommand, RobotState, RunClock};
+use mage_robot::{
+    BaseDriver, BaseLink, DriverError, MotionCommand, RobotState, RunClock, StreamState,
+};
 use std::time::Duration;
 use tokio::io::{AsyncReadExt, AsyncWriteExt, DuplexStream};
 use tokio::sync::{mpsc, watch};
 use tokio::task::JoinHandle;
-use tokio::time::timeout;
+use tokio::time::{Instant, timeout};
 use tokio_util::sync::CancellationToken;
 
 /// Longer than anything the driver should take to answer, in virtual time.
@@ -36,6 +38,8 @@ struct Rig {
     shutdown: CancellationToken,
     driver: JoinHandle<Result<(), DriverError>>,
     next_id: u8,
+    /// Frames of the init sequence: five, and IR on for a calibrated ring.
+    init_frames: usize,
 }
 
 impl Rig {
@@ -50,7 +54,11 @@ impl Rig {
     }
 
     fn start_with(profile: &str, pulses: Option<mpsc::Receiver<DioPulse>>) -> Self {
-        let profile = RflexProfile::load(profile).unwrap();
+        Self::start_profile(RflexProfile::load(profile).unwrap(), pulses)
+    }
+
+    fn start_profile(profile: RflexProfile, pulses: Option<mpsc::Receiver<DioPulse>>) -> Self {
+        let init_frames = 5 + usize::from(profile.ir_in_use());
         let (driver_end, controller) = tokio::io::duplex(1 << 16);
         let (state_sender, state) = watch::channel(RobotState::for_profile(&profile.robot));
         let (commands, command_receiver) = watch::channel(None);
@@ -68,6 +76,7 @@ impl Rig {
         }
         let driver = tokio::spawn(base.run(link));
         Self {
+            init_frames,
             controller,
             host_frames: Decoder::new(Stuffing::Verbatim),
             state,
@@ -149,8 +158,8 @@ impl Rig {
     }
 
     async fn skip_init(&mut self) {
-        // Six init frames, a stop pair and a status request.
-        self.read_frame_bytes(9).await;
+        // The init frames, a stop pair and a status request.
+        self.read_frame_bytes(self.init_frames + 3).await;
     }
 
     async fn send(&mut self, report: &Report) {
@@ -206,6 +215,20 @@ fn velocity_pair(commands: &[Command]) -> Option<(u32, u32)> {
 }
 
 #[tokio::test(start_paused = true)]
+async fn a_calibrated_ir_ring_is_turned_on_and_an_uncalibrated_one_is_not() {
+    let mut rig = Rig::start_profile(calibrated_magellan_pro(), None);
+    let init = rig.read_frame_bytes(6).await;
+    // IR on (§6.4), last of the init sequence.
+    let ir_on = hex(
+        "1B 02 06 00 00 15 00 00 00 00 00 00 00 46 00 00 00 0A 00 00 00 14 00 00 00 96 02 DF 1B 03",
+    );
+    assert!(init.ends_with(&ir_on));
+    let mut uncalibrated = Rig::start("magellan-pro");
+    let init = uncalibrated.read_frame_bytes(5).await;
+    assert!(!init.windows(3).any(|window| window == [0x1B, 0x02, 0x06]));
+}
+
+#[tokio::test(start_paused = true)]
 async fn the_init_sequence_is_sent_byte_for_byte() {
     let mut rig = Rig::start("magellan-pro");
     let expected = [
@@ -218,11 +241,10 @@ async fn the_init_sequence_is_sent_byte_for_byte() {
         "1B 02 02 00 0C 00 0E 1B 03",
         // Sonar on with the Magellan timing (§6.2).
         "1B 02 04 04 00 0D 00 00 75 30 00 00 04 E2 00 00 00 00 02 AC 1B 03",
-        // IR on (§6.4).
-        "1B 02 06 00 00 15 00 00 00 00 00 00 00 46 00 00 00 0A 00 00 00 14 00 00 00 96 02 DF 1B 03",
+        // No IR: the Magellan's ring is not calibrated (§5.3).
     ]
     .join(" ");
-    assert_eq!(rig.read_frame_bytes(6).await, hex(&expected));
+    assert_eq!(rig.read_frame_bytes(5).await, hex(&expected));
     // No command yet: the first velocity pair is a stop, then the first status request.
     let stop_then_status = [
         "1B 02 02 00 07 0E 00 00 00 00 00 00 00 3D 13 00 00 75 30 01 61 1B 03",
@@ -426,9 +448,16 @@ async fn bumpers_decode_in_the_bit_and_the_address_style() {
     assert_eq!(state.bumpers.len(), 14);
 }
 
+fn calibrated_magellan_pro() -> RflexProfile {
+    let text = mage_rflex::BUILTIN_PROFILES[0]
+        .1
+        .replace("calibrated = false", "calibrated = true");
+    RflexProfile::from_toml_str(&text, "calibrated").unwrap()
+}
+
 #[tokio::test(start_paused = true)]
 async fn ir_and_battery_are_published() {
-    let mut rig = Rig::start("magellan-pro");
+    let mut rig = Rig::start_profile(calibrated_magellan_pro(), None);
     rig.skip_init().await;
     let bank = |first: u8| IrBank {
         timestamp: 0,
@@ -819,4 +848,211 @@ async fn a_pending_off_goes_out_before_the_shutdown_sequence() {
     );
     assert_eq!(rig.driver.await.unwrap(), Ok(()));
     assert_eq!(late_answer.await.unwrap(), Err(DioError::ShutDown));
+}
+
+#[tokio::test(start_paused = true)]
+async fn an_uncalibrated_rings_ir_reports_are_not_published() {
+    let mut rig = Rig::start("magellan-pro");
+    rig.skip_init().await;
+    let bank = IrBank {
+        timestamp: 0,
+        values: [100; 8],
+        reserved: 0x80,
+    };
+    rig.send(&Report::Ir(IrReport {
+        declared_banks: 2,
+        banks: vec![bank, bank],
+    }))
+    .await;
+    rig.link_up().await;
+    assert!(rig.state.borrow().ir.iter().all(Option::is_none));
+}
+
+/// The velocity pair's speeds among `commands`.
+fn speeds_in(commands: &[Command]) -> Vec<(u32, u32)> {
+    commands
+        .windows(2)
+        .filter_map(velocity_pair)
+        .collect::<Vec<_>>()
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_command_inside_the_rate_limit_goes_out_when_it_ends_and_a_stop_at_once() {
+    let mut rig = Rig::start("magellan-pro");
+    rig.skip_init().await;
+    rig.link_up().await;
+    // The stop pair at start went out just now: a command 10 ms later waits the rest of
+    // the 50 ms limit, not the 100 ms tick.
+    tokio::time::sleep(Duration::from_millis(10)).await;
+    let asked = Instant::now();
+    rig.command(0.2, 0.0);
+    let (first, _) = rig
+        .command_matching(
+            |command| matches!(command, Command::SetVelocity(v) if v.speed_raw == 6254),
+        )
+        .await;
+    assert!(matches!(first, Command::SetVelocity(_)));
+    let waited = asked.elapsed();
+    assert!(waited <= Duration::from_millis(45), "{waited:?}");
+    // A stop right after: at once, inside the limit.
+    rig.next_command().await;
+    let asked = Instant::now();
+    rig.command(0.0, 0.0);
+    let (stop, _) = rig
+        .command_matching(|command| matches!(command, Command::SetVelocity(v) if v.speed_raw == 0))
+        .await;
+    assert!(matches!(stop, Command::SetVelocity(_)));
+    assert!(
+        asked.elapsed() < Duration::from_millis(5),
+        "{:?}",
+        asked.elapsed()
+    );
+}
+
+/// Feeds odometry (the link stays up) for `window`, commanding `speeds` afresh every
+/// 100 ms as the reactive layer does, and returns what the driver sent.
+async fn feed_odometry_commanding(
+    rig: &mut Rig,
+    window: Duration,
+    speeds: Option<(f64, f64)>,
+) -> Vec<Command> {
+    let feeding = Instant::now();
+    let mut seen = Vec::new();
+    while feeding.elapsed() < window {
+        if let Some((translate, rotate)) = speeds {
+            rig.command(translate, rotate);
+        }
+        rig.send(&motor(Axis::Translation, 0)).await;
+        rig.send(&motor(Axis::Rotation, 0)).await;
+        seen.extend(rig.commands_for(Duration::from_millis(100)).await);
+    }
+    seen
+}
+
+async fn feed_odometry(rig: &mut Rig, window: Duration) -> Vec<Command> {
+    feed_odometry_commanding(rig, window, None).await
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_brake_set_while_moving_is_released_and_not_hammered() {
+    let mut rig = Rig::start("magellan-pro");
+    rig.skip_init().await;
+    rig.link_up().await;
+    rig.send(&Report::SystemStatus {
+        timestamp: 0,
+        battery_raw: 2350,
+        brake_engaged: true,
+    })
+    .await;
+    rig.wait_for(|state| state.brake_engaged == Some(true))
+        .await;
+    let seen =
+        feed_odometry_commanding(&mut rig, Duration::from_millis(1500), Some((0.2, 0.0))).await;
+    let releases = seen
+        .iter()
+        .filter(|command| matches!(command, Command::BrakeRelease))
+        .count();
+    assert_eq!(releases, 2, "at once, then a second later: {seen:?}");
+    assert!(
+        !seen.contains(&Command::SetDefaults),
+        "no new init: {seen:?}"
+    );
+    // Stopped: a set brake is no matter.
+    let seen =
+        feed_odometry_commanding(&mut rig, Duration::from_millis(1500), Some((0.0, 0.0))).await;
+    assert!(!seen.contains(&Command::BrakeRelease), "{seen:?}");
+    assert!(!speeds_in(&seen).is_empty());
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_silent_sonar_is_marked_and_asked_for_again_while_odometry_flows() {
+    let mut rig = Rig::start("magellan-pro");
+    rig.skip_init().await;
+    rig.link_up().await;
+    // Odometry every 100 ms, sonar never: a ring is 0.5 s, so silent after 1.5 s.
+    let seen = feed_odometry(&mut rig, Duration::from_millis(2400)).await;
+    let requests = seen
+        .iter()
+        .filter(|command| matches!(command, Command::SonarRun { mode: 2, .. }))
+        .count();
+    let state = rig.state.borrow().clone();
+    assert_eq!(state.streams.sonar.state, StreamState::Silent);
+    assert_eq!(state.streams.odometry.state, StreamState::Fresh);
+    assert_eq!(state.streams.sonar.gaps, 1);
+    assert_eq!(
+        requests, 1,
+        "asked again once by 2.5 s (and again after a second)"
+    );
+    assert!(!state.base_link.stale, "the link itself is healthy");
+    // The sonar comes back: fresh again.
+    rig.send(&Report::Sonar(SonarReport {
+        retval: 0,
+        timestamp: 0,
+        echoes: vec![SonarEcho {
+            id: 0,
+            range_raw: 1474,
+        }],
+    }))
+    .await;
+    let state = rig
+        .wait_for(|state| state.streams.sonar.state == StreamState::Fresh)
+        .await;
+    assert!(state.streams.sonar.longest_gap_s > 1.5);
+}
+
+#[tokio::test(start_paused = true)]
+async fn dropped_frames_are_counted_by_cause_and_a_longer_dio_report_is_read() {
+    let mut rig = Rig::start("magellan-pro");
+    rig.skip_init().await;
+    rig.link_up().await;
+    let frame = |port: u8, opcode: u8, payload: &[u8]| {
+        let mut bytes = Vec::new();
+        mage_rflex::Frame::new(port, 1, opcode, payload)
+            .unwrap()
+            .write_to(&mut bytes, true);
+        bytes
+    };
+    // A status report two bytes short, an opcode nobody knows, and a DIO report of nine
+    // bytes whose first seven press bumper 1.
+    rig.send_raw(&frame(1, 1, &[0; 7])).await;
+    rig.send_raw(&frame(2, 0x55, &[])).await;
+    rig.send_raw(&frame(5, 1, &[0, 0, 0, 0, 0x40, 0x00, 0x02, 0xAA, 0xBB]))
+        .await;
+    let state = rig
+        .wait_for(|state| state.bumpers.get(1).copied().flatten().is_some())
+        .await;
+    assert!(state.bumpers[1].unwrap().pressed);
+    assert_eq!(state.base_link.frames_bad_length, 1);
+    assert_eq!(state.base_link.frames_unknown, 1);
+}
+
+#[test]
+fn every_speed_a_profile_allows_goes_out_without_an_escape_byte() {
+    for (name, _) in mage_rflex::BUILTIN_PROFILES {
+        let profile = RflexProfile::load(name).unwrap();
+        let limits = profile.robot.limits;
+        let translation_steps =
+            (limits.max_translate_m_per_s * profile.odometry.distance_raw_per_m) as u32;
+        let rotation_steps =
+            (limits.max_rotate_rad_per_s * profile.odometry.angle_raw_per_rad) as u32;
+        let check = |translate: f64, rotate: f64| {
+            for velocity in profile.velocity_commands(translate, rotate) {
+                let command = Command::SetVelocity(velocity);
+                assert!(
+                    command.is_escape_free(),
+                    "{name}: {translate} m/s {rotate} rad/s: {command:?}"
+                );
+            }
+        };
+        for raw in 0..=translation_steps {
+            let speed = f64::from(raw) / profile.odometry.distance_raw_per_m;
+            check(speed, 0.0);
+            check(-speed, 0.0);
+        }
+        for raw in 0..=rotation_steps {
+            let speed = f64::from(raw) / profile.odometry.angle_raw_per_rad;
+            check(0.0, speed);
+            check(0.0, -speed);
+        }
+    }
 }

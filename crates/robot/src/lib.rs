@@ -57,12 +57,12 @@ pub use driver::{
 };
 pub use geometry::{Pose2D, Velocity2D, normalize_angle};
 pub use profile::{
-    BumperPanel, CameraAngleModel, CameraMount, MotionLimits, ProfileError, RangeSensorSpec,
-    RobotProfile, TransducerPose,
+    BatteryThresholds, BumperPanel, CameraAngleModel, CameraMount, MotionLimits, ProfileError,
+    RangeSensorSpec, RobotProfile, TransducerPose,
 };
 pub use readings::{
     Battery, BumperReading, CameraFrame, DispenserReport, HeadState, LaidRing, Odometry,
     RangeReading,
 };
-pub use state::{LinkHealth, RobotState};
+pub use state::{LinkHealth, RobotState, StreamHealth, StreamState, StreamsHealth};
 pub use time::{RunClock, Stamp};

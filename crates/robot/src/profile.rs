@@ -57,6 +57,22 @@ pub struct MotionLimits {
     pub max_rotate_rad_per_s: f64,
     pub max_translate_accel_m_per_s2: f64,
     pub max_rotate_accel_rad_per_s2: f64,
+    /// How long the odometry may stay still while the robot is told to move before the
+    /// reactive layer calls it a fault (a brake that stays set, a motor off, a wheel
+    /// jammed) and stops commanding motion for as long again.
+    #[serde(default = "MotionLimits::default_unfollowed_motion_s")]
+    pub unfollowed_motion_s: f64,
+}
+
+impl MotionLimits {
+    /// Long enough for the slowest built-in base to reach a creep from rest and for the
+    /// driver's once-a-second brake release to act, short enough that a robot told to
+    /// move says so before a user wonders why it does not.
+    pub const DEFAULT_UNFOLLOWED_MOTION_S: f64 = 2.0;
+
+    const fn default_unfollowed_motion_s() -> f64 {
+        Self::DEFAULT_UNFOLLOWED_MOTION_S
+    }
 }
 
 /// How the landmark geometry turns a pixel into angles (paper 3.9.1).
@@ -202,6 +218,30 @@ impl CameraMount {
     }
 }
 
+/// The battery voltages the planner acts on (rflex.md §5.5: a 24 V pack, which Player
+/// calls empty at 20 V). Each must be below the one before.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct BatteryThresholds {
+    /// Below this a warning is logged.
+    pub warn_v: f64,
+    /// Below this the planner inserts a return home.
+    pub return_home_v: f64,
+    /// Below this the planner stops the robot for good.
+    pub stop_v: f64,
+}
+
+impl BatteryThresholds {
+    /// For the 24 V pack of the Magellan and the B21r.
+    #[must_use]
+    pub fn for_24_v() -> Self {
+        Self {
+            warn_v: 22.5,
+            return_home_v: 21.5,
+            stop_v: 20.5,
+        }
+    }
+}
+
 /// A robot's geometry and limits, shared by the drivers, the simulator and the layers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RobotProfile {
@@ -219,7 +259,13 @@ pub struct RobotProfile {
     /// The camera on its pan-tilt head; `None` for a base without one.
     #[serde(default)]
     pub camera: Option<CameraMount>,
+    /// What a low battery makes the planner do; `None`: nothing.
+    #[serde(default)]
+    pub battery: Option<BatteryThresholds>,
 }
+
+/// How far a transducer may sit from the hull (the body's radius) and still count as on it.
+pub const HULL_TOLERANCE_M: f64 = 0.03;
 
 /// A profile that cannot describe a robot.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -273,7 +319,9 @@ impl RobotProfile {
             .collect();
         Self {
             name: "magellan-pro".to_owned(),
-            body_radius_m: 0.25,
+            // rflex.md §5.5: no source gives the body's size; the 0.2 m ring the sonars
+            // sit on is the best figure for it (a Magellan Pro is about 40 cm across).
+            body_radius_m: RING_RADIUS_M,
             wheel_base_m: 0.32,
             sonar,
             sonar_spec: RangeSensorSpec {
@@ -293,8 +341,10 @@ impl RobotProfile {
                 max_rotate_rad_per_s: PI / 2.0,
                 max_translate_accel_m_per_s2: 0.6,
                 max_rotate_accel_rad_per_s2: 2.0,
+                unfollowed_motion_s: MotionLimits::DEFAULT_UNFOLLOWED_MOTION_S,
             },
             camera: Some(CameraMount::vcc4_on_magellan()),
+            battery: Some(BatteryThresholds::for_24_v()),
         }
     }
 
@@ -325,6 +375,10 @@ impl RobotProfile {
                 "limits.max_rotate_accel_rad_per_s2",
                 self.limits.max_rotate_accel_rad_per_s2,
             ),
+            (
+                "limits.unfollowed_motion_s",
+                self.limits.unfollowed_motion_s,
+            ),
         ];
         for (field, value) in positive {
             if !(value.is_finite() && value > 0.0) {
@@ -344,6 +398,37 @@ impl RobotProfile {
         }
         if let Some(camera) = &self.camera {
             camera.validate(&self.name)?;
+        }
+        if let Some(battery) = &self.battery {
+            let ordered = battery.warn_v.is_finite()
+                && battery.stop_v.is_finite()
+                && battery.warn_v > battery.return_home_v
+                && battery.return_home_v > battery.stop_v
+                && battery.stop_v > 0.0;
+            if !ordered {
+                return Err(ProfileError::Invalid {
+                    profile: self.name.clone(),
+                    field: "battery.return_home_v",
+                    value: battery.return_home_v,
+                    rule: "must lie below battery.warn_v and above battery.stop_v, which is above 0",
+                });
+            }
+        }
+        // The transducers sit on the hull (rflex.md §5.5: the ring's radius is the best
+        // figure for the body's): one inside the hull would see the robot's own shell, one
+        // far outside would hang in the air.
+        for (field, transducers) in [("sonar", &self.sonar), ("ir", &self.ir)] {
+            for transducer in transducers.iter() {
+                let radius_m = transducer.x_m.hypot(transducer.y_m);
+                if (radius_m - self.body_radius_m).abs() > HULL_TOLERANCE_M {
+                    return Err(ProfileError::Invalid {
+                        profile: self.name.clone(),
+                        field,
+                        value: radius_m,
+                        rule: "transducers must sit on the hull: their ring's radius within 3 cm of body_radius_m",
+                    });
+                }
+            }
         }
         Ok(())
     }
@@ -404,6 +489,26 @@ mod tests {
         }
         let message = profile.validate().unwrap_err().to_string();
         assert!(message.contains("camera.max_zoom_ratio"), "{message}");
+    }
+
+    #[test]
+    fn transducers_off_the_hull_are_refused() {
+        let mut profile = RobotProfile::magellan_pro();
+        profile.body_radius_m = 0.3;
+        let message = profile.validate().unwrap_err().to_string();
+        assert!(message.contains("hull"), "{message}");
+    }
+
+    #[test]
+    fn battery_thresholds_must_fall_in_order() {
+        let mut profile = RobotProfile::magellan_pro();
+        profile.battery = Some(BatteryThresholds {
+            warn_v: 21.0,
+            return_home_v: 22.0,
+            stop_v: 20.0,
+        });
+        let message = profile.validate().unwrap_err().to_string();
+        assert!(message.contains("battery"), "{message}");
     }
 
     #[test]

@@ -8,6 +8,61 @@ use crate::readings::{
 use crate::time::Stamp;
 use serde::{Deserialize, Serialize};
 
+/// Whether a stream of readings keeps its pace.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StreamState {
+    /// Not judged: the stream has not begun, or its source does not say (the simulator,
+    /// event-driven bumpers).
+    #[default]
+    Unknown,
+    /// Within its expected period.
+    Fresh,
+    /// Past one expected period without a report.
+    Late,
+    /// Past three expected periods: the driver asks for the stream again, and the layers
+    /// must not trust what it last said.
+    Silent,
+}
+
+/// One stream's health: its state, when it last reported, and the gaps it had.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct StreamHealth {
+    pub state: StreamState,
+    pub last_at: Option<Stamp>,
+    /// Times the stream went silent.
+    pub gaps: u64,
+    /// The longest time without a report, seconds.
+    pub longest_gap_s: f64,
+    /// Times the driver asked for the stream again.
+    pub rerequests: u64,
+}
+
+/// The health of each of a base's streams (rflex.md §4: each is asked for on its own).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct StreamsHealth {
+    pub odometry: StreamHealth,
+    pub sonar: StreamHealth,
+    pub ir: StreamHealth,
+    pub bumpers: StreamHealth,
+    /// The controller's status replies (battery, brake).
+    pub status: StreamHealth,
+}
+
+impl StreamsHealth {
+    /// The streams with their names, for reports.
+    #[must_use]
+    pub fn named(&self) -> [(&'static str, &StreamHealth); 5] {
+        [
+            ("odometry", &self.odometry),
+            ("sonar", &self.sonar),
+            ("ir", &self.ir),
+            ("bumpers", &self.bumpers),
+            ("status", &self.status),
+        ]
+    }
+}
+
 /// The health of a driver's link, with the counters a user wants to see when a serial
 /// line misbehaves. A stale link makes the reactive layer stop the motors.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -22,6 +77,20 @@ pub struct LinkHealth {
     pub garbage_bytes: u64,
     pub implausible_jumps: u64,
     pub reconnects: u64,
+    /// Good frames whose length does not fit what they claim to be (a firmware's report
+    /// of another size), dropped.
+    #[serde(default)]
+    pub frames_bad_length: u64,
+    /// Good frames of a port and opcode the driver does not know, dropped.
+    #[serde(default)]
+    pub frames_unknown: u64,
+    /// What the line carries, bytes a second (0: not a serial line's driver).
+    #[serde(default)]
+    pub line_capacity_bytes_per_s: u32,
+    /// What the streams the driver asked for take, bytes a second, after it slowed them
+    /// to fit a slow line; above the capacity the controller must drop reports.
+    #[serde(default)]
+    pub line_demand_bytes_per_s: u32,
 }
 
 /// The latest of every reading (paper section 3.2: "new readings simply overwrote old
@@ -40,6 +109,10 @@ pub struct RobotState {
     pub battery: Option<Battery>,
     pub head: Option<HeadState>,
     pub camera: Option<CameraFrame>,
+    /// Whether the base's brake is engaged, as its controller last said (`None`: unknown).
+    pub brake_engaged: Option<bool>,
+    /// Whether each of the base's streams keeps its pace.
+    pub streams: StreamsHealth,
     /// The ring dispenser's report; `None` where the robot has no dispenser.
     pub dispenser: Option<DispenserReport>,
     /// The base driver's link.

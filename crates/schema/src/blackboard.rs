@@ -210,6 +210,7 @@ impl Blackboard {
             escaping: self.escaping,
             pose_estimate: self.pose_estimate(state),
             map_from_odom: self.map_from_odom,
+            battery_v: state.battery.map(|battery| battery.voltage_v),
             updated_at: now,
         }
     }
@@ -228,6 +229,9 @@ pub struct MiddleSymbols {
     /// The correction in force: with the latest odometry it gives the estimate at any
     /// moment, fresher than `pose_estimate`, which is as of `updated_at`.
     pub map_from_odom: Pose2D,
+    /// The battery's voltage as the base last reported it (the planner's low-battery
+    /// rules read it).
+    pub battery_v: Option<f64>,
     pub updated_at: Stamp,
 }
 

@@ -241,7 +241,8 @@ fn a_body_meeting_a_wall_at_an_angle_slides_along_it() {
     let truth = simulation.ground_truth();
     assert!(truth.in_contact);
     assert!(truth.pose.y_m > 3.0 + 0.5, "did not slide: {truth:?}");
-    assert!(world.clearance_at(truth.pose.x_m, truth.pose.y_m) > 0.25 - 2e-3);
+    let radius_m = config.profile.body_radius_m;
+    assert!(world.clearance_at(truth.pose.x_m, truth.pose.y_m) > radius_m - 2e-3);
 }
 
 #[test]

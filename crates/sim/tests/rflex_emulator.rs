@@ -7,11 +7,13 @@
 )]
 
 use mage_reactive::{ReactiveLayer, ReactiveParameters};
-use mage_rflex::{Command, Decoder, DioOutput, DioPulse, Report, RflexBase, RflexProfile};
+use mage_rflex::{
+    Axis, AxisVelocity, Command, Decoder, DioOutput, DioPulse, Report, RflexBase, RflexProfile,
+};
 use mage_robot::{BaseDriver, BaseLink, DriverError, RobotState, RunClock};
 use mage_schema::{GoalRequest, PeriodTable, Scheduler, SchedulerConfig, SchedulerLinks};
 use mage_sim::emulator::{
-    ControllerOptions, ControllerStatus, DispenserOutput, FaultRates, RflexHandle,
+    ControllerOptions, ControllerStatus, DispenserOutput, FaultPlan, FaultRates, RflexHandle,
 };
 use mage_sim::{GroundTruth, RflexEmulator, SimConfig, World};
 use std::sync::Arc;
@@ -54,7 +56,11 @@ impl Rig {
         pulses: Option<mpsc::Receiver<DioPulse>>,
     ) -> Self {
         let world = Arc::new(World::builtin("hicks").unwrap());
-        let profile = RflexProfile::load(profile_name).unwrap();
+        let mut profile = RflexProfile::load(profile_name).unwrap();
+        // The emulator writes its IR bytes with the profile's own curve (coefficient /
+        // raw²), so to the driver this robot's ring is calibrated by construction; left
+        // uncalibrated, the driver keeps it off and the wander loses its near-range eyes.
+        profile.ir.calibrated = true;
         let start = world.default_start();
         let (emulator, handle) = RflexEmulator::new(
             Arc::clone(&world),
@@ -462,14 +468,20 @@ async fn the_same_seed_gives_the_same_run_through_the_bytes() {
             bad_checksum: 0.01,
             truncation: 0.01,
         });
+        // Noise both ways, from the emulator's own seeded generators.
+        rig.handle.faults.set_noise(0.0005);
         rig.run_for(Duration::from_secs(60)).await;
         let truth = rig.truth();
         let link = rig.link();
-        rig.stop().await;
-        outcomes.push((truth.pose, truth.distance_m, link));
+        let status = rig.stop().await;
+        outcomes.push((truth.pose, truth.distance_m, link, status.protocol_errors));
     }
     assert_eq!(outcomes[0], outcomes[1]);
     assert!(outcomes[0].1 > 3.0);
+    assert!(
+        outcomes[0].3.total() > 0,
+        "the noise reached the controller"
+    );
 }
 
 #[tokio::test(start_paused = true)]
@@ -600,4 +612,648 @@ async fn a_controller_without_a_dispenser_only_acknowledges() {
     assert!(handle.rings.borrow().is_empty());
     assert_eq!(handle.status.borrow().dio_sets, 1);
     shutdown.cancel();
+}
+
+/// A raw host on a controller with these options and profile.
+async fn raw_controller_with(
+    profile_name: &str,
+    options: ControllerOptions,
+) -> (
+    tokio::io::DuplexStream,
+    RflexHandle,
+    CancellationToken,
+    RflexProfile,
+) {
+    let world = Arc::new(World::builtin("hicks").unwrap());
+    let profile = RflexProfile::load(profile_name).unwrap();
+    let start = world.default_start();
+    let (emulator, handle) =
+        RflexEmulator::new(world, profile.clone(), SimConfig::new(9, start), options).unwrap();
+    let (host, emulator_end) = tokio::io::duplex(64 * 1024);
+    let shutdown = CancellationToken::new();
+    tokio::spawn(emulator.serve(emulator_end, shutdown.clone()));
+    (host, handle, shutdown, profile)
+}
+
+fn planned(spec: &str) -> ControllerOptions {
+    ControllerOptions {
+        faults: spec.parse::<FaultPlan>().unwrap(),
+        ..ControllerOptions::default()
+    }
+}
+
+/// Every report within `window`, with when the read that completed it returned (from
+/// the call), and every read's size and time.
+async fn timed_reports(
+    host: &mut tokio::io::DuplexStream,
+    window: Duration,
+) -> (Vec<(Duration, Report)>, Vec<(Duration, usize)>) {
+    let mut decoder = Decoder::default();
+    let mut buffer = [0_u8; 4096];
+    let start = tokio::time::Instant::now();
+    let deadline = start + window;
+    let mut reports = Vec::new();
+    let mut reads = Vec::new();
+    while let Ok(Ok(count)) = tokio::time::timeout_at(deadline, host.read(&mut buffer)).await {
+        let at = start.elapsed();
+        reads.push((at, count));
+        decoder.push(&buffer[..count]);
+        for frame in decoder.frames() {
+            reports.push((at, Report::from_frame(&frame.unwrap()).unwrap()));
+        }
+    }
+    (reports, reads)
+}
+
+fn is_sonar(report: &Report) -> bool {
+    matches!(report, Report::Sonar(_))
+}
+
+fn sonar_on() -> Command {
+    Command::SonarRun {
+        echo_delay_us: 30_000,
+        ping_delay_us: 1250,
+        set_delay_us: 0,
+        mode: 2,
+    }
+}
+
+#[tokio::test(start_paused = true)]
+async fn the_controller_refuses_what_it_cannot_take_and_counts_each_cause() {
+    let (mut host, handle, shutdown, profile) = raw_controller().await;
+    send(&mut host, Command::BrakeRelease).await;
+    // A translation of 0x1B00 raw, verbatim: the raw escape the notes say the real
+    // controller misbehaves on (§2.2, §7.1).
+    let escaping = AxisVelocity {
+        axis: Axis::Translation,
+        speed_raw: 0x1B00,
+        acceleration_raw: 15_000,
+        torque: 30_000,
+        forward: true,
+    };
+    send(&mut host, Command::SetVelocity(escaping)).await;
+    // A brake set with its checksum broken.
+    let mut bad = Command::BrakeSet.to_frame().to_bytes();
+    bad[6] ^= 0x40;
+    host.write_all(&bad).await.unwrap();
+    // MOT_SYSTEM_REPORT is the controller's opcode, not a host's.
+    let report = Report::Motor(mage_rflex::MotorReport {
+        rv: 0,
+        timestamp: 0,
+        axis: Axis::Translation,
+        position_raw: 0,
+        velocity_raw: 0,
+        acceleration_raw: 0,
+        torque: 0,
+    });
+    host.write_all(&report.to_frame(0).to_bytes())
+        .await
+        .unwrap();
+    // A SYS_STATUS request whose length byte says 2.
+    host.write_all(&[0x1B, 0x02, 0x01, 0x00, 0x01, 0x02, 0x02, 0x1B, 0x03])
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let status = *handle.status.borrow();
+    let errors = status.protocol_errors;
+    assert_eq!(
+        (
+            errors.unstuffed_escape,
+            errors.bad_checksum,
+            errors.unknown_opcode,
+            errors.bad_length
+        ),
+        (1, 1, 1, 1),
+        "{status:?}"
+    );
+    assert_eq!(status.frames_rejected, 4);
+    assert_eq!(status.frames_received, 1, "only the brake release");
+    assert_eq!(status.velocity_commands, 0);
+    assert_eq!(status.commanded_m_per_s, 0.0);
+    assert!(!status.brake_engaged, "the broken brake set was not obeyed");
+
+    // The same command stuffed (`1B 00`) is one literal 0x1B to this controller.
+    let mut stuffed = Vec::new();
+    Command::SetVelocity(escaping)
+        .to_frame()
+        .write_to(&mut stuffed, true);
+    host.write_all(&stuffed).await.unwrap();
+    tokio::time::sleep(Duration::from_millis(50)).await;
+    let status = *handle.status.borrow();
+    assert_eq!(status.velocity_commands, 1);
+    let expected = f64::from(0x1B00) / profile.odometry.distance_raw_per_m;
+    assert!(
+        (status.commanded_m_per_s - expected).abs() < 1e-12,
+        "{status:?}"
+    );
+    shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn at_9600_baud_a_report_takes_its_time_on_the_line() {
+    let (mut host, handle, shutdown, _profile) =
+        raw_controller_with("magellan", ControllerOptions::default()).await;
+    send(
+        &mut host,
+        Command::SystemReportRequest {
+            period_us: 100_000,
+            axis_mask: 0b11,
+        },
+    )
+    .await;
+    // Ten pairs, the last requested at 1 s and delivered 71 ms later.
+    let (reports, reads) = timed_reports(&mut host, Duration::from_millis(1100)).await;
+    // A 34-byte motor frame takes 35.4 ms at 9600 baud; a pair, 70.8 ms, delivered 16
+    // bytes (a UART FIFO) at a time.
+    assert!(reads.iter().all(|&(_, count)| count <= 16), "{reads:?}");
+    let (first_read, _) = reads[0];
+    let pair_done = reports
+        .iter()
+        .filter(|(_, report)| matches!(report, Report::Motor(_)))
+        .nth(1)
+        .map(|(at, _)| *at)
+        .unwrap();
+    let on_the_line = pair_done - (first_read - Duration::from_nanos(16 * 1_041_666));
+    assert!(
+        (on_the_line.as_secs_f64() - 0.0708).abs() < 0.002,
+        "{on_the_line:?}"
+    );
+    let motors = reports
+        .iter()
+        .filter(|(_, report)| matches!(report, Report::Motor(_)))
+        .count();
+    assert_eq!(motors, 20, "ten pairs in a second: the line carries them");
+    let bytes: usize = reads.iter().map(|(_, count)| count).sum();
+    assert_eq!(bytes, 20 * 34);
+    let status = *handle.status.borrow();
+    assert_eq!(status.bytes_sent, 20 * 34);
+    assert_eq!(status.bytes_dropped_overload, 0);
+    shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_9600_baud_controller_asked_for_every_stream_at_10_hz_sheds_and_counts_the_rest() {
+    let (mut host, handle, shutdown, _profile) =
+        raw_controller_with("magellan", ControllerOptions::default()).await;
+    for command in [
+        Command::SystemReportRequest {
+            period_us: 100_000,
+            axis_mask: 0b11,
+        },
+        Command::DioReportsRequest { period_us: 100_000 },
+        sonar_on(),
+    ] {
+        send(&mut host, command).await;
+    }
+    let (reports, reads) = timed_reports(&mut host, Duration::from_secs(30)).await;
+    let bytes: usize = reads.iter().map(|(_, count)| count).sum();
+    let status = *handle.status.borrow();
+    // The line carried no more than 960 bytes a second, and was kept busy…
+    assert!(bytes <= 960 * 30 + 16, "{bytes}");
+    assert!(bytes > 900 * 30, "{bytes}");
+    assert!(reports.iter().any(|(_, report)| is_sonar(report)));
+    // …and what it could not carry was shed and counted, not queued for ever.
+    assert!(status.bytes_dropped_overload > 5_000, "{status:?}");
+    let dropped = status.dropped_by_stream;
+    assert_eq!(status.reports_dropped_overload, dropped.total());
+    assert!(dropped.odometry > 0 && dropped.sonar > 0, "{dropped:?}");
+    assert!(
+        status.backlog_peak_bytes <= 240 + 68 + 18 + 32,
+        "{status:?}"
+    );
+    shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_9600_baud_magellan_driver_slows_its_streams_to_what_the_line_carries() {
+    let rig = Rig::start("magellan", 13, ControllerOptions::default()).await;
+    rig.run_for(Duration::from_secs(60)).await;
+    let status = rig.status();
+    let link = rig.link();
+    let state = rig.state.borrow().clone();
+    // The driver says what the line carries and what it asked of it.
+    assert_eq!(link.line_capacity_bytes_per_s, 960, "{link:?}");
+    assert!(
+        link.line_demand_bytes_per_s > 0 && link.line_demand_bytes_per_s <= 960 * 8 / 10,
+        "{link:?}"
+    );
+    assert!(link.connected && !link.stale, "{link:?}");
+    assert_eq!(
+        link.frames_bad_checksum + link.frames_truncated,
+        0,
+        "{link:?}"
+    );
+    // Every stream arrives, whole, and keeps the pace the driver expects of it.
+    assert!(state.odometry.is_some());
+    assert!(state.sonar.iter().all(Option::is_some), "{:?}", state.sonar);
+    assert!(state.bumpers.iter().all(Option::is_some));
+    assert!(state.battery.is_some());
+    for (name, stream) in state.streams.named() {
+        assert_eq!(stream.gaps, 0, "{name}: {stream:?}");
+    }
+    assert!(status.odometry_streaming && status.sonar_on && status.dio_on);
+    // The controller sheds next to nothing.
+    assert!(
+        status.bytes_dropped_overload * 100 <= status.bytes_sent,
+        "{status:?}"
+    );
+    // The velocity pairs kept coming, and the robot wandered.
+    assert_eq!(status.watchdog_trips, 0);
+    assert!(rig.truth().distance_m > 3.0, "{:?}", rig.truth());
+    rig.stop().await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_dropped_sonar_run_stays_dropped_until_the_host_sends_it_again() {
+    let (mut host, handle, shutdown, _profile) =
+        raw_controller_with("magellan-pro", planned("drop-sonar@1s")).await;
+    send(&mut host, sonar_on()).await;
+    let (before, _) = timed_reports(&mut host, Duration::from_millis(1000)).await;
+    assert!(before.iter().filter(|(_, r)| is_sonar(r)).count() >= 25);
+    let (during, _) = timed_reports(&mut host, Duration::from_secs(2)).await;
+    assert!(
+        during
+            .iter()
+            .all(|(at, report)| !is_sonar(report) || *at < Duration::from_millis(5)),
+        "{during:?}"
+    );
+    assert!(!handle.status.borrow().sonar_on);
+    assert_eq!(handle.faults.counters().sonar_drops, 1);
+    send(&mut host, sonar_on()).await;
+    let (after, _) = timed_reports(&mut host, Duration::from_millis(500)).await;
+    assert!(after.iter().filter(|(_, r)| is_sonar(r)).count() >= 12);
+    shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_stall_stops_the_output_for_its_duration_then_it_drains_at_the_line_pace() {
+    let (mut host, handle, shutdown, _profile) =
+        raw_controller_with("magellan-pro", planned("stall@1s+3s")).await;
+    send(
+        &mut host,
+        Command::SystemReportRequest {
+            period_us: 100_000,
+            axis_mask: 0b11,
+        },
+    )
+    .await;
+    let (_, reads) = timed_reports(&mut host, Duration::from_secs(5)).await;
+    let silent = reads
+        .iter()
+        .filter(|(at, _)| *at > Duration::from_millis(1010) && *at < Duration::from_secs(4));
+    assert_eq!(silent.count(), 0, "{reads:?}");
+    let resumed: Vec<_> = reads
+        .iter()
+        .filter(|(at, _)| *at >= Duration::from_secs(4))
+        .collect();
+    // 3 s of odometry held back, then paced out: 30 pairs of 68 bytes at 11520 bytes/s.
+    let held_bytes: usize = resumed
+        .iter()
+        .filter(|(at, _)| *at < Duration::from_millis(4200))
+        .map(|(_, count)| count)
+        .sum();
+    assert!(held_bytes >= 28 * 68, "{resumed:?}");
+    assert!(resumed[0].0 >= Duration::from_secs(4));
+    assert_eq!(handle.faults.counters().stalls, 1);
+    shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn an_engaged_brake_holds_the_base_until_the_host_releases_it() {
+    let (mut host, handle, shutdown, profile) =
+        raw_controller_with("magellan-pro", planned("brake-on@2s")).await;
+    send(&mut host, Command::BrakeRelease).await;
+    let [translation, rotation] = profile.velocity_commands(0.3, 0.0);
+    let drive = |host: &mut tokio::io::DuplexStream, steps: u32| {
+        let mut host = std::mem::replace(host, tokio::io::duplex(1).0);
+        async move {
+            for _ in 0..steps {
+                send(&mut host, Command::SetVelocity(translation)).await;
+                send(&mut host, Command::SetVelocity(rotation)).await;
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            host
+        }
+    };
+    host = drive(&mut host, 19).await;
+    assert!(handle.truth.borrow().velocity.translate_m_per_s > 0.25);
+    host = drive(&mut host, 20).await;
+    let truth = *handle.truth.borrow();
+    assert!(truth.velocity.translate_m_per_s.abs() < 1e-9, "{truth:?}");
+    let status = *handle.status.borrow();
+    assert!(
+        status.brake_engaged && status.watchdog_trips == 0,
+        "{status:?}"
+    );
+    assert_eq!(handle.faults.counters().brake_engagements, 1);
+    // SYS_STATUS says so.
+    send(&mut host, Command::SystemStatusRequest).await;
+    let (seen, _) = timed_reports(&mut host, Duration::from_millis(50)).await;
+    assert!(
+        seen.iter().any(|(_, report)| matches!(
+            report,
+            Report::SystemStatus {
+                brake_engaged: true,
+                ..
+            }
+        )),
+        "{seen:?}"
+    );
+    send(&mut host, Command::BrakeRelease).await;
+    host = drive(&mut host, 10).await;
+    assert!(handle.truth.borrow().velocity.translate_m_per_s > 0.25);
+    drop(host);
+    shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_controller_planned_to_boot_braked_says_so() {
+    let (mut host, handle, shutdown, _profile) =
+        raw_controller_with("magellan-pro", planned("brake-on@0s")).await;
+    send(&mut host, Command::SystemStatusRequest).await;
+    let (seen, _) = timed_reports(&mut host, Duration::from_millis(50)).await;
+    assert!(matches!(
+        seen[..],
+        [(
+            _,
+            Report::SystemStatus {
+                brake_engaged: true,
+                ..
+            }
+        )]
+    ));
+    assert_eq!(handle.faults.counters().brake_engagements, 1);
+    shutdown.cancel();
+}
+
+#[tokio::test(start_paused = true)]
+async fn noise_corrupts_both_directions_and_the_robot_carries_on() {
+    let rig = Rig::start("magellan-pro", 14, planned("noise@5s:0.001")).await;
+    rig.run_for(Duration::from_secs(65)).await;
+    let link = rig.link();
+    let status = rig.status();
+    let injected = rig.handle.faults.counters();
+    eprintln!("{link:?}\n{status:?}\n{injected:?}");
+    // About 1800 bytes a second go to the host, 800 come from it.
+    assert!(injected.bytes_corrupted > 60, "{injected:?}");
+    assert!(injected.host_bytes_corrupted > 20, "{injected:?}");
+    // The driver saw broken reports; the controller refused broken commands.
+    assert!(
+        link.frames_bad_checksum + link.frames_truncated > 40,
+        "{link:?}"
+    );
+    assert!(status.protocol_errors.total() > 5, "{status:?}");
+    assert!(status.protocol_errors.bad_checksum > 0, "{status:?}");
+    assert!(link.connected, "{link:?}");
+    assert!(rig.truth().distance_m > 5.0);
+    rig.stop().await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_planned_unplug_drops_the_link_and_it_comes_back() {
+    let rig = Rig::start("magellan-pro", 15, planned("unplug@20s+5s")).await;
+    rig.run_for(Duration::from_secs(23)).await;
+    let link = rig.link();
+    assert!(!link.connected && link.stale, "{link:?}");
+    assert!(rig.handle.faults.link_dropped());
+    assert!(rig.truth().velocity.translate_m_per_s.abs() < 1e-6);
+    assert!(rig.status().watchdog_trips >= 1);
+    rig.run_for(Duration::from_secs(20)).await;
+    let link = rig.link();
+    assert!(link.connected && !link.stale, "{link:?}");
+    assert_eq!(link.reconnects, 1);
+    assert!(!rig.handle.faults.link_dropped());
+    let injected = rig.handle.faults.counters();
+    assert_eq!(injected.unplugs, 1);
+    assert!(injected.bytes_lost_to_drop > 0, "{injected:?}");
+    rig.stop().await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_planned_window_of_bad_checksums_opens_and_closes_on_time() {
+    let (mut host, handle, shutdown, _profile) =
+        raw_controller_with("magellan-pro", planned("bad-checksum@1s+1s:1")).await;
+    send(
+        &mut host,
+        Command::SystemReportRequest {
+            period_us: 100_000,
+            axis_mask: 0b11,
+        },
+    )
+    .await;
+    let mut decoder = Decoder::default();
+    let mut buffer = [0_u8; 4096];
+    let start = tokio::time::Instant::now();
+    let deadline = start + Duration::from_secs(3);
+    let mut verdicts = Vec::new();
+    while let Ok(Ok(count)) = tokio::time::timeout_at(deadline, host.read(&mut buffer)).await {
+        decoder.push(&buffer[..count]);
+        for frame in decoder.frames() {
+            verdicts.push((start.elapsed(), frame.is_ok()));
+        }
+    }
+    let in_window = |at: Duration| at > Duration::from_millis(1010) && at < Duration::from_secs(2);
+    assert!(
+        verdicts
+            .iter()
+            .filter(|(at, _)| in_window(*at))
+            .all(|(_, ok)| !ok)
+    );
+    assert!(verdicts.iter().filter(|(at, _)| in_window(*at)).count() >= 18);
+    assert!(
+        verdicts
+            .iter()
+            .filter(|(at, _)| *at < Duration::from_secs(1) || *at > Duration::from_millis(2010))
+            .all(|(_, ok)| *ok),
+        "{verdicts:?}"
+    );
+    assert_eq!(handle.faults.counters().bad_checksums, 20);
+    shutdown.cancel();
+}
+
+/// Samples the run every 10 ms until `until` (on the rig's clock, from now), calling
+/// `each` with the time since the start of the sampling, the state and the controller.
+async fn sample(
+    rig: &Rig,
+    until: Duration,
+    mut each: impl FnMut(Duration, &RobotState, &ControllerStatus),
+) {
+    let started = tokio::time::Instant::now();
+    while started.elapsed() < until {
+        tokio::time::sleep(Duration::from_millis(10)).await;
+        let state = rig.state.borrow().clone();
+        each(started.elapsed(), &state, &rig.status());
+    }
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_lost_sonar_run_stops_the_robot_until_the_driver_asks_again_and_it_drives_on() {
+    let rig = Rig::start("magellan-pro", 21, planned("drop-sonar@10s")).await;
+    rig.run_for(Duration::from_secs(9)).await;
+    let profile = RflexProfile::load("magellan-pro").unwrap();
+    // The expected sonar period: a whole ring of pings.
+    let ring = Duration::from_micros(u64::from(
+        (profile.sonar.echo_delay_us + profile.sonar.ping_delay_us) * 16,
+    ));
+    let mut last_sonar_at: Option<Duration> = None;
+    let mut dropped_at: Option<Duration> = None;
+    let mut stopped_at: Option<Duration> = None;
+    let mut moving_again_at: Option<Duration> = None;
+    let mut moving_while_silent = 0;
+    sample(&rig, Duration::from_secs(6), |at, state, status| {
+        let sonar = state.streams.sonar;
+        if dropped_at.is_none() {
+            if status.sonar_on {
+                last_sonar_at = Some(at);
+            } else {
+                dropped_at = Some(at);
+            }
+        }
+        let commanded = status.commanded_m_per_s != 0.0 || status.commanded_rad_per_s != 0.0;
+        if dropped_at.is_some() && stopped_at.is_none() && !commanded {
+            stopped_at = Some(at);
+        }
+        if sonar.state == mage_robot::StreamState::Silent && commanded && stopped_at.is_some() {
+            moving_while_silent += 1;
+        }
+        if stopped_at.is_some() && moving_again_at.is_none() && commanded && status.sonar_on {
+            moving_again_at = Some(at);
+        }
+    })
+    .await;
+    let last_sonar_at = last_sonar_at.unwrap();
+    let stopped_at = stopped_at.expect("the motors were never stopped");
+    // Stopped within 300 ms of the third missed period, and not before the second.
+    let quiet = stopped_at - last_sonar_at;
+    eprintln!("stopped {quiet:?} after the last sonar report");
+    assert!(quiet <= ring * 3 + Duration::from_millis(300), "{quiet:?}");
+    assert!(quiet >= ring * 2, "stopped for another reason: {quiet:?}");
+    assert_eq!(moving_while_silent, 0);
+    let state = rig.state.borrow().clone();
+    assert_eq!(state.streams.sonar.gaps, 1, "{:?}", state.streams.sonar);
+    assert!(state.streams.sonar.rerequests >= 1);
+    assert_eq!(state.streams.sonar.state, mage_robot::StreamState::Fresh);
+    // The driver's SONAR_RUN brought the ring back, and the robot drives on.
+    assert!(rig.status().sonar_on);
+    assert!(moving_again_at.is_some(), "never moved again");
+    let before = rig.truth().distance_m;
+    rig.run_for(Duration::from_secs(5)).await;
+    assert!(rig.truth().distance_m > before + 0.5, "{:?}", rig.truth());
+    assert_eq!(rig.truth().contacts, 0);
+    rig.stop().await;
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_brake_that_engages_while_driving_is_released_and_the_robot_drives_on() {
+    let rig = Rig::start("magellan-pro", 22, planned("brake-on@10s")).await;
+    rig.run_for(Duration::from_secs(9)).await;
+    let mut engaged: Option<(Duration, f64)> = None;
+    let mut released_at: Option<Duration> = None;
+    let mut driver_saw_it = false;
+    sample(&rig, Duration::from_secs(12), |at, state, status| {
+        driver_saw_it |= state.brake_engaged == Some(true);
+        if engaged.is_none() && status.brake_engaged {
+            engaged = Some((at, rig.truth().distance_m));
+        }
+        if engaged.is_some() && released_at.is_none() && !status.brake_engaged {
+            released_at = Some(at);
+        }
+    })
+    .await;
+    assert_eq!(rig.handle.faults.counters().brake_engagements, 1);
+    let (engaged_at, stuck_at_m) = engaged.expect("the plan set the brake");
+    assert!(driver_saw_it, "SYS_STATUS's brake never reached the state");
+    let released_at = released_at.expect("the brake was never released");
+    // The status is asked every two seconds and the release sent at most once a second.
+    let held = released_at - engaged_at;
+    assert!(held <= Duration::from_secs(4), "{held:?}");
+    assert_eq!(rig.state.borrow().brake_engaged, Some(false));
+    assert!(
+        rig.truth().distance_m > stuck_at_m + 0.5,
+        "{:?}",
+        rig.truth()
+    );
+    rig.stop().await;
+}
+
+/// A room 4 m by 2 m whose east wall begins at x = 3.5 m.
+fn room_with_a_wall() -> World {
+    const RESOLUTION_M: f64 = 0.05;
+    let (width, height) = (80, 40);
+    let cells = (0..width * height)
+        .map(|index| {
+            let x_m = ((index % width) as f64 + 0.5) * RESOLUTION_M;
+            let y_m = ((index / width) as f64 + 0.5) * RESOLUTION_M;
+            if (0.25..3.5).contains(&x_m) && (0.25..1.75).contains(&y_m) {
+                mage_sim::Cell::Free
+            } else {
+                mage_sim::Cell::Occupied
+            }
+        })
+        .collect();
+    World::from_cells(
+        "wall",
+        RESOLUTION_M,
+        mage_robot::Pose2D::identity(),
+        width,
+        height,
+        cells,
+        None,
+    )
+    .unwrap()
+}
+
+#[tokio::test(start_paused = true)]
+async fn calibrating_the_ir_against_a_wall_recovers_the_curve_the_controller_follows() {
+    let world = Arc::new(room_with_a_wall());
+    let mut profile = RflexProfile::load("magellan-pro").unwrap();
+    // The sensor facing straight ahead.
+    let sensor = profile
+        .robot
+        .ir
+        .iter()
+        .position(|pose| pose.heading_rad.abs() < 1e-9)
+        .unwrap();
+    let ring_radius_m = profile.robot.ir[sensor].x_m;
+    // The emulator writes its IR bytes with this curve: the calibration must find it.
+    let truth_coefficient = 2500.0;
+    profile.ir.coefficient_m = truth_coefficient;
+    let mut points = Vec::new();
+    for distance_m in [0.10, 0.15, 0.20, 0.30, 0.40] {
+        let start = mage_robot::Pose2D::new(3.5 - ring_radius_m - distance_m, 1.0, 0.0);
+        let (emulator, _handle) = RflexEmulator::new(
+            Arc::clone(&world),
+            profile.clone(),
+            SimConfig::new(3, start),
+            ControllerOptions::default(),
+        )
+        .unwrap();
+        let (mut host, emulator_end) = tokio::io::duplex(64 * 1024);
+        let shutdown = CancellationToken::new();
+        let served = tokio::spawn(emulator.serve(emulator_end, shutdown.clone()));
+        let (mean_raw, samples) =
+            mage_rflex::calibrate::measure_raw(&mut host, &profile, sensor, Duration::from_secs(2))
+                .await
+                .unwrap();
+        assert!(samples >= 5, "{samples} samples at {distance_m} m");
+        points.push(mage_rflex::calibrate::IrPoint {
+            distance_m,
+            mean_raw,
+            samples,
+        });
+        shutdown.cancel();
+        served.await.unwrap().unwrap();
+    }
+    let (coefficient, near_m, far_m) = mage_rflex::calibrate::fit(&points).unwrap();
+    assert!(
+        (coefficient - truth_coefficient).abs() < 0.1 * truth_coefficient,
+        "{coefficient} from {points:?}"
+    );
+    assert_eq!((near_m, far_m), (0.10, 0.40));
+    // Nearer is brighter.
+    assert!(
+        points
+            .windows(2)
+            .all(|pair| pair[0].mean_raw > pair[1].mean_raw)
+    );
 }

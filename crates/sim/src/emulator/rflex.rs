@@ -1,17 +1,19 @@
 //! The virtual rFlex controller: a [`Simulation`] behind the controller's byte protocol
-//! (rflex.md §3, §8). It decodes the host's command frames, drives the simulated base
-//! with them, and streams odometry, sonar, IR, bumper and status reports in the real
-//! format of the chosen [`RflexProfile`]. A ring dispenser on one of its digital outputs
-//! lays rings in the world when the host pulses it.
+//! (rflex.md §3, §8). It decodes the host's command frames with its own codec
+//! ([`super::wire`], from the notes' byte tables, not `mage-rflex`'s), drives the
+//! simulated base with them, and streams odometry, sonar, IR, bumper and status reports
+//! in the real format of the chosen [`RflexProfile`], paced at the line's baud rate. A
+//! ring dispenser on one of its digital outputs lays rings in the world when the host
+//! pulses it.
 
-use super::faults::{FaultState, RflexFaults};
+use super::faults::{FaultState, LineNoise, RflexFaults};
+use super::line::{LineCounters, OutputLine, ReportStream, StreamCounts};
+use super::plan::{FaultPlan, PlanStep};
+use super::wire::{ControllerReport, Echo, HostCommand, HostDecoder, IrBankValues, ProtocolError};
 use crate::camera::PlacedRing;
 use crate::simulation::{GroundTruth, SimConfig, SimError, Simulation};
 use crate::world::World;
-use mage_rflex::{
-    Axis, AxisVelocity, BumperStyle, Command, Decoder, DioKind, DioOutput, DioReport, IrBank,
-    IrReport, MotorReport, Report, RflexProfile, SonarEcho, SonarReport, Stuffing,
-};
+use mage_rflex::{BumperStyle, DioOutput, RflexProfile};
 use mage_robot::{MotionCommand, RobotState, Stamp, normalize_angle};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -43,6 +45,16 @@ pub struct ControllerOptions {
     /// The ring dispenser wired to a digital output; `None` for a robot without one.
     /// Default: bit 0 of DIO address 0x50 ([`DispenserOutput::default`]).
     pub dispenser: Option<DispenserOutput>,
+    /// The line's baud rate (8N1, 10 bits a byte), which paces everything the controller
+    /// sends; `None` (the default) takes the profile's `link.baud`.
+    pub line_baud: Option<u32>,
+    /// The most line time the controller's output backlog holds: beyond it, stale
+    /// reports are shed (a stream's newer report replaces its older one waiting) and
+    /// counted in [`ControllerStatus::bytes_dropped_overload`]. Default 250 ms.
+    pub output_backlog: Duration,
+    /// Faults at planned moments on the controller's clock (`mage emulate --faults`).
+    /// Default: none.
+    pub faults: FaultPlan,
 }
 
 impl Default for ControllerOptions {
@@ -54,6 +66,9 @@ impl Default for ControllerOptions {
             encoder_origin_raw: [0, 0],
             record_timings: false,
             dispenser: Some(DispenserOutput::default()),
+            line_baud: None,
+            output_backlog: Duration::from_millis(250),
+            faults: FaultPlan::default(),
         }
     }
 }
@@ -120,13 +135,70 @@ impl std::fmt::Display for DispenserOutput {
     }
 }
 
+/// Host frames the controller did not act on, by cause ([`ProtocolError`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct ProtocolErrorCounts {
+    pub bad_checksum: u64,
+    /// The length byte, or the opcode's payload layout, does not match the frame.
+    pub bad_length: u64,
+    pub unknown_opcode: u64,
+    /// A raw 0x1B inside a host frame (§2.2, §7.1).
+    pub unstuffed_escape: u64,
+    /// A frame cut short by the next frame's start, or longer than any frame can be.
+    pub truncated: u64,
+    /// A field the controller does not take (axis, direction, run mode).
+    pub bad_value: u64,
+}
+
+impl ProtocolErrorCounts {
+    #[must_use]
+    pub fn total(&self) -> u64 {
+        self.bad_checksum
+            + self.bad_length
+            + self.unknown_opcode
+            + self.unstuffed_escape
+            + self.truncated
+            + self.bad_value
+    }
+
+    /// Counts one; true if it is the first of its cause.
+    fn count(&mut self, error: &ProtocolError) -> bool {
+        let slot = match error {
+            ProtocolError::BadChecksum { .. } => &mut self.bad_checksum,
+            ProtocolError::BadLength { .. } => &mut self.bad_length,
+            ProtocolError::UnknownOpcode { .. } => &mut self.unknown_opcode,
+            ProtocolError::UnstuffedEscape { .. } => &mut self.unstuffed_escape,
+            ProtocolError::Truncated { .. } => &mut self.truncated,
+            ProtocolError::BadValue { .. } => &mut self.bad_value,
+        };
+        *slot += 1;
+        *slot == 1
+    }
+}
+
 /// What the controller has seen and done, for tests and the `mage emulate` log.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ControllerStatus {
+    /// Host frames acted on.
     pub frames_received: u64,
-    /// Host bytes that did not make a frame, or frames that named no command.
+    /// Host frames not acted on: the sum of [`Self::protocol_errors`].
     pub frames_rejected: u64,
+    /// Why host frames were not acted on.
+    pub protocol_errors: ProtocolErrorCounts,
+    /// Host bytes outside any frame.
+    pub stray_bytes: u64,
+    /// Report frames the controller produced (whether or not the line carried them).
     pub frames_sent: u64,
+    /// Bytes that crossed the line to the host, at its baud rate.
+    pub bytes_sent: u64,
+    /// Bytes of reports shed because the line could not carry them in time: the output
+    /// exceeded the line's capacity (or a stall held it) for longer than the backlog.
+    pub bytes_dropped_overload: u64,
+    pub reports_dropped_overload: u64,
+    /// The shed reports by stream.
+    pub dropped_by_stream: StreamCounts,
+    /// The most bytes that ever waited to go out.
+    pub backlog_peak_bytes: u64,
     pub velocity_commands: u64,
     /// Times the watchdog stopped the motors.
     pub watchdog_trips: u64,
@@ -146,13 +218,30 @@ pub struct ControllerStatus {
     pub commanded_rad_per_s: f64,
 }
 
+impl ControllerStatus {
+    fn take_line(&mut self, line: LineCounters) {
+        self.bytes_sent = line.bytes_sent;
+        self.bytes_dropped_overload = line.bytes_dropped_overload;
+        self.reports_dropped_overload = line.reports_dropped_overload;
+        self.dropped_by_stream = line.dropped_by_stream;
+        self.backlog_peak_bytes = line.backlog_peak_bytes;
+    }
+}
+
 /// One timing mark of [`ControllerOptions::record_timings`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum TimingMark {
-    /// The last byte of a sonar report was handed to the line.
+    /// The last byte of a sonar report crossed the line to the host.
     SonarReportSent(Instant),
     /// Bytes that hold the start of a velocity frame were read from the line.
     VelocityFrameArrived(Instant),
+    /// The last byte of a rotation-axis velocity frame (the second of the driver's pair)
+    /// was read from the line, and what it asked.
+    RotationCommandReceived {
+        at: Instant,
+        speed_raw: u32,
+        non_negative: bool,
+    },
 }
 
 /// Marks kept at most; older ones are dropped.
@@ -202,6 +291,16 @@ impl RflexHandle {
 /// - **DIO_SET**: an 8-byte ack for each, and a ring laid in the world when it switches
 ///   the [`ControllerOptions::dispenser`] output on.
 ///
+/// Everything goes out at the line's baud rate, 16 bytes (a UART FIFO) at a time. When
+/// the backlog would hold more than [`ControllerOptions::output_backlog`] of line time, a
+/// stream's new report takes the place of its own older one still waiting, and beyond
+/// that the stream with the most reports waiting loses its oldest; every shed report is
+/// counted ([`ControllerStatus::bytes_dropped_overload`]).
+///
+/// Host frames are read strictly (module `wire`): a frame with a bad checksum, a bad
+/// length, an unknown opcode, a raw 0x1B inside it (§2.2, §7.1) or a field out of its
+/// range is logged, counted in [`ControllerStatus::protocol_errors`] and not acted on.
+///
 /// The base starts braked; brake release lets velocity commands drive it, and the
 /// watchdog stops it when they stop coming.
 #[derive(Debug)]
@@ -215,22 +314,78 @@ pub struct RflexEmulator {
     rings: watch::Sender<Vec<PlacedRing>>,
     timings: Arc<Mutex<Vec<TimingMark>>>,
     rng: ChaCha8Rng,
+    seed: u64,
     /// Ring index → rFlex sonar id.
     sonar_ids: Vec<u8>,
+}
+
+/// One axis as the host last commanded it (MOT_AXIS_SET_DIR), raw units.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct AxisCommand {
+    speed_raw: u32,
+    acceleration_raw: u32,
+    torque: u32,
+    non_negative: bool,
+}
+
+impl AxisCommand {
+    /// The signed speed in SI units, given the raw units per metre or radian.
+    fn signed(self, raw_per_unit: f64) -> f64 {
+        let magnitude = f64::from(self.speed_raw) / raw_per_unit;
+        if self.non_negative {
+            magnitude
+        } else {
+            -magnitude
+        }
+    }
+}
+
+/// Where a plan stands while serving.
+#[derive(Debug)]
+struct PlanCursor {
+    plan: FaultPlan,
+    steps: Vec<(Duration, PlanStep)>,
+    next: usize,
+    /// Unplug windows open now; the cable goes back when the last closes.
+    unplugged: u32,
+}
+
+impl PlanCursor {
+    fn new(plan: FaultPlan) -> Self {
+        Self {
+            steps: plan.steps(),
+            plan,
+            next: 0,
+            unplugged: 0,
+        }
+    }
+
+    fn next_at(&self, epoch: Instant) -> Option<Instant> {
+        self.steps.get(self.next).map(|(at, _)| epoch + *at)
+    }
 }
 
 /// The mutable controller state while serving.
 struct Controller {
     status: ControllerStatus,
-    decoder: Decoder,
+    decoder: HostDecoder,
+    line: OutputLine,
+    noise_to_host: LineNoise,
+    noise_from_host: LineNoise,
+    plan: PlanCursor,
     epoch: Instant,
     next_frame_id: u8,
     last_velocity_at: Option<Instant>,
-    commanded: [Option<AxisVelocity>; 2],
+    commanded: [Option<AxisCommand>; 2],
     odometry_period: Option<(Duration, u32)>,
     next_odometry_at: Option<Instant>,
     dio_period: Option<Duration>,
     next_dio_at: Option<Instant>,
+    /// The pause between two pings the host asked for in SONAR_RUN (echo plus ping
+    /// delay), and, when it is slower than the simulated ring, which transducer pings
+    /// next and when.
+    sonar_ping_gap: Duration,
+    next_sonar: Option<(usize, Instant)>,
     /// The encoders, as the controller accumulates them from the wheels.
     travel_m: f64,
     heading_rad: f64,
@@ -240,11 +395,6 @@ struct Controller {
     /// The digital outputs as the host last set them, one byte per DIO address.
     outputs: [u8; 256],
     scratch: RobotState,
-    /// Output held back by a stall, and when it goes.
-    held: Vec<u8>,
-    held_until: Option<Instant>,
-    /// Where this tick's sonar report ends in the output, for the timing mark.
-    sonar_end: Option<usize>,
 }
 
 impl RflexEmulator {
@@ -261,9 +411,10 @@ impl RflexEmulator {
         options: ControllerOptions,
     ) -> Result<(Self, RflexHandle), SimError> {
         sim.profile = profile.robot.clone();
+        let seed = sim.seed;
         // The fault generator is seeded apart from the simulation, so that turning faults
         // on does not change the world's noise.
-        let rng = ChaCha8Rng::seed_from_u64(sim.seed ^ 0x5EED_FA17_0000_0001);
+        let rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_FA17_0000_0001);
         let simulation = Simulation::new(world, sim)?;
         let (truth, truth_rx) = watch::channel(simulation.ground_truth());
         let (status_tx, status_rx) = watch::channel(ControllerStatus {
@@ -292,13 +443,15 @@ impl RflexEmulator {
                 rings,
                 timings,
                 rng,
+                seed,
                 sonar_ids,
             },
             handle,
         ))
     }
 
-    /// Serves the host on `stream` until `shutdown`, or until the stream ends.
+    /// Serves the host on `stream` until `shutdown`, or until the stream ends (a read
+    /// of nothing, or a write the other end is no longer there for).
     ///
     /// # Errors
     /// Only a failed write or read of the stream ends it early.
@@ -310,10 +463,16 @@ impl RflexEmulator {
         let (mut reader, mut writer) = tokio::io::split(stream);
         let epoch = Instant::now();
         let odometry = self.simulation.odometry();
+        let baud = self.options.line_baud.unwrap_or(self.profile.link.baud);
         let mut controller = Controller {
             status: *self.status_tx.borrow(),
-            // Host drivers send verbatim; the decoder takes either reading anyway.
-            decoder: Decoder::new(Stuffing::Auto),
+            decoder: HostDecoder::default(),
+            line: OutputLine::new(baud, self.options.output_backlog),
+            // Each direction's noise from its own generator: noise one way does not move
+            // the other's hits, nor the other faults' draws.
+            noise_to_host: LineNoise::new(self.seed ^ 0x5EED_0015_E000_0002),
+            noise_from_host: LineNoise::new(self.seed ^ 0x5EED_0015_E000_0003),
+            plan: PlanCursor::new(self.options.faults.clone()),
             epoch,
             next_frame_id: 0,
             last_velocity_at: None,
@@ -322,6 +481,8 @@ impl RflexEmulator {
             next_odometry_at: None,
             dio_period: None,
             next_dio_at: None,
+            sonar_ping_gap: Duration::ZERO,
+            next_sonar: None,
             travel_m: 0.0,
             heading_rad: 0.0,
             last_odometry_pose: odometry.pose_in_odom,
@@ -329,36 +490,41 @@ impl RflexEmulator {
             bumpers: vec![false; self.profile.robot.bumpers.len()],
             outputs: [0; 256],
             scratch: RobotState::for_profile(&self.profile.robot),
-            held: Vec::new(),
-            held_until: None,
-            sonar_end: None,
         };
         let mut ticks = interval(self.simulation.tick_period());
         ticks.set_missed_tick_behavior(MissedTickBehavior::Delay);
         let mut buffer = [0_u8; 1024];
         let far = || Instant::now() + Duration::from_secs(3600);
         loop {
-            let odometry_at = controller.next_odometry_at.unwrap_or_else(far);
-            let dio_at = controller.next_dio_at.unwrap_or_else(far);
-            let release_at = controller.held_until.unwrap_or_else(far);
-            let mut out = Vec::new();
+            let odometry_at = controller.next_odometry_at;
+            let dio_at = controller.next_dio_at;
+            let line_at = controller.line.due();
+            let plan_at = controller.plan.next_at(epoch);
             tokio::select! {
                 biased;
                 () = shutdown.cancelled() => return Ok(()),
-                () = sleep_until(release_at), if controller.held_until.is_some() => {
-                    controller.held_until = None;
-                    let held = std::mem::take(&mut controller.held);
-                    write_raw(&mut writer, &held).await?;
-                    continue;
+                // The plan first, so that a fault due now acts before anything else does.
+                () = sleep_until(plan_at.unwrap_or_else(far)), if plan_at.is_some() => {
+                    self.run_plan(&mut controller);
                 }
-                _ = ticks.tick() => self.tick(&mut controller, &mut out),
-                () = sleep_until(odometry_at), if controller.next_odometry_at.is_some() => {
-                    self.send_odometry(&mut controller, &mut out);
+                // Then the line: a UART shifts its bytes out whatever else is going on.
+                () = sleep_until(line_at.unwrap_or_else(far)), if line_at.is_some() => {
+                    match self.transmit(&mut controller, &mut writer).await {
+                        Ok(()) => {}
+                        // The host's end is gone: the stream has ended, as a read of
+                        // nothing says on the other side.
+                        Err(error) if host_hung_up(&error) => return Ok(()),
+                        Err(error) => return Err(error),
+                    }
                 }
-                () = sleep_until(dio_at), if controller.next_dio_at.is_some() => {
-                    if let Some(period) = controller.dio_period {
-                        controller.next_dio_at = Some(dio_at + period);
-                        self.send_bumpers(&mut controller, &mut out);
+                _ = ticks.tick() => self.tick(&mut controller),
+                () = sleep_until(odometry_at.unwrap_or_else(far)), if odometry_at.is_some() => {
+                    self.send_odometry(&mut controller);
+                }
+                () = sleep_until(dio_at.unwrap_or_else(far)), if dio_at.is_some() => {
+                    if let (Some(period), Some(at)) = (controller.dio_period, dio_at) {
+                        controller.next_dio_at = Some(at + period);
+                        self.send_bumpers(&mut controller);
                     }
                 }
                 read = reader.read(&mut buffer) => {
@@ -366,10 +532,12 @@ impl RflexEmulator {
                     if count == 0 {
                         return Ok(());
                     }
-                    self.receive(&mut controller, &buffer[..count], &mut out);
+                    self.receive(&mut controller, &buffer[..count]);
                 }
             }
-            self.send(&mut controller, &mut writer, &out).await?;
+            self.take_fault_requests(&mut controller);
+            controller.status.take_line(controller.line.counters());
+            controller.status.stray_bytes = controller.decoder.stray_bytes();
             self.status_tx.send_if_modified(|status| {
                 let changed = *status != controller.status;
                 *status = controller.status;
@@ -387,8 +555,68 @@ impl RflexEmulator {
         (Self::now(controller).as_millis() & u128::from(u32::MAX)) as u32
     }
 
+    /// Every step of the plan that is due.
+    fn run_plan(&mut self, controller: &mut Controller) {
+        let elapsed = Self::now(controller);
+        while let Some(&(at, step)) = controller.plan.steps.get(controller.plan.next) {
+            if at > elapsed {
+                break;
+            }
+            controller.plan.next += 1;
+            tracing::info!(?at, ?step, "rflex emulator: planned fault");
+            match step {
+                PlanStep::Rates => {
+                    let rates = controller.plan.plan.rates_at(elapsed);
+                    let sets_frame_rates = controller.plan.plan.sets_frame_rates();
+                    self.faults.set_noise(rates.noise_per_byte);
+                    if sets_frame_rates {
+                        self.faults.set_rates(super::FaultRates {
+                            garbage: rates.garbage,
+                            bad_checksum: rates.bad_checksum,
+                            truncation: rates.truncation,
+                        });
+                    }
+                }
+                PlanStep::DropSonar => self.faults.drop_sonar(),
+                PlanStep::BrakeOn => self.faults.engage_brake(),
+                PlanStep::Stall(lasting) => {
+                    controller.line.hold(Instant::now() + lasting);
+                    self.faults.lock().counters.stalls += 1;
+                }
+                PlanStep::Unplug => {
+                    controller.plan.unplugged += 1;
+                    let mut faults = self.faults.lock();
+                    faults.dropped = true;
+                    faults.counters.unplugs += 1;
+                }
+                PlanStep::Replug => {
+                    controller.plan.unplugged = controller.plan.unplugged.saturating_sub(1);
+                    if controller.plan.unplugged == 0 {
+                        self.faults.restore_link();
+                    }
+                }
+            }
+        }
+        self.take_fault_requests(controller);
+    }
+
+    /// Acts on the faults requested through the handle (or the plan) since last time.
+    fn take_fault_requests(&self, controller: &mut Controller) {
+        let mut faults = self.faults.lock();
+        if std::mem::take(&mut faults.drop_sonar_once) {
+            faults.counters.sonar_drops += 1;
+            controller.status.sonar_on = false;
+            tracing::info!("rflex emulator: the sonar run was forgotten");
+        }
+        if std::mem::take(&mut faults.brake_once) {
+            faults.counters.brake_engagements += 1;
+            controller.status.brake_engaged = true;
+            tracing::info!("rflex emulator: the brake engaged");
+        }
+    }
+
     /// One step of the simulated base, then the reports it gives rise to.
-    fn tick(&mut self, controller: &mut Controller, out: &mut Vec<u8>) {
+    fn tick(&mut self, controller: &mut Controller) {
         let now = Self::now(controller);
         let command = self.motion_command(controller, now);
         self.simulation.step(command.as_ref(), now);
@@ -397,13 +625,7 @@ impl RflexEmulator {
         self.update_encoders(controller);
 
         if controller.status.sonar_on {
-            let fired = controller
-                .scratch
-                .sonar
-                .iter()
-                .flatten()
-                .find(|reading| reading.stamp == now)
-                .copied();
+            let fired = self.sonar_to_report(controller, now);
             if let Some(reading) = fired
                 && let Some(&id) = self.sonar_ids.get(reading.index)
             {
@@ -416,13 +638,15 @@ impl RflexEmulator {
                         raw
                     }
                 });
-                let report = Report::Sonar(SonarReport {
+                let report = ControllerReport::Sonar {
                     retval: 0,
                     timestamp: Self::timestamp(controller),
-                    echoes: vec![SonarEcho { id, range_raw }],
-                });
-                self.frame(controller, &report, out);
-                controller.sonar_end = Some(out.len());
+                    echoes: vec![Echo { id, range_raw }],
+                };
+                let mut bytes = Vec::new();
+                self.frame(controller, &report, &mut bytes);
+                let marked = self.options.record_timings;
+                self.enqueue(controller, ReportStream::Sonar, bytes, marked);
             }
         }
         // The rate of the real IR reports is unknown (§8): one per reading of the
@@ -435,7 +659,9 @@ impl RflexEmulator {
             .any(|reading| reading.stamp == now);
         if controller.status.ir_on && ir_read {
             let report = self.ir_report(controller);
-            self.frame(controller, &report, out);
+            let mut bytes = Vec::new();
+            self.frame(controller, &report, &mut bytes);
+            self.enqueue(controller, ReportStream::Ir, bytes, false);
         }
         let bumpers: Vec<bool> = controller
             .scratch
@@ -446,7 +672,7 @@ impl RflexEmulator {
         if bumpers != controller.bumpers {
             controller.bumpers = bumpers;
             if controller.status.dio_on {
-                self.send_bumpers(controller, out);
+                self.send_bumpers(controller);
             }
         }
     }
@@ -470,15 +696,8 @@ impl RflexEmulator {
             return None;
         }
         let odometry = &self.profile.odometry;
-        let signed = |velocity: Option<AxisVelocity>, raw_per_unit: f64| {
-            velocity.map_or(0.0, |velocity| {
-                let magnitude = f64::from(velocity.speed_raw) / raw_per_unit;
-                if velocity.forward {
-                    magnitude
-                } else {
-                    -magnitude
-                }
-            })
+        let signed = |axis: Option<AxisCommand>, raw_per_unit: f64| {
+            axis.map_or(0.0, |axis| axis.signed(raw_per_unit))
         };
         Some(MotionCommand {
             translate_m_per_s: signed(controller.commanded[0], odometry.distance_raw_per_m),
@@ -508,7 +727,7 @@ impl RflexEmulator {
         controller.last_odometry_distance_m = odometry.distance_travelled_m;
     }
 
-    fn send_odometry(&mut self, controller: &mut Controller, out: &mut Vec<u8>) {
+    fn send_odometry(&mut self, controller: &mut Controller) {
         let Some((period, mask)) = controller.odometry_period else {
             controller.next_odometry_at = None;
             return;
@@ -519,37 +738,39 @@ impl RflexEmulator {
         let raw = |value: f64, per_unit: f64| (value * per_unit).round() as i64;
         let axes = [
             (
-                Axis::Translation,
                 raw(controller.travel_m, config.distance_raw_per_m),
                 raw(velocity.translate_m_per_s, config.distance_raw_per_m),
             ),
             (
-                Axis::Rotation,
                 raw(controller.heading_rad, config.angle_raw_per_rad),
                 raw(velocity.rotate_rad_per_s, config.angle_raw_per_rad),
             ),
         ];
-        for (slot, (axis, position, speed)) in axes.into_iter().enumerate() {
-            if mask & (1 << slot) == 0 {
+        // Both axes of one period are one report for the line: shedding half a pair
+        // would leave the host's odometry waiting for the other half (§7.14).
+        let mut bytes = Vec::new();
+        for (axis, (position, speed)) in (0_u8..).zip(axes) {
+            if mask & (1 << axis) == 0 {
                 continue;
             }
-            let origin = i64::from(self.options.encoder_origin_raw[slot]);
-            let commanded = controller.commanded[slot];
-            let report = Report::Motor(MotorReport {
+            let origin = i64::from(self.options.encoder_origin_raw[usize::from(axis)]);
+            let commanded = controller.commanded[usize::from(axis)];
+            let report = ControllerReport::Motor {
                 rv: 0,
                 timestamp: Self::timestamp(controller),
                 axis,
                 // A 32-bit counter: keep the low 32 bits, which wraps as the hardware does.
                 position_raw: (origin + position) as i32,
                 velocity_raw: speed as i32,
-                acceleration_raw: commanded.map_or(0, |velocity| velocity.acceleration_raw),
-                torque: commanded.map_or(0, |velocity| velocity.torque),
-            });
-            self.frame(controller, &report, out);
+                acceleration_raw: commanded.map_or(0, |command| command.acceleration_raw),
+                torque: commanded.map_or(0, |command| command.torque),
+            };
+            self.frame(controller, &report, &mut bytes);
         }
+        self.enqueue(controller, ReportStream::Odometry, bytes, false);
     }
 
-    fn ir_report(&self, controller: &Controller) -> Report {
+    fn ir_report(&self, controller: &Controller) -> ControllerReport {
         let ir = &self.profile.ir;
         let timestamp = Self::timestamp(controller);
         let boards = ir.banks.len().saturating_sub(ir.base_bank);
@@ -568,20 +789,21 @@ impl RflexEmulator {
                         raw.clamp(1.0, 255.0) as u8
                     });
                 }
-                IrBank {
+                IrBankValues {
                     timestamp,
                     values,
                     reserved: 0x80,
                 }
             })
             .collect();
-        Report::Ir(IrReport {
+        ControllerReport::Ir {
             declared_banks: u8::try_from(boards).unwrap_or(u8::MAX),
             banks,
-        })
+        }
     }
 
-    fn send_bumpers(&mut self, controller: &mut Controller, out: &mut Vec<u8>) {
+    /// Every bumper address's state, as one report for the line.
+    fn send_bumpers(&mut self, controller: &mut Controller) {
         let base_address = self.profile.bumpers.base_address;
         let timestamp = Self::timestamp(controller);
         let mut reports = Vec::new();
@@ -602,6 +824,7 @@ impl RflexEmulator {
                 }
             }
         }
+        let mut bytes = Vec::new();
         for (offset, data) in reports {
             let Some(address) = u8::try_from(offset)
                 .ok()
@@ -609,76 +832,136 @@ impl RflexEmulator {
             else {
                 continue;
             };
-            let report = Report::Dio(DioReport {
-                kind: DioKind::Report,
+            let report = ControllerReport::Dio {
                 timestamp,
                 address,
                 data,
-            });
-            self.frame(controller, &report, out);
+            };
+            self.frame(controller, &report, &mut bytes);
         }
+        self.enqueue(controller, ReportStream::Dio, bytes, false);
+    }
+
+    /// The sonar reading to report this tick. At the simulated ring's pace (the host's
+    /// ping delays no slower than a tick), the one that just fired; when the host asked
+    /// for slower pings (a driver fitting a slow line), the ring goes round at that pace
+    /// instead, each transducer reporting its latest simulated reading in turn.
+    fn sonar_to_report(
+        &self,
+        controller: &mut Controller,
+        now: mage_robot::Stamp,
+    ) -> Option<mage_robot::RangeReading> {
+        let tick = self.simulation.tick_period();
+        if controller.sonar_ping_gap <= tick + tick / 4 {
+            return controller
+                .scratch
+                .sonar
+                .iter()
+                .flatten()
+                .find(|reading| reading.stamp == now)
+                .copied();
+        }
+        let at = Instant::now();
+        let (index, due) = controller.next_sonar.unwrap_or((0, at));
+        if at < due {
+            return None;
+        }
+        let count = controller.scratch.sonar.len().max(1);
+        controller.next_sonar = Some(((index + 1) % count, due + controller.sonar_ping_gap));
+        controller.scratch.sonar.get(index).copied().flatten()
     }
 
     /// Takes bytes from the host and acts on every command they complete.
-    fn receive(&mut self, controller: &mut Controller, bytes: &[u8], out: &mut Vec<u8>) {
-        if self.faults.lock().dropped {
-            return;
+    fn receive(&mut self, controller: &mut Controller, bytes: &[u8]) {
+        let mut bytes = bytes.to_vec();
+        {
+            let mut faults = self.faults.lock();
+            if faults.dropped {
+                return;
+            }
+            let hits = controller
+                .noise_from_host
+                .corrupt(faults.noise_per_byte, &mut bytes);
+            faults.counters.host_bytes_corrupted += hits;
         }
-        if self.options.record_timings && holds_velocity_start(bytes) {
+        if self.options.record_timings && holds_velocity_start(&bytes) {
             self.mark(TimingMark::VelocityFrameArrived(Instant::now()));
         }
-        controller.decoder.push(bytes);
-        while let Some(decoded) = controller.decoder.next_frame() {
-            let command = decoded
-                .ok()
-                .and_then(|frame| Command::from_frame(&frame).ok());
-            match command {
-                Some(command) => {
+        for byte in bytes {
+            let Some(decoded) = controller.decoder.push(byte) else {
+                continue;
+            };
+            match decoded.and_then(|frame| HostCommand::parse(&frame)) {
+                Ok(command) => {
                     controller.status.frames_received += 1;
-                    self.obey(controller, command, out);
+                    if self.options.record_timings
+                        && let HostCommand::SetDirection {
+                            axis: 1,
+                            speed_raw,
+                            non_negative,
+                            ..
+                        } = command
+                    {
+                        self.mark(TimingMark::RotationCommandReceived {
+                            at: Instant::now(),
+                            speed_raw,
+                            non_negative,
+                        });
+                    }
+                    self.obey(controller, command);
                 }
-                None => controller.status.frames_rejected += 1,
+                Err(error) => Self::refuse(controller, &error),
             }
         }
     }
 
-    fn obey(&mut self, controller: &mut Controller, command: Command, out: &mut Vec<u8>) {
+    /// A host frame the controller cannot take: logged (loudly the first time of each
+    /// cause), counted, not acted on.
+    fn refuse(controller: &mut Controller, error: &ProtocolError) {
+        let status = &mut controller.status;
+        status.frames_rejected += 1;
+        if status.protocol_errors.count(error) {
+            tracing::warn!(%error, "rflex emulator: host frame refused (first of its kind)");
+        } else {
+            tracing::debug!(%error, "rflex emulator: host frame refused");
+        }
+    }
+
+    fn obey(&mut self, controller: &mut Controller, command: HostCommand) {
         let status = &mut controller.status;
         match command {
-            Command::SetVelocity(velocity) => {
+            HostCommand::SetDirection {
+                axis,
+                speed_raw,
+                acceleration_raw,
+                torque,
+                non_negative,
+            } => {
                 status.velocity_commands += 1;
-                let slot = usize::from(velocity.axis.number());
-                controller.commanded[slot] = Some(velocity);
+                let commanded = AxisCommand {
+                    speed_raw,
+                    acceleration_raw,
+                    torque,
+                    non_negative,
+                };
+                controller.commanded[usize::from(axis.min(1))] = Some(commanded);
                 controller.last_velocity_at = Some(Instant::now());
                 status.watchdog_tripped = false;
                 let odometry = &self.profile.odometry;
-                let signed = |raw: u32, per_unit: f64| {
-                    let magnitude = f64::from(raw) / per_unit;
-                    if velocity.forward {
-                        magnitude
-                    } else {
-                        -magnitude
-                    }
-                };
-                match velocity.axis {
-                    Axis::Translation => {
-                        status.commanded_m_per_s =
-                            signed(velocity.speed_raw, odometry.distance_raw_per_m);
-                    }
-                    Axis::Rotation => {
-                        status.commanded_rad_per_s =
-                            signed(velocity.speed_raw, odometry.angle_raw_per_rad);
-                    }
+                if axis == 0 {
+                    status.commanded_m_per_s = commanded.signed(odometry.distance_raw_per_m);
+                } else {
+                    status.commanded_rad_per_s = commanded.signed(odometry.angle_raw_per_rad);
                 }
             }
-            Command::SetDefaults => {
+            HostCommand::SetDefaults => {
                 controller.commanded = [None; 2];
                 status.commanded_m_per_s = 0.0;
                 status.commanded_rad_per_s = 0.0;
             }
-            Command::BrakeSet => status.brake_engaged = true,
-            Command::BrakeRelease => status.brake_engaged = false,
-            Command::SystemReportRequest {
+            HostCommand::BrakeSet => status.brake_engaged = true,
+            HostCommand::BrakeRelease => status.brake_engaged = false,
+            HostCommand::SystemReportRequest {
                 period_us,
                 axis_mask,
             } => {
@@ -694,7 +977,7 @@ impl RflexEmulator {
                     status.odometry_streaming = true;
                 }
             }
-            Command::DioReportsRequest { period_us } => {
+            HostCommand::DioReportsRequest { period_us } => {
                 if period_us == 0 {
                     controller.dio_period = None;
                     controller.next_dio_at = None;
@@ -705,17 +988,27 @@ impl RflexEmulator {
                     controller.dio_period = Some(period);
                     controller.next_dio_at = Some(Instant::now() + period);
                     status.dio_on = true;
-                    let ack = Report::DioReportsAck {
+                    let ack = ControllerReport::DioReportsAck {
                         value: 0,
                         timestamp: Self::timestamp(controller),
                     };
-                    self.frame(controller, &ack, out);
-                    self.send_bumpers(controller, out);
+                    self.reply(controller, &ack);
+                    self.send_bumpers(controller);
                 }
             }
-            Command::SonarRun { mode, .. } => status.sonar_on = mode != 0,
-            Command::IrRun { mode, .. } => status.ir_on = mode != 0,
-            Command::SystemStatusRequest => {
+            HostCommand::SonarRun {
+                on,
+                echo_delay_us,
+                ping_delay_us,
+                ..
+            } => {
+                status.sonar_on = on;
+                controller.sonar_ping_gap =
+                    Duration::from_micros(u64::from(echo_delay_us) + u64::from(ping_delay_us));
+                controller.next_sonar = None;
+            }
+            HostCommand::IrRun { on, .. } => status.ir_on = on,
+            HostCommand::SystemStatus => {
                 let battery = &self.profile.battery;
                 let voltage_v = controller
                     .scratch
@@ -725,25 +1018,25 @@ impl RflexEmulator {
                     });
                 let battery_raw =
                     ((voltage_v - battery.offset_v) / battery.volts_per_raw).round() as i32;
-                let report = Report::SystemStatus {
+                let report = ControllerReport::SystemStatus {
                     timestamp: Self::timestamp(controller),
                     battery_raw,
                     brake_engaged: controller.status.brake_engaged,
                 };
-                self.frame(controller, &report, out);
+                self.reply(controller, &report);
             }
-            Command::JoystickStateRequest => {
-                let report = Report::Joystick {
+            HostCommand::JoystickState => {
+                let report = ControllerReport::Joystick {
                     timestamp: Self::timestamp(controller),
                     x: 0,
                     y: 0,
                     buttons: 0,
                 };
-                self.frame(controller, &report, out);
+                self.reply(controller, &report);
             }
             // Its effect is undocumented (§3.3); the emulator leaves the encoders alone.
-            Command::SetPosition { .. } => {}
-            Command::DioSet {
+            HostCommand::SetPosition { .. } => {}
+            HostCommand::DioSet {
                 address,
                 offset,
                 state,
@@ -764,11 +1057,11 @@ impl RflexEmulator {
                         self.lay_ring(controller);
                     }
                 }
-                let ack = Report::DioSetAck {
+                let ack = ControllerReport::DioSetAck {
                     retval: 0,
                     timestamp: Self::timestamp(controller),
                 };
-                self.frame(controller, &ack, out);
+                self.reply(controller, &ack);
             }
         }
     }
@@ -787,11 +1080,17 @@ impl RflexEmulator {
         self.rings.send_modify(|rings| rings.push(ring));
     }
 
-    /// Appends one report's bytes, with whatever line faults are due.
-    fn frame(&mut self, controller: &mut Controller, report: &Report, out: &mut Vec<u8>) {
+    /// An answer to a request, queued on its own.
+    fn reply(&mut self, controller: &mut Controller, report: &ControllerReport) {
+        let mut bytes = Vec::new();
+        self.frame(controller, report, &mut bytes);
+        self.enqueue(controller, ReportStream::Reply, bytes, false);
+    }
+
+    /// Appends one report's frame, with whatever line faults are due.
+    fn frame(&mut self, controller: &mut Controller, report: &ControllerReport, out: &mut Vec<u8>) {
         let id = controller.next_frame_id;
         controller.next_frame_id = id.wrapping_add(1);
-        let frame = report.to_frame(id);
         let mut faults = self.faults.lock();
         let FaultState {
             rates,
@@ -812,7 +1111,7 @@ impl RflexEmulator {
             out.extend((0..garbage).map(|_| self.rng.random::<u8>()));
         }
         let start = out.len();
-        frame.write_to(out, self.options.stuff_output);
+        report.write(id, self.options.stuff_output, out);
         if self.rng.random::<f64>() < rates.bad_checksum {
             counters.bad_checksums += 1;
             // The port byte (after `1B 02`) is 1–6, never an escape, so flipping its low
@@ -827,6 +1126,28 @@ impl RflexEmulator {
         controller.status.frames_sent += 1;
     }
 
+    /// Hands one report's bytes to the line (and starts a stall the handle asked for).
+    fn enqueue(
+        &mut self,
+        controller: &mut Controller,
+        stream: ReportStream,
+        bytes: Vec<u8>,
+        marked: bool,
+    ) {
+        let now = Instant::now();
+        if let Some(stall) = {
+            let mut faults = self.faults.lock();
+            let stall = faults.stall_once.take();
+            if stall.is_some() {
+                faults.counters.stalls += 1;
+            }
+            stall
+        } {
+            controller.line.hold(now + stall);
+        }
+        controller.line.push(stream, bytes, marked, now);
+    }
+
     fn mark(&self, mark: TimingMark) {
         let mut timings = self
             .timings
@@ -837,50 +1158,48 @@ impl RflexEmulator {
         }
     }
 
-    /// Sends a batch of output, unless the link is down or a stall holds it.
-    async fn send(
+    /// Delivers the chunk that has crossed the line: corrupted by noise, or lost with
+    /// the cable out.
+    async fn transmit(
         &mut self,
         controller: &mut Controller,
         writer: &mut (impl AsyncWrite + Unpin),
-        out: &[u8],
     ) -> std::io::Result<()> {
-        let sonar_end = controller.sonar_end.take();
-        if out.is_empty() {
+        let mut landed = controller.line.take_landed(Instant::now());
+        if landed.bytes.is_empty() {
             return Ok(());
         }
         {
             let mut faults = self.faults.lock();
             if faults.dropped {
                 faults.counters.frames_lost_to_drop += 1;
+                faults.counters.bytes_lost_to_drop += landed.bytes.len() as u64;
                 return Ok(());
             }
-            if let Some(stall) = faults.stall_once.take() {
-                faults.counters.stalls += 1;
-                controller.held_until = Some(Instant::now() + stall);
-            }
+            let hits = controller
+                .noise_to_host
+                .corrupt(faults.noise_per_byte, &mut landed.bytes);
+            faults.counters.bytes_corrupted += hits;
         }
-        if controller.held_until.is_some() {
-            controller.held.extend_from_slice(out);
-            return Ok(());
+        writer.write_all(&landed.bytes).await?;
+        writer.flush().await?;
+        if landed.marked_report_done && self.options.record_timings {
+            self.mark(TimingMark::SonarReportSent(Instant::now()));
         }
-        match sonar_end.filter(|_| self.options.record_timings) {
-            Some(end) if end <= out.len() => {
-                // The sonar report goes first and alone, so that its mark is its last byte.
-                write_raw(writer, &out[..end]).await?;
-                self.mark(TimingMark::SonarReportSent(Instant::now()));
-                write_raw(writer, &out[end..]).await
-            }
-            _ => write_raw(writer, out).await,
-        }
+        Ok(())
     }
 }
 
-async fn write_raw(writer: &mut (impl AsyncWrite + Unpin), bytes: &[u8]) -> std::io::Result<()> {
-    if bytes.is_empty() {
-        return Ok(());
-    }
-    writer.write_all(bytes).await?;
-    writer.flush().await
+/// A write failed because nobody reads the other end any more.
+fn host_hung_up(error: &std::io::Error) -> bool {
+    matches!(
+        error.kind(),
+        std::io::ErrorKind::BrokenPipe
+            | std::io::ErrorKind::ConnectionReset
+            | std::io::ErrorKind::ConnectionAborted
+            | std::io::ErrorKind::UnexpectedEof
+            | std::io::ErrorKind::WriteZero
+    )
 }
 
 /// Ring index → sonar id: board b's k-th transducer is id `ids_per_bank·b + k` (§5.2).
