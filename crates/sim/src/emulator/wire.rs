@@ -861,6 +861,52 @@ mod tests {
         (body[1], report)
     }
 
+    /// The driver's own encoding (`mage-rflex`, as `RflexBase` writes it) of every speed
+    /// a built-in profile allows, both ways on both axes: the strict decoder must take each
+    /// frame, with the speed the driver meant.
+    #[test]
+    fn every_speed_the_driver_sends_is_a_frame_the_strict_controller_accepts() {
+        for (name, _) in mage_rflex::BUILTIN_PROFILES {
+            let profile = mage_rflex::RflexProfile::load(name).unwrap();
+            let limits = profile.robot.limits;
+            let odometry = &profile.odometry;
+            let mut checked = 0_u32;
+            let mut check = |translate: f64, rotate: f64| {
+                for velocity in profile.velocity_commands(translate, rotate) {
+                    let mut bytes = Vec::new();
+                    mage_rflex::Command::SetVelocity(velocity)
+                        .to_frame()
+                        .write_to(&mut bytes, false);
+                    let decoded = decode(&bytes);
+                    let [Ok(HostCommand::SetDirection { speed_raw, .. })] = decoded[..] else {
+                        panic!(
+                            "{name}: {translate} m/s {rotate} rad/s: {decoded:?} from {bytes:02X?}"
+                        );
+                    };
+                    assert_eq!(speed_raw, velocity.speed_raw, "{name}");
+                    checked += 1;
+                }
+            };
+            let translation_steps =
+                (limits.max_translate_m_per_s * odometry.distance_raw_per_m) as u32;
+            for raw in 0..=translation_steps {
+                let speed = f64::from(raw) / odometry.distance_raw_per_m;
+                check(speed, 0.0);
+                check(-speed, 0.0);
+            }
+            let rotation_steps = (limits.max_rotate_rad_per_s * odometry.angle_raw_per_rad) as u32;
+            for raw in 0..=rotation_steps {
+                let speed = f64::from(raw) / odometry.angle_raw_per_rad;
+                check(0.0, speed);
+                check(0.0, -speed);
+            }
+            assert!(
+                checked > 4 * (translation_steps + rotation_steps),
+                "{name}: {checked}"
+            );
+        }
+    }
+
     /// A host command's example: the bytes it encodes to, and back.
     fn golden_command(command: HostCommand, id: u8, notes: &str) {
         let bytes = hex(notes);
