@@ -77,8 +77,8 @@ pub const READING_MAX_AGE: Duration = Duration::from_secs(1);
 /// way. Echoes outside it still push the robot sideways through the left and right
 /// meta-sensors. 15 cm: when the Magellan Pro's body was (wrongly) 5 cm wider than its
 /// sonar ring, 10 cm gave a band 0.35 m each side of the path; with the body on the ring
-/// the same band needs 15 cm, and with 10 cm the simulated robot met the walls of the
-/// `lab` 70 times in three 20-minute runs against 19 (and 25 with this margin).
+/// the same band needs 15 cm. In three 20-minute runs of the `lab` the simulated robot met
+/// the walls 25 times with the wider body, 70 times on the ring with 10 cm, 19 with 15 cm.
 pub const PATH_MARGIN_M: f64 = 0.15;
 
 /// The four directions of the meta-sensors, as body-frame headings.
