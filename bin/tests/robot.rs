@@ -264,7 +264,10 @@ fn over_the_pseudo_terminal_a_lost_sonar_and_a_set_brake_are_noticed_and_survive
     let stdout = String::from_utf8_lossy(&output.stdout);
     assert!(stdout.contains("streams fell silent: sonar"), "{stdout}");
     let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(stderr.contains("brake"), "the set brake is said: {stderr}");
+    assert!(
+        stderr.contains("brake set while motion is commanded"),
+        "the set brake is said: {stderr}"
+    );
     // It drove before, between and after both faults.
     assert!(robot["odometry_distance_m"].as_f64() > Some(2.0), "{robot}");
 }

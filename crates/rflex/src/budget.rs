@@ -4,7 +4,7 @@
 //! A line of `baud` carries `baud / 10` bytes a second (8N1). At 115200 baud every stream
 //! of every built-in profile fits many times over; at 9600 (the plain Magellan) the sonar
 //! ring alone takes two thirds of the line, and with odometry and DIO reports at the
-//! drivers' 10 Hz the controller is asked for about twice what the line carries: it can
+//! drivers' 10 Hz the controller is asked for 1.7 times what the line carries: it can
 //! only drop reports, and the driver would see streams late for no visible reason.
 //!
 //! So the driver negotiates before it asks: the two streams whose period the host sets
@@ -69,7 +69,8 @@ impl LineBudget {
             }
         };
         let transducers: f64 = profile.sonar.banks.iter().map(|&n| f64::from(n)).sum();
-        let ring_us = f64::from(profile.sonar.echo_delay_us + profile.sonar.ping_delay_us)
+        let ring_us = (f64::from(profile.sonar.echo_delay_us)
+            + f64::from(profile.sonar.ping_delay_us))
             * transducers
             + f64::from(profile.sonar.set_delay_us);
         let sonar_bytes_per_s = if profile.sonar.enabled && ring_us > 0.0 {

@@ -141,7 +141,8 @@ pub fn fit(points: &[IrPoint]) -> Result<(f64, f64, f64), CalibrationError> {
 }
 
 /// The profile's TOML text with the fitted curve: `coefficient_m`, `near_clip_m` and
-/// `far_clip_m` of its `[ir]` section replaced, and `calibrated = true`.
+/// `far_clip_m` of its `[ir]` section replaced, and `calibrated = true` and
+/// `enabled = true`.
 ///
 /// # Errors
 /// The `[ir]` section lacks one of the lines to replace.
@@ -153,12 +154,20 @@ pub fn calibrated_profile(
 ) -> Result<String, CalibrationError> {
     let mut out = String::with_capacity(text.len() + 64);
     let mut in_ir = false;
-    let mut done = [false; 4];
-    let keys = ["coefficient_m", "near_clip_m", "far_clip_m", "calibrated"];
+    let mut done = [false; 5];
+    // `enabled` too: a ring just calibrated is meant to be used.
+    let keys = [
+        "coefficient_m",
+        "near_clip_m",
+        "far_clip_m",
+        "calibrated",
+        "enabled",
+    ];
     let values = [
         format!("{coefficient_m:.3}"),
         format!("{near_clip_m:.3}"),
         format!("{far_clip_m:.3}"),
+        "true".to_owned(),
         "true".to_owned(),
     ];
     for line in text.lines() {
@@ -217,10 +226,13 @@ mod tests {
 
     #[test]
     fn the_calibrated_profile_loads_with_the_curve_and_the_ring_in_use() {
-        let (_, text) = crate::profile::BUILTIN_PROFILES[0];
-        let before = RflexProfile::from_toml_str(text, "before").unwrap();
+        let (_, shipped) = crate::profile::BUILTIN_PROFILES[0];
+        // A ring switched off as well as uncalibrated is switched on.
+        let text = shipped.replacen("[ir]\nenabled = true", "[ir]\nenabled = false", 1);
+        assert_ne!(text, shipped);
+        let before = RflexProfile::from_toml_str(&text, "before").unwrap();
         assert!(!before.ir_in_use());
-        let edited = calibrated_profile(text, 1234.5, 0.08, 0.45).unwrap();
+        let edited = calibrated_profile(&text, 1234.5, 0.08, 0.45).unwrap();
         let after = RflexProfile::from_toml_str(&edited, "after").unwrap();
         assert!(after.ir_in_use());
         assert!((after.ir.coefficient_m - 1234.5).abs() < 1e-9);

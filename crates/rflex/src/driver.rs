@@ -291,7 +291,8 @@ impl Session {
                 chosen_bytes_per_s = negotiated.chosen.demand_bytes_per_s(),
                 odometry_period_ms = negotiated.odometry_period.as_millis(),
                 dio_period_ms = negotiated.dio_period.as_millis(),
-                "rflex streams too many for the line: odometry and DIO reports slowed, {level}"
+                sonar_ping_delay_us = negotiated.sonar_ping_delay_us,
+                "rflex streams too many for the line: odometry and DIO reports (and the sonar ring if need be) slowed, {level}"
             );
         }
         let budget = crate::budget::LineBudget::of(&profile);
@@ -451,6 +452,9 @@ impl Session {
                     if self.send_sequence(stream, &init).await.is_err() {
                         return Ended::Lost;
                     }
+                    // Every stream was just asked for again: each is expected anew, so one
+                    // whose request is lost this time is found silent like at start.
+                    self.liveness.start(Instant::now());
                     silence_deadline = Instant::now() + self.next_backoff();
                 }
             }

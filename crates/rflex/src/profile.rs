@@ -68,7 +68,6 @@ pub struct MotionConfig {
     pub translate_torque: u32,
     pub rotate_accel_raw: u32,
     pub rotate_torque: u32,
-    pub avoid_escape_in_rotation: bool,
 }
 
 #[derive(Debug, Clone, PartialEq, Deserialize)]
@@ -637,11 +636,9 @@ impl RflexProfile {
                 forward: rotate >= 0.0,
             },
         ];
-        if self.motion.avoid_escape_in_rotation {
-            pair.map(AxisVelocity::escape_free)
-        } else {
-            pair
-        }
+        // No host driver stuffs its frames (§2.2): a 0x1B anywhere in a speed, an
+        // acceleration or a torque would read as a frame marker, on every robot.
+        pair.map(AxisVelocity::escape_free)
     }
 
     pub(crate) fn silence_timeout(&self) -> Duration {

@@ -893,6 +893,8 @@ async fn a_command_inside_the_rate_limit_goes_out_when_it_ends_and_a_stop_at_onc
         .await;
     assert!(matches!(first, Command::SetVelocity(_)));
     let waited = asked.elapsed();
+    // Not at once (the limit holds it), and not at the next tick either.
+    assert!(waited >= Duration::from_millis(35), "{waited:?}");
     assert!(waited <= Duration::from_millis(45), "{waited:?}");
     // A stop right after: at once, inside the limit.
     rig.next_command().await;

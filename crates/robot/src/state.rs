@@ -18,7 +18,7 @@ pub enum StreamState {
     Unknown,
     /// Within its expected period.
     Fresh,
-    /// Past one expected period without a report.
+    /// Past 1.5 expected periods without a report.
     Late,
     /// Past three expected periods: the driver asks for the stream again, and the layers
     /// must not trust what it last said.

@@ -900,9 +900,10 @@ mod tests {
                 check(0.0, speed);
                 check(0.0, -speed);
             }
-            assert!(
-                checked > 4 * (translation_steps + rotation_steps),
-                "{name}: {checked}"
+            assert_eq!(
+                checked,
+                4 * (translation_steps + rotation_steps + 2),
+                "{name}"
             );
         }
     }
