@@ -175,22 +175,51 @@ fn repulsion_grows_as_an_obstacle_nears() {
     assert_eq!(layer.repulsion(0.0), 1.0);
 }
 
+/// The layer's task running on the Magellan Pro with the default parameters, and its
+/// channels.
+struct Task {
+    state: watch::Sender<RobotState>,
+    bias: watch::Sender<Option<MotorBias>>,
+    commands: watch::Receiver<Option<MotionCommand>>,
+    shutdown: CancellationToken,
+    task: tokio::task::JoinHandle<ReactiveReport>,
+}
+
+impl Task {
+    fn spawn(initial: RobotState, clock: RunClock) -> Self {
+        let (state, state_rx) = watch::channel(initial);
+        let (bias, bias_rx) = watch::channel(None);
+        let (command_tx, commands) = watch::channel(None);
+        let shutdown = CancellationToken::new();
+        let task = tokio::spawn(run(
+            state_rx,
+            bias_rx,
+            command_tx,
+            clock,
+            ReactiveLayer::new(&profile(), ReactiveParameters::default()),
+            shutdown.clone(),
+        ));
+        Self {
+            state,
+            bias,
+            commands,
+            shutdown,
+            task,
+        }
+    }
+}
+
 #[tokio::test(start_paused = true)]
 async fn the_task_decides_at_every_reading_and_every_bias_and_stops_on_shutdown() {
-    let profile = profile();
     let clock = RunClock::start();
-    let (state_tx, state_rx) = watch::channel(RobotState::for_profile(&profile));
-    let (bias_tx, bias_rx) = watch::channel(None);
-    let (command_tx, mut command_rx) = watch::channel(None);
-    let shutdown = CancellationToken::new();
-    let task = tokio::spawn(run(
-        state_rx,
-        bias_rx,
-        command_tx,
-        clock,
-        ReactiveLayer::new(&profile, ReactiveParameters::default()),
-        shutdown.clone(),
-    ));
+    let Task {
+        state: state_tx,
+        bias: bias_tx,
+        mut commands,
+        shutdown,
+        task,
+    } = Task::spawn(RobotState::for_profile(&profile()), clock);
+    let command_rx = &mut commands;
     for step in 0..3 {
         state_tx.send_modify(|state| {
             state.set_sonar(RangeReading {
@@ -352,20 +381,14 @@ fn turning_on_the_spot_a_pressed_bumper_or_a_creep_is_no_fault() {
 
 #[tokio::test(start_paused = true)]
 async fn the_task_reports_a_base_that_does_not_follow_and_stops_commanding() {
-    let profile = profile();
     let clock = RunClock::start();
-    let (state_tx, state_rx) = watch::channel(open_state(clock.now()));
-    let (bias_tx, bias_rx) = watch::channel(None);
-    let (command_tx, command_rx) = watch::channel(None);
-    let shutdown = CancellationToken::new();
-    let task = tokio::spawn(run(
-        state_rx,
-        bias_rx,
-        command_tx,
-        clock,
-        ReactiveLayer::new(&profile, ReactiveParameters::default()),
-        shutdown.clone(),
-    ));
+    let Task {
+        state: state_tx,
+        bias: bias_tx,
+        commands: command_rx,
+        shutdown,
+        task,
+    } = Task::spawn(open_state(clock.now()), clock);
     let mut moving_commands = 0;
     let mut stops_after_fault = 0;
     // Three seconds of a still base told to drive: the fault falls at two.

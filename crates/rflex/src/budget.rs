@@ -68,13 +68,10 @@ impl LineBudget {
                 1e6 / f64::from(period_us)
             }
         };
-        let transducers: f64 = profile.sonar.banks.iter().map(|&n| f64::from(n)).sum();
-        let ring_us = (f64::from(profile.sonar.echo_delay_us)
-            + f64::from(profile.sonar.ping_delay_us))
-            * transducers
-            + f64::from(profile.sonar.set_delay_us);
-        let sonar_bytes_per_s = if profile.sonar.enabled && ring_us > 0.0 {
-            transducers * SONAR_REPORT_BYTES * 1e6 / ring_us
+        let transducers = f64::from(profile.sonar.transducer_count());
+        let ring_s = profile.sonar.ring_period().as_secs_f64();
+        let sonar_bytes_per_s = if profile.sonar.enabled && ring_s > 0.0 {
+            transducers * SONAR_REPORT_BYTES / ring_s
         } else {
             0.0
         };
@@ -178,7 +175,7 @@ pub fn negotiate(profile: &mut RflexProfile) -> Option<Negotiated> {
     if !slowed.fits() && profile.sonar.enabled {
         let others = slowed.demand_bytes_per_s() - slowed.sonar_bytes_per_s;
         let room = USABLE_SHARE * slowed.capacity_bytes_per_s - others;
-        let transducers: f64 = profile.sonar.banks.iter().map(|&n| f64::from(n)).sum();
+        let transducers = f64::from(profile.sonar.transducer_count());
         if room > 0.0 && transducers > 0.0 {
             let ring_us = transducers * SONAR_REPORT_BYTES * 1e6 / room;
             let ping_us = (ring_us - f64::from(profile.sonar.set_delay_us)) / transducers

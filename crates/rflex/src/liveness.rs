@@ -98,16 +98,7 @@ impl Liveness {
     #[must_use]
     pub fn for_profile(profile: &RflexProfile) -> Self {
         let micros = |us: u32| (us > 0).then(|| Duration::from_micros(u64::from(us)));
-        let transducers: u32 = profile.sonar.banks.iter().map(|&n| u32::from(n)).sum();
-        let ping_us = profile
-            .sonar
-            .echo_delay_us
-            .saturating_add(profile.sonar.ping_delay_us);
-        let ring = micros(
-            ping_us
-                .saturating_mul(transducers)
-                .saturating_add(profile.sonar.set_delay_us),
-        );
+        let ring = Some(profile.sonar.ring_period()).filter(|ring| !ring.is_zero());
         Self {
             watches: [
                 Watch::new(micros(profile.odometry.report_period_us), false),

@@ -136,6 +136,24 @@ pub struct SonarConfig {
     pub rings: Vec<RingConfig>,
 }
 
+impl SonarConfig {
+    /// The transducers on every board.
+    #[must_use]
+    pub fn transducer_count(&self) -> u32 {
+        self.banks.iter().map(|&n| u32::from(n)).sum()
+    }
+
+    /// A whole ring of pings at the delays SONAR_RUN asks for, every transducer one after
+    /// another: the slowest the controller can take to report each one once.
+    #[must_use]
+    pub fn ring_period(&self) -> Duration {
+        let ping_us = u64::from(self.echo_delay_us) + u64::from(self.ping_delay_us);
+        Duration::from_micros(
+            ping_us * u64::from(self.transducer_count()) + u64::from(self.set_delay_us),
+        )
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct IrConfig {

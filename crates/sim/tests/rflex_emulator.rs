@@ -385,14 +385,7 @@ async fn the_watchdog_stops_the_motors_when_commands_stop() {
 async fn the_controller_answers_and_streams_in_the_real_format() {
     let (mut host, _handle, shutdown, profile) = raw_controller().await;
     send(&mut host, Command::SystemStatusRequest).await;
-    send(
-        &mut host,
-        Command::SystemReportRequest {
-            period_us: 100_000,
-            axis_mask: 0b11,
-        },
-    )
-    .await;
+    send(&mut host, odometry_on()).await;
     send(&mut host, Command::DioReportsRequest { period_us: 100_000 }).await;
     send(
         &mut host,
@@ -669,6 +662,14 @@ fn is_sonar(report: &Report) -> bool {
     matches!(report, Report::Sonar(_))
 }
 
+/// Odometry pairs every 100 ms, both axes.
+fn odometry_on() -> Command {
+    Command::SystemReportRequest {
+        period_us: 100_000,
+        axis_mask: 0b11,
+    }
+}
+
 fn sonar_on() -> Command {
     Command::SonarRun {
         echo_delay_us: 30_000,
@@ -753,14 +754,7 @@ async fn the_controller_refuses_what_it_cannot_take_and_counts_each_cause() {
 async fn at_9600_baud_a_report_takes_its_time_on_the_line() {
     let (mut host, handle, shutdown, _profile) =
         raw_controller_with("magellan", ControllerOptions::default()).await;
-    send(
-        &mut host,
-        Command::SystemReportRequest {
-            period_us: 100_000,
-            axis_mask: 0b11,
-        },
-    )
-    .await;
+    send(&mut host, odometry_on()).await;
     // Ten pairs, the last requested at 1 s and delivered 71 ms later.
     let (reports, reads) = timed_reports(&mut host, Duration::from_millis(1100)).await;
     // A 34-byte motor frame takes 35.4 ms at 9600 baud; a pair, 70.8 ms, delivered 16
@@ -796,10 +790,7 @@ async fn a_9600_baud_controller_asked_for_every_stream_at_10_hz_sheds_and_counts
     let (mut host, handle, shutdown, _profile) =
         raw_controller_with("magellan", ControllerOptions::default()).await;
     for command in [
-        Command::SystemReportRequest {
-            period_us: 100_000,
-            axis_mask: 0b11,
-        },
+        odometry_on(),
         Command::DioReportsRequest { period_us: 100_000 },
         sonar_on(),
     ] {
@@ -889,14 +880,7 @@ async fn a_dropped_sonar_run_stays_dropped_until_the_host_sends_it_again() {
 async fn a_stall_stops_the_output_for_its_duration_then_it_drains_at_the_line_pace() {
     let (mut host, handle, shutdown, _profile) =
         raw_controller_with("magellan-pro", planned("stall@1s+3s")).await;
-    send(
-        &mut host,
-        Command::SystemReportRequest {
-            period_us: 100_000,
-            axis_mask: 0b11,
-        },
-    )
-    .await;
+    send(&mut host, odometry_on()).await;
     let (_, reads) = timed_reports(&mut host, Duration::from_secs(5)).await;
     let silent = reads
         .iter()
@@ -1033,14 +1017,7 @@ async fn a_planned_unplug_drops_the_link_and_it_comes_back() {
 async fn a_planned_window_of_bad_checksums_opens_and_closes_on_time() {
     let (mut host, handle, shutdown, _profile) =
         raw_controller_with("magellan-pro", planned("bad-checksum@1s+1s:1")).await;
-    send(
-        &mut host,
-        Command::SystemReportRequest {
-            period_us: 100_000,
-            axis_mask: 0b11,
-        },
-    )
-    .await;
+    send(&mut host, odometry_on()).await;
     let mut decoder = Decoder::default();
     let mut buffer = [0_u8; 4096];
     let start = tokio::time::Instant::now();
@@ -1092,9 +1069,7 @@ async fn a_lost_sonar_run_stops_the_robot_until_the_driver_asks_again_and_it_dri
     rig.run_for(Duration::from_secs(9)).await;
     let profile = RflexProfile::load("magellan-pro").unwrap();
     // The expected sonar period: a whole ring of pings.
-    let ring = Duration::from_micros(u64::from(
-        (profile.sonar.echo_delay_us + profile.sonar.ping_delay_us) * 16,
-    ));
+    let ring = profile.sonar.ring_period();
     let mut last_sonar_at: Option<Duration> = None;
     let mut dropped_at: Option<Duration> = None;
     let mut stopped_at: Option<Duration> = None;
