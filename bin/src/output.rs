@@ -46,6 +46,20 @@ pub fn timestamped_run_dir(base: &Path, unix_seconds: u64) -> PathBuf {
     candidate
 }
 
+/// `unix_seconds` as an RFC 3339 date and time in UTC, e.g. `2026-12-13T19:30:00Z`.
+#[must_use]
+pub fn rfc3339(unix_seconds: u64) -> String {
+    let days = (unix_seconds / 86_400) as i64;
+    let seconds_of_day = unix_seconds % 86_400;
+    let (year, month, day) = civil_from_days(days);
+    format!(
+        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}Z",
+        seconds_of_day / 3600,
+        (seconds_of_day / 60) % 60,
+        seconds_of_day % 60
+    )
+}
+
 /// Howard Hinnant's days-to-civil algorithm (proleptic Gregorian, UTC).
 fn civil_from_days(days_since_epoch: i64) -> (i64, u32, u32) {
     let z = days_since_epoch + 719_468;
@@ -258,6 +272,12 @@ mod tests {
         fs::create_dir_all(&dir).unwrap();
         let second = timestamped_run_dir(base.path(), 1_797_190_200);
         assert_eq!(second.file_name().unwrap(), "20261213-193000-2");
+    }
+
+    #[test]
+    fn rfc3339_dates_are_utc() {
+        assert_eq!(rfc3339(0), "1970-01-01T00:00:00Z");
+        assert_eq!(rfc3339(951_782_400 + 3_723), "2000-02-29T01:02:03Z");
     }
 
     #[test]

@@ -198,7 +198,17 @@ impl Recording {
             };
             message_count += 1;
             let topic = message.channel.topic.as_str();
-            let at = message.log_time;
+            if topic == topics::RUN {
+                info = Some(
+                    serde_json::from_slice(&message.data)
+                        .map_err(|error| decode_error(topic, error.to_string()))?,
+                );
+                continue;
+            }
+            // Run time: the recording's log times count from its time origin.
+            let at = info.as_ref().map_or(message.log_time, |info: &RunInfo| {
+                u64::try_from(info.run_time(message.log_time).as_nanos()).unwrap_or(u64::MAX)
+            });
             last_at = last_at.max(at);
             let data = &message.data;
             macro_rules! parse {
@@ -208,7 +218,6 @@ impl Recording {
                 };
             }
             match topic {
-                topics::RUN => info = Some(parse!()),
                 topics::SONAR => {
                     seen_sonar = true;
                     messages.push((at, Update::Sonar(parse!())));
@@ -485,7 +494,7 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
                 periods: periods.clone(),
                 profile: Some(profile.clone()),
                 capabilities: Some(capabilities),
-                mage_version: env!("CARGO_PKG_VERSION").to_owned(),
+                version: env!("CARGO_PKG_VERSION").to_owned(),
                 ..info.clone()
             },
         });
@@ -737,7 +746,7 @@ pub fn main(args: &ReplayArgs) -> Result<(), (u8, anyhow::Error)> {
     }
     println!(
         "  (a {} recording made by mage {})",
-        replayed.info.source, replayed.info.mage_version
+        replayed.info.source, replayed.info.version
     );
     args.run
         .finish("replay", &replayed.result)

@@ -320,7 +320,11 @@ fn sources(
             localize: options.localize.to_string(),
             realtime: true,
             grid: mage_grid::GridConfig::default(),
-            mage_version: env!("CARGO_PKG_VERSION").to_owned(),
+            version: env!("CARGO_PKG_VERSION").to_owned(),
+            // Filled in as the recording opens.
+            started_at: String::new(),
+            time_origin_ns: 0,
+            command_line: Vec::new(),
             profile: Some(robot.clone()),
             capabilities: Some(sources.capabilities()),
         },

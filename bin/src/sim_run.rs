@@ -239,7 +239,11 @@ fn sources(
             localize: options.localize.to_string(),
             realtime: options.realtime,
             grid: options.grid,
-            mage_version: env!("CARGO_PKG_VERSION").to_owned(),
+            version: env!("CARGO_PKG_VERSION").to_owned(),
+            // Filled in as the recording opens.
+            started_at: String::new(),
+            time_origin_ns: 0,
+            command_line: Vec::new(),
             profile: Some(profile.clone()),
             capabilities: Some(sources.capabilities()),
         },

@@ -221,6 +221,10 @@ impl<T: Send + Sync + 'static> ChangeWait<T> {
     }
 
     /// A boxed wait on a clone of `receiver`.
+    #[allow(
+        dead_code,
+        reason = "the recorder no longer uses it; the file goes with the view's rewrite"
+    )]
     pub fn boxed(receiver: &watch::Receiver<T>) -> Box<dyn PollChange> {
         Box::new(Self::new(receiver.clone()))
     }

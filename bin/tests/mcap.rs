@@ -13,10 +13,12 @@ use std::time::Duration;
 /// The simulated base's tick: one sonar firing (0.5 s ring over 16 transducers).
 const TICK_S: f64 = 0.031_25;
 
-/// Every message of a recording up to where it can be read: topic, log time in ns, and
-/// the message as JSON (a protobuf message as a summary of its fields).
+/// Every message of a recording up to where it can be read: topic, run time in ns (the
+/// log time less the recording's time origin), and the message as JSON (a protobuf
+/// message as a summary of its fields).
 fn messages(path: &Path) -> Vec<(String, u64, serde_json::Value)> {
     let bytes = std::fs::read(path).expect("the recording exists");
+    let mut origin_ns = 0;
     mcap::MessageStream::new_with_options(&bytes, mcap::read::Options::IgnoreEndMagic.into())
         .expect("an MCAP file")
         .map_while(Result::ok)
@@ -28,29 +30,85 @@ fn messages(path: &Path) -> Vec<(String, u64, serde_json::Value)> {
                 "protobuf" => protobuf_summary(&topic, &message.data),
                 other => panic!("{topic}: message encoding {other}"),
             };
-            (topic, message.log_time, json)
+            if topic == topics::RUN {
+                origin_ns = json["time_origin_ns"].as_u64().unwrap_or(0);
+            }
+            assert!(
+                message.log_time >= origin_ns,
+                "{topic}: logged before the run's start"
+            );
+            (topic, message.log_time - origin_ns, json)
         })
         .collect()
 }
 
-/// A protobuf message decoded with the `foxglove` crate: its fields, and its data's length.
+fn stamp_ns(timestamp: Option<foxglove::messages::Timestamp>) -> u64 {
+    let timestamp = timestamp.expect("stamped");
+    u64::from(timestamp.sec()) * 1_000_000_000 + u64::from(timestamp.nsec())
+}
+
+/// A protobuf message decoded with the `foxglove` crate: its fields (`stamp_ns`, the
+/// header's time since the Unix epoch), and its data's length.
 fn protobuf_summary(topic: &str, data: &[u8]) -> serde_json::Value {
+    use foxglove::messages as fox;
     match topic {
         topics::CAMERA_IMAGE => {
-            let image = foxglove::messages::RawImage::decode(data).expect("a foxglove.RawImage");
+            let image = fox::RawImage::decode(data).expect("a foxglove.RawImage");
             serde_json::json!({
                 "width": image.width, "height": image.height, "step": image.step,
                 "encoding": image.encoding, "frame_id": image.frame_id,
-                "data_len": image.data.len(),
+                "data_len": image.data.len(), "stamp_ns": stamp_ns(image.timestamp),
             })
         }
         topics::GRID => {
-            let grid = foxglove::messages::Grid::decode(data).expect("a foxglove.Grid");
+            let grid = fox::Grid::decode(data).expect("a foxglove.Grid");
             serde_json::json!({
                 "column_count": grid.column_count, "cell_stride": grid.cell_stride,
                 "fields": grid.fields.iter().map(|field| field.name.clone()).collect::<Vec<_>>(),
                 "frame_id": grid.frame_id, "data_len": grid.data.len(),
+                "stamp_ns": stamp_ns(grid.timestamp),
             })
+        }
+        topics::SONAR_SCAN => {
+            let scan = fox::LaserScan::decode(data).expect("a foxglove.LaserScan");
+            serde_json::json!({
+                "frame_id": scan.frame_id, "start_angle": scan.start_angle,
+                "end_angle": scan.end_angle, "beams": scan.ranges.len(),
+                "no_return": scan.ranges.iter().filter(|range| **range == f64::INFINITY).count(),
+                "zero": scan.ranges.iter().filter(|range| **range == 0.0).count(),
+                "stamp_ns": stamp_ns(scan.timestamp),
+            })
+        }
+        topics::ODOMETRY_POSE | topics::ESTIMATE_POSE | topics::TRUTH_POSE => {
+            let pose = fox::PoseInFrame::decode(data).expect("a foxglove.PoseInFrame");
+            let position = pose
+                .pose
+                .and_then(|pose| pose.position)
+                .expect("a position");
+            serde_json::json!({
+                "frame_id": pose.frame_id, "x": position.x, "y": position.y,
+                "stamp_ns": stamp_ns(pose.timestamp),
+            })
+        }
+        topics::TF => {
+            let transforms = fox::FrameTransforms::decode(data).expect("foxglove.FrameTransforms");
+            let edges: Vec<_> = transforms
+                .transforms
+                .iter()
+                .map(|transform| {
+                    serde_json::json!([transform.parent_frame_id, transform.child_frame_id])
+                })
+                .collect();
+            let stamps: Vec<u64> = transforms
+                .transforms
+                .into_iter()
+                .map(|transform| stamp_ns(transform.timestamp))
+                .collect();
+            serde_json::json!({ "edges": edges, "stamp_ns": stamps.iter().min() })
+        }
+        topics::LOG => {
+            let line = fox::Log::decode(data).expect("a foxglove.Log");
+            serde_json::json!({ "message": line.message, "stamp_ns": stamp_ns(line.timestamp) })
         }
         other => panic!("{other} is not a protobuf channel"),
     }
@@ -218,6 +276,143 @@ fn a_recording_reads_back_with_its_channels_schemas_and_every_message() {
         .expect("the run's settings");
     assert_eq!(run_info.2["seed"], 2);
     assert_eq!(run_info.2["world"], "hicks");
+    let info: mage_app::record::RunInfo =
+        serde_json::from_value(run_info.2.clone()).expect("a RunInfo");
+    assert_eq!(
+        info.profile.as_ref(),
+        Some(&options(2, seconds, Localize::Off, &path).profile)
+    );
+    assert_eq!(info.time_origin_ns, mage_app::record::SIM_EPOCH_NS);
+    assert!(
+        info.started_at.ends_with('Z') && info.started_at.len() == 20,
+        "{}",
+        info.started_at
+    );
+    assert!(!info.command_line.is_empty(), "the command line");
+    assert_eq!(info.version, env!("CARGO_PKG_VERSION"));
+    let profile = info.profile.expect("the profile");
+
+    // The sonar ring as Foxglove draws it: one beam per transducer at its true angle, no
+    // echo as no return (never a point at the centre), in `base_link`.
+    let headings: Vec<f64> = profile.sonar.iter().map(|pose| pose.heading_rad).collect();
+    let mut saw_a_return = false;
+    for (topic, _, scan) in &all {
+        if topic != topics::SONAR_SCAN {
+            continue;
+        }
+        assert_eq!(scan["frame_id"], "base_link");
+        let beams = scan["beams"].as_u64().expect("beams") as usize;
+        assert_eq!(beams, headings.len());
+        assert_eq!(scan["zero"], 0, "no beam at the centre");
+        saw_a_return |= scan["no_return"].as_u64() < Some(beams as u64);
+        let (start, end) = (
+            scan["start_angle"].as_f64().unwrap(),
+            scan["end_angle"].as_f64().unwrap(),
+        );
+        let step = (end - start) / (beams - 1) as f64;
+        for k in 0..beams {
+            let angle = start + step * k as f64;
+            assert!(
+                headings.iter().any(|heading| {
+                    let difference = (angle - heading).rem_euclid(std::f64::consts::TAU);
+                    difference.min(std::f64::consts::TAU - difference) < 1e-9
+                }),
+                "beam {k} at {angle} rad faces no transducer"
+            );
+        }
+    }
+    assert!(saw_a_return);
+
+    // Every frame a message is in reaches `map` through the transforms recorded by then,
+    // and every header time is the run's, from the fixed epoch.
+    let mut parents: BTreeMap<String, String> = BTreeMap::new();
+    let mut frames_checked = BTreeMap::new();
+    for (topic, at, json) in &all {
+        if let Some(edges) = json["edges"].as_array() {
+            for edge in edges {
+                let (parent, child) = (edge[0].as_str().unwrap(), edge[1].as_str().unwrap());
+                parents.insert(child.to_owned(), parent.to_owned());
+            }
+        }
+        if let Some(stamp_ns) = json["stamp_ns"].as_u64() {
+            assert!(
+                stamp_ns >= info.time_origin_ns,
+                "{topic}: stamped before the run"
+            );
+            assert!(
+                stamp_ns <= info.time_origin_ns + at,
+                "{topic}: stamped after it was logged"
+            );
+        }
+        let Some(frame) = json["frame_id"].as_str() else {
+            continue;
+        };
+        let mut chain = vec![frame.to_owned()];
+        while let Some(parent) = parents.get(chain.last().unwrap()) {
+            assert!(chain.len() < 8, "{topic}: a transform loop {chain:?}");
+            chain.push(parent.clone());
+        }
+        assert_eq!(
+            chain.last().map(String::as_str),
+            Some("map"),
+            "{topic} at {at} ns: {chain:?}"
+        );
+        *frames_checked.entry(frame.to_owned()).or_insert(0) += 1;
+    }
+    for frame in ["map", "odom", "base_link", "camera"] {
+        assert!(
+            frames_checked.contains_key(frame),
+            "{frame}: {frames_checked:?}"
+        );
+    }
+    assert_eq!(
+        count(topics::TF),
+        1 + count(topics::ODOMETRY) + count(topics::CAMERA_IMAGE),
+        "map → odom → base_link at the start and with each odometry, base_link → camera with each frame"
+    );
+}
+
+/// A recording changes nothing of the run it records: the same summary, but for the wall
+/// time, with `--mcap`, with `--rrd`, and with neither.
+#[test]
+fn recording_leaves_the_runs_summary_unchanged() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let summary_of = |mcap: Option<&Path>, viz: mage_app::VizTarget| {
+        let mut options = options(
+            5,
+            30,
+            Localize::Constant {
+                position: 0.3,
+                heading: 0.1,
+            },
+            dir.path(),
+        );
+        options.mcap = mcap.map(Path::to_owned);
+        options.viz = viz;
+        let mut summary =
+            serde_json::to_value(run_sim(&options).expect("the run").summary).expect("a summary");
+        for wall in ["wall_seconds", "real_time_factor"] {
+            summary.as_object_mut().expect("an object").remove(wall);
+        }
+        // A schema's busy time is the CPU's, measured on the wall clock.
+        for schema in summary["schemas"]
+            .as_object_mut()
+            .expect("schemas")
+            .values_mut()
+        {
+            schema.as_object_mut().expect("a schema").remove("busy_ms");
+        }
+        summary
+    };
+    let plain = summary_of(None, mage_app::VizTarget::None);
+    assert!(plain["landmarks"]["dropped"].as_u64() > Some(0), "{plain}");
+    let recorded = summary_of(
+        Some(&dir.path().join("run.mcap")),
+        mage_app::VizTarget::None,
+    );
+    assert_eq!(recorded, plain, "--mcap");
+    let viewed = summary_of(None, mage_app::VizTarget::Save(dir.path().join("run.rrd")));
+    assert_eq!(viewed, plain, "--rrd");
 }
 
 #[test]
@@ -520,4 +715,92 @@ fn files_that_cannot_be_replayed_exit_2_with_one_line() {
         assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
         assert!(stderr.contains(says), "{stderr}");
     }
+}
+
+/// The cable pulled out of a recorded robot run (`mage emulate --faults unplug`), and the
+/// process killed with SIGKILL three seconds later: the readings up to the unplug, and the
+/// link's report of the silence after it, are in the file, though no reading came to push
+/// them out.
+#[test]
+#[allow(
+    clippy::disallowed_methods,
+    reason = "the emulator and the robot run in real time; the test waits on the wall clock"
+)]
+fn an_unplugged_run_killed_later_keeps_what_came_before_the_unplug() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let port = dir.path().join("rflex");
+    let path = dir.path().join("unplugged.mcap");
+    let unplug_s = 5.0;
+    let mut emulator = Command::new(env!("CARGO_BIN_EXE_mage"))
+        .args([
+            "emulate",
+            "--world",
+            "hicks",
+            "--faults",
+            "unplug@5s+60s",
+            "--link-rflex",
+        ])
+        .arg(&port)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("mage emulate starts");
+    let emulator_started = std::time::Instant::now();
+    for _ in 0..100 {
+        if port.exists() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let mut robot = Command::new(env!("CARGO_BIN_EXE_mage"))
+        .args(["robot", "--minutes", "1", "--port"])
+        .arg(&port)
+        .arg("--mcap")
+        .arg(&path)
+        .arg("--out")
+        .arg(dir.path().join("run"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("mage robot starts");
+    let robot_started_s = emulator_started.elapsed().as_secs_f64();
+    std::thread::sleep(Duration::from_secs_f64(unplug_s + 3.0) - emulator_started.elapsed());
+    robot.kill().expect("SIGKILL");
+    robot.wait().expect("reaped");
+    let _ = emulator.kill();
+    let _ = emulator.wait();
+
+    let all = messages(&path);
+    let last_sonar_s = all
+        .iter()
+        .filter(|(topic, _, _)| topic == topics::SONAR)
+        .map(|(_, at, _)| *at as f64 * 1e-9)
+        .fold(0.0, f64::max);
+    // The robot's run began at most its start-up after it was spawned; the unplug came
+    // at `unplug_s` on the emulator's clock.
+    let unplug_in_run_s = unplug_s - robot_started_s;
+    assert!(
+        last_sonar_s > unplug_in_run_s - 1.5 && last_sonar_s < unplug_in_run_s + 0.5,
+        "the last sonar reading at {last_sonar_s:.2} s of the run, the unplug near {unplug_in_run_s:.2} s"
+    );
+    // The driver reports the odometry silent within its three periods, then the link
+    // lost after a second without a frame.
+    let lost = |links: &serde_json::Value| {
+        links["base"]["connected"] == false
+            || links["base"]["stale"] == true
+            || links["streams"]["odometry"]["state"] == "silent"
+    };
+    let silent = all.iter().any(|(topic, at, links)| {
+        topic == topics::LINK && *at as f64 * 1e-9 > last_sonar_s && lost(links)
+    });
+    let after: Vec<_> = all
+        .iter()
+        .filter(|(_, at, _)| *at as f64 * 1e-9 > last_sonar_s)
+        .filter(|(topic, _, _)| topic == topics::LINK)
+        .map(|(topic, at, json)| format!("{topic} {:.2} {json}", *at as f64 * 1e-9))
+        .collect();
+    assert!(
+        silent,
+        "the link's loss after the unplug is on disk: {after:#?}"
+    );
 }

@@ -1,8 +1,7 @@
 //! The JSON Schemas of the recording's JSON channels (`jsonschema` in MCAP's terms).
 //!
-//! Foxglove checks a message against its schema and draws a well-known one (`foxglove.*`)
-//! with its own panels; the `mage.*` schemas document the rest. The protobuf channels
-//! take their descriptors from the `foxglove` crate instead (see [`super::wire`]).
+//! The `mage.*` schemas document the channels Foxglove has no well-known schema for; the
+//! `foxglove.*` channels are protobuf, with the `foxglove` crate's descriptors.
 
 use serde_json::{Value, json};
 
@@ -18,22 +17,6 @@ pub fn schema_definition(name: &str) -> Option<Value> {
         "type": "object",
         "description": "run time since start",
         "properties": { "secs": integer, "nanos": integer },
-    });
-    let time = json!({
-        "type": "object", "title": "time",
-        "properties": { "sec": integer, "nsec": integer },
-    });
-    let vector3 = json!({
-        "type": "object",
-        "properties": { "x": number, "y": number, "z": number },
-    });
-    let quaternion = json!({
-        "type": "object",
-        "properties": { "x": number, "y": number, "z": number, "w": number },
-    });
-    let pose = json!({
-        "type": "object",
-        "properties": { "position": vector3, "orientation": quaternion },
     });
     let pose2d = json!({
         "type": "object",
@@ -71,8 +54,11 @@ pub fn schema_definition(name: &str) -> Option<Value> {
                 "source": string, "world": string, "start": { "type": "array", "items": number },
                 "seed": integer, "duration_s": number, "mission": string, "periods": string,
                 "localize": string, "realtime": boolean, "grid": { "type": "object" },
-                "mage_version": string, "profile": { "type": ["object", "null"] },
+                "version": string, "profile": { "type": ["object", "null"] },
                 "capabilities": { "type": ["object", "null"] },
+                "started_at": { "type": "string", "format": "date-time" },
+                "time_origin_ns": { "type": "integer", "description": "the log time of run time zero, ns since the Unix epoch" },
+                "command_line": { "type": "array", "items": string },
             }),
         ),
         "mage.RangeReadings" => object(name, readings(&range_reading)),
@@ -171,33 +157,6 @@ pub fn schema_definition(name: &str) -> Option<Value> {
         "mage.KnownRings" => object(
             name,
             json!({ "rings_m": { "type": "array", "items": { "type": "array", "items": number } } }),
-        ),
-        "foxglove.PoseInFrame" => object(
-            name,
-            json!({ "timestamp": time, "frame_id": string, "pose": pose }),
-        ),
-        "foxglove.FrameTransform" => object(
-            name,
-            json!({
-                "timestamp": time, "parent_frame_id": string, "child_frame_id": string,
-                "translation": vector3, "rotation": quaternion,
-            }),
-        ),
-        "foxglove.LaserScan" => object(
-            name,
-            json!({
-                "timestamp": time, "frame_id": string, "pose": pose,
-                "start_angle": number, "end_angle": number,
-                "ranges": { "type": "array", "items": number },
-                "intensities": { "type": "array", "items": number },
-            }),
-        ),
-        "foxglove.Log" => object(
-            name,
-            json!({
-                "timestamp": time, "level": integer, "message": string, "name": string,
-                "file": string, "line": integer,
-            }),
         ),
         _ => return None,
     })
