@@ -6,7 +6,9 @@
 //! and the same wiring as `mage sim` and `mage robot` ([`crate::run`]) runs over it, with
 //! the schemas the recorded run had. Its head and dispenser only listen: what the real
 //! ones did is in the recording, so the replay lays the recorded rings at the recorded
-//! moments whatever its own settings. Within one instant the recorded readings go out
+//! moments whatever its own settings, and believes them where the recorded run did (its
+//! last `/landmark/known`), so that localizations compared on one recording correct
+//! against one ring map. Within one instant the recorded readings go out
 //! in one publish, as the driver's did, and the scheduler (which yields once before a
 //! due run) sees them, as it saw the driver's. The measuring side samples the estimate
 //! every second against the recorded truth; the original run's own samples of the
@@ -14,7 +16,7 @@
 //! replay reads it the same way. A simulator recording replayed with its own settings
 //! gives the same map, topological map and pose errors as the run that made it.
 
-use crate::record::{Links, Readings, RunInfo, TruthSample, topics};
+use crate::record::{KnownRings, Links, Readings, RunInfo, TruthSample, topics};
 use crate::run::{
     BaseSource, CameraSource, Capabilities, DispenserSource, HeadSource, Measure, Measuring,
     RecordPlan, RunError, RunResult, RunSettings, RunSources, SAMPLE_PERIOD,
@@ -143,6 +145,8 @@ pub struct Recording {
     /// say).
     seen: Capabilities,
     has_truth: bool,
+    /// Where the recorded run believed each ring it laid lay (its last `/landmark/known`).
+    believed_rings_m: Vec<(f64, f64)>,
 }
 
 impl Recording {
@@ -178,6 +182,7 @@ impl Recording {
         let mut info: Option<RunInfo> = None;
         let mut messages: Vec<(u64, Update)> = Vec::new();
         let mut samples = Vec::new();
+        let mut believed_rings_m = Vec::new();
         let mut camera_head: Option<HeadState> = None;
         let mut seen_sonar = false;
         let mut seen_dispenser = false;
@@ -254,6 +259,10 @@ impl Recording {
                     messages.push((at, Update::Truth(parse!())));
                 }
                 topics::SAMPLE => samples.push(parse!()),
+                topics::KNOWN_RINGS => {
+                    let known: KnownRings = parse!();
+                    believed_rings_m = known.rings_m;
+                }
                 topics::CAMERA_HEAD => camera_head = Some(parse!()),
                 topics::CAMERA_IMAGE => {
                     seen_frames = true;
@@ -323,6 +332,7 @@ impl Recording {
             message_count,
             seen,
             has_truth: seen_truth,
+            believed_rings_m,
         })
     }
 
@@ -451,6 +461,7 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
         let (samples_tx, samples_rx) = tokio::sync::oneshot::channel();
         let moments = recording.moments;
         let recorded_samples = recording.samples;
+        let believed_rings_m = recording.believed_rings_m;
         let player = BaseSource::with_symbols("the recording", move |link, symbols| {
             Box::pin(async move {
                 let trajectory = play(
@@ -479,7 +490,7 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
                 .then(|| CameraSource::new(|link| Box::pin(listen(link.shutdown)))),
             dispenser: capabilities
                 .dispenser
-                .then(|| DispenserSource::of(Listening)),
+                .then(|| DispenserSource::replaying(Listening, believed_rings_m)),
             measuring: has_truth.then(|| Measuring {
                 truth: truth_rx,
                 rings: None,

@@ -128,12 +128,25 @@ impl CameraSource {
 /// A ring dispenser.
 pub struct DispenserSource {
     start: Box<dyn FnOnce(DispenserLink) -> DriverTask + Send>,
+    /// Where a recorded run believed each ring it laid lay, in the order laid (a replay's
+    /// dispenser): the replay's ring map is the recorded one, whatever its localization.
+    believed_rings_m: Option<Vec<(f64, f64)>>,
 }
 
 impl DispenserSource {
     pub fn of<D: RingDispenser>(dispenser: D) -> Self {
         Self {
             start: Box::new(move |link| Box::pin(dispenser.run(link))),
+            believed_rings_m: None,
+        }
+    }
+
+    /// A dispenser whose rings were laid in a recording, with where the recorded run
+    /// believed them.
+    pub fn replaying<D: RingDispenser>(dispenser: D, believed_rings_m: Vec<(f64, f64)>) -> Self {
+        Self {
+            believed_rings_m: Some(believed_rings_m),
+            ..Self::of(dispenser)
         }
     }
 }
@@ -193,7 +206,14 @@ pub fn schema_names(capabilities: Capabilities) -> Result<Vec<&'static str>, Sta
         &profile,
         options.grid,
         options.topo,
-        landmark_schemas(&profile, capabilities, Localize::default(), None, None),
+        landmark_schemas(
+            &profile,
+            capabilities,
+            Localize::default(),
+            None,
+            None,
+            None,
+        ),
     )?;
     Ok(schemas.iter().map(|schema| schema.name()).collect())
 }
@@ -205,6 +225,7 @@ fn landmark_schemas(
     localize: Localize,
     head: Option<watch::Sender<Option<mage_robot::HeadCommand>>>,
     dispenser: Option<mpsc::Sender<mage_robot::RingDrop>>,
+    believed_rings_m: Option<Vec<(f64, f64)>>,
 ) -> Vec<Box<dyn Schema>> {
     let mut schemas: Vec<Box<dyn Schema>> = Vec::new();
     if capabilities.frames {
@@ -219,10 +240,12 @@ fn landmark_schemas(
         schemas.push(Box::new(landmark));
     }
     if capabilities.dispenser {
-        schemas.push(Box::new(mage_landmark::DropLandmarkSchema::new(
-            dispenser,
-            crate::stack::RING_SPACING_M,
-        )));
+        let mut drop =
+            mage_landmark::DropLandmarkSchema::new(dispenser, crate::stack::RING_SPACING_M);
+        if let Some(believed_rings_m) = believed_rings_m {
+            drop = drop.with_believed_rings(believed_rings_m);
+        }
+        schemas.push(Box::new(drop));
     }
     // The survey sweeps the head for `lm` to look through: with no frames, nothing looks.
     if capabilities.head && capabilities.frames {
@@ -387,7 +410,7 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
         base,
         head,
         camera,
-        dispenser,
+        mut dispenser,
         measuring,
     } = sources;
     let RunSettings {
@@ -425,6 +448,9 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
         localize,
         Some(head_command_tx),
         Some(drops_tx),
+        dispenser
+            .as_mut()
+            .and_then(|dispenser| dispenser.believed_rings_m.take()),
     );
     let recorded = record
         .as_ref()

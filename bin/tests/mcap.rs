@@ -418,8 +418,12 @@ fn recording_leaves_the_runs_summary_unchanged() {
 #[test]
 fn a_recorded_run_replays_to_the_same_maps_and_pose_errors() {
     let dir = tempfile::tempdir().expect("a temporary directory");
+    let gains = Localize::Constant {
+        position: 0.3,
+        heading: 0.1,
+    };
     for seed in [1, 4] {
-        for localize in [Localize::Off, Localize::Truth] {
+        for localize in [Localize::Off, gains, Localize::Ekf, Localize::Truth] {
             let path = dir.path().join(format!("run-{seed}-{localize}.mcap"));
             let run = run_sim(&options(seed, 60, localize, &path)).expect("the run");
             let replay = run_replay(&ReplayOptions {
@@ -458,6 +462,48 @@ fn a_recorded_run_replays_to_the_same_maps_and_pose_errors() {
             );
         }
     }
+}
+
+/// A recording replayed with another localization corrects against the recorded run's
+/// ring map: the rings are laid when they were and believed where they were believed, so
+/// that the localizations compared differ in their corrections alone.
+#[test]
+fn replay_with_another_localization_keeps_the_recorded_ring_map() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let path = dir.path().join("run.mcap");
+    let run = run_sim(&options(1, 180, Localize::Off, &path)).expect("the run");
+    let believed = |known: &Option<mage_landmark::KnownRings>| -> Vec<(f64, f64)> {
+        known
+            .iter()
+            .flat_map(|known| known.rings.iter().map(|ring| (ring.x_m, ring.y_m)))
+            .collect()
+    };
+    let recorded = believed(&run.known_rings);
+    assert!(recorded.len() >= 2, "rings were dropped: {recorded:?}");
+    let replay = run_replay(&ReplayOptions {
+        path,
+        localize: Some(Localize::Ekf),
+        ..ReplayOptions::default()
+    })
+    .expect("the replay");
+    let landmarks = replay
+        .result
+        .summary
+        .landmarks
+        .expect("the landmark schemas ran");
+    assert!(
+        landmarks.corrections > 0,
+        "the replay corrected: {landmarks:?}"
+    );
+    assert_ne!(
+        replay.result.summary.pose_error_m, run.summary.pose_error_m,
+        "another localization, other errors"
+    );
+    // A ring the dispenser laid after the recorded run's last look (its `droplm` runs every
+    // 2 s) has no recorded belief; the replay believes it where its own estimate says.
+    let replayed = believed(&replay.result.known_rings);
+    assert!(replayed.len() <= recorded.len() + 1, "{replayed:?}");
+    assert_eq!(replayed[..recorded.len()], recorded[..]);
 }
 
 #[test]

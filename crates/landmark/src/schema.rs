@@ -626,6 +626,8 @@ pub struct DropLandmarkSchema {
     /// When the request not yet laid nor cancelled went out.
     pending_since: Option<Stamp>,
     warned: bool,
+    /// Where a recorded run believed each ring it laid lay (see [`Self::with_believed_rings`]).
+    believed_rings_m: Option<Vec<(f64, f64)>>,
 }
 
 /// A request the dispenser neither laid nor cancelled within this is forgotten (the
@@ -644,7 +646,17 @@ impl DropLandmarkSchema {
             cancelled_seen: 0,
             pending_since: None,
             warned: false,
+            believed_rings_m: None,
         }
+    }
+
+    /// The `k`-th ring laid goes into [`KnownRings`] at `believed_rings_m[k]` instead of at
+    /// the estimate of its moment: a replay keeps the recorded run's ring map, so that
+    /// localizations compared on one recording correct against the same rings.
+    #[must_use]
+    pub fn with_believed_rings(mut self, believed_rings_m: Vec<(f64, f64)>) -> Self {
+        self.believed_rings_m = Some(believed_rings_m);
+        self
     }
 
     /// Records the rings laid since the last run.
@@ -678,11 +690,16 @@ impl DropLandmarkSchema {
         // Two rings laid between two runs (a replay under other settings) share the
         // last one's pose: the report keeps only the last.
         for _ in 0..laid {
-            let ring = context
+            let known = context
                 .blackboard
                 .products
-                .get_or_insert_with(KnownRings::default)
-                .add(estimate.x_m, estimate.y_m, at);
+                .get_or_insert_with(KnownRings::default);
+            let (x_m, y_m) = self
+                .believed_rings_m
+                .as_ref()
+                .and_then(|believed| believed.get(known.rings.len()).copied())
+                .unwrap_or((estimate.x_m, estimate.y_m));
+            let ring = known.add(x_m, y_m, at);
             with_stats(context.blackboard, |stats| {
                 stats.dropped += 1;
                 stats.drop_log.push(DropRecord {
