@@ -31,6 +31,7 @@ use mage_robot::{
 };
 use mage_schema::MiddleSymbols;
 use mage_sim::GroundTruth;
+use std::io::Read;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
@@ -131,11 +132,12 @@ struct Moment {
     updates: Vec<Update>,
 }
 
-/// A recording, decoded.
+/// A recording, read through once: what a replay needs to know before it starts. The
+/// readings themselves are read again as the replay goes ([`Recording::moments`]), so
+/// that a replay holds one chunk of the file at a time, not the file.
 #[derive(Debug)]
 pub struct Recording {
     pub info: RunInfo,
-    moments: Vec<Moment>,
     samples: Vec<TruthSample>,
     /// The last instant the file holds.
     pub last_at: Stamp,
@@ -145,21 +147,92 @@ pub struct Recording {
     /// say).
     seen: Capabilities,
     has_truth: bool,
+    /// An odometry reading came before any truth (no `--localize truth` for it).
+    odometry_before_truth: bool,
     /// Where the recorded run believed each ring it laid lay (its last `/landmark/known`).
     believed_rings_m: Vec<(f64, f64)>,
+    /// The file, for [`Self::moments`]; none for a recording decoded from bytes.
+    path: Option<PathBuf>,
+}
+
+/// What a reading's message decodes to: the updates it publishes.
+fn updates_of(
+    topic: &str,
+    data: &[u8],
+    camera_head: &mut Option<HeadState>,
+) -> Result<Vec<Update>, String> {
+    fn parse<T: serde::de::DeserializeOwned>(data: &[u8]) -> Result<T, String> {
+        serde_json::from_slice(data).map_err(|error| error.to_string())
+    }
+    Ok(match topic {
+        topics::SONAR => vec![Update::Sonar(parse(data)?)],
+        topics::IR => {
+            let ir: Readings<RangeReading> = parse(data)?;
+            ir.readings.into_iter().map(Update::Ir).collect()
+        }
+        topics::BUMPER => {
+            let bumpers: Readings<BumperReading> = parse(data)?;
+            bumpers.readings.into_iter().map(Update::Bumper).collect()
+        }
+        topics::ODOMETRY => vec![Update::Odometry(parse(data)?)],
+        topics::BATTERY => vec![Update::Battery(parse(data)?)],
+        topics::HEAD => vec![Update::Head(parse(data)?)],
+        topics::LINK => vec![Update::Links(parse(data)?)],
+        topics::DISPENSER => vec![Update::Dispenser(parse(data)?)],
+        topics::TRUTH => vec![Update::Truth(parse(data)?)],
+        topics::CAMERA_HEAD => {
+            *camera_head = Some(parse(data)?);
+            Vec::new()
+        }
+        topics::CAMERA_IMAGE => {
+            let image =
+                foxglove::messages::RawImage::decode(data).map_err(|error| error.to_string())?;
+            let head = camera_head
+                .take()
+                .ok_or_else(|| "no /camera/head before it".to_owned())?;
+            if image.encoding != "rgb8" || image.step != image.width * 3 {
+                return Err(format!(
+                    "{} with step {}, not rgb8",
+                    image.encoding, image.step
+                ));
+            }
+            let image = image::RgbImage::from_raw(image.width, image.height, image.data.into())
+                .ok_or_else(|| "data does not fill the image".to_owned())?;
+            vec![Update::Camera(CameraFrame {
+                image: Arc::new(image),
+                head,
+                stamp: head.stamp,
+            })]
+        }
+        _ => Vec::new(),
+    })
 }
 
 impl Recording {
-    /// Reads and decodes `path`.
+    /// Reads `path` through once, checking every message.
     ///
     /// # Errors
     /// A file that cannot be read, is not MCAP, or is not a mage recording.
     pub fn read(path: &std::path::Path) -> Result<Self, ReplayError> {
-        let bytes = std::fs::read(path).map_err(|error| ReplayError::Read {
+        let read_error = |error: std::io::Error| ReplayError::Read {
             path: path.to_owned(),
             reason: error.to_string(),
-        })?;
-        Self::decode(path, &bytes)
+        };
+        let file = std::fs::File::open(path).map_err(read_error)?;
+        let length = file.metadata().map_err(read_error)?.len();
+        let mut reader = std::io::BufReader::new(file);
+        let mut magic = [0u8; 8];
+        let starts =
+            std::io::Read::read_exact(&mut reader, &mut magic).is_ok() && magic == *mcap::MAGIC;
+        if !starts {
+            return Err(ReplayError::NotMcap {
+                path: path.to_owned(),
+            });
+        }
+        let ends = ends_with_footer(path, length).map_err(read_error)?;
+        let mut recording = Self::scan(path, magic.as_slice().chain(reader), !ends)?;
+        recording.path = Some(path.to_owned());
+        Ok(recording)
     }
 
     /// Decodes the bytes of a recording; `path` names it in errors.
@@ -172,27 +245,30 @@ impl Recording {
                 path: path.to_owned(),
             });
         }
-        let mut truncated = !bytes.ends_with(mcap::MAGIC) || mcap::read::footer(bytes).is_err();
-        let stream = mcap_messages(bytes);
+        let truncated = !bytes.ends_with(mcap::MAGIC) || mcap::read::footer(bytes).is_err();
+        Self::scan(path, bytes, truncated)
+    }
+
+    fn scan(
+        path: &std::path::Path,
+        file: impl Read,
+        mut truncated: bool,
+    ) -> Result<Self, ReplayError> {
         let decode_error = |topic: &str, reason: String| ReplayError::Decode {
             path: path.to_owned(),
             topic: topic.to_owned(),
             reason,
         };
         let mut info: Option<RunInfo> = None;
-        let mut messages: Vec<(u64, Update)> = Vec::new();
         let mut samples = Vec::new();
         let mut believed_rings_m = Vec::new();
         let mut camera_head: Option<HeadState> = None;
-        let mut seen_sonar = false;
-        let mut seen_dispenser = false;
-        let mut seen_head = false;
-        let mut seen_frames = false;
-        let mut seen_truth = false;
-        let mut seen_odometry = false;
+        let mut seen = Capabilities::default();
+        let (mut seen_sonar, mut seen_truth, mut seen_odometry) = (false, false, false);
+        let mut odometry_before_truth = false;
         let mut message_count = 0;
-        let mut last_at = 0u64;
-        for message in stream {
+        let mut last_at = Duration::ZERO;
+        for message in mcap_messages(file) {
             let message = match message {
                 Ok(message) => message,
                 Err(error) => {
@@ -203,96 +279,43 @@ impl Recording {
             };
             message_count += 1;
             let topic = message.channel.topic.as_str();
-            if topic == topics::RUN {
-                info = Some(
-                    serde_json::from_slice(&message.data)
-                        .map_err(|error| decode_error(topic, error.to_string()))?,
-                );
-                continue;
-            }
-            // Run time: the recording's log times count from its time origin.
-            let at = info.as_ref().map_or(message.log_time, |info: &RunInfo| {
-                u64::try_from(info.run_time(message.log_time).as_nanos()).unwrap_or(u64::MAX)
-            });
-            last_at = last_at.max(at);
-            let data = &message.data;
-            macro_rules! parse {
-                () => {
-                    serde_json::from_slice(data)
-                        .map_err(|error| decode_error(topic, error.to_string()))?
-                };
-            }
             match topic {
-                topics::SONAR => {
-                    seen_sonar = true;
-                    messages.push((at, Update::Sonar(parse!())));
-                }
-                topics::IR => {
-                    let ir: Readings<RangeReading> = parse!();
-                    messages.extend(ir.readings.into_iter().map(|r| (at, Update::Ir(r))));
-                }
-                topics::BUMPER => {
-                    let bumpers: Readings<BumperReading> = parse!();
-                    messages.extend(
-                        bumpers
-                            .readings
-                            .into_iter()
-                            .map(|r| (at, Update::Bumper(r))),
+                topics::RUN => {
+                    info = Some(
+                        parse_json(&message.data).map_err(|reason| decode_error(topic, reason))?,
                     );
+                    continue;
                 }
-                topics::ODOMETRY => {
-                    seen_odometry = true;
-                    messages.push((at, Update::Odometry(parse!())));
+                topics::SAMPLE => {
+                    samples.push(
+                        parse_json(&message.data).map_err(|reason| decode_error(topic, reason))?,
+                    );
+                    continue;
                 }
-                topics::BATTERY => messages.push((at, Update::Battery(parse!()))),
-                topics::HEAD => {
-                    seen_head = true;
-                    messages.push((at, Update::Head(parse!())));
-                }
-                topics::LINK => messages.push((at, Update::Links(parse!()))),
-                topics::DISPENSER => {
-                    seen_dispenser = true;
-                    messages.push((at, Update::Dispenser(parse!())));
-                }
-                topics::TRUTH => {
-                    seen_truth = true;
-                    messages.push((at, Update::Truth(parse!())));
-                }
-                topics::SAMPLE => samples.push(parse!()),
                 topics::KNOWN_RINGS => {
-                    let known: KnownRings = parse!();
+                    let known: KnownRings =
+                        parse_json(&message.data).map_err(|reason| decode_error(topic, reason))?;
                     believed_rings_m = known.rings_m;
                 }
-                topics::CAMERA_HEAD => camera_head = Some(parse!()),
-                topics::CAMERA_IMAGE => {
-                    seen_frames = true;
-                    let image = foxglove::messages::RawImage::decode(data.as_ref())
-                        .map_err(|error| decode_error(topic, error.to_string()))?;
-                    let head = camera_head
-                        .take()
-                        .ok_or_else(|| decode_error(topic, "no /camera/head before it".into()))?;
-                    if image.encoding != "rgb8" || image.step != image.width * 3 {
-                        return Err(decode_error(
-                            topic,
-                            format!("{} with step {}, not rgb8", image.encoding, image.step),
-                        ));
-                    }
-                    let image =
-                        image::RgbImage::from_raw(image.width, image.height, image.data.into())
-                            .ok_or_else(|| {
-                                decode_error(topic, "data does not fill the image".into())
-                            })?;
-                    messages.push((
-                        at,
-                        Update::Camera(CameraFrame {
-                            image: Arc::new(image),
-                            head,
-                            stamp: head.stamp,
-                        }),
-                    ));
+                topics::SONAR => seen_sonar = true,
+                topics::ODOMETRY => {
+                    seen_odometry = true;
+                    odometry_before_truth |= !seen_truth;
                 }
+                topics::TRUTH => seen_truth = true,
+                topics::HEAD => seen.head = true,
+                topics::DISPENSER => seen.dispenser = true,
+                topics::CAMERA_IMAGE => seen.frames = true,
                 _ => {}
             }
+            updates_of(topic, &message.data, &mut camera_head)
+                .map_err(|reason| decode_error(topic, reason))?;
+            let at = info
+                .as_ref()
+                .map_or(Duration::from_nanos(message.log_time), |info| {
+                    info.run_time(message.log_time)
+                });
+            last_at = last_at.max(at);
         }
         let missing = |topic| ReplayError::Missing {
             path: path.to_owned(),
@@ -305,34 +328,40 @@ impl Recording {
         if !seen_odometry {
             return Err(missing(topics::ODOMETRY));
         }
-        // The recorder writes in time order; a stable sort keeps the order within an instant.
-        messages.sort_by_key(|(at, _)| *at);
-        let mut moments: Vec<Moment> = Vec::new();
-        for (at, update) in messages {
-            let at = Duration::from_nanos(at);
-            match moments.last_mut() {
-                Some(moment) if moment.at == at => moment.updates.push(update),
-                _ => moments.push(Moment {
-                    at,
-                    updates: vec![update],
-                }),
-            }
-        }
-        let seen = Capabilities {
-            frames: seen_frames,
-            head: seen_head,
-            dispenser: seen_dispenser,
-        };
         Ok(Self {
             info,
-            moments,
             samples,
-            last_at: Duration::from_nanos(last_at),
+            last_at,
             truncated,
             message_count,
             seen,
             has_truth: seen_truth,
+            odometry_before_truth,
             believed_rings_m,
+            path: None,
+        })
+    }
+
+    /// The recorded readings, instant by instant, read from the file as they are taken;
+    /// with `truth_for_odometry`, the odometry becomes the true pose relative to the start
+    /// (see [`run_replay`]).
+    ///
+    /// # Errors
+    /// The file cannot be opened again, or the recording was decoded from bytes.
+    fn moments(&self, truth_for_odometry: bool) -> Result<Moments, ReplayError> {
+        let path = self.path.clone().unwrap_or_default();
+        let file = std::fs::File::open(&path).map_err(|error| ReplayError::Read {
+            path: path.clone(),
+            reason: error.to_string(),
+        })?;
+        let [x_m, y_m, theta_rad] = self.info.start;
+        Ok(Moments {
+            messages: Box::new(mcap_messages(std::io::BufReader::new(file))),
+            info: self.info.clone(),
+            camera_head: None,
+            pending: None,
+            start: truth_for_odometry.then(|| Pose2D::new(x_m, y_m, theta_rad)),
+            truth: None,
         })
     }
 
@@ -356,33 +385,128 @@ impl Recording {
     }
 }
 
+fn parse_json<T: serde::de::DeserializeOwned>(data: &[u8]) -> Result<T, String> {
+    serde_json::from_slice(data).map_err(|error| error.to_string())
+}
+
+/// Whether the file of `length` bytes at `path` ends with an MCAP footer and magic: the
+/// last 37 bytes, a footer record (opcode 0x02, length 20) before the magic.
+fn ends_with_footer(path: &std::path::Path, length: u64) -> std::io::Result<bool> {
+    use std::io::{Seek, SeekFrom};
+    const TAIL: u64 = 37;
+    if length < TAIL + 8 {
+        return Ok(false);
+    }
+    let mut file = std::fs::File::open(path)?;
+    file.seek(SeekFrom::Start(length - TAIL))?;
+    let mut tail = Vec::new();
+    file.read_to_end(&mut tail)?;
+    let footer_opcode = tail.first() == Some(&0x02);
+    let footer_length = tail.get(1..9) == Some(&20u64.to_le_bytes()[..]);
+    Ok(footer_opcode && footer_length && tail.ends_with(mcap::MAGIC))
+}
+
+/// The recorded readings, one instant at a time (see [`Recording::moments`]). Messages
+/// are in log-time order in the file, as the recorder writes them.
+struct Moments {
+    messages: Box<dyn Iterator<Item = Result<mcap::Message<'static>, mcap::McapError>> + Send>,
+    info: RunInfo,
+    camera_head: Option<HeadState>,
+    pending: Option<Moment>,
+    /// The start pose, when the odometry is replaced by the truth.
+    start: Option<Pose2D>,
+    truth: Option<GroundTruth>,
+}
+
+impl Moments {
+    /// `--localize truth` on a recording made without it: the odometry becomes the true
+    /// pose relative to the start, as the simulator's perfect odometry is.
+    fn finished(&mut self, mut moment: Moment) -> Moment {
+        let Some(start) = self.start else {
+            return moment;
+        };
+        if let Some(now) = moment.updates.iter().rev().find_map(|update| match update {
+            Update::Truth(truth) => Some(*truth),
+            _ => None,
+        }) {
+            self.truth = Some(now);
+        }
+        if let Some(truth) = self.truth {
+            for update in &mut moment.updates {
+                if let Update::Odometry(odometry) = update {
+                    odometry.pose_in_odom = start.relative(&truth.pose);
+                }
+            }
+        }
+        moment
+    }
+}
+
+impl Iterator for Moments {
+    type Item = Moment;
+
+    fn next(&mut self) -> Option<Moment> {
+        loop {
+            let Some(Ok(message)) = self.messages.next() else {
+                let last = self.pending.take()?;
+                return Some(self.finished(last));
+            };
+            let topic = message.channel.topic.as_str();
+            let updates = match updates_of(topic, &message.data, &mut self.camera_head) {
+                Ok(updates) => updates,
+                Err(reason) => {
+                    // Checked as the recording was first read: the file changed since.
+                    tracing::warn!("{topic}: {reason}; the replay ends here");
+                    let last = self.pending.take()?;
+                    return Some(self.finished(last));
+                }
+            };
+            if updates.is_empty() {
+                continue;
+            }
+            let at = self.info.run_time(message.log_time);
+            match &mut self.pending {
+                Some(moment) if at <= moment.at => moment.updates.extend(updates),
+                pending => {
+                    let done = pending.replace(Moment { at, updates });
+                    if let Some(done) = done {
+                        return Some(self.finished(done));
+                    }
+                }
+            }
+        }
+    }
+}
+
 /// The largest record replay reads, compressed or not: far above any message mage writes
 /// (a camera frame is 58 kB, a 30 m grid 360 kB, a chunk 1 MiB), and a bound the mcap
 /// crate's message stream lacks: it trusted a record's length field, and a garbled one
 /// overflowed its arithmetic (found by the `mcap_replay` fuzz target).
 const RECORD_LENGTH_LIMIT: usize = 1 << 30;
 
-/// The messages of an MCAP file in file order, up to its data end or its first error;
-/// `mcap::MessageStream`, but with [`RECORD_LENGTH_LIMIT`].
+/// The most read from the file in one go.
+const READ_BYTES: usize = 1 << 20;
+
+/// The messages of an MCAP stream in file order, up to its data end or its first error;
+/// `mcap::MessageStream`, but from a reader and with [`RECORD_LENGTH_LIMIT`].
 fn mcap_messages(
-    bytes: &[u8],
-) -> impl Iterator<Item = Result<mcap::Message<'static>, mcap::McapError>> + '_ {
+    mut file: impl Read,
+) -> impl Iterator<Item = Result<mcap::Message<'static>, mcap::McapError>> {
     let mut reader = mcap::sans_io::MessageReader::new_with_options(
         mcap::sans_io::LinearReaderOptions::default()
             .with_skip_end_magic(true)
             .with_record_length_limit(RECORD_LENGTH_LIMIT),
     );
-    let mut unread = bytes;
     std::iter::from_fn(move || {
         loop {
             match reader.next_event()? {
                 Ok(mcap::sans_io::MessageReadEvent::ReadRequest(wanted)) => {
-                    let count = wanted.min(unread.len());
-                    reader
-                        .insert(count)
-                        .copy_from_slice(unread.get(..count).unwrap_or_default());
+                    let buffer = reader.insert(wanted.min(READ_BYTES));
+                    let count = match file.read(buffer) {
+                        Ok(count) => count,
+                        Err(error) => return Some(Err(error.into())),
+                    };
                     reader.notify_read(count);
-                    unread = unread.get(count..).unwrap_or_default();
                 }
                 Ok(mcap::sans_io::MessageReadEvent::Message(message)) => {
                     return Some(Ok(message));
@@ -399,7 +523,7 @@ fn mcap_messages(
 /// A file that is not a mage recording (see [`ReplayError::is_bad_input`]), bad
 /// overrides, or a failure of the layers.
 pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> {
-    let mut recording = Recording::read(&options.path)?;
+    let recording = Recording::read(&options.path)?;
     if recording.truncated {
         tracing::warn!(
             "{}: the file ends early (the run was killed?); replaying up to {:.1} s",
@@ -415,9 +539,17 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
             reason: "this recording's odometry is the simulator's truth; the raw odometry was never recorded".to_owned(),
         });
     }
-    if recorded != Localize::Truth && localize == Localize::Truth {
-        substitute_truth_for_odometry(&mut recording)?;
+    let truth_for_odometry = recorded != Localize::Truth && localize == Localize::Truth;
+    if truth_for_odometry && recording.odometry_before_truth {
+        return Err(ReplayError::Localize {
+            wanted: "truth".to_owned(),
+            reason: format!(
+                "the recording has no {} before its first odometry",
+                topics::TRUTH
+            ),
+        });
     }
+    let moments = recording.moments(truth_for_odometry)?;
     let mission_spec = options
         .mission
         .clone()
@@ -459,7 +591,6 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
             ..GroundTruth::default()
         });
         let (samples_tx, samples_rx) = tokio::sync::oneshot::channel();
-        let moments = recording.moments;
         let recorded_samples = recording.samples;
         let believed_rings_m = recording.believed_rings_m;
         let player = BaseSource::with_symbols("the recording", move |link, symbols| {
@@ -565,39 +696,11 @@ async fn listen(shutdown: CancellationToken) -> Result<(), mage_robot::DriverErr
     Ok(())
 }
 
-/// `--localize truth` on a recording made without it: the odometry becomes the true pose
-/// relative to the start, as the simulator's perfect odometry is.
-fn substitute_truth_for_odometry(recording: &mut Recording) -> Result<(), ReplayError> {
-    let [x_m, y_m, theta_rad] = recording.info.start;
-    let start = Pose2D::new(x_m, y_m, theta_rad);
-    let mut truth: Option<GroundTruth> = None;
-    for moment in &mut recording.moments {
-        if let Some(now) = moment.updates.iter().rev().find_map(|update| match update {
-            Update::Truth(truth) => Some(*truth),
-            _ => None,
-        }) {
-            truth = Some(now);
-        }
-        for update in &mut moment.updates {
-            if let Update::Odometry(odometry) = update {
-                let Some(truth) = truth else {
-                    return Err(ReplayError::Localize {
-                        wanted: "truth".to_owned(),
-                        reason: format!("the recording has no {} channel", topics::TRUTH),
-                    });
-                };
-                odometry.pose_in_odom = start.relative(&truth.pose);
-            }
-        }
-    }
-    Ok(())
-}
-
 /// The replay driver and the measuring side in one task: it publishes each moment at its
 /// instant and takes a sample every second, before or after that instant's publish as
 /// the original run's measuring side did.
 async fn play(
-    moments: Vec<Moment>,
+    moments: Moments,
     samples: Vec<TruthSample>,
     link: &BaseLink,
     truth: &watch::Sender<GroundTruth>,
@@ -607,7 +710,7 @@ async fn play(
 ) -> Vec<TrajectorySample> {
     let (state, clock) = (&link.state, link.clock);
     let mut trajectory = Vec::with_capacity(duration.as_secs() as usize + 1);
-    let mut moments = moments.into_iter().peekable();
+    let mut moments = moments.peekable();
     let mut recorded_samples = samples.into_iter().peekable();
     let mut next_sample = SAMPLE_PERIOD;
     loop {
