@@ -27,6 +27,11 @@ pub struct RunArgs {
     /// Record every reading and decision to this MCAP file (opens in Foxglove; `mage replay`).
     #[arg(long, value_name = "PATH")]
     pub mcap: Option<PathBuf>,
+    /// How --mcap records the camera: `raw` (every frame as taken: replay is exact), `png`
+    /// (lossless, smaller), `jpeg` (lossy, smallest), `every:N` (every Nth frame, raw) or
+    /// `off`.
+    #[arg(long, value_name = "HOW", default_value = "raw")]
+    pub mcap_camera: crate::record::CameraRecording,
     /// Save a Rerun recording to this .rrd file.
     #[arg(long, value_name = "PATH", conflicts_with = "connect")]
     pub rrd: Option<PathBuf>,

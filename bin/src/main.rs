@@ -164,6 +164,7 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
     options.periods.clone_from(&args.run.periods);
     options.localize = args.run.localize.unwrap_or_default();
     options.mcap.clone_from(&args.run.mcap);
+    options.mcap_camera = args.run.mcap_camera;
     options.viz = args.run.viz();
     options.stop_on_signal = true;
     options.dispenser = match mage_app::dispenser::DispenserChoice::parse(&args.dispenser) {

@@ -140,6 +140,7 @@ channels! {
     Head HEAD = "/robot/head", "mage.HeadState", Json;
     Link LINK = "/robot/link", "mage.Links", Json;
     CameraImage CAMERA_IMAGE = "/camera/image", "foxglove.RawImage", Protobuf;
+    CameraCompressed CAMERA_COMPRESSED = "/camera/compressed", "foxglove.CompressedImage", Protobuf;
     CameraHead CAMERA_HEAD = "/camera/head", "mage.HeadState", Json;
     SonarScan SONAR_SCAN = "/robot/sonar_scan", "foxglove.LaserScan", Protobuf;
     OdometryPose ODOMETRY_POSE = "/pose/odometry", "foxglove.PoseInFrame", Protobuf;
@@ -159,6 +160,58 @@ channels! {
     Corrections CORRECTIONS = "/landmark/corrections", "mage.Correction", Json;
     KnownRings KNOWN_RINGS = "/landmark/known", "mage.KnownRings", Json;
     Dispenser DISPENSER = "/robot/dispenser", "mage.DispenserReport", Json;
+}
+
+/// How camera frames are recorded (`--mcap-camera`). Sizes per minute of the simulated
+/// camera (160 × 120 at 5 frames a second, noisy pixels as a real camera's), measured on
+/// `hicks`: see the README.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum CameraRecording {
+    /// Every frame as it was taken (`foxglove.RawImage`, `rgb8`): a replay sees the very
+    /// pixels the run saw.
+    #[default]
+    Raw,
+    /// Every frame as a PNG (`foxglove.CompressedImage` on `/camera/compressed`):
+    /// lossless, so a replay is still exact, at the writer's cost of encoding.
+    Png,
+    /// Every frame as a JPEG: the smallest, but lossy, so a replay's landmark detection
+    /// sees other pixels and may differ from the run's.
+    Jpeg,
+    /// Every `N`th frame, raw: a replay's landmark schema sees only those.
+    Every(u32),
+    /// No frames: a replay sees no rings.
+    Off,
+}
+
+impl std::str::FromStr for CameraRecording {
+    type Err = String;
+
+    fn from_str(text: &str) -> Result<Self, String> {
+        match text {
+            "raw" => Ok(Self::Raw),
+            "png" => Ok(Self::Png),
+            "jpeg" => Ok(Self::Jpeg),
+            "off" => Ok(Self::Off),
+            _ => match text.strip_prefix("every:").map(str::parse::<u32>) {
+                Some(Ok(every)) if every >= 1 => Ok(Self::Every(every)),
+                _ => Err(format!(
+                    "{text:?}: expected raw, png, jpeg, every:N (N a whole number from 1) or off"
+                )),
+            },
+        }
+    }
+}
+
+impl std::fmt::Display for CameraRecording {
+    fn fmt(&self, formatter: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Raw => formatter.write_str("raw"),
+            Self::Png => formatter.write_str("png"),
+            Self::Jpeg => formatter.write_str("jpeg"),
+            Self::Every(every) => write!(formatter, "every:{every}"),
+            Self::Off => formatter.write_str("off"),
+        }
+    }
 }
 
 /// What decides a run, recorded first (`/mage/run`) so that replay can rebuild the layers
@@ -373,6 +426,9 @@ pub struct Recorder {
     info: RunInfo,
     scan: ScanLayout,
     camera: Option<CameraMount>,
+    camera_recording: CameraRecording,
+    /// Camera frames seen, for [`CameraRecording::Every`].
+    frames_seen: u64,
     seen: Seen,
 }
 
@@ -395,6 +451,7 @@ impl Recorder {
         path: &Path,
         info: &RunInfo,
         profile: &RobotProfile,
+        camera_recording: CameraRecording,
     ) -> Result<Self, RecordError> {
         let create_error = |reason: String| RecordError::Create {
             path: path.to_owned(),
@@ -447,6 +504,8 @@ impl Recorder {
             writer,
             scan: ScanLayout::of(&profile.sonar),
             camera: profile.camera,
+            camera_recording,
+            frames_seen: 0,
             seen: Seen::default(),
             info: info.clone(),
         };
@@ -703,12 +762,43 @@ impl Recorder {
     /// camera`, x forward as `base_link`'s), then the frame as an `rgb8` `RawImage`,
     /// stamped when it was taken.
     fn record_camera(&mut self, frame: &mage_robot::CameraFrame, now: Stamp) {
+        let index = self.frames_seen;
+        self.frames_seen += 1;
+        match self.camera_recording {
+            CameraRecording::Off => return,
+            CameraRecording::Every(every) if index % u64::from(every) != 0 => return,
+            _ => {}
+        }
         self.send(Topic::CameraHead, now, json_of(frame.head));
         if let Some(mount) = self.camera {
             let transforms = fox::FrameTransforms {
                 transforms: vec![camera_transform(self.stamp(now), &mount, &frame.head)],
             };
             self.send(Topic::Tf, now, protobuf_of(transforms));
+        }
+        let format = match self.camera_recording {
+            CameraRecording::Png => Some((image::ImageFormat::Png, "png")),
+            CameraRecording::Jpeg => Some((image::ImageFormat::Jpeg, "jpeg")),
+            _ => None,
+        };
+        if let Some((image_format, format)) = format {
+            let (timestamp, image) = (self.stamp(frame.stamp), Arc::clone(&frame.image));
+            // Compressed on the writer's thread.
+            let encode: Encode = Box::new(move |out| {
+                let mut bytes = std::io::Cursor::new(Vec::new());
+                image
+                    .write_to(&mut bytes, image_format)
+                    .map_err(|error| format!("a camera frame could not be compressed: {error}"))?;
+                let compressed = fox::CompressedImage {
+                    timestamp,
+                    frame_id: "camera".to_owned(),
+                    data: bytes.into_inner().into(),
+                    format: format.to_owned(),
+                };
+                compressed.encode(out).map_err(|error| error.to_string())
+            });
+            self.send(Topic::CameraCompressed, now, encode);
+            return;
         }
         let (width, height) = frame.image.dimensions();
         let image = fox::RawImage {
@@ -962,6 +1052,7 @@ fn topic_name(topic: Topic) -> &'static str {
 fn schema_record(name: &str, encoding: Encoding) -> (String, Vec<u8>) {
     let protobuf = match name {
         "foxglove.RawImage" => fox::RawImage::get_schema(),
+        "foxglove.CompressedImage" => fox::CompressedImage::get_schema(),
         "foxglove.Grid" => fox::Grid::get_schema(),
         "foxglove.LaserScan" => fox::LaserScan::get_schema(),
         "foxglove.PoseInFrame" => fox::PoseInFrame::get_schema(),
@@ -1314,7 +1405,7 @@ impl Recording {
         clock: RunClock,
         shutdown: &CancellationToken,
     ) -> Result<Self, RecordError> {
-        let recorder = Recorder::create(&plan.path, &plan.info, profile)?;
+        let recorder = Recorder::create(&plan.path, &plan.info, profile, plan.camera)?;
         let (samples, samples_rx) = watch::channel(Vec::new());
         let sources = Sources {
             state: state.clone(),

@@ -51,6 +51,8 @@ pub struct ReplayOptions {
     pub viz: VizTarget,
     /// Record the replay to this MCAP file.
     pub mcap: Option<PathBuf>,
+    /// How that file records the camera.
+    pub mcap_camera: crate::record::CameraRecording,
     /// Ctrl-C and SIGTERM end the replay early (the command line's).
     pub stop_on_signal: bool,
 }
@@ -204,6 +206,26 @@ fn updates_of(
                 stamp: head.stamp,
             })]
         }
+        topics::CAMERA_COMPRESSED => {
+            let compressed = foxglove::messages::CompressedImage::decode(data)
+                .map_err(|error| error.to_string())?;
+            let format = match compressed.format.as_str() {
+                "png" => image::ImageFormat::Png,
+                "jpeg" => image::ImageFormat::Jpeg,
+                other => return Err(format!("format {other:?}, not png or jpeg")),
+            };
+            let image = image::load_from_memory_with_format(&compressed.data, format)
+                .map_err(|error| error.to_string())?
+                .to_rgb8();
+            let head = camera_head
+                .take()
+                .ok_or_else(|| "no /camera/head before it".to_owned())?;
+            vec![Update::Camera(CameraFrame {
+                image: Arc::new(image),
+                head,
+                stamp: head.stamp,
+            })]
+        }
         _ => Vec::new(),
     })
 }
@@ -305,7 +327,7 @@ impl Recording {
                 topics::TRUTH => seen_truth = true,
                 topics::HEAD => seen.head = true,
                 topics::DISPENSER => seen.dispenser = true,
-                topics::CAMERA_IMAGE => seen.frames = true,
+                topics::CAMERA_IMAGE | topics::CAMERA_COMPRESSED => seen.frames = true,
                 _ => {}
             }
             updates_of(topic, &message.data, &mut camera_head)
@@ -629,6 +651,7 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
         };
         let record = options.mcap.as_ref().map(|path| RecordPlan {
             path: path.clone(),
+            camera: options.mcap_camera,
             info: crate::record::RunInfo {
                 source: "replay".to_owned(),
                 localize: localize.to_string(),
@@ -845,6 +868,7 @@ pub fn main(args: &ReplayArgs) -> Result<(), (u8, anyhow::Error)> {
         mission: args.run.mission.clone(),
         viz: args.run.viz(),
         mcap: args.run.mcap.clone(),
+        mcap_camera: args.run.mcap_camera,
         stop_on_signal: true,
     };
     let replayed = run_replay(&options).map_err(|error| {

@@ -51,6 +51,8 @@ pub struct RobotOptions {
     pub duration: Option<Duration>,
     /// Record the run to this MCAP file (`--mcap`, see [`crate::record`]).
     pub mcap: Option<PathBuf>,
+    /// How `--mcap` records the camera (`--mcap-camera`).
+    pub mcap_camera: crate::record::CameraRecording,
     /// Ctrl-C and SIGTERM end the run (off in tests, which end by the duration).
     pub stop_on_signal: bool,
 }
@@ -75,6 +77,7 @@ impl RobotOptions {
             localize: Localize::default(),
             duration: None,
             mcap: None,
+            mcap_camera: crate::record::CameraRecording::default(),
             stop_on_signal: true,
         }
     }
@@ -309,6 +312,7 @@ fn sources(
     };
     let record = options.mcap.as_ref().map(|path| RecordPlan {
         path: path.clone(),
+        camera: options.mcap_camera,
         info: crate::record::RunInfo {
             source: "robot".to_owned(),
             world: options.world.as_ref().map(WorldChoice::label),
@@ -424,6 +428,7 @@ pub fn main(args: &RobotArgs) -> Result<(), (u8, anyhow::Error)> {
         .minutes
         .map(|minutes| Duration::from_secs_f64(minutes * 60.0));
     options.mcap.clone_from(&args.run.mcap);
+    options.mcap_camera = args.run.mcap_camera;
     options.world = args.world.as_deref().map(WorldChoice::parse);
     options.start = args.start;
     options.viz = args.run.viz();

@@ -271,6 +271,8 @@ pub enum Measure {
 pub struct RecordPlan {
     pub path: PathBuf,
     pub info: crate::record::RunInfo,
+    /// How the camera's frames are recorded (`--mcap-camera`).
+    pub camera: crate::record::CameraRecording,
 }
 
 /// Everything about a run that is not a source.

@@ -122,6 +122,8 @@ pub struct SimRunOptions {
     pub grid: GridConfig,
     /// Record the run to this MCAP file (`--mcap`, see [`crate::record`]).
     pub mcap: Option<PathBuf>,
+    /// How `--mcap` records the camera (`--mcap-camera`).
+    pub mcap_camera: crate::record::CameraRecording,
     /// The robot (`magellan-pro` unless a test or a flag says otherwise).
     pub profile: RobotProfile,
     /// Ctrl-C and SIGTERM end the run early, as on the robot (the command line's runs).
@@ -149,6 +151,7 @@ impl SimRunOptions {
             localize: Localize::default(),
             grid: GridConfig::default(),
             mcap: None,
+            mcap_camera: crate::record::CameraRecording::default(),
             profile: RobotProfile::magellan_pro(),
             stop_on_signal: false,
             dispenser: true,
@@ -228,6 +231,7 @@ fn sources(
     };
     let record = options.mcap.as_ref().map(|path| RecordPlan {
         path: path.clone(),
+        camera: options.mcap_camera,
         info: crate::record::RunInfo {
             source: "sim".to_owned(),
             world: Some(options.world.label()),

@@ -110,6 +110,13 @@ fn protobuf_summary(topic: &str, data: &[u8]) -> serde_json::Value {
             let line = fox::Log::decode(data).expect("a foxglove.Log");
             serde_json::json!({ "message": line.message, "stamp_ns": stamp_ns(line.timestamp) })
         }
+        topics::CAMERA_COMPRESSED => {
+            let image = fox::CompressedImage::decode(data).expect("a foxglove.CompressedImage");
+            serde_json::json!({
+                "format": image.format, "frame_id": image.frame_id,
+                "data_len": image.data.len(), "stamp_ns": stamp_ns(image.timestamp),
+            })
+        }
         other => panic!("{other} is not a protobuf channel"),
     }
 }
@@ -849,4 +856,68 @@ fn an_unplugged_run_killed_later_keeps_what_came_before_the_unplug() {
         silent,
         "the link's loss after the unplug is on disk: {after:#?}"
     );
+}
+
+/// `--mcap-camera`: each way of recording the camera, its size, and what a replay of it
+/// sees. PNG is lossless, so its replay is the raw one's; every Nth frame keeps a fifth.
+#[test]
+fn the_camera_is_recorded_as_the_user_chooses() {
+    use mage_app::record::CameraRecording;
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let mut sizes = BTreeMap::new();
+    let mut replayed = BTreeMap::new();
+    for how in ["raw", "png", "jpeg", "every:5", "off"] {
+        let camera: CameraRecording = how.parse().expect("a choice");
+        assert_eq!(camera.to_string(), how);
+        let path = dir.path().join(format!("{}.mcap", how.replace(':', "-")));
+        let mut options = options(2, 40, Localize::Off, &path);
+        options.mcap_camera = camera;
+        run_sim(&options).expect("the run");
+        sizes.insert(how, std::fs::metadata(&path).expect("the file").len());
+        let all = messages(&path);
+        let counts = counts(&all);
+        let count = |topic: &str| counts.get(topic).copied().unwrap_or(0);
+        let frames = count(topics::CAMERA_IMAGE) + count(topics::CAMERA_COMPRESSED);
+        assert_eq!(count(topics::CAMERA_HEAD), frames, "{how}");
+        match camera {
+            CameraRecording::Raw => assert!(frames.abs_diff(200) <= 2, "{how}: {frames}"),
+            CameraRecording::Png | CameraRecording::Jpeg => {
+                assert_eq!(count(topics::CAMERA_IMAGE), 0, "{how}");
+                assert!(frames.abs_diff(200) <= 2, "{how}: {frames}");
+                for (topic, _, image) in &all {
+                    if topic == topics::CAMERA_COMPRESSED {
+                        assert_eq!(image["format"], how);
+                    }
+                }
+            }
+            CameraRecording::Every(5) => assert!(frames.abs_diff(40) <= 1, "{how}: {frames}"),
+            _ => assert_eq!(frames, 0, "{how}"),
+        }
+        let replay = run_replay(&ReplayOptions {
+            path,
+            ..ReplayOptions::default()
+        })
+        .expect("the replay");
+        replayed.insert(how, replay.result.summary);
+    }
+    assert!(sizes["png"] < sizes["raw"], "{sizes:?}");
+    assert!(sizes["jpeg"] < sizes["png"], "{sizes:?}");
+    assert!(
+        sizes["off"] < sizes["every:5"] && sizes["every:5"] < sizes["raw"],
+        "{sizes:?}"
+    );
+    let sightings = |how: &str| {
+        replayed[how]
+            .landmarks
+            .as_ref()
+            .map_or(0, |landmarks| landmarks.sightings)
+    };
+    assert!(sightings("raw") > 0, "the rings were seen");
+    assert_eq!(
+        replayed["png"].landmarks, replayed["raw"].landmarks,
+        "PNG replays exactly"
+    );
+    assert_eq!(replayed["png"].pose_error_m, replayed["raw"].pose_error_m);
+    assert_eq!(sightings("off"), 0);
+    eprintln!("sizes of 40 s: {sizes:?}");
 }
