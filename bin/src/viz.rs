@@ -1,97 +1,95 @@
 //! The Rerun view of a run, on two sides. On the run's thread, one task wakes at each
-//! new state and each batch of landmark events (through [`crate::wakes`]) and gathers
-//! what it read, as it read it, into batches ([`Draw`]); a thread of the view's own
-//! (`rerun-view`) takes each batch and does everything else: the geometry of cones and
-//! bumpers, the grid's conversion to ROS values, the trails, and every call into Rerun,
-//! which serialises, and wakes Rerun's own threads at each call. The run's thread so pays
-//! for its reads, not for the view. Everything on the timeline is logged from that one
+//! change of what it watches (a `select!` over the channels) and hands what it read, as
+//! it read it ([`Draw`]), to a thread of the view's own (`rerun-view`): at each wake for a
+//! live viewer, in batches of [`FILE_BATCH`] things for a file. That thread does the rest:
+//! the geometry of cones and bumpers, the grid's ROS values, the trails, and every call
+//! into Rerun, the frequent values in columns ([`Columns`]). The run's thread so pays for
+//! its reads, not for the view. Everything on the timeline is logged from that one
 //! thread, so the per-thread current time of the Rerun SDK is set and used there, with
-//! nothing in between (the floor plan and the poses' styles are static, logged once as
-//! the stream opens).
+//! nothing in between.
 //!
-//! Entity tree (in the `map` frame, z up, metres):
-//! - `world/floorplan`: the simulator's floor plan, a `GridMap` (static);
-//! - `world/robot/truth`, `world/robot/odometry`: the true and the odometry pose (the
-//!   body as a point of its radius, the heading as an arrow `…/heading`), every
-//!   [`POSE_LOG_PERIOD`], with their trails as line strips `…/trail/<k>`, one for each
-//!   [`TRAIL_SEGMENT_POINTS`] points (a minute), so that each log carries only the
-//!   newest stretch and an hour's recording grows with the hour, not its square;
-//! - `world/robot/sonar/<k>`: each sonar cone as it fires (the cone's edges and its arc
-//!   at the echo range, or at the maximum range, dimmed, for no echo), each at its firing
-//!   time;
-//! - `world/robot/bumpers`: the pressed bumper panels, when they change;
-//! - `planner/mode`: the planner's mode as coloured lanes over time (`StateChange`), and
-//!   `planner/log` a line at each change;
-//! - `planner/periods/<schema>`: each schema's period as lanes ("1000 ms", "off");
-//! - `robot/streams/<stream>`: each of the base's streams as lanes (fresh, late, silent,
-//!   unknown), odometry, sonar, IR, bumpers and status;
-//! - `plots/schema_runs/<schema>`: each schema's run count over time;
-//! - `plots/pose_error`: the distance between the robot's estimate and the truth;
-//! - `world/robot/estimate`: the middle layer's pose estimate (odometry corrected);
-//! - `world/grid`: the evidence grid as the robot builds it, a `GridMap` with ROS values
-//!   (0 free … 100 occupied, 255 unknown), every [`MAP_LOG_PERIOD`];
-//! - `world/topo/nodes`, `world/topo/edges` (blocked edges red), `world/topo/base`: the
-//!   topological map over the floor plan; `world/topo/path`: the goal's planned route;
-//! - `world/rings/true` (where the rings lie), `world/rings/known` (where the robot
-//!   believes it dropped them), `world/rings/sightings` (each sighting's perceived
-//!   position: green accepted, red rejected);
+//! A saved recording (`--rrd`) is whole: when the view's thread is [`VIEW_BACKLOG`]
+//! batches behind, the run's thread waits for it, which under paused time stands the run
+//! still (time cannot advance while its only thread is blocked). A live viewer
+//! (`--connect`, `--spawn`) must not stall the robot: what it has no room for is dropped,
+//! counted, and warned of.
+//!
+//! Entity tree (metres, in the `map` frame; each child of `world` carries a static flip
+//! of y, as Rerun's 2D view points y down):
+//! - `world/floorplan`: the simulator's floor plan, a `GridMap` (static), drawn lowest;
+//! - `world/grid`: the evidence grid, a `GridMap` of ROS values (0 free … 100 occupied,
+//!   255 unknown), every [`MAP_LOG_PERIOD`], over the floor plan;
+//! - `world/topo/nodes`, `…/edges`, `…/blocked_edges` (red), `…/base`: the topological
+//!   map; `world/topo/path`: the goal's planned route;
+//! - `world/rings/true` (where the rings lie), `…/known` (where the robot believes it
+//!   dropped them), `…/sightings` (perceived positions: green accepted, red rejected);
 //! - `world/corrections`: each correction as an arrow from the old estimate to the new;
-//! - `camera/image` (every [`CAMERA_LOG_PERIOD`]) with `camera/image/blob`, the detected
-//!   ring's centroid;
-//! - `plots/heading_error`, `plots/correction_m`, `plots/schema_lateness/<schema>` (each
-//!   schema's p99 lateness, ms).
+//! - `world/robot/truth`, `…/odometry`, `…/estimate` (the middle layer's, odometry
+//!   corrected): points of the body's radius, with the heading as an arrow `…/heading`,
+//!   every [`POSE_LOG_PERIOD`], over everything else; their trails, a point a second, in
+//!   line strips `…/trail/<k>` of [`TRAIL_SEGMENT_POINTS`] points, so that each log
+//!   carries only the newest stretch and an hour's recording grows with the hour, not its
+//!   square;
+//! - `world/robot/sonar/<k>`: each sonar cone at its firing time (its edges and its arc at
+//!   the echo range, or dimmed at the maximum range for no echo);
+//! - `world/robot/bumpers`: the pressed bumper panels, when they change;
+//! - `camera/image` (every [`CAMERA_LOG_PERIOD`]), `camera/image/blob` (the ring seen);
+//! - `planner/mode` (`StateChange` lanes) and `planner/log` (a line at each change);
+//!   `planner/periods/<schema>` ("1000 ms", "off") and `robot/streams/<stream>` (fresh,
+//!   late, silent, unknown) as lanes too;
+//! - `plots/pose_error`, `plots/heading_error` (the estimate against the truth),
+//!   `plots/correction_m`, `plots/schema_lateness/<schema>` (p99, ms) and
+//!   `plots/schema_runs/<schema>`.
 //!
-//! A default blueprint lays out the map in 3D beside the camera, the plots and the
-//! planner's log, so a first look needs no arranging.
-//!
-//! The timeline is `sim_time`, in seconds of the run's clock. The values that come
-//! often (cones, poses, plots) go in columns every [`COLUMN_SEND_PERIOD`] of wall time,
-//! each at its own time on that timeline.
+//! The default blueprint shows the map top-down (2D) on the left; on the right the
+//! camera, the lanes, the error plots, the lateness plots and the planner's log; with the
+//! timeline `sim_time` (seconds of the run's clock) selected.
 
 use crate::VizTarget;
-use crate::batch_age::{BatchAge, HAND_OVER_ITEMS, HAND_OVER_PERIOD};
 use crate::run::RunError;
-use crate::stack::MapSnapshot;
-use crate::wakes::{Wakes, Woke, fresh_readings};
+use crate::stack::{LandmarkEvents, MapSnapshot};
 use mage_planner::CurrentMode;
 use mage_robot::{Pose2D, RobotProfile, RobotState, RunClock, Stamp};
 use mage_schema::{MiddleSymbols, PeriodTable, SchedulerStats};
 use mage_sim::{GroundTruth, World};
+use std::sync::mpsc::{SyncSender, TrySendError};
 use std::time::Duration;
-use tokio::sync::watch;
+use tokio::sync::{mpsc, watch};
 use tokio_util::sync::CancellationToken;
 
 const TIMELINE: &str = "sim_time";
-/// A trail gets a point this often: its newest stretch is re-logged whole, so not at
-/// every tick.
+/// A trail gets a point this often: its newest stretch is re-logged whole.
 const TRAIL_PERIOD: Duration = Duration::from_secs(1);
 /// Points in each stretch of a trail before the next begins (a minute of them).
 pub const TRAIL_SEGMENT_POINTS: usize = 60;
-/// The robot's poses are drawn this often rather than at each of the base's 32 ticks a
-/// second.
+/// The poses are drawn this often rather than at each of the base's 32 ticks a second.
 pub const POSE_LOG_PERIOD: Duration = Duration::from_millis(200);
-/// What comes every tick or every second (sonar cones, poses, plotted values) is gathered
-/// and sent this often, each value at its own time, as columns (`send_columns`) instead
-/// of one log call each. Wall time, not run time: a viewer watching live sees each value
-/// within this, and a run under paused time sends a few long columns. Every log call and
-/// every column becomes a chunk of its own in Rerun: one call per value, or one column
-/// per simulated second, cost a ten-minute run tens of thousands of chunks, more than
-/// the rest of the view together.
-pub const COLUMN_SEND_PERIOD: Duration = Duration::from_millis(250);
-/// The gathered values are sent at the latest when there are this many.
-const COLUMN_SEND_VALUES: usize = 4096;
 /// The poses drawn, with their colours.
 const POSES: [(&str, [u8; 3]); 3] = [
     ("world/robot/truth", [0, 160, 0]),
     ("world/robot/odometry", [200, 40, 40]),
     ("world/robot/estimate", [40, 90, 220]),
 ];
+/// The children of `world`, each flipped in y (the front page).
+const MAP_LAYERS: [&str; 6] = ["floorplan", "grid", "topo", "rings", "corrections", "robot"];
+/// Draw orders, bottom up: the floor plan, the grid (see-through, so that the floor plan
+/// shows), the lines (20) and points (30) of the graph, rings and cones, the robot.
+const FLOOR_ORDER: f32 = -20.0;
+const GRID_ORDER: f32 = -10.0;
+const GRID_OPACITY: f32 = 0.7;
+const ROBOT_ORDER: f32 = 40.0;
 /// The grid and the graph are logged whole (a 30 m grid is 360 000 cells), so seldom:
 /// at the pace the MCAP recording keeps them ([`crate::record::MAP_RECORD_PERIOD`]).
 pub const MAP_LOG_PERIOD: Duration = crate::record::MAP_RECORD_PERIOD;
-/// A camera frame is 57 kB at 160 × 120; the camera takes five a second, the view
-/// shows one.
+/// A camera frame is 57 kB at 160 × 120; the camera takes five a second, the view one.
 pub const CAMERA_LOG_PERIOD: Duration = Duration::from_secs(1);
+/// Batches the view's thread may fall behind by: for a live viewer, which hands over at
+/// each wake (a few things each), about half a minute of a real-time run.
+const VIEW_BACKLOG: usize = 1024;
+/// Things in each batch of a saved recording.
+const FILE_BATCH: usize = 1024;
+/// Batches of landmark events the view's queue holds (one per scheduler refresh).
+const LANDMARK_BATCHES: usize = 1024;
 
 /// The channels the view reads.
 pub struct Sources {
@@ -107,54 +105,43 @@ pub struct Sources {
     /// The rings where they truly lie (the simulator's dispenser).
     pub rings: Option<watch::Receiver<Vec<mage_sim::PlacedRing>>>,
     /// The landmark schemas' sightings and corrections.
-    pub landmarks: Option<tokio::sync::mpsc::Receiver<crate::stack::LandmarkEvents>>,
+    pub landmarks: Option<mpsc::Receiver<LandmarkEvents>>,
 }
 
 /// The view of a run: the Rerun stream lives on a thread of its own, which builds and
-/// logs everything; the run's thread only gathers what it read into batches for it.
+/// logs everything; the run's thread only hands it what it read.
 pub struct Viz {
-    /// Batches of what to draw, to the view's thread; `None` once that thread has ended.
-    inbox: Option<tokio::sync::mpsc::Sender<Vec<Drawn>>>,
+    /// To the view's thread; `None` once that thread has ended. Std's bounded channel,
+    /// whose blocking `send` is how a saved recording waits.
+    inbox: Option<SyncSender<Batch>>,
+    /// Whether a full inbox is waited for (a saved recording) rather than dropped.
+    lossless: bool,
+    /// What was read since the last hand-over, and how much makes one: a live viewer
+    /// takes each wake's at once; a file, which nobody watches as it grows, in
+    /// [`FILE_BATCH`]es, as each hand-over wakes the view's thread (at each wake, a
+    /// saved ten-minute run took a fifth more wall time).
+    batch: Batch,
+    batch_len: usize,
     /// The view's thread; it flushes the stream as it ends.
     painter: Option<std::thread::JoinHandle<()>>,
-    /// Things not drawn because the view's thread was [`VIEW_BACKLOG`] batches behind.
+    /// Things not drawn because a live viewer's thread was [`VIEW_BACKLOG`] batches behind.
     dropped: usize,
 }
 
-/// Batches the view's thread may fall behind by: 25 s of a real-time run, and 256 × 1024
-/// things to draw under paused time, ten times what a ten-minute run draws, which a view
-/// that keeps up on average (as it does on two cores) never nears. Beyond, the view drops
-/// what it cannot draw, with a warning, and draws the lost changes again at its next look,
-/// rather than hold memory without bound or make the run wait: a slow viewer (whose Rerun
-/// stream pushes back) must not stall the robot, and the MCAP recording, not the view, is
-/// the record of a run.
-const VIEW_BACKLOG: usize = 256;
+/// Things to draw, each at its time on the run's clock.
+type Batch = Vec<(Stamp, Draw)>;
 
-/// One thing to draw, at its time on the run's clock.
-struct Drawn {
-    at: Stamp,
-    what: Draw,
-}
-
-/// What the run's thread read, as it read it: the view's thread does the geometry, the
-/// conversions and the logging.
+/// What the run's thread read: the view's thread does the geometry and the logging.
 enum Draw {
     /// Each of [`POSES`], in its order, every [`POSE_LOG_PERIOD`] (no truth on a robot).
     Poses([Option<Pose2D>; 3]),
     /// A sonar reading that fired since the last look, with the pose to draw its cone at:
-    /// the true pose (the sensors sit on the real robot), or without a truth the robot's
-    /// own estimate.
-    Sonar {
-        reading: mage_robot::RangeReading,
-        pose: Pose2D,
-    },
-    /// The pressed bumpers (the profile's panel indices), at the true pose.
-    Bumpers {
-        pressed: Vec<usize>,
-        pose: Pose2D,
-    },
+    /// the true pose (the sensors sit on the real robot), or else the robot's estimate.
+    Sonar(mage_robot::RangeReading, Pose2D),
+    /// The pressed bumpers (the profile's panel indices), at that pose too.
+    Bumpers(Vec<usize>, Pose2D),
     TrueRings(Vec<mage_sim::PlacedRing>),
-    Landmarks(crate::stack::LandmarkEvents),
+    Landmarks(LandmarkEvents),
     Camera(mage_robot::CameraFrame),
     Maps(MapSnapshot),
     Mode(String),
@@ -169,12 +156,6 @@ enum Draw {
     },
 }
 
-/// The stream and what the view's thread needs to draw.
-struct Painter {
-    stream: Stream,
-    profile: RobotProfile,
-}
-
 fn warn_on_error(result: Result<(), rerun::RecordingStreamError>) {
     if let Err(error) = result {
         tracing::warn!("rerun: {error}");
@@ -187,14 +168,6 @@ fn warn_on_error(result: Result<(), rerun::RecordingStreamError>) {
 /// inside a current-thread runtime, as every run's is, that block panics
 /// (re_grpc_client, write.rs:191). Logging itself goes through Rerun's own threads.
 struct Stream(rerun::RecordingStream);
-
-impl std::ops::Deref for Stream {
-    type Target = rerun::RecordingStream;
-
-    fn deref(&self) -> &rerun::RecordingStream {
-        &self.0
-    }
-}
 
 impl Drop for Stream {
     fn drop(&mut self) {
@@ -216,7 +189,7 @@ const VIEWER_HELD_MESSAGES: usize = 10_000;
 
 /// The gRPC sink of `--connect` and `--spawn`, which gives up on a viewer that never
 /// answers. Rerun's own sink keeps trying to connect and takes a hundred messages meanwhile;
-/// then every send blocks, and with it, through Rerun's back-pressure, the run. Here
+/// then every send blocks, and with it the view's thread, and the stream's end. Here
 /// messages wait (up to [`VIEWER_HELD_MESSAGES`]) until the viewer is connected, and if it
 /// is not within [`VIEWER_GRACE`], a warning says so and the view is dropped: the run goes
 /// on. A viewer that goes away mid-run closes the sink's channel, which Rerun handles.
@@ -376,77 +349,96 @@ impl Viz {
                 to_viewer(&format!("rerun+http://{}/proxy", options.connect_addr()))
             }),
         };
-        let stream = opened.unwrap_or_else(|| {
-            Err(RunError::Viz(
-                "the Rerun stream could not be opened".to_owned(),
-            ))
-        })?;
+        let failed = || Err(RunError::Viz("the Rerun stream could not be opened".into()));
+        let stream = opened.unwrap_or_else(failed)?;
+        let lossless = matches!(target, VizTarget::Save(_));
+        Self::start(stream, world, profile, lossless, VIEW_BACKLOG).map(Some)
+    }
+
+    /// Logs the static world to `stream` and starts the view's thread on it.
+    fn start(
+        stream: rerun::RecordingStream,
+        world: &World,
+        profile: &RobotProfile,
+        lossless: bool,
+        backlog: usize,
+    ) -> Result<Self, RunError> {
         let painter = Painter {
             stream: Stream(stream),
             profile: profile.clone(),
+            trails: POSES.map(Trail::of),
+            last_sighting: None,
+            columns: Columns::default(),
         };
         painter.log_world(world);
-        painter.log_pose_styles();
-        let (inbox, mut batches) = tokio::sync::mpsc::channel(VIEW_BACKLOG);
+        let (inbox, batches) = std::sync::mpsc::sync_channel(backlog);
         let thread = std::thread::Builder::new()
             .name("rerun-view".to_owned())
-            .spawn(move || painter.paint(&mut batches))
+            .spawn(move || painter.paint(&batches))
             .map_err(|error| RunError::Viz(format!("no thread for the view: {error}")))?;
-        Ok(Some(Self {
+        Ok(Self {
             inbox: Some(inbox),
+            lossless,
+            batch: Vec::new(),
+            batch_len: if lossless { FILE_BATCH } else { 1 },
             painter: Some(thread),
             dropped: 0,
-        }))
+        })
     }
 
-    /// Gathers until shutdown, at every new state and every batch of landmark events,
-    /// and hands the view's thread what it gathered; then waits for that thread to log
-    /// the rest and flush the stream.
+    /// Hands the view's thread what changed, at each change, until shutdown; then waits
+    /// for that thread to log the rest and flush the stream.
     pub async fn run(mut self, mut sources: Sources, clock: RunClock, shutdown: CancellationToken) {
-        let start = sources.symbols.borrow().map_from_odom;
-        let mut gather = Gather::new();
+        let mut gather = Gather::new(sources.symbols.borrow().map_from_odom);
+        sources.mode.mark_changed();
+        sources.periods.mark_changed();
         if let Some(rings) = sources.rings.as_mut() {
             rings.mark_changed();
         }
-        sources.mode.mark_changed();
-        sources.periods.mark_changed();
-        let mut wakes = Wakes::new(
-            &shutdown,
-            &sources.state,
-            Vec::new(),
-            sources.landmarks.take(),
-        );
+        let mut landmarks = sources.landmarks.take();
         loop {
-            let woke = std::future::poll_fn(|context| wakes.poll(context)).await;
+            // A closed channel's branch fails its pattern and sits out the round; the
+            // shutdown's never does, so one is always left.
+            let drawn = tokio::select! {
+                biased;
+                () = shutdown.cancelled() => break,
+                Some(events) = recv(&mut landmarks) => vec![Draw::Landmarks(events)],
+                Ok(()) = sources.state.changed() => gather.look(&sources, clock.now()),
+                Ok(()) = sources.mode.changed() => {
+                    vec![Draw::Mode(sources.mode.borrow_and_update().mode.clone())]
+                }
+                Ok(()) = sources.periods.changed() => {
+                    vec![Draw::Periods(sources.periods.borrow_and_update().clone())]
+                }
+                true = changed(&mut sources.maps) => {
+                    latest(&mut sources.maps).flatten().map(Draw::Maps).into_iter().collect()
+                }
+                true = changed(&mut sources.rings) => {
+                    latest(&mut sources.rings).map(Draw::TrueRings).into_iter().collect()
+                }
+            };
             let now = clock.now();
-            for events in wakes.landmarks() {
-                gather.push(now, Draw::Landmarks(events));
-            }
-            if woke == Woke::Shutdown {
-                break;
-            }
-            gather.look(&mut sources, start, now);
-            if gather.batch.len() >= HAND_OVER_ITEMS || gather.age.is_old() {
-                self.hand_over(&mut gather);
+            self.batch.extend(drawn.into_iter().map(|what| (now, what)));
+            if self.batch.len() >= self.batch_len {
+                self.hand_over();
             }
         }
-        // The last batch waits for room: the run is over, and nothing of it is dropped.
-        if let Some(inbox) = self.inbox.take()
-            && !gather.batch.is_empty()
-            && inbox.send(std::mem::take(&mut gather.batch)).await.is_err()
-        {
-            tracing::warn!("rerun: the view's thread had ended before the run did");
-        }
+        let now = clock.now();
+        let rest = std::iter::from_fn(|| landmarks.as_mut()?.try_recv().ok());
+        self.batch
+            .extend(rest.map(|events| (now, Draw::Landmarks(events))));
+        self.hand_over();
         if self.dropped > 0 {
             tracing::warn!(
-                "rerun: the view fell behind and left {} things undrawn; the MCAP recording \
-                 (--mcap) keeps everything",
+                "rerun: the viewer fell behind and left {} things undrawn; a saved recording \
+                 (--rrd) and the MCAP one (--mcap) keep everything",
                 self.dropped
             );
         }
-        // The inbox is closed: the view's thread draws what it holds and flushes the stream.
-        // Waited for off the runtime, so that the other tasks' own ends (a driver stopping
-        // the motors) go on meanwhile.
+        // The inbox closed, the view's thread draws what it holds and flushes the stream,
+        // waited for off the runtime so that the other tasks' ends (a driver stopping the
+        // motors) go on meanwhile.
+        drop(self.inbox.take());
         if let Some(painter) = self.painter.take() {
             let joined = tokio::task::spawn_blocking(move || painter.join()).await;
             if !matches!(joined, Ok(Ok(()))) {
@@ -455,28 +447,31 @@ impl Viz {
         }
     }
 
-    fn hand_over(&mut self, gather: &mut Gather) {
-        gather.age.restart();
-        if gather.batch.is_empty() {
-            return;
-        }
-        let batch = std::mem::replace(&mut gather.batch, Vec::with_capacity(HAND_OVER_ITEMS));
-        let Some(inbox) = &self.inbox else {
+    /// Sends the batch to the view's thread: a saved recording waits for room (blocking
+    /// the run's thread: the front page says why), a live viewer drops.
+    fn hand_over(&mut self) {
+        let batch = std::mem::take(&mut self.batch);
+        let Some(inbox) = self.inbox.as_ref().filter(|_| !batch.is_empty()) else {
             return;
         };
-        match inbox.try_send(batch) {
+        let sent = if self.lossless {
+            inbox
+                .send(batch)
+                .map_err(|error| TrySendError::Disconnected(error.0))
+        } else {
+            inbox.try_send(batch)
+        };
+        match sent {
             Ok(()) => {}
-            Err(tokio::sync::mpsc::error::TrySendError::Full(batch)) => {
+            Err(TrySendError::Full(lost)) => {
                 if self.dropped == 0 {
                     tracing::warn!(
-                        "rerun: the view is behind the run; it drops what it cannot draw"
+                        "rerun: the viewer is behind the run; it drops what it cannot draw"
                     );
                 }
-                self.dropped += batch.len();
-                // What the lost batch changed is drawn again at the next look.
-                gather.redraw = true;
+                self.dropped += lost.len();
             }
-            Err(tokio::sync::mpsc::error::TrySendError::Closed(_)) => {
+            Err(TrySendError::Disconnected(_)) => {
                 tracing::warn!("rerun: the view's thread has ended; the run goes on without it");
                 self.inbox = None;
             }
@@ -486,9 +481,9 @@ impl Viz {
 
 impl Drop for Viz {
     /// A view dropped before [`Viz::run`] ended (its run failed): the view's thread logs
-    /// what it was handed and flushes the stream before the view is gone, so a saved
-    /// recording is complete.
+    /// what it was handed and flushes the stream first, so a saved recording is complete.
     fn drop(&mut self) {
+        self.hand_over();
         drop(self.inbox.take());
         if let Some(painter) = self.painter.take()
             && painter.join().is_err()
@@ -498,426 +493,467 @@ impl Drop for Viz {
     }
 }
 
-/// What the run's thread keeps between looks, and the batch it is filling.
+/// The next landmark events; pends for ever without a channel.
+async fn recv(events: &mut Option<mpsc::Receiver<LandmarkEvents>>) -> Option<LandmarkEvents> {
+    match events {
+        Some(events) => events.recv().await,
+        None => std::future::pending().await,
+    }
+}
+
+/// Whether the channel changed (false once it closed); pends for ever without one.
+async fn changed<T>(receiver: &mut Option<watch::Receiver<T>>) -> bool {
+    match receiver {
+        Some(receiver) => receiver.changed().await.is_ok(),
+        None => std::future::pending().await,
+    }
+}
+
+fn latest<T: Clone>(receiver: &mut Option<watch::Receiver<T>>) -> Option<T> {
+    Some(receiver.as_mut()?.borrow_and_update().clone())
+}
+
+/// What the run's thread keeps between looks at the state.
 struct Gather {
-    batch: Vec<Drawn>,
-    age: BatchAge,
+    /// The map pose odometry started at.
+    start: Pose2D,
     /// The stamp of each sonar slot's last drawn reading.
     last_sonar: Vec<Option<Stamp>>,
     /// Whether no bumper was pressed at the last look (`None` before the first).
     none_pressed: Option<bool>,
-    /// The streams' states at the last look.
     streams: Option<[mage_robot::StreamState; 5]>,
-    /// A batch was dropped: the next look draws again what only changes now and then (the
-    /// bumpers, the mode, the periods, the maps and the rings), so that the view does not
-    /// keep a lost change's stale picture.
-    redraw: bool,
     next_pose: Stamp,
     next_camera: Stamp,
     next_trail: Stamp,
 }
 
 impl Gather {
-    fn new() -> Self {
+    fn new(start: Pose2D) -> Self {
+        let (last_sonar, none_pressed, streams) = (Vec::new(), None, None);
+        let zero = Duration::ZERO;
+        let (next_pose, next_camera, next_trail) = (zero, zero, zero);
         Self {
-            batch: Vec::with_capacity(HAND_OVER_ITEMS),
-            age: BatchAge::new(HAND_OVER_PERIOD),
-            // `fresh_readings` grows it to the state's sonar slots.
-            last_sonar: Vec::new(),
-            none_pressed: None,
-            streams: None,
-            redraw: false,
-            next_pose: Duration::ZERO,
-            next_camera: Duration::ZERO,
-            next_trail: Duration::ZERO,
+            start,
+            last_sonar,
+            none_pressed,
+            streams,
+            next_pose,
+            next_camera,
+            next_trail,
         }
     }
 
-    fn push(&mut self, at: Stamp, what: Draw) {
-        self.batch.push(Drawn { at, what });
-    }
-
-    /// Takes what is new since the last look.
-    fn look(&mut self, sources: &mut Sources, start: Pose2D, now: Stamp) {
-        if std::mem::take(&mut self.redraw) {
-            self.none_pressed = None;
-            self.streams = None;
-            sources.mode.mark_changed();
-            sources.periods.mark_changed();
-            if let Some(maps) = sources.maps.as_mut() {
-                maps.mark_changed();
-            }
-            if let Some(rings) = sources.rings.as_mut() {
-                rings.mark_changed();
-            }
-        }
-        // Read in place: no await until the next change, and a copy of the state per
-        // change would cost the run more than the view.
-        let state = sources.state.borrow_and_update();
+    /// What is new in the state since the last look.
+    fn look(&mut self, sources: &Sources, now: Stamp) -> Vec<Draw> {
+        let mut drawn = Vec::new();
+        // Read in place: a copy of the state per change would cost the run more than the
+        // view.
+        let state = sources.state.borrow();
         let truth = sources.truth.as_ref().map(|truth| truth.borrow().pose);
         let map_from_odom = sources.symbols.borrow().map_from_odom;
-        let (odometry, estimate) = state.odometry.map_or((start, map_from_odom), |odometry| {
-            (
-                start.compose(&odometry.pose_in_odom),
-                map_from_odom.compose(&odometry.pose_in_odom),
-            )
-        });
-        let poses = [truth, Some(odometry), Some(estimate)];
-        let at_robot = truth.unwrap_or(estimate);
+        let odometry = state.odometry.map(|odometry| odometry.pose_in_odom);
+        let odometry = odometry.unwrap_or_else(Pose2D::identity);
+        let estimate = map_from_odom.compose(&odometry);
+        let poses = [truth, Some(self.start.compose(&odometry)), Some(estimate)];
+        let pose = truth.unwrap_or(estimate);
         if now >= self.next_pose {
             self.next_pose = now + POSE_LOG_PERIOD;
-            self.push(now, Draw::Poses(poses));
-        }
-        if let Some(rings) = sources.rings.as_mut()
-            && rings.has_changed().unwrap_or(false)
-        {
-            let rings = rings.borrow_and_update().clone();
-            self.push(now, Draw::TrueRings(rings));
+            drawn.push(Draw::Poses(poses));
         }
         if now >= self.next_camera
             && let Some(frame) = &state.camera
         {
             self.next_camera = now + CAMERA_LOG_PERIOD;
-            self.push(now, Draw::Camera(frame.clone()));
-        }
-        if let Some(maps) = sources.maps.as_mut()
-            && maps.has_changed().unwrap_or(false)
-        {
-            let maps = maps.borrow_and_update().clone();
-            if let Some(maps) = maps {
-                self.push(now, Draw::Maps(maps));
-            }
+            drawn.push(Draw::Camera(frame.clone()));
         }
         // Each reading is drawn once, when its stamp is new (the recorder's rule too).
-        for reading in fresh_readings(&state.sonar, &mut self.last_sonar, |reading| reading.stamp) {
-            self.batch.push(Drawn {
-                at: now,
-                what: Draw::Sonar {
-                    reading,
-                    pose: at_robot,
-                },
-            });
+        self.last_sonar
+            .resize(state.sonar.len().max(self.last_sonar.len()), None);
+        for (reading, seen) in state.sonar.iter().zip(&mut self.last_sonar) {
+            if let Some(reading) = reading
+                && *seen != Some(reading.stamp)
+            {
+                *seen = Some(reading.stamp);
+                drawn.push(Draw::Sonar(*reading, pose));
+            }
         }
         let pressed: Vec<usize> = state.pressed_bumpers().collect();
         // Positions move with the robot; what changes the picture is which are pressed.
         if !(self.none_pressed == Some(true) && pressed.is_empty()) {
             self.none_pressed = Some(pressed.is_empty());
-            self.push(
-                now,
-                Draw::Bumpers {
-                    pressed,
-                    pose: at_robot,
-                },
-            );
+            drawn.push(Draw::Bumpers(pressed, pose));
         }
         let streams = state.streams.named().map(|(_, health)| health.state);
         if self.streams != Some(streams) {
             self.streams = Some(streams);
-            self.push(now, Draw::Streams(streams));
-        }
-        drop(state);
-        if sources.mode.has_changed().unwrap_or(false) {
-            let mode = sources.mode.borrow_and_update().mode.clone();
-            self.push(now, Draw::Mode(mode));
-        }
-        if sources.periods.has_changed().unwrap_or(false) {
-            let table = sources.periods.borrow_and_update().clone();
-            self.push(now, Draw::Periods(table));
+            drawn.push(Draw::Streams(streams));
         }
         if now >= self.next_trail {
             self.next_trail = now + TRAIL_PERIOD;
-            let schemas = sources
-                .schema_stats
-                .borrow()
-                .schemas
-                .iter()
-                .map(|schema| (schema.name, schema.run_count, schema.lateness_p99))
-                .collect();
-            self.push(now, Draw::Second { poses, schemas });
+            let stats = sources.schema_stats.borrow();
+            let schemas = stats.schemas.iter();
+            let schemas =
+                schemas.map(|schema| (schema.name, schema.run_count, schema.lateness_p99));
+            let schemas = schemas.collect();
+            drawn.push(Draw::Second { poses, schemas });
         }
+        drawn
     }
+}
+
+/// The stream and what the view's thread keeps between batches.
+struct Painter {
+    stream: Stream,
+    profile: RobotProfile,
+    /// One for each of [`POSES`].
+    trails: [Trail; 3],
+    last_sighting: Option<mage_landmark::SightingRecord>,
+    columns: Columns,
+}
+
+/// Values by entity, each a row at its own time, to go in one `send_columns`.
+type Column<T> = std::collections::BTreeMap<String, (Vec<f64>, Vec<T>)>;
+
+/// What comes every tick or every second (cones, poses, plotted values), gathered and sent
+/// as columns every [`COLUMN_SEND_PERIOD`] of wall time or [`COLUMN_SEND_VALUES`] values:
+/// a log call per value costs Rerun's batcher a row each, half as much CPU again for a
+/// saved ten-minute run (1.4 s of it against 1.0 s).
+#[derive(Default)]
+struct Columns {
+    /// When the first batch since the last send came (wall time), and its things since.
+    since: Option<std::time::Instant>,
+    gathered: usize,
+    points: Column<[f32; 2]>,
+    /// Each arrow's origin and vector.
+    arrows: Column<([f32; 2], [f32; 2])>,
+    strips: Column<(Vec<[f32; 2]>, rerun::Color)>,
+    scalars: Column<f64>,
+}
+
+/// Wall time, not run time: a live viewer sees each value within it, and a run under
+/// paused time sends a few long columns.
+const COLUMN_SEND_PERIOD: Duration = Duration::from_millis(250);
+const COLUMN_SEND_VALUES: usize = 4096;
+
+fn push<T>(column: &mut Column<T>, path: &str, at: Stamp, value: T) {
+    let (times_s, values) = match column.get_mut(path) {
+        Some(column) => column,
+        None => column.entry(path.to_owned()).or_default(),
+    };
+    times_s.push(at.as_secs_f64());
+    values.push(value);
+}
+
+fn send<C>(
+    stream: &rerun::RecordingStream,
+    path: &str,
+    times_s: Vec<f64>,
+    columns: rerun::SerializationResult<C>,
+) where
+    C: IntoIterator<Item = rerun::SerializedComponentColumn>,
+{
+    let times = rerun::TimeColumn::new_duration_secs(TIMELINE, times_s);
+    match columns {
+        Ok(columns) => warn_on_error(stream.send_columns(path, [times], columns)),
+        Err(error) => tracing::warn!("rerun: {path} not sent: {error}"),
+    }
+}
+
+fn rgb([red, green, blue]: [u8; 3]) -> rerun::Color {
+    rerun::Color::from_rgb(red, green, blue)
+}
+
+fn point(pose: &Pose2D) -> [f32; 2] {
+    [pose.x_m as f32, pose.y_m as f32]
+}
+
+fn xy((x_m, y_m): (f64, f64)) -> [f32; 2] {
+    [x_m as f32, y_m as f32]
 }
 
 impl Painter {
     /// Draws every batch the run's thread hands over, in order, until it closes the
-    /// inbox; then sends the last columns. The stream flushes as it drops.
-    fn paint(self, batches: &mut tokio::sync::mpsc::Receiver<Vec<Drawn>>) {
-        let [truth_pose, odometry_pose, _] = POSES;
-        let mut trails = [Trail::of(truth_pose), Trail::of(odometry_pose)];
-        let mut columns = Columns::new(self.profile.sonar.len());
-        let mut grid_view = GridView::default();
-        let mut last_sighting: Option<mage_landmark::SightingRecord> = None;
-        let mut time: Option<Stamp> = None;
-        while let Some(batch) = batches.blocking_recv() {
-            for Drawn { at, what } in batch {
-                if time != Some(at) {
-                    time = Some(at);
-                    self.stream.set_duration_secs(TIMELINE, at.as_secs_f64());
+    /// inbox. The stream flushes as it drops.
+    #[allow(
+        clippy::disallowed_methods,
+        reason = "how long the view holds its values is a matter of wall time"
+    )]
+    fn paint(mut self, batches: &std::sync::mpsc::Receiver<Batch>) {
+        let mut time = None;
+        while let Ok(batch) = batches.recv() {
+            let columns = &mut self.columns;
+            let since = *columns.since.get_or_insert_with(std::time::Instant::now);
+            columns.gathered += batch.len();
+            for (at, what) in batch {
+                if time.replace(at) != Some(at) {
+                    self.stream.0.set_duration_secs(TIMELINE, at.as_secs_f64());
                 }
-                match what {
-                    Draw::Poses(poses) => {
-                        for (index, pose) in poses.iter().enumerate() {
-                            if let Some(pose) = pose {
-                                self.gather_pose(&mut columns, index, at, pose);
-                            }
-                        }
-                    }
-                    Draw::Sonar { reading, pose } => {
-                        self.gather_cone(&reading, &pose, &mut columns);
-                    }
-                    Draw::Bumpers { pressed, pose } => self.log_bumpers(&pressed, &pose),
-                    Draw::TrueRings(rings) => self.log_true_rings(&rings),
-                    Draw::Landmarks(events) => {
-                        if let Some(sighting) = events.sightings.last() {
-                            last_sighting = Some(*sighting);
-                        }
-                        self.log_landmarks(&events);
-                    }
-                    Draw::Camera(frame) => self.log_camera(&frame, last_sighting.as_ref()),
-                    Draw::Maps(maps) => self.log_maps(&maps, &mut grid_view),
-                    Draw::Mode(mode) => {
-                        warn_on_error(
-                            self.stream
-                                .log("planner/mode", &rerun::StateChange::single(mode.clone())),
-                        );
-                        warn_on_error(
-                            self.stream
-                                .log("planner/log", &rerun::TextLog::new(format!("mode: {mode}"))),
-                        );
-                    }
-                    Draw::Streams(states) => {
-                        let names = mage_robot::StreamsHealth::default()
-                            .named()
-                            .map(|(name, _)| name);
-                        for (name, state) in names.iter().zip(states) {
-                            let text = match state {
-                                mage_robot::StreamState::Unknown => "unknown",
-                                mage_robot::StreamState::Fresh => "fresh",
-                                mage_robot::StreamState::Late => "late",
-                                mage_robot::StreamState::Silent => "silent",
-                            };
-                            warn_on_error(self.stream.log(
-                                format!("robot/streams/{name}"),
-                                &rerun::StateChange::single(text),
-                            ));
-                        }
-                    }
-                    Draw::Periods(table) => {
-                        for (name, period_ms) in table.iter() {
-                            let text = if period_ms == 0 {
-                                "off".to_owned()
-                            } else {
-                                format!("{period_ms} ms")
-                            };
-                            warn_on_error(self.stream.log(
-                                format!("planner/periods/{name}"),
-                                &rerun::StateChange::single(text),
-                            ));
-                        }
-                    }
-                    Draw::Second {
-                        poses: [truth, odometry, estimate],
-                        schemas,
-                    } => {
-                        let [truth_trail, odometry_trail] = &mut trails;
-                        if let Some(odometry) = odometry {
-                            odometry_trail.extend(&self.stream, point(&odometry));
-                        }
-                        // Without a truth there is no error to plot, rather than zeros.
-                        if let (Some(truth), Some(estimate)) = (truth, estimate) {
-                            truth_trail.extend(&self.stream, point(&truth));
-                            columns.scalar("plots/pose_error", at, estimate.distance_to(&truth));
-                            let heading_error = truth.heading_difference(&estimate).abs();
-                            columns.scalar("plots/heading_error", at, heading_error);
-                        }
-                        for (name, run_count, lateness_p99) in schemas {
-                            let runs = run_count as f64;
-                            columns.scalar(&format!("plots/schema_runs/{name}"), at, runs);
-                            let lateness_ms = lateness_p99.as_secs_f64() * 1000.0;
-                            let path = format!("plots/schema_lateness/{name}");
-                            columns.scalar(&path, at, lateness_ms);
-                        }
-                    }
-                }
+                self.draw(at, what);
             }
-            if columns.send_is_due() {
-                self.send_columns(&mut columns);
+            let full = self.columns.gathered >= COLUMN_SEND_VALUES;
+            if full || since.elapsed() >= COLUMN_SEND_PERIOD {
+                self.send_columns();
             }
         }
-        self.send_columns(&mut columns);
+        self.send_columns();
     }
 
-    fn log_world(&self, world: &World) {
-        warn_on_error(
-            self.stream
-                .log_static("world", &rerun::ViewCoordinates::RIGHT_HAND_Z_UP()),
+    fn send_columns(&mut self) {
+        let columns = std::mem::take(&mut self.columns);
+        let (points, arrows, strips) = (columns.points, columns.arrows, columns.strips);
+        let stream = &self.stream.0;
+        for (path, (times_s, points)) in points {
+            let points = rerun::Points2D::update_fields().with_positions(points);
+            send(stream, &path, times_s, points.columns_of_unit_batches());
+        }
+        for (path, (times_s, arrows)) in arrows {
+            let (origins, vectors): (Vec<_>, Vec<_>) = arrows.into_iter().unzip();
+            let arrows = rerun::Arrows2D::update_fields()
+                .with_origins(origins)
+                .with_vectors(vectors);
+            send(stream, &path, times_s, arrows.columns_of_unit_batches());
+        }
+        for (path, (times_s, strips)) in strips {
+            let (strips, colours): (Vec<_>, Vec<_>) = strips.into_iter().unzip();
+            let strips = rerun::LineStrips2D::update_fields()
+                .with_strips(strips)
+                .with_colors(colours);
+            send(stream, &path, times_s, strips.columns_of_unit_batches());
+        }
+        for (path, (times_s, values)) in columns.scalars {
+            send(
+                stream,
+                &path,
+                times_s,
+                rerun::Scalars::new(values).columns_of_unit_batches(),
+            );
+        }
+    }
+
+    fn log(&self, path: impl Into<rerun::EntityPath>, what: &impl rerun::AsComponents) {
+        warn_on_error(self.stream.0.log(path, what));
+    }
+
+    /// Points of one size and colour.
+    fn points(
+        &self,
+        path: &str,
+        at: impl IntoIterator<Item = [f32; 2]>,
+        radius: f32,
+        colour: [u8; 3],
+    ) {
+        let points = rerun::Points2D::new(at).with_radii([radius]);
+        self.log(path, &points.with_colors([rgb(colour)]));
+    }
+
+    /// Line strips of one colour.
+    fn strips(&self, path: &str, strips: Vec<Vec<[f32; 2]>>, colour: [u8; 3]) {
+        self.log(
+            path,
+            &rerun::LineStrips2D::new(strips).with_colors([rgb(colour)]),
         );
-        let width = world.width_cells();
-        let height = world.height_cells();
-        let resolution = world.resolution_m();
-        let origin = world.origin();
+    }
+
+    fn draw(&mut self, at: Stamp, what: Draw) {
+        match what {
+            Draw::Poses(poses) => {
+                let length = self.profile.body_radius_m * 1.5;
+                for (pose, (path, _)) in poses.iter().zip(POSES) {
+                    let Some(pose) = pose else { continue };
+                    let (sin, cos) = pose.theta_rad.sin_cos();
+                    let heading = (point(pose), xy((cos * length, sin * length)));
+                    push(&mut self.columns.points, path, at, point(pose));
+                    let path = format!("{path}/heading");
+                    push(&mut self.columns.arrows, &path, at, heading);
+                }
+            }
+            Draw::Sonar(reading, pose) => self.gather_cone(&reading, &pose),
+            Draw::Bumpers(pressed, pose) => {
+                let radius = self.profile.body_radius_m;
+                let panels = pressed
+                    .iter()
+                    .filter_map(|&index| self.profile.bumpers.get(index));
+                let rim = panels.map(|panel| {
+                    let (sin, cos) = panel.heading_rad.sin_cos();
+                    xy(pose.transform_point(cos * radius, sin * radius))
+                });
+                self.points(
+                    "world/robot/bumpers",
+                    rim.collect::<Vec<_>>(),
+                    0.05,
+                    [255, 0, 0],
+                );
+            }
+            Draw::TrueRings(rings) => {
+                let at = rings.iter().map(|ring| xy((ring.x_m, ring.y_m)));
+                self.points("world/rings/true", at, 0.08, [0, 200, 60]);
+            }
+            Draw::Landmarks(events) => self.log_landmarks(&events),
+            Draw::Camera(frame) => self.log_camera(&frame),
+            Draw::Maps(maps) => self.log_maps(&maps),
+            Draw::Mode(mode) => {
+                self.log("planner/log", &rerun::TextLog::new(format!("mode: {mode}")));
+                self.log("planner/mode", &rerun::StateChange::single(mode));
+            }
+            Draw::Streams(states) => {
+                let names = mage_robot::StreamsHealth::default()
+                    .named()
+                    .map(|(name, _)| name);
+                for (name, state) in names.iter().zip(states) {
+                    // The state's name, lower case: "fresh", "late", "silent", "unknown".
+                    let lane = rerun::StateChange::single(format!("{state:?}").to_lowercase());
+                    self.log(format!("robot/streams/{name}"), &lane);
+                }
+            }
+            Draw::Periods(table) => {
+                for (name, period_ms) in table.iter() {
+                    let text = match period_ms {
+                        0 => "off".to_owned(),
+                        period_ms => format!("{period_ms} ms"),
+                    };
+                    let lane = rerun::StateChange::single(text);
+                    self.log(format!("planner/periods/{name}"), &lane);
+                }
+            }
+            Draw::Second { poses, schemas } => {
+                for (trail, pose) in self.trails.iter_mut().zip(&poses) {
+                    if let Some(pose) = pose {
+                        trail.extend(&self.stream.0, point(pose));
+                    }
+                }
+                // Without a truth there is no error to plot, rather than zeros.
+                let mut plot = |path: &str, value| {
+                    push(&mut self.columns.scalars, path, at, value);
+                };
+                if let [Some(truth), _, Some(estimate)] = poses {
+                    plot("plots/pose_error", estimate.distance_to(&truth));
+                    plot(
+                        "plots/heading_error",
+                        truth.heading_difference(&estimate).abs(),
+                    );
+                }
+                for (name, run_count, lateness_p99) in schemas {
+                    plot(&format!("plots/schema_runs/{name}"), run_count as f64);
+                    let lateness_ms = lateness_p99.as_secs_f64() * 1000.0;
+                    plot(&format!("plots/schema_lateness/{name}"), lateness_ms);
+                }
+            }
+        }
+    }
+
+    /// The static world: the map's flip, the floor plan, the robot's styles.
+    fn log_world(&self, world: &World) {
+        let log_static = |path: &str, what: &dyn rerun::AsComponents| {
+            warn_on_error(self.stream.0.log_static(path, what));
+        };
+        for layer in MAP_LAYERS {
+            let flip = rerun::Transform3D::from_scale([1.0, -1.0, 1.0]);
+            log_static(&format!("world/{layer}"), &flip);
+        }
         // ROS OccupancyGrid values; `occupancy_rows` starts at the bottom row, as GridMap does.
-        let cells: Vec<u8> = world
-            .occupancy_rows()
-            .flatten()
+        let cells = world.occupancy_rows().flatten();
+        let cells = cells
             .map(|cell| if cell.blocks() { 100 } else { 0 })
             .collect();
-        let grid = ros_grid_map(
-            cells,
-            [width, height],
-            resolution,
-            [origin.x_m, origin.y_m, -0.01],
-        );
-        warn_on_error(self.stream.log_static("world/floorplan", &grid));
-    }
-
-    fn log_true_rings(&self, rings: &[mage_sim::PlacedRing]) {
-        let points: Vec<[f32; 3]> = rings
-            .iter()
-            .map(|ring| [ring.x_m as f32, ring.y_m as f32, 0.01])
-            .collect();
-        warn_on_error(
-            self.stream.log(
-                "world/rings/true",
-                &rerun::Points3D::new(points)
-                    .with_radii([0.08])
-                    .with_colors([rerun::Color::from_rgb(0, 200, 60)]),
-            ),
-        );
-    }
-
-    fn log_landmarks(&self, events: &crate::stack::LandmarkEvents) {
-        if let Some(known) = &events.known {
-            let points: Vec<[f32; 3]> = known
-                .iter()
-                .map(|(x_m, y_m)| [*x_m as f32, *y_m as f32, 0.02])
-                .collect();
-            warn_on_error(
-                self.stream.log(
-                    "world/rings/known",
-                    &rerun::Points3D::new(points)
-                        .with_radii([0.06])
-                        .with_colors([rerun::Color::from_rgb(120, 255, 160)]),
-                ),
+        let size = [world.width_cells(), world.height_cells()];
+        let origin = world.origin();
+        let floor = ros_grid_map(cells, size, world.resolution_m(), point(&origin));
+        log_static("world/floorplan", &floor.with_draw_order(FLOOR_ORDER));
+        // What is logged at each time is then only where they are.
+        for (path, colour) in POSES {
+            let body = rerun::Points2D::update_fields()
+                .with_radii([self.profile.body_radius_m as f32])
+                .with_colors([rgb(colour)]);
+            log_static(path, &body.with_draw_order(ROBOT_ORDER));
+            let heading = rerun::Arrows2D::update_fields().with_colors([rgb(colour)]);
+            log_static(
+                &format!("{path}/heading"),
+                &heading.with_draw_order(ROBOT_ORDER + 1.0),
             );
+        }
+        let bumpers = rerun::Points2D::update_fields().with_draw_order(ROBOT_ORDER + 2.0);
+        log_static("world/robot/bumpers", &bumpers);
+    }
+
+    fn log_landmarks(&mut self, events: &LandmarkEvents) {
+        if let Some(sighting) = events.sightings.last() {
+            self.last_sighting = Some(*sighting);
+        }
+        if let Some(known) = &events.known {
+            let at = known.iter().copied().map(xy);
+            self.points("world/rings/known", at, 0.06, [120, 255, 160]);
         }
         if !events.sightings.is_empty() {
-            let (points, colours): (Vec<[f32; 3]>, Vec<rerun::Color>) = events
-                .sightings
-                .iter()
-                .map(|sighting| {
-                    let colour = if sighting.outcome == mage_landmark::SightingOutcome::Rejected {
-                        rerun::Color::from_rgb(230, 30, 30)
-                    } else {
-                        rerun::Color::from_rgb(30, 200, 30)
-                    };
-                    (
-                        [
-                            sighting.perceived_x_m as f32,
-                            sighting.perceived_y_m as f32,
-                            0.03,
-                        ],
-                        colour,
-                    )
-                })
-                .unzip();
-            warn_on_error(
-                self.stream.log(
-                    "world/rings/sightings",
-                    &rerun::Points3D::new(points)
-                        .with_radii([0.03])
-                        .with_colors(colours),
-                ),
-            );
+            let sightings = events.sightings.iter();
+            let at = sightings
+                .clone()
+                .map(|seen| xy((seen.perceived_x_m, seen.perceived_y_m)));
+            let colours = sightings.map(|seen| match seen.outcome {
+                mage_landmark::SightingOutcome::Rejected => rgb([230, 30, 30]),
+                _ => rgb([30, 200, 30]),
+            });
+            let points = rerun::Points2D::new(at)
+                .with_radii([0.03])
+                .with_colors(colours);
+            self.log("world/rings/sightings", &points);
         }
         if !events.corrections.is_empty() {
-            let origins: Vec<[f32; 3]> = events
-                .corrections
-                .iter()
-                .map(|correction| point(&correction.old_estimate))
-                .collect();
-            let vectors: Vec<[f32; 3]> = events
-                .corrections
-                .iter()
-                .map(|correction| {
-                    [
-                        (correction.new_estimate.x_m - correction.old_estimate.x_m) as f32,
-                        (correction.new_estimate.y_m - correction.old_estimate.y_m) as f32,
-                        0.0,
-                    ]
-                })
-                .collect();
-            warn_on_error(
-                self.stream.log(
-                    "world/corrections",
-                    &rerun::Arrows3D::from_vectors(vectors)
-                        .with_origins(origins)
-                        .with_colors([rerun::Color::from_rgb(255, 0, 255)]),
-                ),
+            let corrections = events.corrections.iter();
+            let origins = corrections
+                .clone()
+                .map(|correction| point(&correction.old_estimate));
+            let vectors = corrections.clone().map(|correction| {
+                let (new, old) = (&correction.new_estimate, &correction.old_estimate);
+                xy((new.x_m - old.x_m, new.y_m - old.y_m))
+            });
+            let arrows = rerun::Arrows2D::from_vectors(vectors).with_origins(origins);
+            self.log(
+                "world/corrections",
+                &arrows.with_colors([rgb([255, 0, 255])]),
             );
-            for correction in &events.corrections {
-                warn_on_error(self.stream.log(
+            for correction in corrections {
+                self.log(
                     "plots/correction_m",
                     &rerun::Scalars::single(correction.size().0),
-                ));
+                );
             }
         }
     }
 
-    fn log_camera(
-        &self,
-        frame: &mage_robot::CameraFrame,
-        last_sighting: Option<&mage_landmark::SightingRecord>,
-    ) {
+    fn log_camera(&self, frame: &mage_robot::CameraFrame) {
         let (width, height) = frame.image.dimensions();
-        warn_on_error(self.stream.log(
-            "camera/image",
-            &rerun::Image::from_rgb24(frame.image.as_raw().clone(), [width, height]),
-        ));
+        let image = rerun::Image::from_rgb24(frame.image.as_raw().clone(), [width, height]);
+        self.log("camera/image", &image);
         // The blob of this very frame, if the landmark schema saw a ring in it.
-        let blob: Vec<[f32; 2]> = last_sighting
-            .filter(|sighting| sighting.frame_stamp == frame.stamp)
-            .map(|sighting| [sighting.centroid_x_px as f32, sighting.centroid_y_px as f32])
-            .into_iter()
-            .collect();
-        let radius = last_sighting.map_or(1.0, |sighting| (sighting.pixel_count as f32).sqrt());
-        warn_on_error(
-            self.stream.log(
-                "camera/image/blob",
-                &rerun::Points2D::new(blob)
-                    .with_radii([radius])
-                    .with_colors([rerun::Color::from_rgb(255, 0, 255)]),
-            ),
-        );
+        let seen = self
+            .last_sighting
+            .filter(|seen| seen.frame_stamp == frame.stamp);
+        let blob = seen.map(|seen| xy((seen.centroid_x_px, seen.centroid_y_px)));
+        let radius = self
+            .last_sighting
+            .map_or(1.0, |seen| (seen.pixel_count as f32).sqrt());
+        self.points("camera/image/blob", blob, radius, [255, 0, 255]);
     }
 
-    fn log_maps(&self, maps: &MapSnapshot, grid_view: &mut GridView) {
+    fn log_maps(&self, maps: &MapSnapshot) {
         if let Some(grid) = &maps.grid {
             let geometry = grid.geometry();
+            let table = ros_table();
             // Row 0 of the grid is its bottom row, as GridMap wants.
-            let cells = grid_view.ros_values(grid.log_odds_units()).to_vec();
-            let map = ros_grid_map(
-                cells,
-                [geometry.width_cells, geometry.height_cells],
-                geometry.resolution_m,
-                [geometry.origin_x_m, geometry.origin_y_m, 0.0],
-            );
-            warn_on_error(self.stream.log("world/grid", &map));
+            let cells = grid.log_odds_units().iter();
+            let cells = cells
+                .map(|&units| table[usize::from(units.to_le_bytes()[0])])
+                .collect();
+            let size = [geometry.width_cells, geometry.height_cells];
+            let origin = xy((geometry.origin_x_m, geometry.origin_y_m));
+            let map = ros_grid_map(cells, size, geometry.resolution_m, origin);
+            let map = map.with_draw_order(GRID_ORDER).with_opacity(GRID_OPACITY);
+            self.log("world/grid", &map);
         }
         if let Some(topo) = &maps.topo {
             let graph = topo.graph();
-            let nodes: Vec<[f32; 3]> = graph
-                .node_weights()
-                .map(|node| [node.x_m as f32, node.y_m as f32, 0.02])
-                .collect();
-            warn_on_error(
-                self.stream.log(
-                    "world/topo/nodes",
-                    &rerun::Points3D::new(nodes)
-                        .with_radii([0.08])
-                        .with_colors([rerun::Color::from_rgb(230, 120, 0)]),
-                ),
-            );
+            let nodes = graph.node_weights().map(|node| xy((node.x_m, node.y_m)));
+            self.points("world/topo/nodes", nodes, 0.08, [230, 120, 0]);
             let (mut open, mut blocked) = (Vec::new(), Vec::new());
             for edge in graph.edge_indices() {
                 let (Some((a, b)), Some(weight)) =
@@ -925,160 +961,41 @@ impl Painter {
                 else {
                     continue;
                 };
-                let strip = vec![
-                    [graph[a].x_m as f32, graph[a].y_m as f32, 0.02],
-                    [graph[b].x_m as f32, graph[b].y_m as f32, 0.02],
-                ];
+                let strip = [&graph[a], &graph[b]]
+                    .map(|node| xy((node.x_m, node.y_m)))
+                    .to_vec();
                 if weight.blocked {
-                    blocked.push(strip);
+                    &mut blocked
                 } else {
-                    open.push(strip);
+                    &mut open
                 }
+                .push(strip);
             }
-            warn_on_error(self.stream.log(
-                "world/topo/edges",
-                &rerun::LineStrips3D::new(open).with_colors([rerun::Color::from_rgb(230, 120, 0)]),
-            ));
-            warn_on_error(self.stream.log(
-                "world/topo/blocked_edges",
-                &rerun::LineStrips3D::new(blocked).with_colors([rerun::Color::from_rgb(220, 0, 0)]),
-            ));
+            self.strips("world/topo/edges", open, [230, 120, 0]);
+            self.strips("world/topo/blocked_edges", blocked, [220, 0, 0]);
             if let Some(base) = topo.node(topo.base()) {
-                warn_on_error(
-                    self.stream.log(
-                        "world/topo/base",
-                        &rerun::Points3D::new([[base.x_m as f32, base.y_m as f32, 0.03]])
-                            .with_radii([0.14])
-                            .with_colors([rerun::Color::from_rgb(255, 60, 160)]),
-                    ),
+                self.points(
+                    "world/topo/base",
+                    [xy((base.x_m, base.y_m))],
+                    0.14,
+                    [255, 60, 160],
                 );
             }
         }
-        let route: Vec<[f32; 3]> = maps
+        let route = maps
             .route
             .iter()
-            .map(|waypoint| [waypoint.x_m as f32, waypoint.y_m as f32, 0.04])
-            .collect();
-        warn_on_error(self.stream.log(
-            "world/topo/path",
-            &rerun::LineStrips3D::new([route]).with_colors([rerun::Color::from_rgb(40, 90, 220)]),
-        ));
+            .map(|waypoint| xy((waypoint.x_m, waypoint.y_m)));
+        self.strips("world/topo/path", vec![route.collect()], [40, 90, 220]);
     }
 
-    /// The poses' radius and colours, once: their columns carry only where they are.
-    fn log_pose_styles(&self) {
-        for (path, colour) in POSES {
-            let colour = rerun::Color::from_rgb(colour[0], colour[1], colour[2]);
-            warn_on_error(
-                self.stream.log_static(
-                    path,
-                    &rerun::Points3D::update_fields()
-                        .with_radii([self.profile.body_radius_m as f32])
-                        .with_colors([colour]),
-                ),
-            );
-            warn_on_error(self.stream.log_static(
-                format!("{path}/heading"),
-                &rerun::Arrows3D::update_fields().with_colors([colour]),
-            ));
-        }
-    }
-
-    /// Gathers one of [`POSES`]: the body's centre and its heading, an arrow of one and a
-    /// half body radii.
-    fn gather_pose(&self, columns: &mut Columns, index: usize, now: Stamp, pose: &Pose2D) {
-        let Some(column) = columns.poses.get_mut(index) else {
+    /// The cone of one sonar reading, drawn at `pose` at the reading's own time (when it
+    /// fired).
+    fn gather_cone(&mut self, reading: &mage_robot::RangeReading, pose: &Pose2D) {
+        let Some(transducer) = self.profile.sonar.get(reading.index) else {
             return;
         };
-        let (sin, cos) = pose.theta_rad.sin_cos();
-        let length = self.profile.body_radius_m * 1.5;
-        column.times_s.push(now.as_secs_f64());
-        column.positions.push(point(pose));
-        column
-            .headings
-            .push([(cos * length) as f32, (sin * length) as f32, 0.0]);
-        columns.gathered += 1;
-    }
-
-    /// Sends what was gathered: per entity one column, each value at its own time.
-    fn send_columns(&self, columns: &mut Columns) {
-        use std::mem::take;
-        columns.gathered = 0;
-        columns.age.restart();
-        let times = |times_s: Vec<f64>| rerun::TimeColumn::new_duration_secs(TIMELINE, times_s);
-        let send = |path: String,
-                    times: rerun::TimeColumn,
-                    data: Result<_, rerun::SerializationError>| match data {
-            Ok(data) => warn_on_error(self.stream.send_columns(path, [times], data)),
-            Err(error) => tracing::warn!("rerun: {path} not sent: {error}"),
-        };
-        for (index, column) in columns.cones.iter_mut().enumerate() {
-            if column.times_s.is_empty() {
-                continue;
-            }
-            let data = rerun::LineStrips3D::update_fields()
-                .with_strips(take(&mut column.outlines))
-                .with_colors(take(&mut column.colours))
-                .columns_of_unit_batches();
-            let path = format!("world/robot/sonar/{index}");
-            send(
-                path,
-                times(take(&mut column.times_s)),
-                data.map(Iterator::collect::<Vec<_>>),
-            );
-        }
-        for (column, (path, _)) in columns.poses.iter_mut().zip(POSES) {
-            if column.times_s.is_empty() {
-                continue;
-            }
-            let positions = take(&mut column.positions);
-            let arrows = rerun::Arrows3D::update_fields()
-                .with_vectors(take(&mut column.headings))
-                .with_origins(positions.clone())
-                .columns_of_unit_batches();
-            let points = rerun::Points3D::update_fields()
-                .with_positions(positions)
-                .columns_of_unit_batches();
-            let times_s = take(&mut column.times_s);
-            send(
-                format!("{path}/heading"),
-                times(times_s.clone()),
-                arrows.map(Iterator::collect::<Vec<_>>),
-            );
-            send(
-                path.to_owned(),
-                times(times_s),
-                points.map(Iterator::collect::<Vec<_>>),
-            );
-        }
-        for (path, column) in &mut columns.scalars {
-            if column.times_s.is_empty() {
-                continue;
-            }
-            let data = rerun::Scalars::new(take(&mut column.values)).columns_of_unit_batches();
-            send(
-                path.clone(),
-                times(take(&mut column.times_s)),
-                data.map(Iterator::collect::<Vec<_>>),
-            );
-        }
-    }
-
-    /// Gathers the cone of one sonar reading, drawn at `pose` at the reading's own time
-    /// (when it fired), to be sent by [`Self::send_columns`].
-    fn gather_cone(
-        &self,
-        reading: &mage_robot::RangeReading,
-        pose: &Pose2D,
-        columns: &mut Columns,
-    ) {
-        let (Some(transducer), Some(column)) = (
-            self.profile.sonar.get(reading.index),
-            columns.cones.get_mut(reading.index),
-        ) else {
-            return;
-        };
-        let half_cone = self.profile.sonar_spec.cone_rad / 2.0;
+        let spec = &self.profile.sonar_spec;
         let sensor = pose.compose(&transducer.as_pose());
         let (range_m, colour) = match reading.range_m {
             Some(range_m) => (
@@ -1086,83 +1003,62 @@ impl Painter {
                 rerun::Color::from_unmultiplied_rgba(255, 200, 0, 200),
             ),
             None => (
-                self.profile.sonar_spec.max_range_m,
+                spec.max_range_m,
                 rerun::Color::from_unmultiplied_rgba(120, 120, 120, 60),
             ),
         };
-        let mut outline = vec![point(&sensor)];
-        for step in 0..=8 {
+        let half_cone = spec.cone_rad / 2.0;
+        let arc = (0..=8).map(|step| {
             let angle = sensor.theta_rad - half_cone + half_cone * f64::from(step) / 4.0;
-            outline.push([
-                (sensor.x_m + angle.cos() * range_m) as f32,
-                (sensor.y_m + angle.sin() * range_m) as f32,
-                0.0,
-            ]);
-        }
-        outline.push(point(&sensor));
-        column.times_s.push(reading.stamp.as_secs_f64());
-        column.outlines.push(outline);
-        column.colours.push(colour);
-        columns.gathered += 1;
-    }
-
-    /// The pressed bumper panels (indices into the profile's), at `pose`.
-    fn log_bumpers(&self, pressed: &[usize], pose: &Pose2D) {
-        let points: Vec<[f32; 3]> = pressed
-            .iter()
-            .filter_map(|&index| self.profile.bumpers.get(index))
-            .map(|panel| {
-                let (x_m, y_m) = pose.transform_point(
-                    panel.heading_rad.cos() * self.profile.body_radius_m,
-                    panel.heading_rad.sin() * self.profile.body_radius_m,
-                );
-                [x_m as f32, y_m as f32, 0.0]
-            })
+            let (sin, cos) = angle.sin_cos();
+            xy((sensor.x_m + cos * range_m, sensor.y_m + sin * range_m))
+        });
+        let outline: Vec<[f32; 2]> = [point(&sensor)]
+            .into_iter()
+            .chain(arc)
+            .chain([point(&sensor)])
             .collect();
-        warn_on_error(
-            self.stream.log(
-                "world/robot/bumpers",
-                &rerun::Points3D::new(points)
-                    .with_radii([0.05])
-                    .with_colors([rerun::Color::from_rgb(255, 0, 0)]),
-            ),
+        let path = format!("world/robot/sonar/{}", reading.index);
+        push(
+            &mut self.columns.strips,
+            &path,
+            reading.stamp,
+            (outline, colour),
         );
     }
 }
 
-/// The layout a first-time user sees: the map in 3D on the left; the camera, the plots
-/// and the planner's log on the right.
+/// The layout a first-time user sees: the map, top-down, on the left; the camera, the
+/// lanes, the plots and the planner's log on the right; the run's own timeline.
 fn default_blueprint() -> rerun::blueprint::Blueprint {
     use rerun::blueprint::{
-        Blueprint, Horizontal, Spatial2DView, Spatial3DView, TextLogView, TimeSeriesView, Vertical,
+        Blueprint, Horizontal, Spatial2DView, StateTimelineView, TextLogView, TimePanel,
+        TimeSeriesView, Vertical,
     };
-    Blueprint::new(
-        Horizontal::new([
-            Spatial3DView::new("map").with_origin("world").into(),
-            Vertical::new([
-                Spatial2DView::new("camera").with_origin("camera").into(),
-                TimeSeriesView::new("pose error")
-                    .with_origin("plots")
-                    .with_contents([
-                        "plots/pose_error",
-                        "plots/heading_error",
-                        "plots/correction_m",
-                    ])
-                    .into(),
-                TimeSeriesView::new("schema lateness (ms)")
-                    .with_origin("plots/schema_lateness")
-                    .into(),
-                TextLogView::new("planner").with_origin("planner").into(),
-            ])
-            .with_row_shares([3.0, 2.0, 2.0, 1.0])
+    let errors = [
+        "/plots/pose_error",
+        "/plots/heading_error",
+        "/plots/correction_m",
+    ];
+    let lanes = ["/planner/mode", "/planner/periods/**", "/robot/streams/**"];
+    let right = Vertical::new([
+        Spatial2DView::new("camera").with_origin("camera").into(),
+        StateTimelineView::new("mode, periods, streams")
+            .with_contents(lanes)
             .into(),
-        ])
-        .with_column_shares([3.0, 2.0]),
-    )
+        TimeSeriesView::new("pose error")
+            .with_contents(errors)
+            .into(),
+        TimeSeriesView::new("schema lateness (ms)")
+            .with_origin("plots/schema_lateness")
+            .into(),
+        TextLogView::new("planner").with_origin("planner").into(),
+    ]);
+    let map = Spatial2DView::new("map").with_origin("world").into();
+    let right = right.with_row_shares([3.0, 3.0, 2.0, 2.0, 1.0]).into();
+    Blueprint::new(Horizontal::new([map, right]).with_column_shares([3.0, 2.0]))
+        .with_time_panel(TimePanel::new().with_timeline(TIMELINE))
 }
-
-/// Batches of landmark events the viewer's queue holds (one per scheduler refresh).
-const LANDMARK_BATCHES: usize = 1024;
 
 /// The taps on the middle layer a view needs, added to `stack_options` before the stack
 /// is spawned: the map snapshots (unless `recorded`, the MCAP recording's, are there to
@@ -1174,7 +1070,7 @@ pub fn observe(
     recorded: Option<&watch::Receiver<Option<MapSnapshot>>>,
 ) -> (
     Option<watch::Receiver<Option<MapSnapshot>>>,
-    Option<tokio::sync::mpsc::Receiver<crate::stack::LandmarkEvents>>,
+    Option<mpsc::Receiver<LandmarkEvents>>,
 ) {
     if *target == VizTarget::None {
         return (None, None);
@@ -1196,36 +1092,45 @@ pub fn observe(
 /// None in practice; the world's own checks, for a size that is a constant.
 pub fn blank_floor() -> Result<World, mage_sim::WorldError> {
     const CELLS: usize = 400;
+    let free = vec![mage_sim::Cell::Free; CELLS * CELLS];
+    let corner = Pose2D::new(-20.0, -20.0, 0.0);
     World::from_cells(
         "blank",
         0.1,
-        Pose2D::new(-20.0, -20.0, 0.0),
+        corner,
         CELLS,
         CELLS,
-        vec![mage_sim::Cell::Free; CELLS * CELLS],
+        free,
         Some(Pose2D::identity()),
     )
 }
 
+/// The ROS occupancy value (0 to 100, 255 unknown) of each log-odds, by the cell's byte:
+/// a lookup per cell makes a whole grid's conversion a fraction of a millisecond.
+fn ros_table() -> [u8; 256] {
+    std::array::from_fn(|byte| match i8::from_le_bytes([byte as u8]) {
+        0 => 255,
+        units => (mage_grid::units_to_probability(units) * 100.0).round() as u8,
+    })
+}
+
 /// A `GridMap` of ROS occupancy values (bottom row first), drawn as RViz draws maps, its
-/// bottom-left corner at `origin` ([x_m, y_m, z_m]).
+/// bottom-left corner at `corner`.
 fn ros_grid_map(
     cells: Vec<u8>,
     [width, height]: [usize; 2],
-    resolution_m: f64,
-    origin: [f64; 3],
+    cell_m: f64,
+    [x, y]: [f32; 2],
 ) -> rerun::GridMap {
-    rerun::GridMap::new(
-        cells,
-        rerun::components::ImageFormat::from_color_model(
-            [width as u32, height as u32],
-            rerun::ColorModel::L,
-            rerun::ChannelDatatype::U8,
-        ),
-        resolution_m as f32,
-    )
-    .with_translation(origin.map(|coordinate| coordinate as f32))
-    .with_colormap(rerun::components::Colormap::RvizMap)
+    let size = [width as u32, height as u32];
+    let format = rerun::components::ImageFormat::from_color_model(
+        size,
+        rerun::ColorModel::L,
+        rerun::ChannelDatatype::U8,
+    );
+    rerun::GridMap::new(cells, format, cell_m as f32)
+        .with_translation([x, y, 0.0])
+        .with_colormap(rerun::components::Colormap::RvizMap)
 }
 
 /// A pose's trail, in stretches of [`TRAIL_SEGMENT_POINTS`] points, each its own entity
@@ -1235,22 +1140,23 @@ struct Trail {
     path: String,
     colour: rerun::Color,
     stretch: usize,
-    points: Vec<[f32; 3]>,
+    points: Vec<[f32; 2]>,
 }
 
 impl Trail {
     /// The trail of one of [`POSES`], in its colour.
     fn of((pose, colour): (&str, [u8; 3])) -> Self {
+        let (path, colour) = (format!("{pose}/trail"), rgb(colour));
         Self {
-            path: format!("{pose}/trail"),
-            colour: rerun::Color::from_rgb(colour[0], colour[1], colour[2]),
+            path,
+            colour,
             stretch: 0,
-            points: Vec::with_capacity(TRAIL_SEGMENT_POINTS + 1),
+            points: Vec::new(),
         }
     }
 
     /// Adds `point` and logs the stretch it belongs to.
-    fn extend(&mut self, stream: &rerun::RecordingStream, point: [f32; 3]) {
+    fn extend(&mut self, stream: &rerun::RecordingStream, point: [f32; 2]) {
         // The first stretch has no point carried over from a previous one.
         let carried = usize::from(self.stretch > 0);
         if self.points.len() >= TRAIL_SEGMENT_POINTS + carried {
@@ -1260,295 +1166,148 @@ impl Trail {
             self.stretch += 1;
         }
         self.points.push(point);
-        warn_on_error(stream.log(
-            format!("{}/{}", self.path, self.stretch),
-            &rerun::LineStrips3D::new([self.points.as_slice()]).with_colors([self.colour]),
-        ));
+        let strip = rerun::LineStrips2D::new([self.points.as_slice()]).with_colors([self.colour]);
+        warn_on_error(stream.log(format!("{}/{}", self.path, self.stretch), &strip));
     }
-}
-
-/// The grid as ROS occupancy values (0 to 100, 255 unknown), kept between snapshots:
-/// a snapshot converts only the blocks of cells that changed since the last one, since
-/// in five seconds a run touches a small part of its map.
-struct GridView {
-    units: Vec<i8>,
-    ros: Vec<u8>,
-    /// The ROS value of each log-odds, by the cell's byte.
-    table: [u8; 256],
-}
-
-impl Default for GridView {
-    fn default() -> Self {
-        let mut table = [0u8; 256];
-        for units in i8::MIN..=i8::MAX {
-            table[usize::from(units.to_le_bytes()[0])] = if units == 0 {
-                255
-            } else {
-                (mage_grid::units_to_probability(units) * 100.0).round() as u8
-            };
-        }
-        Self {
-            units: Vec::new(),
-            ros: Vec::new(),
-            table,
-        }
-    }
-}
-
-impl GridView {
-    /// Cells compared and converted together.
-    const BLOCK_CELLS: usize = 64;
-
-    fn ros_values(&mut self, units: &[i8]) -> &[u8] {
-        let table = self.table;
-        let convert = |source: &[i8], out: &mut [u8]| {
-            for (out, &units) in out.iter_mut().zip(source) {
-                *out = table[usize::from(units.to_le_bytes()[0])];
-            }
-        };
-        if self.units.len() == units.len() {
-            for ((known, ros), source) in self
-                .units
-                .chunks_mut(Self::BLOCK_CELLS)
-                .zip(self.ros.chunks_mut(Self::BLOCK_CELLS))
-                .zip(units.chunks(Self::BLOCK_CELLS))
-            {
-                if known != source {
-                    known.copy_from_slice(source);
-                    convert(source, ros);
-                }
-            }
-        } else {
-            // A first snapshot, or a grid of another size.
-            self.units = units.to_vec();
-            self.ros = vec![0; units.len()];
-            convert(units, &mut self.ros);
-        }
-        &self.ros
-    }
-}
-
-/// The values gathered for [`Painter::send_columns`], by entity.
-struct Columns {
-    /// One column per sonar transducer.
-    cones: Vec<ConeColumn>,
-    /// One column per entry of [`POSES`].
-    poses: Vec<PoseColumn>,
-    /// Plotted values, by entity path.
-    scalars: std::collections::BTreeMap<String, ScalarColumn>,
-    /// Values gathered since the last send, and for how long (wall time).
-    gathered: usize,
-    age: BatchAge,
-}
-
-#[derive(Default)]
-struct ConeColumn {
-    times_s: Vec<f64>,
-    outlines: Vec<Vec<[f32; 3]>>,
-    colours: Vec<rerun::Color>,
-}
-
-#[derive(Default)]
-struct PoseColumn {
-    times_s: Vec<f64>,
-    positions: Vec<[f32; 3]>,
-    /// The heading arrow, from the position.
-    headings: Vec<[f32; 3]>,
-}
-
-#[derive(Default)]
-struct ScalarColumn {
-    times_s: Vec<f64>,
-    values: Vec<f64>,
-}
-
-impl Columns {
-    fn new(transducers: usize) -> Self {
-        Self {
-            cones: (0..transducers).map(|_| ConeColumn::default()).collect(),
-            poses: POSES.iter().map(|_| PoseColumn::default()).collect(),
-            scalars: std::collections::BTreeMap::new(),
-            gathered: 0,
-            age: BatchAge::new(COLUMN_SEND_PERIOD),
-        }
-    }
-
-    fn scalar(&mut self, path: &str, now: Stamp, value: f64) {
-        let column = match self.scalars.get_mut(path) {
-            Some(column) => column,
-            None => self.scalars.entry(path.to_owned()).or_default(),
-        };
-        column.times_s.push(now.as_secs_f64());
-        column.values.push(value);
-        self.gathered += 1;
-    }
-
-    /// Whether the gathered values are due: [`COLUMN_SEND_VALUES`] of them, or the first
-    /// gathered [`COLUMN_SEND_PERIOD`] ago.
-    fn send_is_due(&mut self) -> bool {
-        self.gathered > 0 && (self.gathered >= COLUMN_SEND_VALUES || self.age.is_old())
-    }
-}
-
-fn point(pose: &Pose2D) -> [f32; 3] {
-    [pose.x_m as f32, pose.y_m as f32, 0.0]
 }
 
 #[cfg(test)]
 mod tests {
-    use super::{Draw, Gather, GridView, Viz};
+    use super::{Draw, Sources, Viz};
+    use mage_robot::{BumperReading, RangeReading, RobotState};
     use std::time::Duration;
+    use tokio::sync::watch;
 
-    fn gathered(gather: &mut Gather, count: usize) {
-        for _ in 0..count {
-            gather.push(Duration::ZERO, Draw::Mode("wander".to_owned()));
-        }
+    fn viz(lossless: bool) -> (Viz, std::sync::mpsc::Receiver<super::Batch>) {
+        let (inbox, batches) = std::sync::mpsc::sync_channel(1);
+        let (inbox, painter, dropped, batch, batch_len) = (Some(inbox), None, 0, Vec::new(), 1);
+        let viz = Viz {
+            inbox,
+            lossless,
+            batch,
+            batch_len,
+            painter,
+            dropped,
+        };
+        (viz, batches)
+    }
+
+    fn hand_over(viz: &mut Viz, things: usize) {
+        viz.batch = (0..things)
+            .map(|_| (Duration::ZERO, Draw::Mode("wander".to_owned())))
+            .collect();
+        viz.hand_over();
     }
 
     #[test]
-    fn the_gatherer_takes_each_sonar_reading_once_and_the_bumpers_when_they_matter() {
-        use mage_robot::{BumperReading, RangeReading, RobotState};
-        use tokio::sync::watch;
-        let (state_sender, state) = watch::channel(RobotState::default());
-        // Held, so that the mode's channel stays open.
-        let (_mode_sender, mode) = watch::channel(mage_planner::CurrentMode::default());
-        let mut sources = super::Sources {
-            state,
-            truth: Some(watch::channel(mage_sim::GroundTruth::default()).1),
-            symbols: watch::channel(mage_schema::MiddleSymbols::default()).1,
-            mode,
-            periods: watch::channel(mage_schema::PeriodTable::default()).1,
-            schema_stats: watch::channel(mage_schema::SchedulerStats::default()).1,
-            maps: None,
-            rings: None,
-            landmarks: None,
-        };
-        let sonar = |index, stamp_ms| RangeReading {
-            index,
-            range_m: Some(1.0),
-            stamp: Duration::from_millis(stamp_ms),
-        };
-        let sonar_count = |gather: &Gather| {
-            let sonar = |drawn: &&super::Drawn| matches!(drawn.what, Draw::Sonar { .. });
-            gather.batch.iter().filter(sonar).count()
-        };
-        let bumper_count = |gather: &Gather| {
-            let bumpers = |drawn: &&super::Drawn| matches!(drawn.what, Draw::Bumpers { .. });
-            gather.batch.iter().filter(bumpers).count()
-        };
-        let mut gather = Gather::new();
-        let start = mage_robot::Pose2D::identity();
-        state_sender.send_modify(|state| {
-            state.set_sonar(sonar(0, 10));
-            state.set_sonar(sonar(1, 20));
-        });
-        gather.look(&mut sources, start, Duration::from_millis(20));
-        assert_eq!(sonar_count(&gather), 2);
-        assert_eq!(
-            bumper_count(&gather),
-            1,
-            "the first look draws the bumpers, pressed or not"
-        );
-        gather.look(&mut sources, start, Duration::from_millis(30));
-        assert_eq!(sonar_count(&gather), 2, "no reading is drawn twice");
-        assert_eq!(
-            bumper_count(&gather),
-            1,
-            "none pressed, as before: nothing to draw"
-        );
-        state_sender.send_modify(|state| {
-            state.set_sonar(sonar(1, 40));
-            state.set_bumper(BumperReading {
-                index: 2,
-                pressed: true,
-                stamp: Duration::from_millis(40),
-            });
-        });
-        gather.look(&mut sources, start, Duration::from_millis(40));
-        assert_eq!(sonar_count(&gather), 3);
-        assert_eq!(bumper_count(&gather), 2);
-        let last_bumpers = gather
-            .batch
-            .iter()
-            .rev()
-            .find_map(|drawn| match &drawn.what {
-                Draw::Bumpers { pressed, .. } => Some(pressed.clone()),
-                _ => None,
-            });
-        assert_eq!(last_bumpers, Some(vec![2]));
-        // After a lost batch the next look draws the bumpers and the mode again.
-        let modes = |gather: &Gather| {
-            let mode = |drawn: &&super::Drawn| matches!(drawn.what, Draw::Mode(_));
-            gather.batch.iter().filter(mode).count()
-        };
-        state_sender.send_modify(|state| {
-            state.set_bumper(BumperReading {
-                index: 2,
-                pressed: false,
-                stamp: Duration::from_millis(50),
-            });
-        });
-        gather.look(&mut sources, start, Duration::from_millis(50));
-        gather.look(&mut sources, start, Duration::from_millis(60));
-        let (bumpers_before, modes_before) = (bumper_count(&gather), modes(&gather));
-        gather.redraw = true;
-        gather.look(&mut sources, start, Duration::from_millis(70));
-        assert_eq!(bumper_count(&gather), bumpers_before + 1);
-        assert_eq!(modes(&gather), modes_before + 1);
-        assert!(!gather.redraw);
-    }
-
-    #[test]
-    fn a_view_that_is_behind_drops_and_counts_and_one_that_ended_is_let_go() {
-        let (inbox, mut batches) = tokio::sync::mpsc::channel(1);
-        let mut viz = Viz {
-            inbox: Some(inbox),
-            painter: None,
-            dropped: 0,
-        };
-        let mut gather = Gather::new();
-        gathered(&mut gather, 3);
-        viz.hand_over(&mut gather);
-        assert!(gather.batch.is_empty());
-        gathered(&mut gather, 2);
-        viz.hand_over(&mut gather);
+    fn a_live_view_that_is_behind_drops_and_counts_and_one_that_ended_is_let_go() {
+        let (mut viz, batches) = viz(false);
+        hand_over(&mut viz, 3);
+        hand_over(&mut viz, 2);
         assert_eq!(viz.dropped, 2, "the inbox was full");
-        assert!(gather.redraw, "what the lost batch changed is drawn again");
         assert_eq!(batches.try_recv().map(|batch| batch.len()).ok(), Some(3));
         drop(batches);
-        gathered(&mut gather, 1);
-        viz.hand_over(&mut gather);
+        hand_over(&mut viz, 1);
         assert!(viz.inbox.is_none(), "the view's thread has ended");
         assert_eq!(viz.dropped, 2);
     }
 
     #[test]
-    fn the_grid_view_updates_changed_blocks_to_what_a_full_conversion_gives() {
-        let mut units: Vec<i8> = (0..1000)
-            .map(|cell| ((cell * 37) % 256) as u8 as i8)
-            .collect();
-        let mut view = GridView::default();
-        let first = view.ros_values(&units).to_vec();
-        assert_eq!(first[0], 255, "zero log-odds is unknown");
-        assert!(first.iter().all(|&value| value <= 100 || value == 255));
-        // Occupied evidence reads above 50, free evidence below.
-        let occupied = units
-            .iter()
-            .position(|&cell| cell > 40)
-            .expect("an occupied cell");
-        let free = units
-            .iter()
-            .position(|&cell| cell < -40)
-            .expect("a free cell");
-        assert!(first[occupied] > 50 && first[free] < 50);
-        units[5] = 90;
-        units[700] = -90;
-        units[999] = 0;
-        let updated = view.ros_values(&units).to_vec();
-        let full = GridView::default().ros_values(&units).to_vec();
-        assert_eq!(updated, full);
-        assert_ne!(updated, first);
-        // A grid of another size starts over.
-        assert_eq!(view.ros_values(&units[..10]), &full[..10]);
+    #[allow(
+        clippy::disallowed_methods,
+        reason = "a view's thread that is slow, in wall time"
+    )]
+    fn a_saved_recording_waits_for_a_view_that_is_behind() {
+        let (mut viz, batches) = viz(true);
+        let slow = std::thread::Builder::new().spawn(move || {
+            std::thread::sleep(Duration::from_millis(100));
+            batches.iter().map(|batch| batch.len()).sum::<usize>()
+        });
+        for _ in 0..3 {
+            hand_over(&mut viz, 2);
+        }
+        drop(viz);
+        assert_eq!(slow.unwrap().join().unwrap(), 6, "nothing was dropped");
+    }
+
+    /// Rows logged per entity, of the entities whose path starts with `prefix`.
+    fn rows(messages: &[rerun::log::LogMsg], prefix: &str) -> usize {
+        let chunks = messages.iter().filter_map(|message| match message {
+            rerun::log::LogMsg::ArrowMsg(_, arrow) => re_chunk::Chunk::from_arrow_msg(arrow).ok(),
+            _ => None,
+        });
+        let chunks = chunks.filter(|chunk| chunk.entity_path().to_string().starts_with(prefix));
+        chunks
+            .filter(|chunk| !chunk.is_static())
+            .map(|chunk| chunk.num_rows())
+            .sum()
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_saved_recording_draws_every_sonar_reading_once_though_its_view_lags() {
+        let profile = mage_robot::RobotProfile::magellan_pro();
+        let (stream, storage) = rerun::RecordingStreamBuilder::new("test").memory().unwrap();
+        let floor = super::blank_floor().unwrap();
+        // A backlog of one batch, handed over at each wake: the run waits at nearly every
+        // hand-over (a live viewer's `try_send` here drew a cone in 500).
+        let mut viz = Viz::start(stream, &floor, &profile, true, 1).unwrap();
+        viz.batch_len = 1;
+        let (state_sender, state) = watch::channel(RobotState::default());
+        let (_mode_sender, mode) = watch::channel(mage_planner::CurrentMode::default());
+        let (_periods_sender, periods) = watch::channel(mage_schema::PeriodTable::default());
+        let sources = Sources {
+            state,
+            truth: Some(watch::channel(mage_sim::GroundTruth::default()).1),
+            symbols: watch::channel(mage_schema::MiddleSymbols::default()).1,
+            mode,
+            periods,
+            schema_stats: watch::channel(mage_schema::SchedulerStats::default()).1,
+            maps: None,
+            rings: None,
+            landmarks: None,
+        };
+        let shutdown = tokio_util::sync::CancellationToken::new();
+        let clock = mage_robot::RunClock::start();
+        let view = tokio::spawn(viz.run(sources, clock, shutdown.clone()));
+        let fired = 500;
+        for reading in 0..fired {
+            let stamp = clock.now();
+            let index = reading % profile.sonar.len();
+            state_sender.send_modify(|state| {
+                let range_m = Some(1.0);
+                state.set_sonar(RangeReading {
+                    index,
+                    range_m,
+                    stamp,
+                });
+                // Pressed for a hundred readings: the bumpers are drawn as the view
+                // starts, at each look while pressed (they move with the robot) and as
+                // they are let go.
+                let pressed = (100..200).contains(&reading);
+                state.set_bumper(BumperReading {
+                    index: 2,
+                    pressed,
+                    stamp,
+                });
+            });
+            // Every reading once more, which is no new reading.
+            state_sender.send_modify(|_| ());
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+        shutdown.cancel();
+        view.await.unwrap();
+        let messages = storage.take();
+        assert_eq!(rows(&messages, "/world/robot/sonar/"), fired);
+        assert_eq!(rows(&messages, "/world/robot/bumpers"), 1 + 100 + 1);
+        assert_eq!(rows(&messages, "/planner/mode"), 1);
+    }
+
+    #[test]
+    fn the_grid_reads_in_ros_values() {
+        let table = super::ros_table();
+        let ros = |units: i8| table[usize::from(units.to_le_bytes()[0])];
+        assert_eq!(ros(0), 255, "zero log-odds is unknown");
+        assert!(ros(40) > 50 && ros(i8::MAX) <= 100, "occupied evidence");
+        assert!(ros(-40) < 50, "free evidence");
     }
 }
