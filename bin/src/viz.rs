@@ -389,7 +389,10 @@ impl Viz {
     /// Hands the view's thread what changed, at each change, until shutdown; then waits
     /// for that thread to log the rest and flush the stream.
     pub async fn run(mut self, mut sources: Sources, clock: RunClock, shutdown: CancellationToken) {
-        let mut gather = Gather::new(sources.symbols.borrow().map_from_odom);
+        let mut gather = Gather {
+            start: sources.symbols.borrow().map_from_odom,
+            ..Gather::default()
+        };
         sources.mode.mark_changed();
         sources.periods.mark_changed();
         if let Some(rings) = sources.rings.as_mut() {
@@ -514,6 +517,7 @@ fn latest<T: Clone>(receiver: &mut Option<watch::Receiver<T>>) -> Option<T> {
 }
 
 /// What the run's thread keeps between looks at the state.
+#[derive(Default)]
 struct Gather {
     /// The map pose odometry started at.
     start: Pose2D,
@@ -528,21 +532,6 @@ struct Gather {
 }
 
 impl Gather {
-    fn new(start: Pose2D) -> Self {
-        let (last_sonar, none_pressed, streams) = (Vec::new(), None, None);
-        let zero = Duration::ZERO;
-        let (next_pose, next_camera, next_trail) = (zero, zero, zero);
-        Self {
-            start,
-            last_sonar,
-            none_pressed,
-            streams,
-            next_pose,
-            next_camera,
-            next_trail,
-        }
-    }
-
     /// What is new in the state since the last look.
     fn look(&mut self, sources: &Sources, now: Stamp) -> Vec<Draw> {
         let mut drawn = Vec::new();
@@ -721,12 +710,8 @@ impl Painter {
             send(stream, &path, times_s, strips.columns_of_unit_batches());
         }
         for (path, (times_s, values)) in columns.scalars {
-            send(
-                stream,
-                &path,
-                times_s,
-                rerun::Scalars::new(values).columns_of_unit_batches(),
-            );
+            let values = rerun::Scalars::new(values);
+            send(stream, &path, times_s, values.columns_of_unit_batches());
         }
     }
 
@@ -748,10 +733,8 @@ impl Painter {
 
     /// Line strips of one colour.
     fn strips(&self, path: &str, strips: Vec<Vec<[f32; 2]>>, colour: [u8; 3]) {
-        self.log(
-            path,
-            &rerun::LineStrips2D::new(strips).with_colors([rgb(colour)]),
-        );
+        let strips = rerun::LineStrips2D::new(strips).with_colors([rgb(colour)]);
+        self.log(path, &strips);
     }
 
     fn draw(&mut self, at: Stamp, what: Draw) {
@@ -777,12 +760,8 @@ impl Painter {
                     let (sin, cos) = panel.heading_rad.sin_cos();
                     xy(pose.transform_point(cos * radius, sin * radius))
                 });
-                self.points(
-                    "world/robot/bumpers",
-                    rim.collect::<Vec<_>>(),
-                    0.05,
-                    [255, 0, 0],
-                );
+                let rim: Vec<_> = rim.collect();
+                self.points("world/robot/bumpers", rim, 0.05, [255, 0, 0]);
             }
             Draw::TrueRings(rings) => {
                 let at = rings.iter().map(|ring| xy((ring.x_m, ring.y_m)));
@@ -974,12 +953,8 @@ impl Painter {
             self.strips("world/topo/edges", open, [230, 120, 0]);
             self.strips("world/topo/blocked_edges", blocked, [220, 0, 0]);
             if let Some(base) = topo.node(topo.base()) {
-                self.points(
-                    "world/topo/base",
-                    [xy((base.x_m, base.y_m))],
-                    0.14,
-                    [255, 60, 160],
-                );
+                let at = [xy((base.x_m, base.y_m))];
+                self.points("world/topo/base", at, 0.14, [255, 60, 160]);
             }
         }
         let route = maps
