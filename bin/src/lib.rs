@@ -30,7 +30,6 @@
 //! The ground truth flows only to the measuring side, never to a layer.
 
 pub mod args;
-mod batch_age;
 pub mod bench;
 mod bench_record;
 mod bench_rflex;
@@ -48,7 +47,6 @@ pub mod stack;
 mod summary;
 #[cfg(feature = "rerun")]
 mod viz;
-mod wakes;
 
 /// How early the scheduler wakes before a run is due in real time, to start it on the
 /// microsecond rather than on tokio's millisecond timer tick.

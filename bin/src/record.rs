@@ -766,7 +766,7 @@ impl Recorder {
         self.frames_seen += 1;
         match self.camera_recording {
             CameraRecording::Off => return,
-            CameraRecording::Every(every) if index % u64::from(every) != 0 => return,
+            CameraRecording::Every(every) if !index.is_multiple_of(u64::from(every)) => return,
             _ => {}
         }
         self.send(Topic::CameraHead, now, json_of(frame.head));
