@@ -1,5 +1,7 @@
 //! Bench figures of recording and replay: what `--mcap` and `--rrd` cost a ten-minute
-//! `hicks` run, and how fast `mage replay` goes through its recording.
+//! `hicks` run and a minute at the robot's pace, how fast the writer gets a recording to
+//! disk against a plain write loop, and how fast and in how much memory `mage replay` goes
+//! through a recording.
 
 use crate::replay::{ReplayOptions, run_replay};
 use crate::{SimRunOptions, VizTarget, WorldChoice, run_sim};
@@ -89,10 +91,155 @@ pub fn record_figures(repeats: usize) -> anyhow::Result<Vec<(String, f64)>> {
         figures.push(("record.rrd_overhead_pct".to_owned(), overhead_pct(rrd)));
         figures.extend(cpu_figure("rrd", rrd_thread));
     }
+    figures.extend(writer_figures(&mcap_path, mcap)?);
+    figures.extend(realtime_cpu_figures(&dir)?);
+    figures.extend(replay_peak_rss_mb(&dir)?);
     if let Err(error) = std::fs::remove_dir_all(&dir) {
         tracing::warn!(%error, "bench: the temporary recordings were not removed");
     }
     Ok(figures)
+}
+
+/// `record.writer_mb_per_s`: the bytes of the ten-minute recording over the wall time of
+/// the run that made it (under paused time the run waits for the writer, so this is the
+/// rate the recording reached the disk), next to `record.raw_write_mb_per_s`, the same
+/// bytes written to the same disk by a plain loop of 1 MiB writes, and their ratio,
+/// `record.writer_efficiency`.
+fn writer_figures(
+    mcap_path: &std::path::Path,
+    mcap_real_time_factor: f64,
+) -> anyhow::Result<Vec<(String, f64)>> {
+    use std::io::Write as _;
+    let bytes = std::fs::read(mcap_path)?;
+    let megabytes = bytes.len() as f64 / 1e6;
+    let run_wall_s = 600.0 / mcap_real_time_factor;
+    let copy = mcap_path.with_extension("copy");
+    let started = wall_now();
+    {
+        let mut file = std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(&copy)?);
+        for piece in bytes.chunks(1 << 20) {
+            file.write_all(piece)?;
+        }
+        file.flush()?;
+    }
+    let raw_s = started.elapsed().as_secs_f64();
+    std::fs::remove_file(&copy)?;
+    let writer = megabytes / run_wall_s;
+    let raw = megabytes / raw_s.max(1e-9);
+    Ok(vec![
+        ("record.writer_mb_per_s".to_owned(), writer),
+        ("record.raw_write_mb_per_s".to_owned(), raw),
+        ("record.writer_efficiency".to_owned(), writer / raw),
+    ])
+}
+
+/// `record.realtime_cpu_pct` (and `record.realtime_rrd_cpu_pct`): what recording costs a
+/// run at the robot's pace, the process's CPU time during a 60 s `--realtime` run with
+/// `--mcap` (`--rrd`) less that of the same run recording nothing, as a percentage of one
+/// core over the minute.
+fn realtime_cpu_figures(dir: &std::path::Path) -> anyhow::Result<Vec<(String, f64)>> {
+    const SECONDS: u64 = 60;
+    let cpu_of = |mcap: Option<PathBuf>, viz: VizTarget| -> anyhow::Result<Option<f64>> {
+        let mut options = SimRunOptions::new(WorldChoice::Builtin("hicks".into()));
+        options.duration = Duration::from_secs(SECONDS);
+        options.realtime = true;
+        options.mcap = mcap;
+        options.viz = viz;
+        let before = process_cpu_s();
+        run_sim(&options)?;
+        Ok(process_cpu_s().zip(before).map(|(after, before)| after - before))
+    };
+    let plain = cpu_of(None, VizTarget::None)?;
+    let mcap = cpu_of(Some(dir.join("realtime.mcap")), VizTarget::None)?;
+    let pct = |with: Option<f64>| {
+        with.zip(plain)
+            .map(|(with, plain)| (with - plain) / SECONDS as f64 * 100.0)
+    };
+    let mut figures = Vec::new();
+    figures.extend(pct(mcap).map(|pct| ("record.realtime_cpu_pct".to_owned(), pct)));
+    if cfg!(feature = "rerun") {
+        let rrd = cpu_of(None, VizTarget::Save(dir.join("realtime.rrd")))?;
+        figures.extend(pct(rrd).map(|pct| ("record.realtime_rrd_cpu_pct".to_owned(), pct)));
+    }
+    Ok(figures)
+}
+
+/// `replay.peak_rss_mb`: the peak resident memory of `mage replay` on a recording of more
+/// than 500 MB (25 simulated minutes), in a process of its own.
+fn replay_peak_rss_mb(dir: &std::path::Path) -> anyhow::Result<Vec<(String, f64)>> {
+    let path = dir.join("long.mcap");
+    let mut options = SimRunOptions::new(WorldChoice::Builtin("hicks".into()));
+    options.duration = Duration::from_secs(25 * 60);
+    options.mcap = Some(path.clone());
+    run_sim(&options)?;
+    let file_mb = std::fs::metadata(&path)?.len() as f64 / 1e6;
+    let mut child = std::process::Command::new(std::env::current_exe()?)
+        .arg("replay")
+        .arg(&path)
+        .arg("--out")
+        .arg(dir.join("long-replay"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()?;
+    // The high-water mark only grows: its last reading before the child exits is the peak.
+    let status = format!("/proc/{}/status", child.id());
+    let mut peak_kb = None;
+    while child.try_wait()?.is_none() {
+        if let Some(kb) = std::fs::read_to_string(&status).ok().as_deref().and_then(vm_hwm_kb) {
+            peak_kb = Some(kb);
+        }
+        wall_sleep(Duration::from_millis(20));
+    }
+    Ok(peak_kb
+        .map(|kb| {
+            vec![
+                ("replay.peak_rss_mb".to_owned(), kb as f64 / 1e3),
+                ("replay.recording_mb".to_owned(), file_mb),
+            ]
+        })
+        .unwrap_or_default())
+}
+
+/// `VmHWM` of a `/proc/PID/status`, in kB.
+fn vm_hwm_kb(status: &str) -> Option<u64> {
+    status
+        .lines()
+        .find_map(|line| line.strip_prefix("VmHWM:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()
+}
+
+/// The process's user and system CPU time so far, in seconds (`/proc/self/stat`, Linux);
+/// threads that have ended are counted.
+fn process_cpu_s() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // The fields after the command's closing parenthesis; utime and stime are the 14th and
+    // 15th of the line, the 12th and 13th after it.
+    let after = stat.rsplit_once(')')?.1;
+    let mut fields = after.split_whitespace().skip(11);
+    let utime: f64 = fields.next()?.parse().ok()?;
+    let stime: f64 = fields.next()?.parse().ok()?;
+    // The kernel's clock tick: 100 Hz on every Linux this runs on.
+    Some((utime + stime) / 100.0)
+}
+
+#[allow(
+    clippy::disallowed_methods,
+    reason = "the bench times a plain write loop and waits for a child on the wall clock"
+)]
+fn wall_now() -> std::time::Instant {
+    std::time::Instant::now()
+}
+
+#[allow(
+    clippy::disallowed_methods,
+    reason = "the bench polls a child process on the wall clock, outside any runtime"
+)]
+fn wall_sleep(duration: Duration) {
+    std::thread::sleep(duration);
 }
 
 /// The calling thread's time on the CPU so far, in nanoseconds, from the first of the three
@@ -128,6 +275,25 @@ impl LeastCpu {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_peak_memory_is_read_from_proc_status() {
+        let status = "Name:\tmage\nVmPeak:\t  900 kB\nVmHWM:\t   123456 kB\nVmRSS:\t 1000 kB\n";
+        assert_eq!(vm_hwm_kb(status), Some(123_456));
+        assert_eq!(vm_hwm_kb("Name:\tmage\n"), None);
+    }
+
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn the_process_cpu_time_grows_as_it_works() {
+        let before = process_cpu_s().expect("readable");
+        let mut sum = 0u64;
+        for round in 0..300_000_000u64 {
+            sum = sum.wrapping_add(std::hint::black_box(round).rotate_left(7));
+        }
+        std::hint::black_box(sum);
+        assert!(process_cpu_s().expect("readable") > before);
+    }
 
     #[test]
     fn the_cpu_time_is_the_first_number_of_schedstat() {
