@@ -147,7 +147,9 @@ fn realtime_cpu_figures(dir: &std::path::Path) -> anyhow::Result<Vec<(String, f6
         options.viz = viz;
         let before = process_cpu_s();
         run_sim(&options)?;
-        Ok(process_cpu_s().zip(before).map(|(after, before)| after - before))
+        Ok(process_cpu_s()
+            .zip(before)
+            .map(|(after, before)| after - before))
     };
     let plain = cpu_of(None, VizTarget::None)?;
     let mcap = cpu_of(Some(dir.join("realtime.mcap")), VizTarget::None)?;
@@ -185,7 +187,11 @@ fn replay_peak_rss_mb(dir: &std::path::Path) -> anyhow::Result<Vec<(String, f64)
     let status = format!("/proc/{}/status", child.id());
     let mut peak_kb = None;
     while child.try_wait()?.is_none() {
-        if let Some(kb) = std::fs::read_to_string(&status).ok().as_deref().and_then(vm_hwm_kb) {
+        if let Some(kb) = std::fs::read_to_string(&status)
+            .ok()
+            .as_deref()
+            .and_then(vm_hwm_kb)
+        {
             peak_kb = Some(kb);
         }
         wall_sleep(Duration::from_millis(20));

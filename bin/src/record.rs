@@ -1,7 +1,7 @@
 //! `--mcap PATH`: an MCAP recording of every raw input and every decision of a run.
 //!
 //! One task on the run's runtime watches the channels between the layers and turns each
-//! change into a [`Message`]: a topic, an instant and a closure that encodes it. A bounded
+//! change into a message: a topic, an instant and a closure that encodes it. A bounded
 //! queue takes the messages to one writer thread, which encodes, compresses and writes
 //! them, and closes a chunk every [`FLUSH_PERIOD`] of wall time whether or not messages
 //! come (a run whose link died keeps all but its last half second after a SIGKILL). Under

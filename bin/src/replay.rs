@@ -135,7 +135,7 @@ struct Moment {
 }
 
 /// A recording, read through once: what a replay needs to know before it starts. The
-/// readings themselves are read again as the replay goes ([`Recording::moments`]), so
+/// readings themselves are read again as the replay goes (`Recording::moments`), so
 /// that a replay holds one chunk of the file at a time, not the file.
 #[derive(Debug)]
 pub struct Recording {
