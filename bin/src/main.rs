@@ -9,26 +9,12 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 /// mimalloc rather than the system's allocator: a recording run frees its camera frames
-/// and message batches on the writer thread, and mimalloc hands memory back across
-/// threads without the system allocator's arena locks.
+/// and messages on the writer thread, and mimalloc hands memory back across threads
+/// without the system allocator's arena locks. Measured on 2 cores, ten minutes of
+/// `hicks` with `--mcap`, median of eight interleaved runs: 0.835 s of wall time with the
+/// system's allocator, 0.691 s with mimalloc.
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
-/// Turns transparent huge pages off for the process (Linux). A recording run hands its
-/// frames, batches and Rerun's chunks from thread to thread, so each thread keeps taking
-/// fresh memory, and with huge pages every first touch of a fresh 2 MiB region makes the
-/// kernel zero all of it: profiled, that zeroing was the largest single cost of `--rrd`
-/// on every thread of the view. With 4 KiB pages only what is touched is zeroed.
-/// Measured on 2 cores, ten minutes of `hicks`, median of ten runs: `--rrd` 374 → 307 ms,
-/// `--mcap` 334 → 312 ms, a plain run unchanged (255 → 251 ms). The setting is the
-/// process's and passes to what it starts: a viewer started by `--spawn` runs without
-/// huge pages too.
-fn small_pages_only() {
-    #[cfg(target_os = "linux")]
-    if let Err(error) = rustix::thread::disable_transparent_huge_pages(true) {
-        tracing::debug!("transparent huge pages stay on: {error}");
-    }
-}
 
 #[derive(Debug, Parser)]
 #[command(
@@ -117,7 +103,6 @@ fn main() -> ExitCode {
         )
         .with_writer(std::io::stderr)
         .init();
-    small_pages_only();
     let result = match cli.command {
         Some(Command::Sim(args)) => sim(&args),
         None => sim(&cli.sim),
