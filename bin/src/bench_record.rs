@@ -100,11 +100,12 @@ pub fn record_figures(repeats: usize) -> anyhow::Result<Vec<(String, f64)>> {
     Ok(figures)
 }
 
-/// `record.writer_mb_per_s`: the bytes of the ten-minute recording over the wall time of
-/// the run that made it (under paused time the run waits for the writer, so this is the
-/// rate the recording reached the disk), next to `record.raw_write_mb_per_s`, the same
-/// bytes written to the same disk by a plain loop of 1 MiB writes, and their ratio,
-/// `record.writer_efficiency`.
+/// `record.writer_mb_per_s`: what the writer thread alone reaches, the ten-minute
+/// recording's messages handed to it as ready bytes and written again, compressed and
+/// chunked (`crate::record::writer_throughput`), next to `record.raw_write_mb_per_s`, the
+/// bytes of the same file written to the same disk by a plain loop of 1 MiB writes, and
+/// their ratio, `record.writer_efficiency`. `record.run_to_disk_mb_per_s` is the rate a
+/// recorded run reached: its file over its wall time (the run waits for the writer).
 fn writer_figures(
     mcap_path: &std::path::Path,
     mcap_real_time_factor: f64,
@@ -113,6 +114,9 @@ fn writer_figures(
     let bytes = std::fs::read(mcap_path)?;
     let megabytes = bytes.len() as f64 / 1e6;
     let run_wall_s = 600.0 / mcap_real_time_factor;
+    let (written, writer_time) =
+        crate::record::writer_throughput(mcap_path, &mcap_path.with_extension("again"))?;
+    std::fs::remove_file(mcap_path.with_extension("again"))?;
     let copy = mcap_path.with_extension("copy");
     let started = wall_now();
     {
@@ -124,9 +128,13 @@ fn writer_figures(
     }
     let raw_s = started.elapsed().as_secs_f64();
     std::fs::remove_file(&copy)?;
-    let writer = megabytes / run_wall_s;
+    let writer = written as f64 / 1e6 / writer_time.as_secs_f64().max(1e-9);
     let raw = megabytes / raw_s.max(1e-9);
     Ok(vec![
+        (
+            "record.run_to_disk_mb_per_s".to_owned(),
+            megabytes / run_wall_s,
+        ),
         ("record.writer_mb_per_s".to_owned(), writer),
         ("record.raw_write_mb_per_s".to_owned(), raw),
         ("record.writer_efficiency".to_owned(), writer / raw),

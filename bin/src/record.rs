@@ -127,6 +127,11 @@ macro_rules! channels {
 
         /// Every channel of a recording: (topic, schema name, encoding).
         pub const TOPICS: &[(&str, &str, Encoding)] = &[$(($topic, $schema, Encoding::$encoding),)*];
+
+        impl Topic {
+            /// Every topic, in [`TOPICS`] order.
+            const ALL: &[Topic] = &[$(Topic::$variant,)*];
+        }
     };
 }
 
@@ -970,6 +975,80 @@ impl Recorder {
     }
 }
 
+/// What the writer thread alone reaches, for `mage bench`: every message of the recording at
+/// `source` handed over as its encoded bytes (the cheapest message a recorder can make),
+/// written to `target` as a recording is, with the writer's compression and chunks.
+/// Returns the bytes written and the wall time from the first hand-over to the finished
+/// file.
+///
+/// # Errors
+/// `source` cannot be read, or `target` cannot be written.
+#[allow(
+    clippy::disallowed_methods,
+    reason = "a bench of the writer thread, timed on the wall clock outside any runtime"
+)]
+pub fn writer_throughput(source: &Path, target: &Path) -> Result<(u64, Duration), RecordError> {
+    let failed = |reason: String| RecordError::Write(reason);
+    let bytes = std::fs::read(source).map_err(|error| failed(error.to_string()))?;
+    let mut messages = Vec::new();
+    for message in mcap::MessageStream::new(&bytes).map_err(|error| failed(error.to_string()))? {
+        let message = message.map_err(|error| failed(error.to_string()))?;
+        let topic = TOPICS
+            .iter()
+            .position(|&(name, _, _)| name == message.channel.topic)
+            .and_then(|index| Topic::ALL.get(index).copied());
+        if let Some(topic) = topic {
+            messages.push((topic, message.log_time, message.data.into_owned()));
+        }
+    }
+    let file = std::fs::File::create(target).map_err(|error| failed(error.to_string()))?;
+    let mut writer = write_options()
+        .create(std::io::BufWriter::new(file))
+        .map_err(|error| failed(error.to_string()))?;
+    let mut channels = Vec::with_capacity(TOPICS.len());
+    for &(topic, schema_name, encoding) in TOPICS {
+        let (schema_encoding, data) = schema_record(schema_name, encoding);
+        let schema = writer
+            .add_schema(schema_name, &schema_encoding, &data)
+            .map_err(|error| failed(error.to_string()))?;
+        let channel = writer
+            .add_channel(schema, topic, encoding.message_encoding(), &BTreeMap::new())
+            .map_err(|error| failed(error.to_string()))?;
+        channels.push(channel);
+    }
+    let (queue, received) = std::sync::mpsc::sync_channel(QUEUE_MESSAGES);
+    let started = std::time::Instant::now();
+    let thread = std::thread::Builder::new()
+        .name("mcap-writer".to_owned())
+        .spawn(move || write_loop(writer, &channels, &received))
+        .map_err(|error| failed(error.to_string()))?;
+    for (topic, log_time_ns, data) in messages {
+        let encode: Encode = Box::new(move |out| {
+            out.extend_from_slice(&data);
+            Ok(())
+        });
+        let message = Message {
+            topic,
+            log_time_ns,
+            encode,
+        };
+        if queue.send(message).is_err() {
+            break;
+        }
+    }
+    drop(queue);
+    match thread.join() {
+        Ok(Ok(_)) => {}
+        Ok(Err(error)) => return Err(failed(error)),
+        Err(_) => return Err(failed("the writer thread panicked".to_owned())),
+    }
+    let elapsed = started.elapsed();
+    let written = std::fs::metadata(target)
+        .map_err(|error| failed(error.to_string()))?
+        .len();
+    Ok((written, elapsed))
+}
+
 /// The wall clock, for the recording's start: bookkeeping, not the run's time.
 #[allow(
     clippy::disallowed_methods,
@@ -1655,6 +1734,46 @@ mod tests {
             crate::output::rfc3339(SIM_EPOCH_NS / 1_000_000_000),
             "2000-01-01T00:00:00Z"
         );
+    }
+
+    #[test]
+    fn the_writers_bench_rewrites_every_message_of_a_recording() {
+        let dir = tempfile::tempdir().expect("a temporary directory");
+        let source = dir.path().join("source.mcap");
+        {
+            let file = std::fs::File::create(&source).expect("created");
+            let mut writer = write_options()
+                .create(std::io::BufWriter::new(file))
+                .expect("a writer");
+            let channel = writer
+                .add_channel(0, topics::SONAR, "json", &BTreeMap::new())
+                .expect("a channel");
+            let stranger = writer
+                .add_channel(0, "/not/ours", "json", &BTreeMap::new())
+                .expect("a channel");
+            for (sequence, channel_id) in [(1, channel), (2, channel), (1, stranger)] {
+                let header = mcap::records::MessageHeader {
+                    channel_id,
+                    sequence,
+                    log_time: u64::from(sequence),
+                    publish_time: u64::from(sequence),
+                };
+                writer
+                    .write_to_known_channel(&header, b"{}")
+                    .expect("written");
+            }
+            writer.finish().expect("finished");
+        }
+        let target = dir.path().join("target.mcap");
+        let (written, _) = writer_throughput(&source, &target).expect("rewritten");
+        let bytes = std::fs::read(&target).expect("the copy");
+        assert_eq!(written, bytes.len() as u64);
+        let topics: Vec<String> = mcap::MessageStream::new(&bytes)
+            .expect("a finished file")
+            .map(|message| message.expect("readable").channel.topic.clone())
+            .collect();
+        // The recording's own channels, not a stranger's.
+        assert_eq!(topics, [topics::SONAR, topics::SONAR]);
     }
 
     /// The writer closes a chunk by the clock while no message comes: what was sent before
