@@ -1316,22 +1316,12 @@ fn kalman_main(args: &KalmanArgs) -> Result<(), (u8, anyhow::Error)> {
 
 /// `runs/experiment-<UTC time>`.
 fn default_out_dir() -> PathBuf {
-    let stamped = crate::output::timestamped_run_dir(Path::new("runs"), unix_seconds_now());
+    let stamped = crate::output::timestamped_run_dir(Path::new("runs"), crate::unix_seconds_now());
     let stem = stamped
         .file_name()
         .map(|name| name.to_string_lossy().into_owned())
         .unwrap_or_default();
     Path::new("runs").join(format!("experiment-{stem}"))
-}
-
-#[allow(
-    clippy::disallowed_methods,
-    reason = "the output folder is named by the wall clock; no run sees it"
-)]
-fn unix_seconds_now() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |elapsed| elapsed.as_secs())
 }
 
 #[cfg(test)]

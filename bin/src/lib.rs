@@ -57,16 +57,23 @@ pub use sim_run::{
     Localize, LocalizeError, SimRunOptions, SimRunResult, VizTarget, WorldChoice, run_sim,
 };
 
-/// Seconds since the Unix epoch on the wall clock, for naming a run's directory.
+/// The time since the Unix epoch on the wall clock: bookkeeping (a run directory's name, a
+/// recording's start), never a time the layers see.
 #[allow(
     clippy::disallowed_methods,
-    reason = "the run directory is named by the wall clock; no layer sees it"
+    reason = "run directories and recordings are dated by the wall clock; no layer sees it"
 )]
 #[must_use]
-pub fn unix_seconds_now() -> u64 {
+pub fn unix_time_now() -> std::time::Duration {
     std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |elapsed| elapsed.as_secs())
+        .unwrap_or_default()
+}
+
+/// Seconds since the Unix epoch on the wall clock, for naming a run's directory.
+#[must_use]
+pub fn unix_seconds_now() -> u64 {
+    unix_time_now().as_secs()
 }
 pub use summary::{
     ErrorStats, LandmarkSummary, MapSummary, PhaseSummary, ReturnHomeSummary, SchemaSummary,

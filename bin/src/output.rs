@@ -28,15 +28,8 @@ fn failed(path: &Path, reason: impl std::fmt::Display) -> OutputError {
 /// runs started in the same second apart.
 #[must_use]
 pub fn timestamped_run_dir(base: &Path, unix_seconds: u64) -> PathBuf {
-    let days = (unix_seconds / 86_400) as i64;
-    let seconds_of_day = unix_seconds % 86_400;
-    let (year, month, day) = civil_from_days(days);
-    let stem = format!(
-        "{year:04}{month:02}{day:02}-{:02}{:02}{:02}",
-        seconds_of_day / 3600,
-        (seconds_of_day / 60) % 60,
-        seconds_of_day % 60
-    );
+    let ((year, month, day), (hour, minute, second)) = utc(unix_seconds);
+    let stem = format!("{year:04}{month:02}{day:02}-{hour:02}{minute:02}{second:02}");
     let mut candidate = base.join(&stem);
     let mut suffix = 1;
     while candidate.exists() {
@@ -49,14 +42,20 @@ pub fn timestamped_run_dir(base: &Path, unix_seconds: u64) -> PathBuf {
 /// `unix_seconds` as an RFC 3339 date and time in UTC, e.g. `2026-12-13T19:30:00Z`.
 #[must_use]
 pub fn rfc3339(unix_seconds: u64) -> String {
-    let days = (unix_seconds / 86_400) as i64;
+    let ((year, month, day), (hour, minute, second)) = utc(unix_seconds);
+    format!("{year:04}-{month:02}-{day:02}T{hour:02}:{minute:02}:{second:02}Z")
+}
+
+/// The UTC date and time of day of `unix_seconds`.
+fn utc(unix_seconds: u64) -> ((i64, u32, u32), (u64, u64, u64)) {
     let seconds_of_day = unix_seconds % 86_400;
-    let (year, month, day) = civil_from_days(days);
-    format!(
-        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}Z",
-        seconds_of_day / 3600,
-        (seconds_of_day / 60) % 60,
-        seconds_of_day % 60
+    (
+        civil_from_days((unix_seconds / 86_400) as i64),
+        (
+            seconds_of_day / 3600,
+            (seconds_of_day / 60) % 60,
+            seconds_of_day % 60,
+        ),
     )
 }
 

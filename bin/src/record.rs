@@ -26,6 +26,7 @@ mod schemas;
 
 pub use schemas::schema_definition;
 
+use crate::run::watch_changed;
 use crate::stack::{LandmarkEvents, MapSnapshot};
 use foxglove::Encode as _;
 use foxglove::messages as fox;
@@ -427,7 +428,7 @@ pub struct Recorder {
     /// Under paused time a full queue blocks (see the module's front page).
     block_when_full: bool,
     dropped: u64,
-    writer: std::thread::JoinHandle<Result<Vec<u64>, String>>,
+    writer: WriterThread,
     info: RunInfo,
     scan: ScanLayout,
     camera: Option<CameraMount>,
@@ -458,37 +459,11 @@ impl Recorder {
         profile: &RobotProfile,
         camera_recording: CameraRecording,
     ) -> Result<Self, RecordError> {
-        let create_error = |reason: String| RecordError::Create {
+        let (queue, writer) = start_writer(path).map_err(|reason| RecordError::Create {
             path: path.to_owned(),
             reason,
-        };
-        let file = std::fs::File::create(path).map_err(|error| create_error(error.to_string()))?;
-        let mut writer = write_options()
-            .create(std::io::BufWriter::new(file))
-            .map_err(|error| create_error(error.to_string()))?;
-        let mut channels = Vec::with_capacity(TOPICS.len());
-        for &(topic, schema_name, encoding) in TOPICS {
-            let (schema_encoding, data) = schema_record(schema_name, encoding);
-            // The mcap crate gives a schema written before the same id again.
-            let schema_id = writer
-                .add_schema(schema_name, &schema_encoding, &data)
-                .map_err(|error| create_error(error.to_string()))?;
-            let channel = writer
-                .add_channel(
-                    schema_id,
-                    topic,
-                    encoding.message_encoding(),
-                    &BTreeMap::new(),
-                )
-                .map_err(|error| create_error(error.to_string()))?;
-            channels.push(channel);
-        }
-        let (queue, messages) = std::sync::mpsc::sync_channel(QUEUE_MESSAGES);
-        let writer = std::thread::Builder::new()
-            .name("mcap-writer".to_owned())
-            .spawn(move || write_loop(writer, &channels, &messages))
-            .map_err(|error| create_error(error.to_string()))?;
-        let wall_start = wall_clock_now();
+        })?;
+        let wall_start = crate::unix_time_now();
         let info = RunInfo {
             started_at: crate::output::rfc3339(wall_start.as_secs()),
             time_origin_ns: match info.source.as_str() {
@@ -592,7 +567,7 @@ impl Recorder {
                     let state = sources.state.borrow_and_update();
                     self.record_state(&state, clock.now());
                 }
-                Ok(()) = changed(sources.truth.as_mut()) => {
+                Ok(()) = watch_changed(sources.truth.as_mut()) => {
                     let truth = sources.truth.as_mut().map(|truth| *truth.borrow_and_update());
                     if let Some(truth) = truth {
                         self.record_truth(&truth, clock.now());
@@ -747,7 +722,8 @@ impl Recorder {
             self.record_camera(frame, now);
         }
         let links = Links::of(state);
-        if self.seen.links.replace(links.without_counters()) != Some(links.without_counters()) {
+        let worth_a_message = links.without_counters();
+        if self.seen.links.replace(worth_a_message) != Some(worth_a_message) {
             self.send(Topic::Link, now, json_of(links));
         }
     }
@@ -1001,27 +977,8 @@ pub fn writer_throughput(source: &Path, target: &Path) -> Result<(u64, Duration)
             messages.push((topic, message.log_time, message.data.into_owned()));
         }
     }
-    let file = std::fs::File::create(target).map_err(|error| failed(error.to_string()))?;
-    let mut writer = write_options()
-        .create(std::io::BufWriter::new(file))
-        .map_err(|error| failed(error.to_string()))?;
-    let mut channels = Vec::with_capacity(TOPICS.len());
-    for &(topic, schema_name, encoding) in TOPICS {
-        let (schema_encoding, data) = schema_record(schema_name, encoding);
-        let schema = writer
-            .add_schema(schema_name, &schema_encoding, &data)
-            .map_err(|error| failed(error.to_string()))?;
-        let channel = writer
-            .add_channel(schema, topic, encoding.message_encoding(), &BTreeMap::new())
-            .map_err(|error| failed(error.to_string()))?;
-        channels.push(channel);
-    }
-    let (queue, received) = std::sync::mpsc::sync_channel(QUEUE_MESSAGES);
     let started = std::time::Instant::now();
-    let thread = std::thread::Builder::new()
-        .name("mcap-writer".to_owned())
-        .spawn(move || write_loop(writer, &channels, &received))
-        .map_err(|error| failed(error.to_string()))?;
+    let (queue, thread) = start_writer(target).map_err(failed)?;
     for (topic, log_time_ns, data) in messages {
         let encode: Encode = Box::new(move |out| {
             out.extend_from_slice(&data);
@@ -1049,15 +1006,40 @@ pub fn writer_throughput(source: &Path, target: &Path) -> Result<(u64, Duration)
     Ok((written, elapsed))
 }
 
-/// The wall clock, for the recording's start: bookkeeping, not the run's time.
-#[allow(
-    clippy::disallowed_methods,
-    reason = "the recording's start is a date on the wall clock, not a time of the run"
-)]
-fn wall_clock_now() -> Duration {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap_or_default()
+/// The writer thread: the count of messages by [`Topic`] once the file is finished.
+type WriterThread = std::thread::JoinHandle<Result<Vec<u64>, String>>;
+
+/// Creates the recording at `path` with the schema and channel of every [`Topic`], and
+/// starts the writer thread on it: the queue to the thread, and the thread, which returns
+/// the count of messages by topic once the queue closes.
+fn start_writer(path: &Path) -> Result<(SyncSender<Message>, WriterThread), String> {
+    let file = std::fs::File::create(path).map_err(|error| error.to_string())?;
+    let mut writer = write_options()
+        .create(std::io::BufWriter::new(file))
+        .map_err(|error| error.to_string())?;
+    let mut channels = Vec::with_capacity(TOPICS.len());
+    for &(topic, schema_name, encoding) in TOPICS {
+        let (schema_encoding, data) = schema_record(schema_name, encoding);
+        // The mcap crate gives a schema written before the same id again.
+        let schema_id = writer
+            .add_schema(schema_name, &schema_encoding, &data)
+            .map_err(|error| error.to_string())?;
+        let channel = writer
+            .add_channel(
+                schema_id,
+                topic,
+                encoding.message_encoding(),
+                &BTreeMap::new(),
+            )
+            .map_err(|error| error.to_string())?;
+        channels.push(channel);
+    }
+    let (queue, messages) = std::sync::mpsc::sync_channel(QUEUE_MESSAGES);
+    let thread = std::thread::Builder::new()
+        .name("mcap-writer".to_owned())
+        .spawn(move || write_loop(writer, &channels, &messages))
+        .map_err(|error| error.to_string())?;
+    Ok((queue, thread))
 }
 
 /// The writer thread: each message encoded and written, a chunk closed every
@@ -1404,16 +1386,6 @@ fn fresh_readings<'a, T: Copy>(
                 reading
             })
         })
-}
-
-/// Resolves when an optional watch changes; never when there is none.
-async fn changed<T>(
-    receiver: Option<&mut watch::Receiver<T>>,
-) -> Result<(), watch::error::RecvError> {
-    match receiver {
-        Some(receiver) => receiver.changed().await,
-        None => std::future::pending().await,
-    }
 }
 
 /// What the recorder has already written, to write each reading once.

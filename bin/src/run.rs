@@ -777,6 +777,17 @@ impl Drivers {
     }
 }
 
+/// A watch that may not exist changed: pending for ever if there is none (for a
+/// `select!` branch over an optional channel).
+pub(crate) async fn watch_changed<T>(
+    receiver: Option<&mut watch::Receiver<T>>,
+) -> Result<(), watch::error::RecvError> {
+    match receiver {
+        Some(receiver) => receiver.changed().await,
+        None => std::future::pending().await,
+    }
+}
+
 /// A task that may not exist: pending for ever if it does not.
 async fn optional<T: Send>(task: &mut Option<impl Future<Output = T> + Unpin>) -> T {
     match task.as_mut() {

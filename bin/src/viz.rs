@@ -46,7 +46,7 @@
 //! timeline `sim_time` (seconds of the run's clock) selected.
 
 use crate::VizTarget;
-use crate::run::RunError;
+use crate::run::{RunError, watch_changed};
 use crate::stack::{LandmarkEvents, MapSnapshot};
 use mage_planner::CurrentMode;
 use mage_robot::{Pose2D, RobotProfile, RobotState, RunClock, Stamp};
@@ -413,10 +413,10 @@ impl Viz {
                 Ok(()) = sources.periods.changed() => {
                     vec![Draw::Periods(sources.periods.borrow_and_update().clone())]
                 }
-                true = changed(&mut sources.maps) => {
+                Ok(()) = watch_changed(sources.maps.as_mut()) => {
                     latest(&mut sources.maps).flatten().map(Draw::Maps).into_iter().collect()
                 }
-                true = changed(&mut sources.rings) => {
+                Ok(()) = watch_changed(sources.rings.as_mut()) => {
                     latest(&mut sources.rings).map(Draw::TrueRings).into_iter().collect()
                 }
             };
@@ -500,14 +500,6 @@ impl Drop for Viz {
 async fn recv(events: &mut Option<mpsc::Receiver<LandmarkEvents>>) -> Option<LandmarkEvents> {
     match events {
         Some(events) => events.recv().await,
-        None => std::future::pending().await,
-    }
-}
-
-/// Whether the channel changed (false once it closed); pends for ever without one.
-async fn changed<T>(receiver: &mut Option<watch::Receiver<T>>) -> bool {
-    match receiver {
-        Some(receiver) => receiver.changed().await.is_ok(),
         None => std::future::pending().await,
     }
 }

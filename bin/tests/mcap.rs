@@ -656,26 +656,8 @@ fn a_robot_run_is_recorded_and_replays() {
     let dir = tempfile::tempdir().expect("a temporary directory");
     let port = dir.path().join("rflex");
     let path = dir.path().join("robot.mcap");
-    let mut emulator = Command::new(env!("CARGO_BIN_EXE_mage"))
-        .args(["emulate", "--world", "hicks", "--link-rflex"])
-        .arg(&port)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("mage emulate starts");
-    for _ in 0..100 {
-        if port.exists() {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let output = Command::new(env!("CARGO_BIN_EXE_mage"))
-        .args(["robot", "--minutes", "0.1", "--port"])
-        .arg(&port)
-        .arg("--mcap")
-        .arg(&path)
-        .arg("--out")
-        .arg(dir.path().join("run"))
+    let (mut emulator, _) = emulated_rflex(&port, &[]);
+    let output = robot_recording(&port, "0.1", &path, &dir.path().join("run"))
         .output()
         .expect("mage robot runs");
     let _ = emulator.kill();
@@ -784,34 +766,8 @@ fn an_unplugged_run_killed_later_keeps_what_came_before_the_unplug() {
     let port = dir.path().join("rflex");
     let path = dir.path().join("unplugged.mcap");
     let unplug_s = 5.0;
-    let mut emulator = Command::new(env!("CARGO_BIN_EXE_mage"))
-        .args([
-            "emulate",
-            "--world",
-            "hicks",
-            "--faults",
-            "unplug@5s+60s",
-            "--link-rflex",
-        ])
-        .arg(&port)
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .expect("mage emulate starts");
-    let emulator_started = std::time::Instant::now();
-    for _ in 0..100 {
-        if port.exists() {
-            break;
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let mut robot = Command::new(env!("CARGO_BIN_EXE_mage"))
-        .args(["robot", "--minutes", "1", "--port"])
-        .arg(&port)
-        .arg("--mcap")
-        .arg(&path)
-        .arg("--out")
-        .arg(dir.path().join("run"))
+    let (mut emulator, emulator_started) = emulated_rflex(&port, &["--faults", "unplug@5s+60s"]);
+    let mut robot = robot_recording(&port, "1", &path, &dir.path().join("run"))
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()
@@ -920,4 +876,43 @@ fn the_camera_is_recorded_as_the_user_chooses() {
     assert_eq!(replayed["png"].pose_error_m, replayed["raw"].pose_error_m);
     assert_eq!(sightings("off"), 0);
     eprintln!("sizes of 40 s: {sizes:?}");
+}
+
+/// `mage emulate --world hicks` serving a virtual rFlex controller on `port`, with `extra`
+/// flags, once the port exists; and when it was started.
+#[allow(
+    clippy::disallowed_methods,
+    reason = "the emulator runs in real time; the test waits on the wall clock for its port"
+)]
+fn emulated_rflex(port: &Path, extra: &[&str]) -> (std::process::Child, std::time::Instant) {
+    let emulator = Command::new(env!("CARGO_BIN_EXE_mage"))
+        .args(["emulate", "--world", "hicks"])
+        .args(extra)
+        .arg("--link-rflex")
+        .arg(port)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("mage emulate starts");
+    let started = std::time::Instant::now();
+    for _ in 0..100 {
+        if port.exists() {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    (emulator, started)
+}
+
+/// `mage robot` on `port` for `minutes`, recording to `mcap`, its run directory `out`.
+fn robot_recording(port: &Path, minutes: &str, mcap: &Path, out: &Path) -> Command {
+    let mut robot = Command::new(env!("CARGO_BIN_EXE_mage"));
+    robot
+        .args(["robot", "--minutes", minutes, "--port"])
+        .arg(port)
+        .arg("--mcap")
+        .arg(mcap)
+        .arg("--out")
+        .arg(out);
+    robot
 }
