@@ -302,16 +302,19 @@ pub fn grid_line_traces_per_second() -> anyhow::Result<f64> {
     Ok(segments.len() as f64 / started.elapsed().as_secs_f64())
 }
 
-/// The memory of a default 30 m grid, its precomputed beam tables included.
+/// What a square metre of the map costs after ten simulated minutes in `hicks`: the
+/// grid's cell bytes (whole tiles) over the area of the cells that received evidence.
 ///
 /// # Errors
-/// The default configuration was refused (a bug).
-pub fn grid_bytes_30m() -> anyhow::Result<f64> {
-    let grid = mage_grid::EvidenceGrid::new(
-        &mage_grid::GridConfig::default(),
-        &mage_robot::Pose2D::identity(),
-    )?;
-    Ok(grid.total_bytes() as f64)
+/// The run failed, or its map schema never ran (a bug).
+pub fn grid_bytes_per_m2_seen() -> anyhow::Result<f64> {
+    let mut options = SimRunOptions::new(WorldChoice::Builtin("hicks".into()));
+    options.duration = Duration::from_secs(600);
+    let summary = run_sim(&options)?.summary;
+    let grid = summary
+        .grid
+        .ok_or_else(|| anyhow::anyhow!("the run kept no evidence grid"))?;
+    Ok(grid.bytes_per_m2_seen)
 }
 
 /// The figures of `mage bench`, every group or only the group `only` names (`sim`,
@@ -356,7 +359,7 @@ pub fn all_figures(only: Option<&str>) -> anyhow::Result<Figures> {
             "grid.line_traces_per_s".into(),
             grid_line_traces_per_second()?,
         );
-        figures.insert("grid.bytes_30m".into(), grid_bytes_30m()?);
+        figures.insert("grid.bytes_per_m2_seen".into(), grid_bytes_per_m2_seen()?);
     }
     if wanted("stack") {
         figures.insert("stack.real_time_factor".into(), stack_real_time_factor(3)?);

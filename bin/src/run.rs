@@ -979,6 +979,7 @@ fn summarize(
         reactive: Some(outcome.reactive),
         mission: outcome.phases.into_iter().map(PhaseSummary::from).collect(),
         map,
+        grid: grid.as_ref().map(crate::summary::GridSummary::of),
         topo,
         return_home,
         landmarks,

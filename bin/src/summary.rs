@@ -80,6 +80,44 @@ pub struct MapSummary {
     pub resolution_m: f64,
 }
 
+/// The evidence grid at the end (`grid` in `summary.json`): how far it grew and what
+/// its cells cost.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+pub struct GridSummary {
+    /// Tiles holding cells (each `TILE_SIDE_CELLS` square).
+    pub tiles: usize,
+    /// Bytes of cells.
+    pub cell_bytes: usize,
+    /// Area of the cells that received evidence.
+    pub seen_m2: f64,
+    /// `cell_bytes / seen_m2`: what a square metre of map costs.
+    pub bytes_per_m2_seen: f64,
+    /// Width and height of the rectangle the tiles span.
+    pub extent_m: [f64; 2],
+    /// Cells of beams that fell beyond the grid's largest extent (dropped).
+    pub cells_off_lattice: u64,
+}
+
+impl GridSummary {
+    #[must_use]
+    pub fn of(grid: &mage_grid::EvidenceGrid) -> Self {
+        let geometry = grid.geometry();
+        let seen_m2 = grid.observed_cells() as f64 * geometry.resolution_m * geometry.resolution_m;
+        Self {
+            tiles: grid.tile_count(),
+            cell_bytes: grid.cell_bytes(),
+            seen_m2,
+            bytes_per_m2_seen: if seen_m2 > 0.0 {
+                grid.cell_bytes() as f64 / seen_m2
+            } else {
+                0.0
+            },
+            extent_m: [geometry.width_m(), geometry.height_m()],
+            cells_off_lattice: grid.cells_off_lattice(),
+        }
+    }
+}
+
 /// The topological map at the end (`topo` in `summary.json`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 pub struct TopoSummary {
@@ -174,6 +212,9 @@ pub struct Summary {
     /// The evidence grid's quality (absent when the map schema never ran).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub map: Option<MapSummary>,
+    /// The evidence grid's extent and memory (absent when the map schema never ran).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grid: Option<GridSummary>,
     /// The topological map (absent when the path schema never ran).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub topo: Option<TopoSummary>,

@@ -911,9 +911,10 @@ impl Painter {
             let geometry = grid.geometry();
             let table = ros_table();
             // Row 0 of the grid is its bottom row, as GridMap wants.
-            let cells = grid.log_odds_units().iter();
-            let cells = cells
-                .map(|&units| table[usize::from(units.to_le_bytes()[0])])
+            let cells = grid
+                .log_odds_units()
+                .into_iter()
+                .map(|units| table[usize::from(units.to_le_bytes()[0])])
                 .collect();
             let size = [geometry.width_cells, geometry.height_cells];
             let origin = xy((geometry.origin_x_m, geometry.origin_y_m));

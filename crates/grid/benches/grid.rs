@@ -138,9 +138,10 @@ fn corridor(c: &mut Criterion) {
         map.enter_beam(BeamKind::Sonar, &near, Some(range_m))
             .expect("valid reading");
     }
-    let bytes_30m = map.cell_bytes();
     println!(
-        "bytes_30m: {bytes_30m} bytes of cells, {} with the beam tables",
+        "{} tiles, {} bytes of cells, {} with the beam tables",
+        map.tile_count(),
+        map.cell_bytes(),
         map.total_bytes()
     );
     let mut rng = ChaCha8Rng::seed_from_u64(3);

@@ -80,19 +80,18 @@ impl EvidenceGrid {
         // For integer units, `units > t` is `units > floor(t)`.
         let threshold_units = ((p / (1.0 - p)).ln() * LOG_ODDS_UNITS_PER_NAT).floor() as i16;
         let unknown_blocks = rule.unknown == UnknownCells::Blocked;
-        let geometry = self.geometry();
-        let (width, height) = (geometry.width_cells as i64, geometry.height_cells as i64);
-        let cells = self.log_odds_units();
-        for_each_corridor_row(geometry, from, to, width_m, |row, first, last| {
+        let lattice = self.lattice();
+        let (width, height) = (lattice.width_cells as i64, lattice.height_cells as i64);
+        let tiles = self.tiles();
+        for_each_corridor_row(lattice, from, to, width_m, |row, first, last| {
             if row < 0 || row >= height || first < 0 || last >= width {
                 return false;
             }
-            let start = (row * width + first) as usize;
-            let end = (row * width + last) as usize;
-            cells.get(start..=end).is_some_and(|span| {
-                !span.iter().any(|units| {
+            tiles.visit_row(row, first, last, |stretch| match stretch {
+                Some(span) => !span.iter().any(|units| {
                     i16::from(*units) > threshold_units || (unknown_blocks && *units == 0)
-                })
+                }),
+                None => !unknown_blocks,
             })
         })
     }
@@ -205,12 +204,16 @@ mod tests {
 
     fn grid() -> EvidenceGrid {
         let config = GridConfig {
-            width_m: 4.0,
-            height_m: 4.0,
+            max_width_m: 4.0,
+            max_height_m: 4.0,
             ..GridConfig::default()
         };
-        // Cells span −2 .. 2 m on both axes.
-        EvidenceGrid::new(&config, &Pose2D::identity()).expect("valid")
+        // Cells span −2 .. 2 m on both axes, every tile of them allocated, so that the
+        // grid's geometry is its whole lattice.
+        let mut grid = EvidenceGrid::new(&config, &Pose2D::identity()).expect("valid");
+        grid.fill_rectangle((-2.0, -2.0), (2.0, 2.0), 0.5);
+        assert_eq!(grid.geometry(), grid.lattice());
+        grid
     }
 
     fn segment_distance(p: (f64, f64), a: (f64, f64), b: (f64, f64)) -> f64 {

@@ -249,8 +249,8 @@ mod tests {
 
     fn drawn_grid() -> EvidenceGrid {
         let config = GridConfig {
-            width_m: 3.0,
-            height_m: 2.0,
+            max_width_m: 3.0,
+            max_height_m: 2.0,
             ..GridConfig::default()
         };
         let mut grid = EvidenceGrid::new(&config, &Pose2D::new(1.0, 0.5, 0.0)).expect("valid");

@@ -6,9 +6,10 @@ use crate::error::GridError;
 use crate::geometry::{Cell, GridGeometry};
 use crate::mapping::MappingRules;
 use crate::model::{
-    BeamModel, BeamTables, CellsMut, LOG_ODDS_UNITS_PER_NAT, probability_to_units,
+    Applied, BeamModel, BeamTables, Clamp, LOG_ODDS_UNITS_PER_NAT, probability_to_units,
     units_to_probability,
 };
+use crate::tiles::{TILE_SIDE_CELLS, TileRect, Tiles, tile_of};
 use mage_robot::Pose2D;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
@@ -18,10 +19,13 @@ use std::sync::Arc;
 pub struct GridConfig {
     /// Side of a square cell (paper: 5 cm).
     pub resolution_m: f64,
-    /// Extent of the grid along map x (paper: maps up to 30 m square).
-    pub width_m: f64,
-    /// Extent of the grid along map y.
-    pub height_m: f64,
+    /// The largest extent the grid may reach along map x, centred on the start. Memory
+    /// is spent only on the tiles readings reach, so this is a bound, not a size: the
+    /// default, 1 km, holds any building. Evidence beyond it is dropped and counted
+    /// ([`EvidenceGrid::cells_off_lattice`]).
+    pub max_width_m: f64,
+    /// The same along map y.
+    pub max_height_m: f64,
     /// The log-odds clamp, as probabilities: no cell gets more certain than this, so a
     /// door that opens can still be seen open after a while.
     pub min_probability: f64,
@@ -36,8 +40,8 @@ impl Default for GridConfig {
     fn default() -> Self {
         Self {
             resolution_m: 0.05,
-            width_m: 30.0,
-            height_m: 30.0,
+            max_width_m: 1000.0,
+            max_height_m: 1000.0,
             min_probability: 0.01,
             max_probability: 0.99,
             sonar: BeamModel::sonar(),
@@ -55,17 +59,26 @@ pub enum BeamKind {
     Infrared,
 }
 
-/// A 2-D occupancy evidence grid (paper sections 2.3 and 3.8.1).
+/// A 2-D occupancy evidence grid (paper sections 2.3 and 3.8.1) that grows as the robot
+/// sees more of the building.
 ///
 /// Every cell starts at probability 0.5 ("unknown", drawn grey). Cells hold clamped
-/// log-odds in `i8` fixed point ([`LOG_ODDS_UNITS_PER_NAT`] units per nat). Cloning is
-/// cheap apart from the cells: the beam tables are shared.
+/// log-odds in `i8` fixed point ([`LOG_ODDS_UNITS_PER_NAT`] units per nat), in tiles of
+/// [`TILE_SIDE_CELLS`] square allocated when a reading first reaches them, on a lattice
+/// fixed at the start (see [`GridConfig::max_width_m`]). [`EvidenceGrid::geometry`] is the
+/// rectangle the tiles span so far, which is what the exports and views draw. Cloning
+/// copies pointers: the tiles and the beam tables are shared until written.
 #[derive(Clone)]
 pub struct EvidenceGrid {
-    geometry: GridGeometry,
-    cells: Vec<i8>,
-    min_units: i16,
-    max_units: i16,
+    /// Every cell the grid may ever hold; the cells' coordinates are fixed by it.
+    lattice: GridGeometry,
+    /// The part of the lattice the allocated tiles span.
+    view: GridGeometry,
+    /// Columns and rows of the lattice before the view's first cell.
+    view_offset: (i64, i64),
+    tiles: Tiles,
+    clamp: Clamp,
+    cells_off_lattice: u64,
     sonar: Arc<BeamTables>,
     infrared: Arc<BeamTables>,
     pub(crate) rules: MappingRules,
@@ -75,7 +88,8 @@ pub struct EvidenceGrid {
 impl std::fmt::Debug for EvidenceGrid {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("EvidenceGrid")
-            .field("geometry", &self.geometry)
+            .field("geometry", &self.view)
+            .field("tiles", &self.tiles.allocated())
             .field("observed_cells", &self.observed_cells())
             .field("rules", &self.rules)
             .field("corridor", &self.corridor)
@@ -95,19 +109,20 @@ fn check_positive(field: &'static str, value: f64) -> Result<f64, GridError> {
     }
 }
 
-/// Grids larger than this many cells are refused (a 1 km square at 5 cm).
+/// Lattices larger than this many cells are refused (a 1 km square at 5 cm).
 const MAX_CELLS: usize = 400_000_000;
 
 impl EvidenceGrid {
-    /// An all-unknown grid centred on the start position (the map frame's axes; the start
-    /// heading does not turn the grid).
+    /// An all-unknown grid whose lattice is centred on the start position (the map
+    /// frame's axes; the start heading does not turn the grid). Only the start's tile
+    /// holds memory.
     ///
     /// # Errors
     /// A configuration that cannot describe a grid or its sensors.
     pub fn new(config: &GridConfig, start_in_map: &Pose2D) -> Result<Self, GridError> {
         let resolution_m = check_positive("resolution_m", config.resolution_m)?;
-        let width_m = check_positive("width_m", config.width_m)?;
-        let height_m = check_positive("height_m", config.height_m)?;
+        let width_m = check_positive("max_width_m", config.max_width_m)?;
+        let height_m = check_positive("max_height_m", config.max_height_m)?;
         for (what, value) in [("start x", start_in_map.x_m), ("start y", start_in_map.y_m)] {
             if !value.is_finite() {
                 return Err(GridError::NonFinite { what, value });
@@ -117,7 +132,7 @@ impl EvidenceGrid {
         let height_cells = (height_m / resolution_m).round().max(1.0);
         if width_cells * height_cells > MAX_CELLS as f64 {
             return Err(GridError::InvalidConfig {
-                field: "width_m × height_m",
+                field: "max_width_m × max_height_m",
                 expected: "at most 4·10⁸ cells",
                 value: width_cells * height_cells,
             });
@@ -148,28 +163,48 @@ impl EvidenceGrid {
             config.rules.infrared_max_range_m,
             config.rules.infrared_max_range_m,
         )?;
-        let geometry = GridGeometry {
+        let lattice = GridGeometry {
             width_cells,
             height_cells,
             resolution_m,
             origin_x_m: start_in_map.x_m - width_cells as f64 * resolution_m / 2.0,
             origin_y_m: start_in_map.y_m - height_cells as f64 * resolution_m / 2.0,
         };
-        Ok(Self {
-            geometry,
-            cells: vec![0; width_cells * height_cells],
-            min_units: probability_to_units(config.min_probability),
-            max_units: probability_to_units(config.max_probability),
+        let mut grid = Self {
+            lattice,
+            view: lattice,
+            view_offset: (0, 0),
+            tiles: Tiles::new(width_cells, height_cells),
+            clamp: Clamp {
+                min_units: probability_to_units(config.min_probability),
+                max_units: probability_to_units(config.max_probability),
+            },
+            cells_off_lattice: 0,
             sonar: Arc::new(sonar),
             infrared: Arc::new(infrared),
             rules: config.rules,
             corridor: config.corridor,
-        })
+        };
+        let (column, row) = grid
+            .lattice_cell_of(start_in_map.x_m, start_in_map.y_m)
+            .unwrap_or((0, 0));
+        grid.tiles.window_mut(TileRect::of_cell(column, row));
+        grid.refresh_view();
+        Ok(grid)
     }
 
+    /// The rectangle of the grid that holds cells so far: the bounding box of its tiles
+    /// (clipped to the lattice). It grows, south and west as well as north and east, so a
+    /// [`Cell`] names a cell only until the next update.
     #[must_use]
     pub fn geometry(&self) -> &GridGeometry {
-        &self.geometry
+        &self.view
+    }
+
+    /// Every cell the grid may ever hold (see [`GridConfig::max_width_m`]).
+    #[must_use]
+    pub fn lattice(&self) -> &GridGeometry {
+        &self.lattice
     }
 
     #[must_use]
@@ -182,17 +217,90 @@ impl EvidenceGrid {
         &self.corridor
     }
 
-    /// The raw cells, row-major from the south-west corner, in log-odds units
-    /// ([`LOG_ODDS_UNITS_PER_NAT`] per nat; 0 is unknown).
-    #[must_use]
-    pub fn log_odds_units(&self) -> &[i8] {
-        &self.cells
+    fn refresh_view(&mut self) {
+        let Some(bounds) = self.tiles.bounds() else {
+            return;
+        };
+        let side = TILE_SIDE_CELLS as i64;
+        let first_column = bounds.first_column * side;
+        let first_row = bounds.first_row * side;
+        let last_column = ((bounds.last_column + 1) * side).min(self.lattice.width_cells as i64);
+        let last_row = ((bounds.last_row + 1) * side).min(self.lattice.height_cells as i64);
+        let (origin_x_m, origin_y_m) = self.lattice.centre_of_signed(first_column, first_row);
+        let half = self.lattice.resolution_m / 2.0;
+        self.view = GridGeometry {
+            width_cells: (last_column - first_column) as usize,
+            height_cells: (last_row - first_row) as usize,
+            resolution_m: self.lattice.resolution_m,
+            origin_x_m: origin_x_m - half,
+            origin_y_m: origin_y_m - half,
+        };
+        self.view_offset = (first_column, first_row);
     }
 
-    /// Bytes of cell storage: for the default 30 m grid at 5 cm, 360 000.
+    /// Lattice coordinates of a point (possibly off the lattice), `None` for NaN.
+    pub(crate) fn lattice_cell_of(&self, x_m: f64, y_m: f64) -> Option<(i64, i64)> {
+        self.lattice.signed_cell_of(x_m, y_m)
+    }
+
+    fn lattice_of(&self, cell: Cell) -> Option<(i64, i64)> {
+        (cell.column < self.view.width_cells && cell.row < self.view.height_cells).then(|| {
+            (
+                self.view_offset.0 + cell.column as i64,
+                self.view_offset.1 + cell.row as i64,
+            )
+        })
+    }
+
+    pub(crate) fn tiles(&self) -> &Tiles {
+        &self.tiles
+    }
+
+    /// The cells of [`EvidenceGrid::geometry`], row-major from its south-west corner, in
+    /// log-odds units ([`LOG_ODDS_UNITS_PER_NAT`] per nat; 0 is unknown). Assembled from
+    /// the tiles: for exports and views, not for loops.
+    #[must_use]
+    pub fn log_odds_units(&self) -> Vec<i8> {
+        let (width, height) = (self.view.width_cells, self.view.height_cells);
+        let mut cells = vec![0; width * height];
+        let (first_column, first_row) = self.view_offset;
+        let last_column = first_column + width as i64 - 1;
+        for (row_index, row) in cells.chunks_mut(width.max(1)).enumerate() {
+            let mut at = 0;
+            self.tiles.visit_row(
+                first_row + row_index as i64,
+                first_column,
+                last_column,
+                |stretch| {
+                    let stretch_len = match stretch {
+                        Some(units) => {
+                            row[at..at + units.len()].copy_from_slice(units);
+                            units.len()
+                        }
+                        None => {
+                            let column = first_column + at as i64;
+                            let tile_end = (tile_of(column) + 1) * TILE_SIDE_CELLS as i64;
+                            (tile_end.min(last_column + 1) - column) as usize
+                        }
+                    };
+                    at += stretch_len;
+                    true
+                },
+            );
+        }
+        cells
+    }
+
+    /// Bytes of cell storage: the allocated tiles.
     #[must_use]
     pub fn cell_bytes(&self) -> usize {
-        self.cells.len() * std::mem::size_of::<i8>()
+        self.tiles.allocated() * TILE_SIDE_CELLS * TILE_SIDE_CELLS * std::mem::size_of::<i8>()
+    }
+
+    /// Tiles holding memory.
+    #[must_use]
+    pub fn tile_count(&self) -> usize {
+        self.tiles.allocated()
     }
 
     /// Bytes of the cells plus the shared beam tables once every heading has been used.
@@ -204,7 +312,17 @@ impl EvidenceGrid {
     /// Number of cells that have ever received evidence (log-odds not zero).
     #[must_use]
     pub fn observed_cells(&self) -> usize {
-        self.cells.iter().filter(|units| **units != 0).count()
+        self.tiles
+            .iter()
+            .map(|(_, tile)| tile.iter().filter(|units| **units != 0).count())
+            .sum()
+    }
+
+    /// Cells of beams that fell off the lattice since the grid was made (see
+    /// [`GridConfig::max_width_m`]): zero in any building the lattice holds.
+    #[must_use]
+    pub fn cells_off_lattice(&self) -> u64 {
+        self.cells_off_lattice
     }
 
     /// The log-odds of a cell, in nats.
@@ -215,10 +333,17 @@ impl EvidenceGrid {
     }
 
     pub(crate) fn units(&self, cell: Cell) -> Option<i8> {
-        if cell.column >= self.geometry.width_cells {
-            return None;
-        }
-        self.cells.get(self.geometry.index_of(cell)).copied()
+        let (column, row) = self.lattice_of(cell)?;
+        Some(self.tiles.get(column, row))
+    }
+
+    /// The units at a map-frame point: unknown (0) where no reading has been, `None` off
+    /// the lattice.
+    pub(crate) fn units_at(&self, x_m: f64, y_m: f64) -> Option<i8> {
+        let (column, row) = self.lattice_cell_of(x_m, y_m)?;
+        self.tiles
+            .on_lattice(column, row)
+            .then(|| self.tiles.get(column, row))
     }
 
     /// The occupancy probability of a cell.
@@ -227,33 +352,37 @@ impl EvidenceGrid {
         self.units(cell).map(units_to_probability)
     }
 
-    /// The occupancy probability at a map-frame point, `None` outside the grid.
+    /// The occupancy probability at a map-frame point: 0.5 where nothing has been seen,
+    /// `None` off the lattice.
     #[must_use]
     pub fn probability_at(&self, x_m: f64, y_m: f64) -> Option<f64> {
-        self.probability(self.geometry.cell_of(x_m, y_m)?)
+        self.units_at(x_m, y_m).map(units_to_probability)
     }
 
     /// Sets a cell's probability outright (clamped to the grid's limits): for maps drawn
     /// by hand, and tests.
     pub fn set_probability(&mut self, cell: Cell, probability: f64) {
-        let units = probability_to_units(probability).clamp(self.min_units, self.max_units);
-        if cell.column < self.geometry.width_cells {
-            let index = self.geometry.index_of(cell);
-            if let Some(slot) = self.cells.get_mut(index) {
-                *slot = units as i8;
-            }
+        if let Some((column, row)) = self.lattice_of(cell) {
+            self.set_lattice(column, row, probability);
+            self.refresh_view();
         }
     }
 
-    /// Sets every cell whose centre lies in the map-frame rectangle to `probability`;
-    /// returns how many cells it set.
+    fn set_lattice(&mut self, column: i64, row: i64, probability: f64) {
+        let units =
+            probability_to_units(probability).clamp(self.clamp.min_units, self.clamp.max_units);
+        self.tiles.set(column, row, units as i8);
+    }
+
+    /// Sets every cell whose centre lies in the map-frame rectangle to `probability`
+    /// (growing the grid to hold them); returns how many cells it set.
     pub fn fill_rectangle(
         &mut self,
         (min_x_m, min_y_m): (f64, f64),
         (max_x_m, max_y_m): (f64, f64),
         probability: f64,
     ) -> usize {
-        let g = self.geometry;
+        let g = self.lattice;
         let first = |low: f64, origin: f64| ((low - origin) / g.resolution_m - 0.5).ceil().max(0.0);
         let last = |high: f64, origin: f64, count: usize| {
             ((high - origin) / g.resolution_m - 0.5)
@@ -272,12 +401,13 @@ impl EvidenceGrid {
             return 0;
         }
         let mut count = 0;
-        for row in r0 as usize..=r1 as usize {
-            for column in c0 as usize..=c1 as usize {
-                self.set_probability(Cell { column, row }, probability);
+        for row in r0 as i64..=r1 as i64 {
+            for column in c0 as i64..=c1 as i64 {
+                self.set_lattice(column, row, probability);
                 count += 1;
             }
         }
+        self.refresh_view();
         count
     }
 
@@ -308,8 +438,9 @@ impl EvidenceGrid {
         range_m: Option<f64>,
     ) -> Result<usize, GridError> {
         let tables = Arc::clone(self.tables(kind));
-        let beam = tables.beam(&self.geometry, transducer_in_map, range_m)?;
-        Ok(tables.apply_stencil(&mut self.cells_mut(), &beam))
+        let beam = tables.beam(&self.lattice, transducer_in_map, range_m)?;
+        let applied = tables.apply_stencil(&mut self.tiles, self.clamp, &beam);
+        Ok(self.account(applied))
     }
 
     /// The same as [`EvidenceGrid::enter_beam`], computed the plain way: every cell of the
@@ -325,17 +456,23 @@ impl EvidenceGrid {
         range_m: Option<f64>,
     ) -> Result<usize, GridError> {
         let tables = Arc::clone(self.tables(kind));
-        let beam = tables.beam(&self.geometry, transducer_in_map, range_m)?;
-        Ok(tables.apply_reference(&mut self.cells_mut(), &beam))
+        let beam = tables.beam(&self.lattice, transducer_in_map, range_m)?;
+        let applied = tables.apply_reference(&mut self.tiles, self.clamp, &beam);
+        Ok(self.account(applied))
     }
 
-    fn cells_mut(&mut self) -> CellsMut<'_> {
-        CellsMut {
-            cells: &mut self.cells,
-            geometry: &self.geometry,
-            min_units: self.min_units,
-            max_units: self.max_units,
+    fn account(&mut self, applied: Applied) -> usize {
+        if applied.off_lattice > 0 {
+            if self.cells_off_lattice == 0 {
+                tracing::warn!(
+                    lattice = ?self.lattice,
+                    "the evidence grid reached the edge of its largest extent: evidence beyond it is dropped (GridConfig::max_width_m)"
+                );
+            }
+            self.cells_off_lattice += applied.off_lattice as u64;
         }
+        self.refresh_view();
+        applied.touched
     }
 
     /// Enters the robot's own body as certainly empty (paper 3.8.1: "a robot-shaped blob
@@ -349,13 +486,21 @@ impl EvidenceGrid {
         {
             return 0;
         }
-        let g = self.geometry;
+        let g = self.lattice;
         let Some((centre_column, centre_row)) =
             g.signed_cell_of(robot_in_map.x_m, robot_in_map.y_m)
         else {
             return 0;
         };
         let reach = (radius_m / g.resolution_m).ceil() as i64 + 1;
+        let rect = TileRect {
+            first_column: tile_of(centre_column - reach),
+            first_row: tile_of(centre_row - reach),
+            last_column: tile_of(centre_column + reach),
+            last_row: tile_of(centre_row + reach),
+        };
+        let empty = self.clamp.min_units as i8;
+        let mut window = self.tiles.window_mut(rect);
         let mut count = 0;
         for row in centre_row - reach..=centre_row + reach {
             for column in centre_column - reach..=centre_column + reach {
@@ -363,15 +508,13 @@ impl EvidenceGrid {
                 if (x - robot_in_map.x_m).hypot(y - robot_in_map.y_m) > radius_m {
                     continue;
                 }
-                if let Some(cell) = g.cell_at(column, row) {
-                    let index = g.index_of(cell);
-                    if let Some(slot) = self.cells.get_mut(index) {
-                        *slot = self.min_units as i8;
-                        count += 1;
-                    }
+                if let Some(cell) = window.cell_mut(column, row) {
+                    *cell = empty;
+                    count += 1;
                 }
             }
         }
+        self.refresh_view();
         count
     }
 }
@@ -382,29 +525,74 @@ mod tests {
 
     fn small_config() -> GridConfig {
         GridConfig {
-            width_m: 10.0,
-            height_m: 10.0,
+            max_width_m: 10.0,
+            max_height_m: 10.0,
             ..GridConfig::default()
         }
     }
 
     #[test]
-    fn a_new_grid_is_unknown_and_centred_on_the_start() {
+    fn a_new_grid_is_unknown_and_its_lattice_centred_on_the_start() {
         let grid = EvidenceGrid::new(&GridConfig::default(), &Pose2D::new(2.0, -1.0, 0.7))
             .expect("default config");
-        assert_eq!(grid.geometry().width_cells, 600);
-        assert_eq!(grid.geometry().height_cells, 600);
-        assert!((grid.geometry().origin_x_m - (2.0 - 15.0)).abs() < 1e-9);
+        assert_eq!(grid.lattice().width_cells, 20_000);
+        assert!((grid.lattice().origin_x_m - (2.0 - 500.0)).abs() < 1e-9);
+        // Only the start's tile holds memory, and it is what the grid spans so far.
+        assert_eq!(grid.tile_count(), 1);
+        assert_eq!(grid.geometry().width_cells, TILE_SIDE_CELLS);
+        assert!(grid.geometry().cell_of(2.0, -1.0).is_some());
         assert!((grid.probability_at(2.0, -1.0).expect("inside") - 0.5).abs() < 1e-12);
-        assert!(grid.probability_at(17.01, -1.0).is_none());
+        // Unknown anywhere on the lattice, nothing off it.
+        assert!((grid.probability_at(300.0, 200.0).expect("on the lattice") - 0.5).abs() < 1e-12);
+        assert!(grid.probability_at(502.01, -1.0).is_none());
         assert_eq!(grid.observed_cells(), 0);
     }
 
     #[test]
-    fn a_30_m_grid_stays_under_4_mb() {
-        let grid = EvidenceGrid::new(&GridConfig::default(), &Pose2D::identity()).expect("valid");
-        assert_eq!(grid.cell_bytes(), 360_000);
+    fn memory_follows_the_area_seen_not_the_extent() {
+        let mut grid =
+            EvidenceGrid::new(&GridConfig::default(), &Pose2D::identity()).expect("valid");
+        assert_eq!(grid.cell_bytes(), 4096);
+        // A corridor 80 m long and 2 m wide, seen end to end.
+        grid.fill_rectangle((-1.0, -1.0), (79.0, 1.0), 0.2);
+        let seen_m2 = grid.observed_cells() as f64 * 0.05 * 0.05;
+        assert!((seen_m2 - 160.0).abs() < 2.0, "{seen_m2}");
+        // 25 tiles along, 2 across (the corridor straddles a tile boundary): 4 kB each.
+        let bytes_per_m2 = grid.cell_bytes() as f64 / seen_m2;
+        assert!(bytes_per_m2 < 1400.0, "{bytes_per_m2} bytes per m² seen");
+        assert!(grid.geometry().width_m() >= 80.0 && grid.geometry().height_m() < 10.0);
         assert!(grid.total_bytes() < 4_000_000, "{}", grid.total_bytes());
+        assert!((grid.probability_at(78.0, 0.5).expect("inside") - 0.2).abs() < 0.01);
+    }
+
+    #[test]
+    fn the_grid_grows_west_and_south_and_keeps_what_it_had() {
+        let mut grid =
+            EvidenceGrid::new(&GridConfig::default(), &Pose2D::identity()).expect("valid");
+        let profile = mage_robot::RobotProfile::magellan_pro();
+        let east = Pose2D::new(40.0, 0.0, 0.0);
+        grid.enter_footprint(&east, profile.body_radius_m);
+        let (before_x, before_y) = (grid.geometry().origin_x_m, grid.geometry().origin_y_m);
+        grid.enter_footprint(&Pose2D::new(-40.0, -30.0, 0.0), profile.body_radius_m);
+        assert!(grid.geometry().origin_x_m < before_x - 39.0);
+        assert!(grid.geometry().origin_y_m < before_y - 29.0);
+        assert!(grid.probability_at(40.0, 0.0).expect("inside") < 0.02);
+        assert!(grid.probability_at(-40.0, -30.0).expect("inside") < 0.02);
+        assert_eq!(grid.tile_count(), 3, "start, east, south-west");
+        let dense = grid.log_odds_units();
+        let cell = grid.geometry().cell_of(40.0, 0.0).expect("inside");
+        assert!(dense[grid.geometry().index_of(cell)] < 0);
+        assert_eq!(grid.cells_off_lattice(), 0);
+    }
+
+    #[test]
+    fn evidence_off_the_lattice_is_counted() {
+        let mut grid = EvidenceGrid::new(&small_config(), &Pose2D::identity()).expect("valid");
+        // A sonar 20 cm inside the east edge, facing out: most of its wedge is off.
+        let touched = grid
+            .enter_beam(BeamKind::Sonar, &Pose2D::new(4.8, 0.0, 0.0), Some(2.0))
+            .expect("valid");
+        assert!(touched > 0 && grid.cells_off_lattice() > 5 * touched as u64);
     }
 
     #[test]
@@ -416,7 +604,7 @@ mod tests {
                 ..small_config()
             },
             GridConfig {
-                width_m: f64::NAN,
+                max_width_m: f64::NAN,
                 ..small_config()
             },
             GridConfig {
@@ -424,8 +612,8 @@ mod tests {
                 ..small_config()
             },
             GridConfig {
-                width_m: 1.0e6,
-                height_m: 1.0e6,
+                max_width_m: 1.0e6,
+                max_height_m: 1.0e6,
                 ..small_config()
             },
         ] {
@@ -500,8 +688,8 @@ mod beam_tests {
 
     fn small() -> GridConfig {
         GridConfig {
-            width_m: 8.0,
-            height_m: 8.0,
+            max_width_m: 8.0,
+            max_height_m: 8.0,
             ..GridConfig::default()
         }
     }
@@ -718,10 +906,15 @@ mod beam_tests {
                 assert_eq!(a, b, "cells covered by {kind:?} at {pose:?}, {range_m:?}");
             }
         }
+        assert_eq!(
+            fast.geometry(),
+            plain.geometry(),
+            "both grew the same tiles"
+        );
         let differing = fast
             .log_odds_units()
             .iter()
-            .zip(plain.log_odds_units())
+            .zip(plain.log_odds_units().iter())
             .filter(|(a, b)| a != b)
             .count();
         assert_eq!(differing, 0, "cells that differ");

@@ -5,8 +5,9 @@
 //! sonar and infrared readings of the state vector with the Moravec–Elfes beam model,
 //! and the robot's own body as certainly empty.
 //!
-//! - [`EvidenceGrid`] holds the cells; [`GridConfig`] sizes it (default 30 m square at
-//!   5 cm, 600 × 600 cells, centred on the start pose).
+//! - [`EvidenceGrid`] holds the cells, in tiles of [`TILE_SIDE_CELLS`] square allocated as
+//!   readings reach them, so the map grows with the building; [`GridConfig`] sets the cell
+//!   size (5 cm) and the largest extent it may reach (1 km square, centred on the start).
 //! - [`BeamModel`] is the sensor model; [`EvidenceGrid::enter_beam`] its fast update,
 //!   [`EvidenceGrid::enter_beam_reference`] the plain per-cell one it is checked against.
 //! - [`MappingRules`] say which readings are believed (paper 3.6.1);
@@ -31,14 +32,25 @@
 //! No tasks, no clocks: the scheduler of `mage-schema` runs [`MapSchema`] at its period,
 //! and the grid lives in the blackboard, where the path schema of `mage-topo` reads it.
 //!
-//! ## The key decision: `i8` log-odds and precomputed stencils
+//! ## The key decisions: `i8` log-odds in tiles, and precomputed stencils
 //!
 //! A cell is one `i8` of log-odds in fixed point (16 units per nat), clamped to
 //! p ∈ \[0.01, 0.99\]. Log-odds make Bayesian evidence a plain addition, the clamp keeps
 //! the map able to change its mind (a door that opens), and an `i8` makes the addition
-//! a cheap saturating add that a 30 m map holds in 360 kB — it stays in the L2 cache,
-//! which is what the update is bound by. The beam tables, shared by all clones of a
-//! grid, add about 1.3 MB.
+//! a cheap saturating add; a 30 m map's worth of cells is 360 kB, which stays in the L2
+//! cache the update is bound by. The beam tables, shared by all clones of a grid, add
+//! about 1.3 MB.
+//!
+//! The cells live in 64 × 64 tiles (3.2 m, 4 kB) on a lattice fixed at the start, and
+//! only the tiles a reading has reached hold memory: ten minutes in `hicks` cost about
+//! 1 kB per square metre seen (`mage bench`'s `grid.bytes_per_m2_seen`: 998), an 80 m
+//! corridor is 50 tiles, and a building of any size fits the 1 km lattice. A beam resolves
+//! the few tiles its wedge covers once, then adds per cell through shifts and masks. That
+//! costs the update about two fifths of its speed against one flat array (412 M cells/s
+//! before, 215–270 M after, same bench and machine) and the whole stack little (ten
+//! minutes in `hicks`: 2207 and 2305× real time before, 1961 and 2212× after). Tiles are
+//! shared by `Arc` between clones, so the viewer's and the recorder's snapshots copy
+//! pointers, and the next update copies only the tiles it writes.
 //!
 //! The update is bound by the number of cells a beam covers (≈ 1 800 for a 3 m sonar
 //! reading with a 55° cone). The model is defined on a quantized domain (transducer at its
@@ -51,9 +63,9 @@
 //! reference update evaluates the same model per cell in floating point; the two agree
 //! cell for cell (a property test).
 //!
-//! Measured (criterion, release, one core of the shared 2-core development machine under
-//! a load average of 5–9, so ±20 %; 256 random 0.3–3 m readings over the default 30 m
-//! grid, about 660 cells each):
+//! Measured before the tiles (criterion, release, one core of the shared 2-core development
+//! machine under a load average of 5–9, so ±20 %; 256 random 0.3–3 m readings over a 30 m
+//! grid, about 660 cells each; the tiled update is about 0.6 of these):
 //!
 //! | update | cells/s | speedup |
 //! |---|---|---|
@@ -68,8 +80,8 @@
 //! tabulated update costs the same either way (the two figures swap places between runs).
 //! The default is without the gradient because the maps were no worse
 //! ([`BeamModel::sonar`] has the figures). A corridor trace 0.5 m wide and 1–6 m long
-//! takes about 5 µs (≈ 200 000 traces/s). A 30 m grid is 360 000 bytes of cells, plus
-//! 1.33 MB of beam tables once every heading has been used (1.69 MB in all).
+//! takes about 5 µs (≈ 200 000 traces/s, the same with tiles: a row of a corridor is read
+//! a tile's stretch at a time, and a stretch no tile holds is all unknown).
 //!
 //! ## Conventions
 //!
@@ -107,6 +119,7 @@ mod mapping;
 mod model;
 mod quality;
 mod schema;
+mod tiles;
 
 pub use corridor::{CorridorRule, UnknownCells};
 pub use error::GridError;
@@ -119,3 +132,4 @@ pub use quality::{
     FREE_BELOW, MapQuality, OCCUPIED_ABOVE, TruthRaster, WALL_TOLERANCE_M, map_quality,
 };
 pub use schema::{MapSchema, MapStats};
+pub use tiles::TILE_SIDE_CELLS;

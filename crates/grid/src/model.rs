@@ -14,6 +14,7 @@
 
 use crate::error::GridError;
 use crate::geometry::GridGeometry;
+use crate::tiles::{TileRect, TileWindow, Tiles, tile_of};
 use mage_robot::Pose2D;
 use serde::{Deserialize, Serialize};
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
@@ -218,29 +219,29 @@ pub(crate) struct Beam {
     end_bin: usize,
 }
 
-/// The cells of a grid with the clamp limits of their log-odds.
-pub(crate) struct CellsMut<'a> {
-    pub cells: &'a mut [i8],
-    pub geometry: &'a GridGeometry,
+/// The clamp of the grid's log-odds, in units.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Clamp {
     pub min_units: i16,
     pub max_units: i16,
 }
 
-impl CellsMut<'_> {
+impl Clamp {
+    /// Adds `delta` to a cell, clamped. `max`/`min` rather than `clamp`, which would
+    /// check `min <= max` on every call of the hot loop.
     #[inline]
-    fn add(&mut self, index: usize, delta: i8) {
-        add_clamped(self.cells, index, delta, self.min_units, self.max_units);
+    fn add(self, cell: &mut i8, delta: i8) {
+        let sum = i16::from(*cell) + i16::from(delta);
+        *cell = sum.max(self.min_units).min(self.max_units) as i8;
     }
 }
 
-/// Adds `delta` to a cell, clamped. `max`/`min` rather than `clamp`, which would check
-/// `min <= max` on every call of the hot loop.
-#[inline]
-fn add_clamped(cells: &mut [i8], index: usize, delta: i8, min_units: i16, max_units: i16) {
-    if let Some(cell) = cells.get_mut(index) {
-        let sum = i16::from(*cell) + i16::from(delta);
-        *cell = sum.max(min_units).min(max_units) as i8;
-    }
+/// What a beam did: cells it changed or confirmed, and cells of its wedge that fell off
+/// the grid's lattice.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub(crate) struct Applied {
+    pub touched: usize,
+    pub off_lattice: usize,
 }
 
 /// The quantized model of one sensor kind for one grid resolution: the delta table (every
@@ -471,10 +472,20 @@ impl BeamTables {
         self.deltas.get(start..start + self.row_len).unwrap_or(&[])
     }
 
+    /// The tiles a beam's wedge covers, in tile coordinates of the lattice, given the
+    /// wedge's bounds.
+    fn wedge_tiles(beam: &Beam, (min_x, max_x, min_y, max_y): (i64, i64, i64, i64)) -> TileRect {
+        TileRect {
+            first_column: tile_of(beam.column + min_x),
+            first_row: tile_of(beam.row + min_y),
+            last_column: tile_of(beam.column + max_x),
+            last_row: tile_of(beam.row + max_y),
+        }
+    }
+
     /// The optimized update: walk the precomputed stencil of the beam's heading, nearest
     /// cell first, stopping at the reading's range; add each cell's tabulated delta.
-    /// Returns the number of grid cells changed or confirmed.
-    pub(crate) fn apply_stencil(&self, grid: &mut CellsMut<'_>, beam: &Beam) -> usize {
+    pub(crate) fn apply_stencil(&self, tiles: &mut Tiles, clamp: Clamp, beam: &Beam) -> Applied {
         let stencil = self.stencil(beam.heading_bin % QUARTER_BINS);
         let count = beam
             .end_bin
@@ -485,74 +496,49 @@ impl BeamTables {
         // Table indices carry the distance bin in their high bits.
         let limit = (beam.end_bin << ANGLE_BITS).min(usize::from(u16::MAX) + 1);
         let deltas = self.row(beam.table_row);
-        let quarter = beam.heading_bin / QUARTER_BINS;
-        let width = grid.geometry.width_cells as i64;
-        let height = grid.geometry.height_cells as i64;
-        let reach = self.reach_cells(beam.end_bin);
-        let inside = beam.column - reach >= 0
-            && beam.column + reach < width
-            && beam.row - reach >= 0
-            && beam.row + reach < height;
-        if inside {
-            // A quarter turn of the offsets is a change of strides in the flat index.
-            let (x_stride, y_stride) = match quarter {
-                0 => (1, width),
-                1 => (width, -1),
-                2 => (-1, -width),
-                _ => (-width, 1),
-            };
-            let base = beam.row * width + beam.column;
-            let (min_units, max_units) = (grid.min_units, grid.max_units);
-            let cells = &mut *grid.cells;
-            let mut touched = 0;
-            for entry in entries {
-                if usize::from(entry.index) >= limit {
-                    continue;
-                }
-                let index = base + i64::from(entry.dx) * x_stride + i64::from(entry.dy) * y_stride;
-                let delta = deltas.get(usize::from(entry.index)).copied().unwrap_or(0);
-                add_clamped(cells, index as usize, delta, min_units, max_units);
-                touched += 1;
-            }
-            touched
-        } else {
-            let mut touched = 0;
-            for entry in entries {
-                if usize::from(entry.index) >= limit {
-                    continue;
-                }
-                let (ox, oy) = rotate_quarters(i64::from(entry.dx), i64::from(entry.dy), quarter);
-                let (column, row) = (beam.column + ox, beam.row + oy);
-                if (0..width).contains(&column) && (0..height).contains(&row) {
-                    let delta = deltas.get(usize::from(entry.index)).copied().unwrap_or(0);
-                    grid.add((row * width + column) as usize, delta);
-                    touched += 1;
-                }
-            }
-            touched
+        let bounds = self.wedge_bounds_cells(beam);
+        let mut window = tiles.window_mut(Self::wedge_tiles(beam, bounds));
+        let (min_x, max_x, min_y, max_y) = bounds;
+        let on_lattice = window.holds(
+            beam.column + min_x,
+            beam.row + min_y,
+            beam.column + max_x,
+            beam.row + max_y,
+        );
+        let walk = Walk {
+            entries,
+            limit,
+            deltas,
+            column: beam.column,
+            row: beam.row,
+            clamp,
+        };
+        // One loop per quarter turn, so that each turns its offsets without a branch, and
+        // one without the lattice's checks for the wedges wholly on it (nearly all).
+        match (beam.heading_bin / QUARTER_BINS, on_lattice) {
+            (0, true) => walk.run::<0, false>(&mut window),
+            (1, true) => walk.run::<1, false>(&mut window),
+            (2, true) => walk.run::<2, false>(&mut window),
+            (_, true) => walk.run::<3, false>(&mut window),
+            (0, false) => walk.run::<0, true>(&mut window),
+            (1, false) => walk.run::<1, true>(&mut window),
+            (2, false) => walk.run::<2, true>(&mut window),
+            (_, false) => walk.run::<3, true>(&mut window),
         }
     }
 
     /// The reference update: every cell of the wedge's bounding box, its distance and
     /// bearing by `sqrt` and `atan2`, the model evaluated in floating point. Slow and
     /// plain; the tests' oracle for [`Self::apply_stencil`].
-    pub(crate) fn apply_reference(&self, grid: &mut CellsMut<'_>, beam: &Beam) -> usize {
+    pub(crate) fn apply_reference(&self, tiles: &mut Tiles, clamp: Clamp, beam: &Beam) -> Applied {
         let quarter = beam.heading_bin / QUARTER_BINS;
         let quarter_bin = beam.heading_bin % QUARTER_BINS;
-        let (min_x, max_x, min_y, max_y) = self.wedge_bounds_cells(beam);
-        let width = grid.geometry.width_cells as i64;
-        let height = grid.geometry.height_cells as i64;
-        let mut touched = 0;
+        let bounds = self.wedge_bounds_cells(beam);
+        let mut window = tiles.window_mut(Self::wedge_tiles(beam, bounds));
+        let (min_x, max_x, min_y, max_y) = bounds;
+        let mut applied = Applied::default();
         for oy in min_y..=max_y {
-            let row = beam.row + oy;
-            if !(0..height).contains(&row) {
-                continue;
-            }
             for ox in min_x..=max_x {
-                let column = beam.column + ox;
-                if !(0..width).contains(&column) {
-                    continue;
-                }
                 let (dx, dy) = rotate_quarters(ox, oy, (4 - quarter) % 4);
                 let Some((distance_bin, index)) = self.polar(dx, dy, quarter_bin) else {
                     continue;
@@ -562,45 +548,98 @@ impl BeamTables {
                 }
                 let angle_bin = usize::from(index) & (ANGLE_BINS - 1);
                 let delta = self.evaluate(beam.table_row, distance_bin, angle_bin);
-                grid.add((row * width + column) as usize, delta);
-                touched += 1;
+                match window.cell_mut(beam.column + ox, beam.row + oy) {
+                    Some(cell) => {
+                        clamp.add(cell, delta);
+                        applied.touched += 1;
+                    }
+                    None => applied.off_lattice += 1,
+                }
             }
         }
-        touched
+        applied
     }
 
-    /// Bounding box, in cell offsets from the transducer, of the sector the beam covers.
+    /// Bounding box, in cell offsets from the transducer, of the sector the beam covers:
+    /// the hull of the apex, the two edges' ends and any axis direction inside the cone.
     fn wedge_bounds_cells(&self, beam: &Beam) -> (i64, i64, i64, i64) {
         let radius_m = beam.end_bin as f64 * self.bin_m;
         let heading_rad = (beam.heading_bin as f64).to_radians();
         let half_cone = self.model.cone_rad / 2.0;
-        let mut xs = vec![0.0];
-        let mut ys = vec![0.0];
-        let mut directions = vec![heading_rad - half_cone, heading_rad + half_cone];
+        let (mut min_x, mut max_x, mut min_y, mut max_y) = (0.0_f64, 0.0_f64, 0.0_f64, 0.0_f64);
+        let mut include = |direction: f64| {
+            let (x, y) = (radius_m * direction.cos(), radius_m * direction.sin());
+            min_x = min_x.min(x);
+            max_x = max_x.max(x);
+            min_y = min_y.min(y);
+            max_y = max_y.max(y);
+        };
+        include(heading_rad - half_cone);
+        include(heading_rad + half_cone);
         for axis in 0..4 {
             let axis_rad = f64::from(axis) * FRAC_PI_2;
             let off = (axis_rad - heading_rad + PI).rem_euclid(TAU) - PI;
             if off.abs() <= half_cone {
-                directions.push(axis_rad);
+                include(axis_rad);
             }
         }
-        for direction in directions {
-            xs.push(radius_m * direction.cos());
-            ys.push(radius_m * direction.sin());
-        }
-        let to_cells = |values: &[f64], pick: fn(f64, f64) -> f64, round: fn(f64) -> f64| {
-            round(values.iter().copied().fold(values[0], pick) / self.resolution_m) as i64
-        };
+        let cells = |value: f64, round: fn(f64) -> f64| round(value / self.resolution_m) as i64;
         (
-            to_cells(&xs, f64::min, f64::floor) - 1,
-            to_cells(&xs, f64::max, f64::ceil) + 1,
-            to_cells(&ys, f64::min, f64::floor) - 1,
-            to_cells(&ys, f64::max, f64::ceil) + 1,
+            cells(min_x, f64::floor) - 1,
+            cells(max_x, f64::ceil) + 1,
+            cells(min_y, f64::floor) - 1,
+            cells(max_y, f64::ceil) + 1,
         )
     }
 }
 
+/// One beam's walk over its stencil.
+struct Walk<'a> {
+    entries: &'a [StencilEntry],
+    limit: usize,
+    deltas: &'a [i8],
+    column: i64,
+    row: i64,
+    clamp: Clamp,
+}
+
+impl Walk<'_> {
+    #[inline]
+    fn run<const QUARTER: usize, const CHECKED: bool>(
+        &self,
+        window: &mut TileWindow<'_>,
+    ) -> Applied {
+        let mut applied = Applied::default();
+        for entry in self.entries {
+            if usize::from(entry.index) >= self.limit {
+                continue;
+            }
+            let (ox, oy) = rotate_quarters(i64::from(entry.dx), i64::from(entry.dy), QUARTER);
+            let (column, row) = (self.column + ox, self.row + oy);
+            let cell = if CHECKED {
+                window.cell_mut(column, row)
+            } else {
+                window.cell_in_window(column, row)
+            };
+            match cell {
+                Some(cell) => {
+                    let delta = self
+                        .deltas
+                        .get(usize::from(entry.index))
+                        .copied()
+                        .unwrap_or(0);
+                    self.clamp.add(cell, delta);
+                    applied.touched += 1;
+                }
+                None => applied.off_lattice += 1,
+            }
+        }
+        applied
+    }
+}
+
 /// `(dx, dy)` turned counter-clockwise by `quarters` quarter turns.
+#[inline]
 fn rotate_quarters(dx: i64, dy: i64, quarters: usize) -> (i64, i64) {
     match quarters % 4 {
         0 => (dx, dy),

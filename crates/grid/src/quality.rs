@@ -225,8 +225,8 @@ mod tests {
     #[test]
     fn a_hand_made_map_scores_what_was_drawn() {
         let config = GridConfig {
-            width_m: 4.0,
-            height_m: 4.0,
+            max_width_m: 4.0,
+            max_height_m: 4.0,
             ..GridConfig::default()
         };
         let mut grid = EvidenceGrid::new(&config, &Pose2D::identity()).expect("valid");

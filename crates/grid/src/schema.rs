@@ -184,8 +184,8 @@ mod tests {
 
     fn small_config() -> GridConfig {
         GridConfig {
-            width_m: 12.0,
-            height_m: 12.0,
+            max_width_m: 12.0,
+            max_height_m: 12.0,
             ..GridConfig::default()
         }
     }

@@ -110,12 +110,14 @@ mod tests {
     #[test]
     fn nodes_edges_and_the_base_are_drawn_where_they_are() {
         let config = GridConfig {
-            width_m: 4.0,
-            height_m: 4.0,
+            max_width_m: 4.0,
+            max_height_m: 4.0,
             ..GridConfig::default()
         };
-        // Cells span −2 .. 2 m; pixel (x, y) covers map x = −2 + 0.05·x, y = 2 − 0.05·y.
-        let grid = EvidenceGrid::new(&config, &Pose2D::identity()).expect("valid");
+        // Cells span −2 .. 2 m, all of them allocated; pixel (x, y) covers map
+        // x = −2 + 0.05·x, y = 2 − 0.05·y.
+        let mut grid = EvidenceGrid::new(&config, &Pose2D::identity()).expect("valid");
+        grid.fill_rectangle((-2.0, -2.0), (2.0, 2.0), 0.5);
         let mut map = TopoMap::new((-1.0, 0.0), crate::TopoConfig::default()).expect("valid");
         let far = map.add_node((1.0, 0.0)).expect("finite");
         let up = map.add_node((-1.0, 1.5)).expect("finite");

@@ -465,8 +465,8 @@ pub(crate) mod tests {
     /// north to (4, 4). Everything else is wall.
     pub(crate) fn l_corridor() -> EvidenceGrid {
         let config = GridConfig {
-            width_m: 8.0,
-            height_m: 8.0,
+            max_width_m: 8.0,
+            max_height_m: 8.0,
             ..GridConfig::default()
         };
         let mut grid = EvidenceGrid::new(&config, &Pose2D::new(2.0, 2.0, 0.0)).expect("valid");

@@ -38,8 +38,8 @@ fn a_sonar_map_of_an_l_corridor_gets_a_node_at_the_corner() {
     let start = Pose2D::new(0.0, 0.0, 0.0);
     let mut grid = EvidenceGrid::new(
         &GridConfig {
-            width_m: 12.0,
-            height_m: 12.0,
+            max_width_m: 12.0,
+            max_height_m: 12.0,
             ..GridConfig::default()
         },
         &start,
@@ -93,8 +93,8 @@ async fn the_map_and_path_schemas_lay_the_corner_node_under_the_scheduler() {
 
     let profile = RobotProfile::magellan_pro();
     let config = GridConfig {
-        width_m: 12.0,
-        height_m: 12.0,
+        max_width_m: 12.0,
+        max_height_m: 12.0,
         ..GridConfig::default()
     };
     let schemas: Vec<Box<dyn Schema>> = vec![
