@@ -1199,6 +1199,7 @@ mod tests {
                 "goalpoint",
                 "map",
                 "path",
+                "frontier",
                 "lm",
                 "droplm",
                 "survey"
@@ -1206,7 +1207,7 @@ mod tests {
         );
         assert_eq!(
             schema_names(Capabilities::default()).unwrap(),
-            ["wander", "stalled", "goalpoint", "map", "path"]
+            ["wander", "stalled", "goalpoint", "map", "path", "frontier"]
         );
         let camera_only = Capabilities {
             frames: true,
@@ -1218,6 +1219,6 @@ mod tests {
             head: true,
             ..Capabilities::default()
         };
-        assert_eq!(schema_names(head_only).unwrap().last(), Some(&"path"));
+        assert_eq!(schema_names(head_only).unwrap().last(), Some(&"frontier"));
     }
 }

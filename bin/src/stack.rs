@@ -14,7 +14,7 @@ use mage_schema::{
     Blackboard, GoalRequest, MiddleSymbols, PeriodError, PeriodTable, Scheduler, SchedulerConfig,
     SchedulerError, SchedulerLinks, SchedulerReport, SchedulerStats, Schema, Waypoint,
 };
-use mage_topo::{PathSchema, TopoConfig, TopoError};
+use mage_topo::{FrontierConfig, FrontierSchema, PathSchema, TopoConfig, TopoError};
 use std::time::Duration;
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
@@ -132,7 +132,8 @@ pub struct StackReport {
     pub reactive: ReactiveReport,
 }
 
-/// Every schema the layers run: the motor schemas, then `map` and `path`, then `extra`.
+/// Every schema the layers run: the motor schemas, then `map`, `path` and `frontier`, then
+/// `extra`.
 ///
 /// # Errors
 /// A grid or topological-map configuration that cannot work.
@@ -145,6 +146,10 @@ pub fn all_schemas(
     let mut schemas = mage_schema::standard_schemas();
     schemas.push(Box::new(MapSchema::new(profile.clone(), grid)?));
     schemas.push(Box::new(PathSchema::new(topo)?));
+    schemas.push(Box::new(FrontierSchema::new(FrontierConfig {
+        clearance_m: profile.body_radius_m + FRONTIER_MARGIN_M,
+        ..FrontierConfig::default()
+    })?));
     schemas.extend(extra);
     Ok(schemas)
 }
@@ -274,6 +279,10 @@ pub fn corridor_width_m(profile: &RobotProfile) -> f64 {
 
 /// See [`corridor_width_m`].
 pub const CORRIDOR_MARGIN_M: f64 = 0.15;
+
+/// How much farther than its radius the robot's centre keeps from any cell not known
+/// free on a way to a frontier.
+pub const FRONTIER_MARGIN_M: f64 = 0.05;
 
 /// An observer that hands out the blackboard's map products at most once per `every`
 /// of run time, for the viewer: clones of the grid and the graph, shared by `Arc`.

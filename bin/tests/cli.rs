@@ -211,6 +211,18 @@ fn a_rerun_recording_is_saved() {
 }
 
 #[test]
+fn a_mission_needing_a_map_that_is_switched_off_is_refused_at_the_start() {
+    let dir = tempfile::tempdir().unwrap();
+    for mission in ["return-home", "frontier:1m", "goto:15,7"] {
+        let output = mage(
+            &["--mission", mission, "--periods", "map=0", "--minutes", "1"],
+            dir.path(),
+        );
+        assert_bad_input(&output, "map=0");
+    }
+}
+
+#[test]
 fn a_bad_mission_or_period_table_is_bad_input() {
     let dir = tempfile::tempdir().unwrap();
     assert_bad_input(&mage(&["--mission", "explore:2x"], dir.path()), "2x");

@@ -215,6 +215,7 @@ fn the_robot_drops_a_ring_through_the_emulator_sees_it_again_and_corrects_and_ev
     }
     let expected = [
         "droplm",
+        "frontier",
         "goalpoint",
         "lm",
         "map",

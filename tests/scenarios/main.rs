@@ -2,6 +2,7 @@
 //! compiled into one test binary (fast to build). Each module says what it covers;
 //! shared fixtures live in `support`.
 
+mod building;
 mod determinism;
 mod landmarks;
 mod layers;

@@ -15,6 +15,8 @@
 //!   continuous range sensor; [`EvidenceGrid::enter_state`] does a whole state vector.
 //! - [`EvidenceGrid::is_clear_corridor`] traces a robot-wide straight corridor, for the
 //!   tight-string topological map of `mage-topo`.
+//! - [`EvidenceGrid::frontiers`] finds the boundaries between free and never-seen space
+//!   ([`Frontier`], [`FrontierRule`]), for frontier exploration.
 //! - [`EvidenceGrid::write_png`] draws the paper's pictures, [`EvidenceGrid::write_ros_map`]
 //!   writes a ROS `map_server` map that [`RosMap::read`] (or the simulator) loads back.
 //! - [`map_quality`] scores a map against ground truth.
@@ -113,6 +115,7 @@
 mod corridor;
 mod error;
 mod export;
+mod frontier;
 mod geometry;
 mod grid;
 mod mapping;
@@ -124,6 +127,7 @@ mod tiles;
 pub use corridor::{CorridorRule, UnknownCells};
 pub use error::GridError;
 pub use export::{ROS_FREE_THRESHOLD, ROS_OCCUPIED_THRESHOLD, RosMap, RosMapMetadata, Trinary};
+pub use frontier::{Frontier, FrontierRule, FrontierSearch};
 pub use geometry::{Cell, GridGeometry};
 pub use grid::{BeamKind, EvidenceGrid, GridConfig};
 pub use mapping::{Entered, EntrySummary, MappingRules, NoEchoPolicy, pair_by_heading};

@@ -22,6 +22,9 @@ pub enum Mode {
     GotoNode(usize),
     /// Drive back to where the run started.
     ReturnHome,
+    /// Frontier exploration (Yamauchi 1997; the paper's section 2.5): drive to one
+    /// boundary of mapped open space and unknown after another, until none is left.
+    Frontier,
 }
 
 impl fmt::Display for Mode {
@@ -32,15 +35,27 @@ impl fmt::Display for Mode {
             Self::Goto(point) => write!(formatter, "goto:{},{}", point.x_m, point.y_m),
             Self::GotoNode(node) => write!(formatter, "goto:node:{node}"),
             Self::ReturnHome => formatter.write_str("return-home"),
+            Self::Frontier => formatter.write_str("frontier"),
         }
     }
 }
 
 impl Mode {
-    /// True for the modes that end on arrival at a goal.
+    /// True for the modes that drive to goals (and may end on arriving, or, for
+    /// frontier exploration, on finding nothing left to explore).
     #[must_use]
     pub const fn has_goal(&self) -> bool {
-        matches!(self, Self::Goto(_) | Self::GotoNode(_) | Self::ReturnHome)
+        matches!(
+            self,
+            Self::Goto(_) | Self::GotoNode(_) | Self::ReturnHome | Self::Frontier
+        )
+    }
+
+    /// True for the modes that find their way on the maps: the evidence grid (`map`) and
+    /// the topological map (`path`) must be on.
+    #[must_use]
+    pub const fn needs_map(&self) -> bool {
+        self.has_goal()
     }
 }
 
@@ -69,7 +84,9 @@ pub enum MissionError {
     Empty,
     #[error("phase {number} is empty (two commas in a row?)")]
     EmptyPhase { number: usize },
-    #[error("`{part}`: unknown mode (explore, survey, goto:X,Y, goto:node:N, return-home)")]
+    #[error(
+        "`{part}`: unknown mode (explore, explore:frontier, frontier, survey, goto:X,Y, goto:node:N, return-home)"
+    )]
     UnknownMode { part: String },
     #[error("`{part}`: a duration needs a unit, s or m (as in 90s or 10m)")]
     MissingUnit { part: String },
@@ -102,7 +119,9 @@ impl Mission {
     ///   minutes; `goto:node:N` (or `goto:node:N:2m`) drives to node N of the
     ///   topological map;
     /// - `return-home` ends on arrival at the start pose; `return-home:5m` gives up after
-    ///   five minutes.
+    ///   five minutes;
+    /// - `frontier` (or `explore:frontier`) explores frontiers until none is left;
+    ///   `frontier:10m` (or `explore:frontier:10m`) for at most ten minutes.
     ///
     /// # Errors
     /// The first bad part: an unknown mode, a duration without a unit, with an unknown
@@ -128,8 +147,24 @@ impl Mission {
                 Some((mode, argument)) => (mode.trim(), Some(argument.trim())),
                 None => (piece, None),
             };
+            let frontier_argument = match (mode_name, argument) {
+                ("frontier", argument) => Some(argument),
+                ("explore", Some(argument))
+                    if argument.split(':').next().map(str::trim) == Some("frontier") =>
+                {
+                    Some(argument.split_once(':').map(|(_, length)| length.trim()))
+                }
+                _ => None,
+            };
             let phase =
                 match mode_name {
+                    _ if frontier_argument.is_some() => Phase {
+                        mode: Mode::Frontier,
+                        end: match frontier_argument.flatten() {
+                            Some(length) => PhaseEnd::After(parse_duration(length, piece)?),
+                            None => PhaseEnd::Arrival { timeout: None },
+                        },
+                    },
                     "explore" | "survey" => {
                         let mode = if mode_name == "explore" {
                             Mode::Explore
@@ -413,6 +448,41 @@ mod tests {
             .expect_err("negative")
             .to_string();
         assert!(message.contains("survey:-3s"), "{message}");
+    }
+
+    #[test]
+    fn frontier_exploration_parses_with_and_without_a_length() {
+        let mission = Mission::parse("frontier:10m,explore:frontier:30s,explore:frontier,frontier")
+            .expect("valid");
+        let frontier = |end| Phase {
+            mode: Mode::Frontier,
+            end,
+        };
+        assert_eq!(
+            mission.phases,
+            vec![
+                frontier(PhaseEnd::After(minutes(10))),
+                frontier(PhaseEnd::After(Duration::from_secs(30))),
+                // Without a length it ends when nothing is left to explore, so it may
+                // come before other phases.
+                frontier(PhaseEnd::Arrival { timeout: None }),
+                frontier(PhaseEnd::Arrival { timeout: None }),
+            ]
+        );
+        assert_eq!(mission.phases[0].mode.to_string(), "frontier");
+        assert!(Mode::Frontier.needs_map() && !Mode::Explore.needs_map());
+        assert_eq!(
+            Mission::parse("frontier:soon"),
+            Err(MissionError::BadDuration {
+                part: "frontier:soon".into()
+            })
+        );
+        assert_eq!(
+            Mission::parse("explore:frontier:5"),
+            Err(MissionError::MissingUnit {
+                part: "explore:frontier:5".into()
+            })
+        );
     }
 
     #[test]

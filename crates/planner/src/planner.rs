@@ -25,6 +25,9 @@ pub struct PlannerConfig {
     pub goalpoint_period_ms: u64,
     /// The landmark schema's period while surveying.
     pub survey_landmark_period_ms: u64,
+    /// The frontier schema's period while exploring frontiers when the base table has it
+    /// off (it does by default: the paper only wandered).
+    pub frontier_period_ms: u64,
     /// A low battery inserts a return home, a critical one stops the robot; `None`: the
     /// battery is not watched.
     pub battery: Option<mage_robot::BatteryThresholds>,
@@ -39,6 +42,7 @@ impl PlannerConfig {
             home,
             goalpoint_period_ms: 500,
             survey_landmark_period_ms: 50,
+            frontier_period_ms: 1000,
             battery: None,
         }
     }
@@ -50,7 +54,8 @@ impl PlannerConfig {
     ///   `survey_landmark_period_ms`, `survey` (the head's sweep) on, the rest as in the
     ///   base;
     /// - goto, return-home: wander off, goalpoint on, the rest (boredom escapes included)
-    ///   as in the base.
+    ///   as in the base;
+    /// - frontier: as goto, with the `frontier` schema on to choose the goals.
     #[must_use]
     pub fn periods_for(&self, mode: &Mode) -> PeriodTable {
         let mut table = self.base_periods.clone();
@@ -63,6 +68,7 @@ impl PlannerConfig {
             Mode::Explore => {
                 set(names::GOALPOINT, 0);
                 set(names::SURVEY, 0);
+                set(names::FRONTIER, 0);
             }
             Mode::Survey => {
                 for name in names::MOTION {
@@ -70,8 +76,9 @@ impl PlannerConfig {
                 }
                 set(names::LANDMARK, self.survey_landmark_period_ms);
                 set(names::SURVEY, SURVEY_HEAD_PERIOD_MS);
+                set(names::FRONTIER, 0);
             }
-            Mode::Goto(_) | Mode::GotoNode(_) | Mode::ReturnHome => {
+            Mode::Goto(_) | Mode::GotoNode(_) | Mode::ReturnHome | Mode::Frontier => {
                 let base_goalpoint_ms = self.base_periods.period_ms(names::GOALPOINT);
                 let goalpoint_ms = if base_goalpoint_ms > 0 {
                     base_goalpoint_ms
@@ -81,6 +88,12 @@ impl PlannerConfig {
                 set(names::WANDER, 0);
                 set(names::SURVEY, 0);
                 set(names::GOALPOINT, goalpoint_ms);
+                let frontier_ms = match (mode, self.base_periods.period_ms(names::FRONTIER)) {
+                    (Mode::Frontier, 0) => self.frontier_period_ms,
+                    (Mode::Frontier, base_ms) => base_ms,
+                    _ => 0,
+                };
+                set(names::FRONTIER, frontier_ms);
             }
         }
         table
@@ -90,7 +103,7 @@ impl PlannerConfig {
         match mode {
             Mode::Goto(point) => Some(*point),
             Mode::ReturnHome => Some(self.home),
-            Mode::Explore | Mode::Survey | Mode::GotoNode(_) => None,
+            Mode::Explore | Mode::Survey | Mode::GotoNode(_) | Mode::Frontier => None,
         }
     }
 
@@ -99,6 +112,7 @@ impl PlannerConfig {
         let over_map = self.base_periods.contains(names::PATH);
         match mode {
             Mode::GotoNode(node) => RouteRequest::Node(*node),
+            Mode::Frontier => RouteRequest::Frontier,
             Mode::Goto(_) | Mode::ReturnHome if over_map => RouteRequest::OverMap,
             _ => RouteRequest::Direct,
         }
@@ -120,6 +134,14 @@ pub struct PlannerLinks {
 pub enum PlannerError {
     #[error("phase {number} ({mode}) needs the `{schema}` schema, which this run does not have")]
     MissingSchema {
+        number: usize,
+        mode: String,
+        schema: &'static str,
+    },
+    #[error(
+        "phase {number} ({mode}) finds its way on the maps, but the period table turns `{schema}` off (--periods {schema}=0)"
+    )]
+    SchemaOff {
         number: usize,
         mode: String,
         schema: &'static str,
@@ -150,6 +172,8 @@ pub struct CurrentMode {
 enum Outcome {
     DurationElapsed,
     GoalReached,
+    /// Frontier exploration found nothing left to explore.
+    Explored,
     TimedOut,
     Unreachable,
     RunEnded,
@@ -165,6 +189,7 @@ impl Outcome {
         match self {
             Self::DurationElapsed => "duration elapsed",
             Self::GoalReached => "goal reached",
+            Self::Explored => "explored",
             Self::TimedOut => "timed out",
             Self::Unreachable => "unreachable",
             Self::RunEnded => "run ended",
@@ -216,13 +241,34 @@ impl Planner {
                     schema: names::GOALPOINT,
                 });
             }
-            if matches!(phase.mode, Mode::GotoNode(_)) && !config.base_periods.contains(names::PATH)
-            {
-                return Err(PlannerError::MissingSchema {
-                    number: index + 1,
-                    mode: phase.mode.to_string(),
-                    schema: names::PATH,
-                });
+            let needs = match phase.mode {
+                Mode::GotoNode(_) => &[names::PATH][..],
+                Mode::Frontier => &[names::PATH, names::MAP, names::FRONTIER][..],
+                _ => &[],
+            };
+            for schema in needs {
+                if !config.base_periods.contains(schema) {
+                    return Err(PlannerError::MissingSchema {
+                        number: index + 1,
+                        mode: phase.mode.to_string(),
+                        schema,
+                    });
+                }
+            }
+            // A map that is there but switched off would leave the phase waiting for
+            // ever for a route.
+            if phase.mode.needs_map() {
+                for schema in [names::MAP, names::PATH] {
+                    if config.base_periods.contains(schema)
+                        && config.base_periods.period_ms(schema) == 0
+                    {
+                        return Err(PlannerError::SchemaOff {
+                            number: index + 1,
+                            mode: phase.mode.to_string(),
+                            schema,
+                        });
+                    }
+                }
             }
         }
         let (mode_sender, _) = watch::channel(CurrentMode {
@@ -355,11 +401,13 @@ impl Planner {
             PhaseEnd::RunEnd => (None, Outcome::RunEnded),
         };
         let deadline = deadline.map(|stamp| self.links.clock.instant_of(stamp));
-        let awaits_goal = phase.mode.has_goal();
+        let awaits_goal = phase.mode.has_goal() && phase.mode != Mode::Frontier;
+        let awaits_explored = phase.mode == Mode::Frontier;
         let thresholds = self.config.battery;
         // Going home already: only a critical battery ends the phase.
         let going_home = phase.mode == Mode::ReturnHome;
         let mut battery_symbols = self.links.symbols.clone();
+        let mut explored_symbols = self.links.symbols.clone();
         let symbols = &mut self.links.symbols;
         tokio::select! {
             biased;
@@ -369,6 +417,12 @@ impl Planner {
                 match finished {
                     Ok(symbols) if symbols.reached(goal_id) => Outcome::GoalReached,
                     Ok(_) => Outcome::Unreachable,
+                    Err(_) => Outcome::MiddleLayerEnded,
+                }
+            }
+            explored = explored_symbols.wait_for(|symbols| symbols.explored(goal_id)), if awaits_explored => {
+                match explored {
+                    Ok(_) => Outcome::Explored,
                     Err(_) => Outcome::MiddleLayerEnded,
                 }
             }
@@ -605,5 +659,135 @@ mod tests {
                 schema: "goalpoint"
             }
         );
+    }
+
+    fn links() -> PlannerLinks {
+        let (periods, _) = watch::channel(PeriodTable::new());
+        let (goals, _) = watch::channel(GoalRequest::default());
+        let (_, symbols) = watch::channel(MiddleSymbols::default());
+        PlannerLinks {
+            periods,
+            goals,
+            symbols,
+            clock: RunClock::start(),
+        }
+    }
+
+    #[test]
+    fn a_mission_that_finds_its_way_on_the_maps_is_refused_with_a_map_switched_off() {
+        for (mission, off, number, mode) in [
+            ("explore:1m,return-home", names::MAP, 2, "return-home"),
+            ("goto:1,2", names::PATH, 1, "goto:1,2"),
+            ("frontier:5m", names::MAP, 1, "frontier"),
+        ] {
+            let mut table = PeriodTable::paper_default();
+            table.set(off, 0);
+            let config = PlannerConfig::new(table, Waypoint::default());
+            let error = Planner::new(Mission::parse(mission).expect("valid"), config, links())
+                .expect_err("a map is off");
+            assert_eq!(
+                error,
+                PlannerError::SchemaOff {
+                    number,
+                    mode: mode.into(),
+                    schema: off
+                },
+                "{mission}"
+            );
+            assert!(error.to_string().contains(&format!("{off}=0")), "{error}");
+        }
+        // Explore and survey need no map, and the full table has everything frontier
+        // exploration needs.
+        let mut table = PeriodTable::paper_default();
+        table.set(names::MAP, 0);
+        let config = PlannerConfig::new(table, Waypoint::default());
+        assert!(
+            Planner::new(
+                Mission::parse("explore:1m,survey:1m").expect("valid"),
+                config,
+                links()
+            )
+            .is_ok()
+        );
+        let config = PlannerConfig::new(PeriodTable::paper_default(), Waypoint::default());
+        assert!(Planner::new(Mission::parse("frontier").expect("valid"), config, links()).is_ok());
+        // Without the frontier schema, frontier exploration cannot be done at all.
+        let table = PeriodTable::paper_default().restricted_to(&[
+            names::WANDER,
+            names::GOALPOINT,
+            names::MAP,
+            names::PATH,
+        ]);
+        let config = PlannerConfig::new(table, Waypoint::default());
+        let error = Planner::new(Mission::parse("frontier").expect("valid"), config, links())
+            .expect_err("no frontier schema");
+        assert!(
+            matches!(
+                error,
+                PlannerError::MissingSchema {
+                    schema: "frontier",
+                    ..
+                }
+            ),
+            "{error}"
+        );
+    }
+
+    #[test]
+    fn frontier_exploration_turns_wander_off_and_the_frontier_schema_on() {
+        let full = PlannerConfig::new(PeriodTable::paper_default(), Waypoint::default());
+        let table = full.periods_for(&Mode::Frontier);
+        assert_eq!(table.period_ms(names::WANDER), 0);
+        assert_eq!(table.period_ms(names::FRONTIER), 1000);
+        assert_eq!(table.period_ms(names::GOALPOINT), 500);
+        assert_eq!(table.period_ms(names::MAP), 300);
+        assert_eq!(
+            full.periods_for(&Mode::Explore).period_ms(names::FRONTIER),
+            0
+        );
+        assert_eq!(
+            full.periods_for(&Mode::ReturnHome)
+                .period_ms(names::FRONTIER),
+            0
+        );
+        assert_eq!(full.route_of(&Mode::Frontier), RouteRequest::Frontier);
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_frontier_phase_ends_explored_and_the_next_begins() {
+        let (periods, _) = watch::channel(PeriodTable::new());
+        let (goals, goal_requests) = watch::channel(GoalRequest::default());
+        let (symbols_tx, symbols) = watch::channel(MiddleSymbols::default());
+        let links = PlannerLinks {
+            periods,
+            goals,
+            symbols,
+            clock: RunClock::start(),
+        };
+        let config = PlannerConfig::new(PeriodTable::paper_default(), Waypoint::default());
+        let mission = Mission::parse("frontier,survey:1s").expect("valid");
+        let planner = Planner::new(mission, config, links).expect("valid");
+        let run = tokio::spawn(planner.run(CancellationToken::new()));
+        tokio::time::sleep(std::time::Duration::from_secs(5)).await;
+        let id = goal_requests.borrow().id;
+        assert_eq!(goal_requests.borrow().route, RouteRequest::Frontier);
+        // A frontier reached is not the end of the phase.
+        symbols_tx.send_replace(MiddleSymbols {
+            goal_id: id,
+            goal_status: mage_schema::GoalStatus::Reached,
+            ..MiddleSymbols::default()
+        });
+        tokio::time::sleep(std::time::Duration::from_secs(5)).await;
+        assert!(!run.is_finished());
+        symbols_tx.send_replace(MiddleSymbols {
+            goal_id: id,
+            goal_status: mage_schema::GoalStatus::Explored,
+            ..MiddleSymbols::default()
+        });
+        let records = run.await.expect("the planner ends");
+        assert_eq!(records.len(), 2);
+        assert_eq!(records[0].outcome, "explored");
+        assert!((records[0].ended_s - 10.0).abs() < 0.01, "{records:?}");
+        assert_eq!(records[1].outcome, "duration elapsed");
     }
 }

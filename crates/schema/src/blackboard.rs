@@ -39,6 +39,8 @@ pub enum GoalStatus {
     /// No route to the goal exists on the topological map (an unknown node, or every
     /// way blocked).
     Unreachable,
+    /// Frontier exploration found no frontier left to go to.
+    Explored,
 }
 
 /// What the planner asks of the middle layer: drive through these waypoints in order.
@@ -66,6 +68,10 @@ pub enum RouteRequest {
     OverMap,
     /// Over the topological map to the node with this index.
     Node(usize),
+    /// To one frontier after another, over the topological map: the frontier schema
+    /// chooses each (writing the goal's waypoint and bumping its `revision`) until none is
+    /// left ([`GoalStatus::Explored`]).
+    Frontier,
 }
 
 /// The goal as the middle layer tracks it.
@@ -81,14 +87,20 @@ pub struct Goal {
     pub route: RouteRequest,
     /// The route has been planned (always true for a direct route).
     pub planned: bool,
+    /// Bumped by a schema that changes the destination of the same goal (the frontier
+    /// schema's next frontier), so that the route is planned again.
+    pub revision: u64,
 }
 
 impl Goal {
     /// The goal a request asks for: active if it has waypoints, idle if not.
     #[must_use]
     pub fn from_request(request: &GoalRequest) -> Self {
-        let has_target =
-            !request.waypoints.is_empty() || matches!(request.route, RouteRequest::Node(_));
+        let has_target = !request.waypoints.is_empty()
+            || matches!(
+                request.route,
+                RouteRequest::Node(_) | RouteRequest::Frontier
+            );
         let status = if has_target {
             GoalStatus::Active
         } else {
@@ -100,6 +112,7 @@ impl Goal {
             status,
             route: request.route,
             planned: request.route == RouteRequest::Direct,
+            revision: 0,
         }
     }
 
@@ -251,6 +264,12 @@ impl MiddleSymbols {
                 GoalStatus::Reached | GoalStatus::Unreachable
             )
     }
+
+    /// True if frontier exploration under request `goal_id` has no frontier left.
+    #[must_use]
+    pub fn explored(&self, goal_id: u64) -> bool {
+        self.goal_id == goal_id && self.goal_status == GoalStatus::Explored
+    }
 }
 
 #[cfg(test)]
@@ -315,6 +334,7 @@ mod tests {
             status: GoalStatus::Reached,
             route: RouteRequest::Direct,
             planned: true,
+            revision: 0,
         };
         let symbols = blackboard.symbols(&RobotState::default(), Stamp::ZERO);
         assert!(symbols.reached(7));

@@ -23,6 +23,9 @@ pub mod names {
     /// Sweeps the camera head from side to side while the robot sits still (the
     /// planner's survey mode, paper 3.4: "sit still and look for landmarks").
     pub const SURVEY: &str = "survey";
+    /// Chooses the next frontier to explore and makes it the goal (the planner's
+    /// frontier mode; Yamauchi 1997, which the paper's section 2.5 names).
+    pub const FRONTIER: &str = "frontier";
 
     /// The schemas that post motor biases; the others only gather data.
     pub const MOTION: [&str; 3] = [WANDER, STALLED, GOALPOINT];
@@ -76,6 +79,7 @@ impl PeriodTable {
             (names::DROP_LANDMARK, 2000),
             (names::GOALPOINT, 0),
             (names::SURVEY, 0),
+            (names::FRONTIER, 0),
         ]
         .into_iter()
         .collect()
@@ -235,7 +239,9 @@ mod tests {
         // The head's sweep of survey mode: off until the planner surveys.
         assert_eq!(table.period_ms("survey"), 0);
         assert!(table.contains("survey"));
-        assert_eq!(table.names().count(), 8);
+        // Frontier exploration, which the paper did not do: off until the planner asks.
+        assert_eq!(table.period_ms("frontier"), 0);
+        assert_eq!(table.names().count(), 9);
     }
 
     #[test]
@@ -252,7 +258,7 @@ mod tests {
         );
         assert_eq!(
             PeriodTable::paper_default().unknown_names(&["wander", "stalled", "goalpoint"]),
-            ["droplm", "lm", "map", "path", "survey"]
+            ["droplm", "frontier", "lm", "map", "path", "survey"]
                 .map(|name| PeriodError::UnknownSchema { name: name.into() })
                 .to_vec()
         );

@@ -80,11 +80,13 @@
 //! ```
 
 mod draw;
+mod frontier;
 mod map;
 mod route;
 mod schema;
 
 pub use draw::{BASE_COLOUR, BLOCKED_EDGE_COLOUR, EDGE_COLOUR, NODE_COLOUR};
+pub use frontier::{FrontierConfig, FrontierSchema, FrontierState, frontier_cost};
 pub use map::{CorridorQuery, TopoConfig, TopoEdge, TopoError, TopoMap, TopoNode, TopoUpdate};
 pub use petgraph::graph::{EdgeIndex, NodeIndex};
 pub use route::{Route, RouteConfig, RouteEvent};

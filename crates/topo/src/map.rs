@@ -1,7 +1,7 @@
 //! The graph and its path-laying update.
 
 use mage_grid::EvidenceGrid;
-use petgraph::algo::{astar, has_path_connecting};
+use petgraph::algo::{astar, dijkstra, has_path_connecting};
 use petgraph::graph::{NodeIndex, UnGraph};
 use petgraph::visit::{EdgeFiltered, EdgeRef};
 use serde::{Deserialize, Serialize};
@@ -37,7 +37,7 @@ impl TopoNode {
         (self.x_m, self.y_m)
     }
 
-    fn distance_to(&self, point: (f64, f64)) -> f64 {
+    pub(crate) fn distance_to(&self, point: (f64, f64)) -> f64 {
         (self.x_m - point.0).hypot(self.y_m - point.1)
     }
 }
@@ -335,6 +335,23 @@ impl TopoMap {
             }
             None => false,
         }
+    }
+
+    /// The length of the shortest path from `from` to every node it reaches over edges
+    /// not blocked (Dijkstra), indexed by node; `None` for the nodes it does not reach.
+    #[must_use]
+    pub fn distances_from(&self, from: NodeIndex) -> Vec<Option<f64>> {
+        let mut distances = vec![None; self.graph.node_count()];
+        if self.graph.node_weight(from).is_none() {
+            return distances;
+        }
+        let open = EdgeFiltered::from_fn(&self.graph, |edge| !edge.weight().blocked);
+        for (node, length_m) in dijkstra(&open, from, None, |edge| edge.weight().length_m) {
+            if let Some(slot) = distances.get_mut(node.index()) {
+                *slot = Some(length_m);
+            }
+        }
+        distances
     }
 
     /// The shortest path from `from` to `to` over edges not blocked, as the node sequence

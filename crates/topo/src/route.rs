@@ -31,8 +31,9 @@ impl Default for RouteConfig {
 /// The route being followed, kept in the blackboard's products next to the map.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Route {
-    /// The goal this route serves.
+    /// The goal this route serves, and the revision of its destination.
     pub goal_id: u64,
+    pub goal_revision: u64,
     /// The nodes of the path, in order; the goal's waypoints are their positions, then
     /// the destination for a point goal.
     pub nodes: Vec<NodeIndex>,
@@ -135,10 +136,16 @@ pub fn step(
     if goal.route == RouteRequest::Direct || goal.status != GoalStatus::Active {
         return RouteEvent::None;
     }
+    if goal.route == RouteRequest::Frontier {
+        // The frontier schema routes its goals itself, through the free space it searched.
+        return RouteEvent::None;
+    }
     let robot = (pose.x_m, pose.y_m);
-    if route.goal_id != goal.id {
+    if route.goal_id != goal.id || route.goal_revision != goal.revision {
+        // A new goal, or a schema moved this one's destination.
         *route = Route {
             goal_id: goal.id,
+            goal_revision: goal.revision,
             destination: match goal.route {
                 RouteRequest::Node(_) => None,
                 _ => goal.waypoints.back().map(|point| (point.x_m, point.y_m)),
