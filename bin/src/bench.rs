@@ -62,6 +62,29 @@ pub fn stack_real_time_factor(repeats: usize) -> Result<f64, crate::RunError> {
     real_time_factor(repeats, None)
 }
 
+/// The whole stack over sixty simulated minutes on the built-in `offices` floor (80 m
+/// long, started at its west end), against the same stack's first ten minutes there: the
+/// sixty-minute real-time factor, the ratio of the two, and the topological map's node
+/// count at the end.
+///
+/// # Errors
+/// A run failed.
+pub fn stack_long_run() -> Result<(f64, f64, f64), crate::RunError> {
+    let run = |minutes: u64| {
+        let mut options = SimRunOptions::new(WorldChoice::Builtin("offices".into()));
+        options.duration = Duration::from_secs(minutes * 60);
+        run_sim(&options).map(|result| result.summary)
+    };
+    let ten = run(10)?;
+    let sixty = run(60)?;
+    let nodes = sixty.topo.map_or(0.0, |topo| topo.nodes as f64);
+    Ok((
+        sixty.real_time_factor,
+        sixty.real_time_factor / ten.real_time_factor,
+        nodes,
+    ))
+}
+
 fn real_time_factor(repeats: usize, periods: Option<&str>) -> Result<f64, crate::RunError> {
     let mut best: f64 = 0.0;
     for repeat in 0..repeats.max(1) {
@@ -363,6 +386,10 @@ pub fn all_figures(only: Option<&str>) -> anyhow::Result<Figures> {
     }
     if wanted("stack") {
         figures.insert("stack.real_time_factor".into(), stack_real_time_factor(3)?);
+        let (long_run, ratio, nodes) = stack_long_run()?;
+        figures.insert("stack.long_run_real_time_factor".into(), long_run);
+        figures.insert("stack.long_run_over_ten_minutes".into(), ratio);
+        figures.insert("stack.long_run_nodes".into(), nodes);
     }
     if wanted("landmark") {
         figures.insert(

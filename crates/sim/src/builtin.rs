@@ -16,12 +16,17 @@ pub(crate) const NAMES: &[(&str, &str)] = &[
         "lab",
         "a cluttered 10 x 8 m lab after Sproul: three rows of desks with chairs on thin legs, a pillar, two green cables on the floor; 2 cm cells",
     ),
+    (
+        "offices",
+        "an office floor 80 m long: a 2 m corridor west to east with sixteen 4 x 4 m offices off it, eight each side, start at the west end; 5 cm cells",
+    ),
 ];
 
 pub(crate) fn build(name: &str) -> Result<World, WorldError> {
     match name {
         "hicks" => hicks(),
         "lab" => lab(),
+        "offices" => offices(),
         _ => Err(WorldError::UnknownBuiltin {
             name: name.to_owned(),
             known: NAMES
@@ -174,6 +179,53 @@ fn lab() -> Result<World, WorldError> {
     canvas
         .finish("lab", Pose2D::new(5.0, 1.5, FRAC_PI_2))
         .map(|world| world.with_distractors(cables))
+}
+
+/// An office floor longer than any grid of fixed extent holds: an 80 m corridor, 2 m
+/// wide, with sixteen offices 4 m square off it (eight each side, 1 m doors, 5 m apart),
+/// and a lobby at the west end where runs start, facing east down the corridor.
+fn offices() -> Result<World, WorldError> {
+    const WALL_M: f64 = 0.12;
+    let mut canvas = Canvas::solid(80.0, 11.0, 0.05);
+    let (corridor_south_m, corridor_north_m) = (4.5, 6.5);
+    canvas.carve(WALL_M, corridor_south_m, 80.0 - WALL_M, corridor_north_m);
+    // The lobby: 4 m of the west end, 6 m deep.
+    canvas.carve(WALL_M, 2.5, 4.0, 8.5);
+    for office in 0..8 {
+        let west_m = 6.0 + 9.0 * f64::from(office);
+        let east_m = west_m + 4.0;
+        let door_m = west_m + 1.5;
+        // North side: a room, and a door through the corridor's wall.
+        canvas.carve(
+            west_m,
+            corridor_north_m + WALL_M,
+            east_m,
+            corridor_north_m + WALL_M + 4.0,
+        );
+        canvas.carve(
+            door_m,
+            corridor_north_m,
+            door_m + 1.0,
+            corridor_north_m + WALL_M,
+        );
+        // South side, staggered by half a pitch.
+        let (west_m, east_m, door_m) = (west_m + 4.5, east_m + 4.5, door_m + 4.5);
+        if east_m < 80.0 - WALL_M {
+            canvas.carve(
+                west_m,
+                corridor_south_m - WALL_M - 4.0,
+                east_m,
+                corridor_south_m - WALL_M,
+            );
+            canvas.carve(
+                door_m,
+                corridor_south_m - WALL_M,
+                door_m + 1.0,
+                corridor_south_m,
+            );
+        }
+    }
+    canvas.finish("offices", Pose2D::new(2.0, 5.5, 0.0))
 }
 
 #[cfg(test)]
