@@ -26,7 +26,13 @@
 //!   node), the path schema plans it with Dijkstra from the node nearest the robot with a
 //!   clear corridor to it, and writes the node positions as the goal's waypoints for the
 //!   goalpoint schema. A leg on which the robot makes no progress for 30 s is blocked
-//!   (a door closed since): its edge is marked and the route planned again.
+//!   (a door closed since, a person in the way): its edge is marked and the route
+//!   planned again. A blocked edge is tried again after 60 s, twice as long after each
+//!   further failure (up to 30 min, [`EdgeRetry`]), and at once when the grid has shown
+//!   its corridor obstructed and then clear ([`TopoMap::review_blocked_edges`]).
+//! - [`FrontierSchema`]: frontier exploration (the planner's `frontier` mode), which
+//!   chooses the grid's reachable frontiers one after another and drives there through
+//!   seen free space.
 //!
 //! ## Where it sits
 //!
@@ -43,7 +49,11 @@
 //! nearest such, and one the graph connects with the old base, as in the paper) and
 //! makes it the base. If there is none, a node is inserted where the
 //! string was last clear — at the corner the robot just went round — linked to the old
-//! base and to every node it has a clear corridor to, and becomes the base. The update
+//! base and to every node it has a clear corridor to, and becomes the base. The string
+//! itself may cross cells nobody has seen (it runs where the robot just drove, and a
+//! 55° sonar leaves gaps there), but a rebase or a link to a node the robot did not just
+//! come from needs every cell of its corridor seen
+//! ([`CorridorQuery::is_seen_clear_corridor`]): unknown is not clear. The update
 //! costs one trace while the string is clear and O(n) traces when it is not.
 //!
 //! ```
@@ -87,7 +97,10 @@ mod schema;
 
 pub use draw::{BASE_COLOUR, BLOCKED_EDGE_COLOUR, EDGE_COLOUR, NODE_COLOUR};
 pub use frontier::{FrontierConfig, FrontierSchema, FrontierState, frontier_cost};
-pub use map::{CorridorQuery, TopoConfig, TopoEdge, TopoError, TopoMap, TopoNode, TopoUpdate};
+pub use map::{
+    CorridorQuery, EdgeRetry, Reopened, TopoConfig, TopoEdge, TopoError, TopoMap, TopoNode,
+    TopoUpdate,
+};
 pub use petgraph::graph::{EdgeIndex, NodeIndex};
 pub use route::{Route, RouteConfig, RouteEvent};
 pub use schema::{PathSchema, PathStats};

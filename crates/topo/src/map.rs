@@ -1,7 +1,7 @@
 //! The graph and its path-laying update.
 
 use mage_grid::EvidenceGrid;
-use petgraph::algo::{astar, dijkstra, has_path_connecting};
+use petgraph::algo::{astar, has_path_connecting};
 use petgraph::graph::{NodeIndex, UnGraph};
 use petgraph::visit::{EdgeFiltered, EdgeRef};
 use serde::{Deserialize, Serialize};
@@ -11,11 +11,25 @@ pub trait CorridorQuery {
     /// True if a robot `width_m` wide could drive straight from `from` to `to`
     /// (map-frame metres) without meeting an obstacle.
     fn is_clear_corridor(&self, from: (f64, f64), to: (f64, f64), width_m: f64) -> bool;
+
+    /// The same, and every cell of the corridor has been seen: for corridors the robot
+    /// did not drive, which must not run through space nobody has looked at.
+    fn is_seen_clear_corridor(&self, from: (f64, f64), to: (f64, f64), width_m: f64) -> bool {
+        self.is_clear_corridor(from, to, width_m)
+    }
 }
 
 impl CorridorQuery for EvidenceGrid {
     fn is_clear_corridor(&self, from: (f64, f64), to: (f64, f64), width_m: f64) -> bool {
         EvidenceGrid::is_clear_corridor(self, from, to, width_m)
+    }
+
+    fn is_seen_clear_corridor(&self, from: (f64, f64), to: (f64, f64), width_m: f64) -> bool {
+        let rule = mage_grid::CorridorRule {
+            unknown: mage_grid::UnknownCells::Blocked,
+            ..*self.corridor_rule()
+        };
+        self.is_clear_corridor_with(from, to, width_m, &rule)
     }
 }
 
@@ -43,12 +57,57 @@ impl TopoNode {
 }
 
 /// An edge: a straight clear corridor between two nodes.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct TopoEdge {
     pub length_m: f64,
     /// Marked by the layers above when the robot found the corridor impassable (a door
-    /// closed); blocked edges are left out of plans.
+    /// closed, a person in the way); blocked edges are left out of plans until
+    /// [`TopoMap::review_blocked_edges`] opens them again.
     pub blocked: bool,
+    /// How many times the edge was found impassable ([`TopoMap::block_edge`]): each
+    /// time it waits twice as long before it is tried again.
+    pub failures: u32,
+    /// When it was last blocked (run time, seconds).
+    pub blocked_at_s: f64,
+    /// The grid has shown the corridor obstructed since it was blocked, so the map
+    /// showing it clear again means the obstruction left.
+    pub seen_obstructed: bool,
+}
+
+/// When a blocked edge is tried again: after `first_retry_s`, doubling with each
+/// failure up to `max_retry_s`; sooner if the grid saw the corridor obstructed and then
+/// clear again.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EdgeRetry {
+    pub first_retry_s: f64,
+    pub max_retry_s: f64,
+}
+
+impl Default for EdgeRetry {
+    fn default() -> Self {
+        Self {
+            first_retry_s: 60.0,
+            max_retry_s: 1800.0,
+        }
+    }
+}
+
+impl EdgeRetry {
+    /// The wait after the `failures`-th failure.
+    #[must_use]
+    pub fn wait_s(&self, failures: u32) -> f64 {
+        let doublings = failures.saturating_sub(1).min(30);
+        (self.first_retry_s * f64::from(1_u32 << doublings)).min(self.max_retry_s)
+    }
+}
+
+/// What [`TopoMap::review_blocked_edges`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Reopened {
+    /// Edges opened because their wait was over.
+    pub retried: usize,
+    /// Edges opened because the grid showed them obstructed, then clear again.
+    pub cleared: usize,
 }
 
 /// Settings of the path-laying update.
@@ -157,6 +216,10 @@ impl TopoMap {
         }
         let width_m = self.config.corridor_width_m;
         let base_position = self.graph[self.base].position();
+        // The string itself runs where the robot just drove, through unknown cells too:
+        // a 55° sonar leaves gaps even there, and a string that broke on every gap would
+        // litter the graph with nodes (on the 80 m `offices` floor, 226 nodes in thirty
+        // minutes instead of 6).
         if grid.is_clear_corridor(robot, base_position, width_m) {
             self.last_clear = robot;
             return TopoUpdate::Clear;
@@ -173,7 +236,8 @@ impl TopoMap {
             // Paper 3.8.2: the new base must also connect with the old one, or the
             // graph would lose the way the robot came; a node at the corner links them.
             let connected = has_path_connecting(&self.graph, self.base, node, None);
-            if connected && grid.is_clear_corridor(robot, self.graph[node].position(), width_m) {
+            if connected && grid.is_seen_clear_corridor(robot, self.graph[node].position(), width_m)
+            {
                 let from = self.base;
                 self.base = node;
                 self.last_clear = robot;
@@ -211,8 +275,9 @@ impl TopoMap {
             .node_indices()
             .filter(|other| *other != node && *other != old_base)
             .collect();
+        // Links to nodes the robot did not just drive from run only through seen space.
         for other in others {
-            if grid.is_clear_corridor(position, self.graph[other].position(), width_m) {
+            if grid.is_seen_clear_corridor(position, self.graph[other].position(), width_m) {
                 self.link(other, node);
                 links += 1;
             }
@@ -243,7 +308,7 @@ impl TopoMap {
             b,
             TopoEdge {
                 length_m,
-                blocked: false,
+                ..TopoEdge::default()
             },
         );
     }
@@ -337,21 +402,69 @@ impl TopoMap {
         }
     }
 
-    /// The length of the shortest path from `from` to every node it reaches over edges
-    /// not blocked (Dijkstra), indexed by node; `None` for the nodes it does not reach.
-    #[must_use]
-    pub fn distances_from(&self, from: NodeIndex) -> Vec<Option<f64>> {
-        let mut distances = vec![None; self.graph.node_count()];
-        if self.graph.node_weight(from).is_none() {
-            return distances;
+    /// Marks the edge between two nodes blocked at `now_s` (run time), one failure more;
+    /// false if there is none.
+    pub fn block_edge(&mut self, a: NodeIndex, b: NodeIndex, now_s: f64) -> bool {
+        match self.graph.find_edge(a, b) {
+            Some(edge) => {
+                let edge = &mut self.graph[edge];
+                edge.blocked = true;
+                edge.failures = edge.failures.saturating_add(1);
+                edge.blocked_at_s = now_s;
+                edge.seen_obstructed = false;
+                true
+            }
+            None => false,
         }
-        let open = EdgeFiltered::from_fn(&self.graph, |edge| !edge.weight().blocked);
-        for (node, length_m) in dijkstra(&open, from, None, |edge| edge.weight().length_m) {
-            if let Some(slot) = distances.get_mut(node.index()) {
-                *slot = Some(length_m);
+    }
+
+    /// Opens the blocked edges whose wait is over (see [`EdgeRetry`]), and those the grid
+    /// has shown obstructed since they were blocked and now shows clear: a person who
+    /// stood in a doorway does not remove the door for ever. The path schema calls this
+    /// every run.
+    pub fn review_blocked_edges(
+        &mut self,
+        now_s: f64,
+        grid: &impl CorridorQuery,
+        retry: &EdgeRetry,
+    ) -> Reopened {
+        let width_m = self.config.corridor_width_m;
+        let mut reopened = Reopened::default();
+        let blocked: Vec<_> = self
+            .graph
+            .edge_indices()
+            .filter(|edge| self.graph[*edge].blocked)
+            .collect();
+        for edge in blocked {
+            let Some((a, b)) = self.graph.edge_endpoints(edge) else {
+                continue;
+            };
+            let (from, to) = (self.graph[a].position(), self.graph[b].position());
+            let clear = grid.is_clear_corridor(from, to, width_m);
+            let weight = &mut self.graph[edge];
+            if !clear {
+                weight.seen_obstructed = true;
+            }
+            if clear && weight.seen_obstructed {
+                weight.blocked = false;
+                reopened.cleared += 1;
+                tracing::info!(
+                    from = a.index(),
+                    to = b.index(),
+                    "a blocked edge is clear on the map again: reopened"
+                );
+            } else if now_s - weight.blocked_at_s >= retry.wait_s(weight.failures) {
+                weight.blocked = false;
+                reopened.retried += 1;
+                tracing::info!(
+                    from = a.index(),
+                    to = b.index(),
+                    failures = weight.failures,
+                    "a blocked edge is tried again"
+                );
             }
         }
-        distances
+        reopened
     }
 
     /// The shortest path from `from` to `to` over edges not blocked, as the node sequence
@@ -423,6 +536,8 @@ impl TopoMap {
                 TopoEdge {
                     length_m: edge.length_m,
                     blocked: edge.blocked,
+                    failures: edge.failures,
+                    ..TopoEdge::default()
                 },
             );
         }
@@ -445,6 +560,7 @@ impl TopoMap {
                     to: edge.target().index(),
                     length_m: edge.weight().length_m,
                     blocked: edge.weight().blocked,
+                    failures: edge.weight().failures,
                 })
                 .collect(),
             base: self.base.index(),
@@ -470,6 +586,8 @@ struct EdgeRecord {
     to: usize,
     length_m: f64,
     blocked: bool,
+    #[serde(default)]
+    failures: u32,
 }
 
 #[cfg(test)]
@@ -667,5 +785,125 @@ pub(crate) mod tests {
             .plan(NodeIndex::new(0), NodeIndex::new(1))
             .expect("linked");
         assert_eq!(path.len(), 3);
+    }
+
+    /// A floor for the tests of what is seen: an obstacle box, and a box of space
+    /// nobody has looked at; corridors are clear unless they cross the obstacle, and seen
+    /// unless they reach into the unlooked-at box.
+    struct Floor {
+        obstacle: [f64; 4],
+        unseen: Option<[f64; 4]>,
+        obstructed: bool,
+    }
+
+    fn crosses(box_: &[f64; 4], from: (f64, f64), to: (f64, f64)) -> bool {
+        (0..=100).any(|step| {
+            let t = f64::from(step) / 100.0;
+            let (x, y) = (from.0 + t * (to.0 - from.0), from.1 + t * (to.1 - from.1));
+            x >= box_[0] && x <= box_[2] && y >= box_[1] && y <= box_[3]
+        })
+    }
+
+    impl CorridorQuery for Floor {
+        fn is_clear_corridor(&self, from: (f64, f64), to: (f64, f64), _width_m: f64) -> bool {
+            !self.obstructed && !crosses(&self.obstacle, from, to)
+        }
+
+        fn is_seen_clear_corridor(&self, from: (f64, f64), to: (f64, f64), width_m: f64) -> bool {
+            self.is_clear_corridor(from, to, width_m)
+                && self.unseen.is_none_or(|unseen| !crosses(&unseen, from, to))
+        }
+    }
+
+    #[test]
+    fn nodes_are_linked_and_rebased_onto_only_through_seen_space() {
+        let drive = |floor: &Floor| {
+            let mut map = TopoMap::new((0.0, 0.0), TopoConfig::default()).expect("valid");
+            // A node over there, known from earlier and linked to the start.
+            let over_there = map.add_node((4.0, 3.0)).expect("finite");
+            assert!(map.add_edge(map.base(), over_there));
+            // East along y = 0, then north: the obstacle catches the string at the corner.
+            for (x, y) in [(1.0, 0.0), (2.0, 0.0), (3.0, 0.0), (3.0, 0.5), (3.0, 1.0)] {
+                map.update((x, y), floor);
+            }
+            (map, over_there)
+        };
+        let obstacle = [1.5, 0.3, 2.5, 1.2];
+        let unseen = Floor {
+            obstacle,
+            unseen: Some([3.5, 2.0, 4.5, 4.0]),
+            obstructed: false,
+        };
+        let (map, over_there) = drive(&unseen);
+        assert_ne!(
+            map.base(),
+            over_there,
+            "no rebase onto a node in unseen space"
+        );
+        assert_eq!(map.node_count(), 3, "a corner node instead");
+        assert!(
+            map.graph().find_edge(map.base(), over_there).is_none(),
+            "no edge through unseen space"
+        );
+        // The same floor with that space seen: the robot takes the known node for base.
+        let seen = Floor {
+            obstacle,
+            unseen: None,
+            obstructed: false,
+        };
+        let (map, over_there) = drive(&seen);
+        assert_eq!(map.base(), over_there);
+    }
+
+    #[test]
+    fn a_blocked_edge_is_tried_again_later_each_time_and_reopens_when_the_map_clears() {
+        let retry = EdgeRetry::default();
+        assert_eq!(
+            [1, 2, 3, 10].map(|failures| retry.wait_s(failures)),
+            [60.0, 120.0, 240.0, 1800.0]
+        );
+        let clear = Floor {
+            obstacle: [10.0, 10.0, 11.0, 11.0],
+            unseen: None,
+            obstructed: false,
+        };
+        let mut map = TopoMap::new((0.0, 0.0), TopoConfig::default()).expect("valid");
+        let (a, b) = (map.base(), map.add_node((2.0, 0.0)).expect("finite"));
+        assert!(map.add_edge(a, b));
+        let edge = map.graph().find_edge(a, b).expect("linked");
+        assert!(map.block_edge(a, b, 0.0));
+        assert_eq!(
+            map.review_blocked_edges(59.0, &clear, &retry),
+            Reopened::default()
+        );
+        assert!(map.plan(a, b).is_none(), "still blocked");
+        let reopened = map.review_blocked_edges(60.0, &clear, &retry);
+        assert_eq!(reopened.retried, 1);
+        assert!(map.plan(a, b).is_some());
+        // Blocked a second time: twice the wait.
+        assert!(map.block_edge(a, b, 100.0));
+        assert_eq!(map.graph()[edge].failures, 2);
+        assert_eq!(map.review_blocked_edges(219.0, &clear, &retry).retried, 0);
+        assert_eq!(map.review_blocked_edges(220.0, &clear, &retry).retried, 1);
+        // A third time, and the grid shows something in the way, then nothing: open at
+        // once, however long the wait would have been.
+        assert!(map.block_edge(a, b, 300.0));
+        let in_the_way = Floor {
+            obstructed: true,
+            ..clear
+        };
+        assert_eq!(
+            map.review_blocked_edges(310.0, &in_the_way, &retry),
+            Reopened::default()
+        );
+        assert_eq!(map.review_blocked_edges(320.0, &clear, &retry).cleared, 1);
+        assert!(map.plan(a, b).is_some());
+        // The failures survive a round trip through JSON; a file without them loads.
+        let back = TopoMap::from_json(&map.to_json().expect("serializable")).expect("loads");
+        let edge = back.graph().find_edge(a, b).expect("linked");
+        assert_eq!(back.graph()[edge].failures, 3);
+        let old = r#"{"nodes":[{"x_m":0.0,"y_m":0.0},{"x_m":1.0,"y_m":0.0}],"edges":[{"from":0,"to":1,"length_m":1.0,"blocked":true}],"base":0,"last_clear":[0.0,0.0],"config":{"corridor_width_m":0.5,"min_node_spacing_m":0.05}}"#;
+        let old = TopoMap::from_json(old).expect("a file from before the failures were kept");
+        assert_eq!(old.edge_count(), 1);
     }
 }

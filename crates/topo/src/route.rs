@@ -193,7 +193,7 @@ pub fn step(
         .and_then(|before| route.nodes.get(before).copied())
         .or_else(|| map.nearest_node(robot));
     match (leg_start, leg_end) {
-        (Some(a), Some(b)) if a != b && map.set_edge_blocked(a, b, true) => {
+        (Some(a), Some(b)) if a != b && map.block_edge(a, b, now.as_secs_f64()) => {
             tracing::warn!(
                 goal = goal.id,
                 from = a.index(),

@@ -3,7 +3,7 @@
 //! blackboard's products to the pose estimate, over the evidence grid the map schema
 //! keeps there.
 
-use crate::map::{TopoConfig, TopoError, TopoMap, TopoUpdate};
+use crate::map::{EdgeRetry, TopoConfig, TopoError, TopoMap, TopoUpdate};
 use crate::route::{self, Route, RouteConfig, RouteEvent};
 use mage_grid::EvidenceGrid;
 use mage_schema::{Schema, SchemaContext, names};
@@ -22,6 +22,9 @@ pub struct PathStats {
     pub routes_planned: u64,
     pub replans: u64,
     pub unreachable: u64,
+    /// Blocked edges opened again: their wait over, or seen clear on the map again.
+    pub edges_retried: u64,
+    pub edges_cleared: u64,
 }
 
 /// Lays the topological map as the robot explores.
@@ -33,6 +36,7 @@ pub struct PathStats {
 pub struct PathSchema {
     config: TopoConfig,
     route: RouteConfig,
+    retry: EdgeRetry,
 }
 
 impl PathSchema {
@@ -44,6 +48,7 @@ impl PathSchema {
         Ok(Self {
             config,
             route: RouteConfig::default(),
+            retry: EdgeRetry::default(),
         })
     }
 
@@ -56,6 +61,12 @@ impl PathSchema {
     #[must_use]
     pub fn with_route_config(self, route: RouteConfig) -> Self {
         Self { route, ..self }
+    }
+
+    /// The same schema with another rule for trying blocked edges again.
+    #[must_use]
+    pub fn with_edge_retry(self, retry: EdgeRetry) -> Self {
+        Self { retry, ..self }
     }
 }
 
@@ -93,6 +104,10 @@ impl Schema for PathSchema {
                         TopoUpdate::Rebased { .. } => stats.rebased += 1,
                         TopoUpdate::Clear | TopoUpdate::Ignored => {}
                     }
+                    let reopened =
+                        map.review_blocked_edges(context.now.as_secs_f64(), &grid, &self.retry);
+                    stats.edges_retried += reopened.retried as u64;
+                    stats.edges_cleared += reopened.cleared as u64;
                     match route::step(
                         &mut context.blackboard.goal,
                         &mut following,
