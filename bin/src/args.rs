@@ -47,6 +47,10 @@ pub struct RunArgs {
     /// Also write summary.json here.
     #[arg(long, value_name = "PATH")]
     pub summary_json: Option<PathBuf>,
+    /// Start from the maps an earlier run left in this directory (its map.yaml, topo.json
+    /// with named places, rings.json); `goto:place:NAME` then drives to a named node.
+    #[arg(long, value_name = "DIR")]
+    pub map_in: Option<PathBuf>,
 }
 
 impl RunArgs {

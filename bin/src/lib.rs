@@ -38,6 +38,7 @@ pub mod dispenser;
 pub mod emulate;
 pub mod experiment;
 pub mod output;
+pub mod prior;
 pub mod record;
 pub mod replay;
 pub mod robot;

@@ -46,6 +46,12 @@ enum Command {
     Experiment(Box<mage_app::experiment::ExperimentArgs>),
     /// List the worlds built into the binary.
     Worlds,
+    /// Work on a run directory's maps: `mage map name DIR NODE NAME` names node NODE of
+    /// DIR/topo.json, for `--map-in DIR --mission goto:place:NAME`.
+    Map {
+        #[command(subcommand)]
+        action: MapAction,
+    },
     /// Measure the hot paths and print the figures.
     Bench {
         /// Print one JSON object of named figures.
@@ -54,6 +60,19 @@ enum Command {
         /// Only this group of figures (`sim`, `schema`, `grid`, `rflex`, ...).
         #[arg(long, value_name = "GROUP")]
         only: Option<String>,
+    },
+}
+
+#[derive(Debug, Subcommand, Clone)]
+enum MapAction {
+    /// Name a node of the topological map.
+    Name {
+        /// A run directory (with topo.json).
+        dir: std::path::PathBuf,
+        /// The node's index (topo.json lists them in order; topo.png draws them).
+        node: usize,
+        /// One word of letters, digits, `-` and `_`.
+        name: String,
     },
 }
 
@@ -121,6 +140,19 @@ fn main() -> ExitCode {
         Some(Command::Experiment(args)) => {
             mage_app::experiment::main(&args).map_err(|(code, error)| Failure { code, error })
         }
+        Some(Command::Map {
+            action: MapAction::Name { dir, node, name },
+        }) => mage_app::prior::name_place(&dir, node, &name)
+            .map(|()| {
+                println!(
+                    "node {node} of {} is `{name}`",
+                    dir.join("topo.json").display()
+                );
+            })
+            .map_err(|error| Failure {
+                code: 2,
+                error: error.into(),
+            }),
         Some(Command::Worlds) => {
             for (name, description) in mage_sim::World::builtin_names() {
                 println!("{name:8} {description}");
@@ -147,6 +179,7 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
     options.progress = true;
     options.mission = args.run.mission_or_explore();
     options.periods.clone_from(&args.run.periods);
+    options.map_in.clone_from(&args.run.map_in);
     options.localize = args.run.localize.unwrap_or_default();
     options.mcap.clone_from(&args.run.mcap);
     options.mcap_camera = args.run.mcap_camera;

@@ -121,6 +121,19 @@ pub fn write_run_dir(dir: &Path, result: &RunResult) -> Result<(), OutputError> 
         let json = topo.to_json().map_err(|error| failed(&json_path, error))?;
         fs::write(&json_path, json + "\n").map_err(|error| failed(&json_path, error))?;
     }
+    if let Some(known) = &result.known_rings {
+        // Where the robot believed its rings were: what `--map-in` loads back.
+        let rings = crate::prior::RingsFile {
+            rings: known
+                .rings
+                .iter()
+                .map(|ring| [ring.x_m, ring.y_m])
+                .collect(),
+        };
+        let path = dir.join("rings.json");
+        let json = serde_json::to_string_pretty(&rings).map_err(|error| failed(&path, error))?;
+        fs::write(&path, json + "\n").map_err(|error| failed(&path, error))?;
+    }
     let png = dir.join("trajectory.png");
     // Over the floor plan; on a robot without one, over the map it built.
     let floor = match (&result.floor, &result.grid) {

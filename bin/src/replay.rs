@@ -55,6 +55,8 @@ pub struct ReplayOptions {
     pub mcap_camera: crate::record::CameraRecording,
     /// Ctrl-C and SIGTERM end the replay early (the command line's).
     pub stop_on_signal: bool,
+    /// Maps of an earlier run to start from (`--map-in`).
+    pub map_in: Option<PathBuf>,
 }
 
 /// What a replay produced.
@@ -576,6 +578,15 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
         .mission
         .clone()
         .unwrap_or_else(|| recording.info.mission.clone());
+    let [x_m, y_m, theta_rad] = recording.info.start;
+    let start = Pose2D::new(x_m, y_m, theta_rad);
+    let (mission_spec, prior) = crate::prior::prepare(
+        options.map_in.as_deref(),
+        &mission_spec,
+        &recording.info.grid,
+        &start,
+    )
+    .map_err(RunError::from)?;
     let mission = Mission::parse(&mission_spec)?;
     let periods = options
         .periods
@@ -585,8 +596,6 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
         Some(label) => Some(Arc::new(WorldChoice::parse(label).load()?)),
         None => None,
     };
-    let [x_m, y_m, theta_rad] = recording.info.start;
-    let start = Pose2D::new(x_m, y_m, theta_rad);
     let recorded_end = recording
         .info
         .duration_s
@@ -679,6 +688,7 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
             record,
             viz: options.viz.clone(),
             floor: floor.clone(),
+            prior: prior.clone(),
         };
         crate::run::run(sources, settings).await
     })?;
@@ -870,6 +880,7 @@ pub fn main(args: &ReplayArgs) -> Result<(), (u8, anyhow::Error)> {
         mcap: args.run.mcap.clone(),
         mcap_camera: args.run.mcap_camera,
         stop_on_signal: true,
+        map_in: args.run.map_in.clone(),
     };
     let replayed = run_replay(&options).map_err(|error| {
         let code = if error.is_bad_input() { 2 } else { 1 };

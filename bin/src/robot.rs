@@ -55,6 +55,8 @@ pub struct RobotOptions {
     pub mcap_camera: crate::record::CameraRecording,
     /// Ctrl-C and SIGTERM end the run (off in tests, which end by the duration).
     pub stop_on_signal: bool,
+    /// Maps of an earlier run to start from (`--map-in`).
+    pub map_in: Option<PathBuf>,
 }
 
 impl RobotOptions {
@@ -79,6 +81,7 @@ impl RobotOptions {
             mcap: None,
             mcap_camera: crate::record::CameraRecording::default(),
             stop_on_signal: true,
+            map_in: None,
         }
     }
 
@@ -142,7 +145,15 @@ pub fn run_robot(options: &RobotOptions) -> Result<RunResult, RobotError> {
         }
         profile.link.baud = baud;
     }
-    let mission = Mission::parse(&options.mission)?;
+    let start = options.start.unwrap_or_else(Pose2D::identity);
+    let (mission, prior) = crate::prior::prepare(
+        options.map_in.as_deref(),
+        &options.mission,
+        &mage_grid::GridConfig::default(),
+        &start,
+    )
+    .map_err(|error| RobotError::Run(error.into()))?;
+    let mission = Mission::parse(&mission)?;
     if options.localize == Localize::Truth {
         return Err(RobotError::TruthOnRobot);
     }
@@ -155,13 +166,13 @@ pub fn run_robot(options: &RobotOptions) -> Result<RunResult, RobotError> {
         Some(choice) => Some(Arc::new(choice.load().map_err(RunError::World)?)),
         None => None,
     };
-    let start = options.start.unwrap_or_else(Pose2D::identity);
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
         .map_err(RobotError::Runtime)?;
     runtime.block_on(async {
-        let (sources, settings) = sources(options, profile, mission, start, floor)?;
+        let (sources, mut settings) = sources(options, profile, mission, start, floor)?;
+        settings.prior = prior;
         crate::run::run(sources, settings)
             .await
             .map_err(RobotError::from)
@@ -355,6 +366,7 @@ fn sources(
         record,
         viz: options.viz.clone(),
         floor,
+        prior: None,
     };
     Ok((sources, settings))
 }
@@ -423,6 +435,7 @@ pub fn main(args: &RobotArgs) -> Result<(), (u8, anyhow::Error)> {
         .map_err(|error| bad_input(error.to_string()))?;
     options.mission = args.run.mission_or_explore();
     options.periods = args.run.periods.clone();
+    options.map_in = args.run.map_in.clone();
     options.localize = args.run.localize.unwrap_or_default();
     options.duration = args
         .minutes

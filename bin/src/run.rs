@@ -298,6 +298,8 @@ pub struct RunSettings {
     pub viz: crate::VizTarget,
     /// The floor plan: the view's background; with a truth, what the map is scored on.
     pub floor: Option<Arc<World>>,
+    /// Maps of an earlier run to start from (`--map-in`).
+    pub prior: Option<crate::prior::PriorMap>,
 }
 
 /// One sample of the measuring side.
@@ -339,6 +341,8 @@ pub enum RunError {
     Record(#[from] crate::record::RecordError),
     #[error("rerun: {0}")]
     Viz(String),
+    #[error(transparent)]
+    Prior(#[from] crate::prior::PriorError),
 }
 
 impl RunError {
@@ -347,7 +351,11 @@ impl RunError {
     #[must_use]
     pub fn is_bad_input(&self) -> bool {
         match self {
-            Self::World(_) | Self::StartBlocked { .. } | Self::Mission(_) | Self::Viz(_) => true,
+            Self::World(_)
+            | Self::StartBlocked { .. }
+            | Self::Mission(_)
+            | Self::Viz(_)
+            | Self::Prior(_) => true,
             Self::Stack(error) => error.is_bad_input(),
             Self::Driver { error, .. } => {
                 matches!(error, DriverError::Open { .. } | DriverError::Config(_))
@@ -431,6 +439,7 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
         record,
         viz,
         floor,
+        prior,
     } = settings;
     let clock = RunClock::start();
     let shutdown = CancellationToken::new();
@@ -444,6 +453,7 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
     stack_options.reactive = reactive;
     stack_options.realtime = realtime;
     stack_options.grid = grid;
+    stack_options.prior = prior;
     stack_options.extra_schemas = landmark_schemas(
         &profile,
         capabilities,

@@ -131,6 +131,8 @@ pub struct SimRunOptions {
     /// The simulator's ring dispenser (`--dispenser sim`, the default); without it
     /// (`--dispenser none`) no rings are dropped and `droplm` is not installed.
     pub dispenser: bool,
+    /// Maps of an earlier run to start from (`--map-in`).
+    pub map_in: Option<std::path::PathBuf>,
 }
 
 impl SimRunOptions {
@@ -146,6 +148,7 @@ impl SimRunOptions {
             viz: VizTarget::None,
             mission: "explore".to_owned(),
             periods: None,
+            map_in: None,
             reactive: ReactiveParameters::default(),
             progress: false,
             localize: Localize::default(),
@@ -168,10 +171,16 @@ pub type SimRunResult = RunResult;
 /// A world that does not load, a start pose where the robot does not fit, or a failure of
 /// a task of the run.
 pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
-    let mission = Mission::parse(&options.mission)?;
     let world = Arc::new(options.world.load()?);
     let profile = options.profile.clone();
     let start = options.start.unwrap_or_else(|| world.default_start());
+    let (mission, prior) = crate::prior::prepare(
+        options.map_in.as_deref(),
+        &options.mission,
+        &options.grid,
+        &start,
+    )?;
+    let mission = Mission::parse(&mission)?;
     // The simulator's own collision test: the distance field it moves the body through.
     if world.clearance_at(start.x_m, start.y_m) < profile.body_radius_m {
         return Err(RunError::StartBlocked {
@@ -187,7 +196,8 @@ pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
         .build()
         .map_err(RunError::Runtime)?;
     runtime.block_on(async {
-        let (sources, settings) = sources(options, mission, &world, &profile, start);
+        let (sources, mut settings) = sources(options, mission, &world, &profile, start);
+        settings.prior = prior;
         crate::run::run(sources, settings).await
     })
 }
@@ -271,6 +281,7 @@ fn sources(
         record,
         viz: options.viz.clone(),
         floor: Some(Arc::clone(world)),
+        prior: None,
     };
     (sources, settings)
 }

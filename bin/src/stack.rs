@@ -37,6 +37,8 @@ pub struct StackOptions {
     pub extra_schemas: Vec<Box<dyn Schema>>,
     /// Read-only taps on the blackboard for the viewer and the recorder.
     pub observers: Vec<mage_schema::Observer>,
+    /// Maps of an earlier run the blackboard starts with (`--map-in`).
+    pub prior: Option<crate::prior::PriorMap>,
 }
 
 impl std::fmt::Debug for StackOptions {
@@ -69,6 +71,7 @@ impl StackOptions {
             },
             extra_schemas: Vec::new(),
             observers: Vec::new(),
+            prior: None,
         }
     }
 }
@@ -175,6 +178,7 @@ impl Stack {
             topo,
             extra_schemas,
             observers,
+            prior,
         } = options;
         let (bias_tx, bias_rx) = watch::channel(None);
         let bias_seen = bias_rx.clone();
@@ -201,6 +205,21 @@ impl Stack {
         )?;
         for observer in observers {
             scheduler.add_observer(observer);
+        }
+        if let Some(prior) = prior {
+            // The map, path and landmark schemas find these and carry on from them.
+            let products = &mut scheduler.blackboard_mut().products;
+            products.insert(prior.grid);
+            if let Some(topo) = prior.topo {
+                products.insert(topo);
+            }
+            if !prior.rings.is_empty() {
+                let mut rings = mage_landmark::KnownRings::default();
+                for (x_m, y_m) in prior.rings {
+                    rings.add(x_m, y_m, Stamp::ZERO);
+                }
+                products.insert(rings);
+            }
         }
         let mut base_periods =
             PeriodTable::paper_default().restricted_to(&scheduler.schema_names());

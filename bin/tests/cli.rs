@@ -223,6 +223,20 @@ fn a_mission_needing_a_map_that_is_switched_off_is_refused_at_the_start() {
 }
 
 #[test]
+fn a_map_directory_that_is_not_there_or_a_place_it_does_not_name_is_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let output = mage(&["--minutes", "0.1", "--map-in", "nowhere"], dir.path());
+    assert_bad_input(&output, "nowhere/map.yaml");
+    let output = mage(
+        &["--minutes", "0.1", "--mission", "goto:place:kitchen"],
+        dir.path(),
+    );
+    assert_bad_input(&output, "--map-in");
+    let output = mage(&["map", "name", "nowhere", "0", "door"], dir.path());
+    assert_bad_input(&output, "topo.json");
+}
+
+#[test]
 fn a_bad_mission_or_period_table_is_bad_input() {
     let dir = tempfile::tempdir().unwrap();
     assert_bad_input(&mage(&["--mission", "explore:2x"], dir.path()), "2x");

@@ -74,3 +74,51 @@ fn frontier_exploration_of_a_closed_room_ends_explored() {
     assert!(map.coverage > 0.75, "{map:?}");
     assert_eq!(result.summary.contacts, Some(0));
 }
+
+#[test]
+fn a_map_saved_loads_into_a_new_run_that_drives_to_a_named_place_on_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut first = options("hicks", 8 * 60, 2);
+    first.localize = Localize::Truth;
+    let built = run_with(&first);
+    let saved = dir.path().join("first");
+    output::write_run_dir(&saved, &built).expect("the run directory is written");
+    assert!(saved.join("rings.json").exists(), "the rings are saved too");
+    // Name the node nearest the west door, as a user would after looking at topo.png.
+    let topo = built.topo.as_ref().expect("the path schema ran");
+    let door = (3.5, 4.45);
+    let node = topo.nearest_node(door).expect("a node");
+    let place = topo.node(node).expect("there").position();
+    assert!(
+        (place.0 - door.0).hypot(place.1 - door.1) < 2.0,
+        "seed 2 wanders west: {place:?}"
+    );
+    mage_app::prior::name_place(&saved, node.index(), "west-door").expect("named");
+
+    // A new run from the start, on the saved map: to the named place, 10 m away.
+    let mut second = options("hicks", 6 * 60, 3);
+    second.localize = Localize::Truth;
+    second.map_in = Some(saved.clone());
+    second.mission = "goto:place:west-door:5m".into();
+    let result = run_with(&second);
+    let phase = &result.summary.mission[0];
+    assert_eq!(phase.outcome, "goal reached", "{phase:?}");
+    let end = result
+        .trajectory
+        .iter()
+        .rev()
+        .filter(|sample| sample.sim_seconds <= phase.ended_s)
+        .find_map(|sample| sample.truth)
+        .expect("a true pose");
+    assert!(
+        (end.x_m - place.0).hypot(end.y_m - place.1) < 0.8,
+        "arrived at {end:?}, the place is {place:?}"
+    );
+    // The same node without the saved map does not exist yet: the map is what got it
+    // there.
+    let mut without = options("hicks", 60, 3);
+    without.localize = Localize::Truth;
+    without.mission = format!("goto:node:{}:30s", node.index());
+    let baseline = run_with(&without);
+    assert_eq!(baseline.summary.mission[0].outcome, "unreachable");
+}

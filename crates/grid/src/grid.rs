@@ -368,6 +368,21 @@ impl EvidenceGrid {
         }
     }
 
+    /// Sets the probability of the cell holding a map-frame point (clamped to the grid's
+    /// limits), growing the grid to hold it; false off the lattice or for NaN. For maps
+    /// loaded from a file.
+    pub fn set_probability_at(&mut self, x_m: f64, y_m: f64, probability: f64) -> bool {
+        let Some((column, row)) = self.lattice_cell_of(x_m, y_m) else {
+            return false;
+        };
+        if !self.tiles.on_lattice(column, row) {
+            return false;
+        }
+        self.set_lattice(column, row, probability);
+        self.refresh_view();
+        true
+    }
+
     fn set_lattice(&mut self, column: i64, row: i64, probability: f64) {
         let units =
             probability_to_units(probability).clamp(self.clamp.min_units, self.clamp.max_units);

@@ -170,6 +170,8 @@ pub struct TopoMap {
     base: NodeIndex,
     last_clear: (f64, f64),
     config: TopoConfig,
+    /// Names users gave nodes (`mage map name`), for `goto:place:NAME`.
+    places: std::collections::BTreeMap<String, NodeIndex>,
 }
 
 fn finite(point: (f64, f64)) -> bool {
@@ -202,7 +204,36 @@ impl TopoMap {
             base,
             last_clear: start,
             config,
+            places: std::collections::BTreeMap::new(),
         })
+    }
+
+    /// Names a node, for missions to drive to by name (`goto:place:NAME`); a name given
+    /// before moves to this node. False if there is no such node or the name is empty or
+    /// not one word of letters, digits, `-` and `_` (so that it reads back from a mission).
+    pub fn name_node(&mut self, node: NodeIndex, name: &str) -> bool {
+        let word = !name.is_empty()
+            && name
+                .chars()
+                .all(|c| c.is_alphanumeric() || c == '-' || c == '_');
+        if !word || self.graph.node_weight(node).is_none() {
+            return false;
+        }
+        self.places.insert(name.to_owned(), node);
+        true
+    }
+
+    /// The node a name was given to.
+    #[must_use]
+    pub fn place(&self, name: &str) -> Option<NodeIndex> {
+        self.places.get(name).copied()
+    }
+
+    /// Every named node, by name.
+    pub fn places(&self) -> impl Iterator<Item = (&str, NodeIndex)> {
+        self.places
+            .iter()
+            .map(|(name, node)| (name.as_str(), *node))
     }
 
     /// One path-laying step with the robot at `robot` (map frame).
@@ -541,11 +572,17 @@ impl TopoMap {
                 },
             );
         }
+        let places = file
+            .places
+            .iter()
+            .map(|(name, index)| Ok((name.clone(), check(*index)?)))
+            .collect::<Result<_, TopoError>>()?;
         Ok(Self {
             graph,
             base: check(file.base)?,
             last_clear: (file.last_clear[0], file.last_clear[1]),
             config: file.config,
+            places,
         })
     }
 
@@ -566,6 +603,11 @@ impl TopoMap {
             base: self.base.index(),
             last_clear: [self.last_clear.0, self.last_clear.1],
             config: self.config,
+            places: self
+                .places
+                .iter()
+                .map(|(name, node)| (name.clone(), node.index()))
+                .collect(),
         }
     }
 }
@@ -578,6 +620,9 @@ struct TopoMapFile {
     base: usize,
     last_clear: [f64; 2],
     config: TopoConfig,
+    /// Named nodes: name to node index.
+    #[serde(default)]
+    places: std::collections::BTreeMap<String, usize>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -905,5 +950,29 @@ pub(crate) mod tests {
         let old = r#"{"nodes":[{"x_m":0.0,"y_m":0.0},{"x_m":1.0,"y_m":0.0}],"edges":[{"from":0,"to":1,"length_m":1.0,"blocked":true}],"base":0,"last_clear":[0.0,0.0],"config":{"corridor_width_m":0.5,"min_node_spacing_m":0.05}}"#;
         let old = TopoMap::from_json(old).expect("a file from before the failures were kept");
         assert_eq!(old.edge_count(), 1);
+    }
+
+    #[test]
+    fn named_nodes_round_trip_through_json_and_bad_names_are_refused() {
+        let mut map = TopoMap::new((0.0, 0.0), TopoConfig::default()).expect("valid");
+        let door = map.add_node((3.0, 1.0)).expect("finite");
+        assert!(map.name_node(door, "door-2"));
+        assert!(!map.name_node(door, ""), "empty");
+        assert!(
+            !map.name_node(door, "a,b"),
+            "would not read back from a mission"
+        );
+        assert!(!map.name_node(NodeIndex::new(9), "nowhere"), "no such node");
+        let back = TopoMap::from_json(&map.to_json().expect("serializable")).expect("loads");
+        assert_eq!(back.place("door-2"), Some(door));
+        assert_eq!(back.places().count(), 1);
+        let bad = map
+            .to_json()
+            .expect("serializable")
+            .replace("\"door-2\": 1", "\"door-2\": 7");
+        assert!(
+            TopoMap::from_json(&bad).is_err(),
+            "a name for a node that is not there"
+        );
     }
 }
