@@ -18,7 +18,9 @@ pub struct RunArgs {
     #[arg(long, value_name = "MODE", value_parser = parse_localize)]
     pub localize: Option<crate::Localize>,
     /// The planner's mission: phases with lengths (s, m) or end conditions, e.g.
-    /// `explore:10m,survey:1m,explore:4m`, `goto:X,Y`, `return-home` (default `explore`).
+    /// `explore:10m,survey:1m,explore:4m`, `goto:X,Y`, `goto:node:N`, `goto:place:NAME`
+    /// (with --map-in), `return-home`, `frontier[:10m]`; `on-fail:next|return-home|stop`
+    /// says what follows a goal that fails (default `explore`).
     #[arg(long, value_name = "SPEC")]
     pub mission: Option<String>,
     /// Override schema periods in milliseconds (0 turns a schema off), e.g. `stalled=0`.

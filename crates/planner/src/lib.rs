@@ -37,5 +37,5 @@
 mod mission;
 mod planner;
 
-pub use mission::{Mission, MissionError, Mode, Phase, PhaseEnd};
+pub use mission::{Mission, MissionError, Mode, OnFail, Phase, PhaseEnd};
 pub use planner::{CurrentMode, PhaseRecord, Planner, PlannerConfig, PlannerError, PlannerLinks};

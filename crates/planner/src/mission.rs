@@ -102,12 +102,29 @@ pub enum MissionError {
     BadCoordinates { part: String },
     #[error("`{part}`: only the last phase may run without a length")]
     UnboundedPhase { part: String },
+    #[error("`{part}`: on-fail takes next, return-home or stop")]
+    BadOnFail { part: String },
+}
+
+/// What the mission does after a goal phase fails (its goal found unreachable, or not
+/// reached in its time).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum OnFail {
+    /// Go on with the next phase (the default).
+    #[default]
+    Next,
+    /// Drop the rest of the mission and drive home.
+    ReturnHome,
+    /// Drop the rest of the mission: every schema off, the robot stands still.
+    Stop,
 }
 
 /// A list of phases, run in order.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Mission {
     pub phases: Vec<Phase>,
+    /// `on-fail:next|return-home|stop` anywhere in the mission.
+    pub on_fail: OnFail,
 }
 
 impl Mission {
@@ -121,14 +138,38 @@ impl Mission {
     /// - `return-home` ends on arrival at the start pose; `return-home:5m` gives up after
     ///   five minutes;
     /// - `frontier` (or `explore:frontier`) explores frontiers until none is left;
-    ///   `frontier:10m` (or `explore:frontier:10m`) for at most ten minutes.
+    ///   `frontier:10m` (or `explore:frontier:10m`) for at most ten minutes;
+    /// - `on-fail:next|return-home|stop`, anywhere, says what follows a goal phase that
+    ///   fails (unreachable, or timed out): the next phase (the default), a return home
+    ///   in place of the rest, or the end of the mission.
     ///
     /// # Errors
     /// The first bad part: an unknown mode, a duration without a unit, with an unknown
     /// unit, negative or unreadable, bad coordinates, or a phase without a length before
     /// the last.
     pub fn parse(spec: &str) -> Result<Self, MissionError> {
-        let mut pieces = spec.split(',').map(str::trim).peekable();
+        // `on-fail:` is not a phase: taken out first, so that a phase before it may still
+        // be the last.
+        let mut on_fail = OnFail::default();
+        let mut kept = Vec::new();
+        for piece in spec.split(',') {
+            let Some(policy) = piece.trim().strip_prefix("on-fail:") else {
+                kept.push(piece);
+                continue;
+            };
+            on_fail = match policy.trim() {
+                "next" => OnFail::Next,
+                "return-home" => OnFail::ReturnHome,
+                "stop" => OnFail::Stop,
+                _ => {
+                    return Err(MissionError::BadOnFail {
+                        part: piece.trim().to_owned(),
+                    });
+                }
+            };
+        }
+        let rest = kept.join(",");
+        let mut pieces = rest.split(',').map(str::trim).peekable();
         let mut phases = Vec::new();
         while let Some(piece) = pieces.next() {
             if piece.is_empty() {
@@ -240,7 +281,7 @@ impl Mission {
         if phases.is_empty() {
             return Err(MissionError::Empty);
         }
-        Ok(Self { phases })
+        Ok(Self { phases, on_fail })
     }
 }
 
@@ -448,6 +489,35 @@ mod tests {
             .expect_err("negative")
             .to_string();
         assert!(message.contains("survey:-3s"), "{message}");
+    }
+
+    #[test]
+    fn on_fail_says_what_follows_a_failed_goal() {
+        assert_eq!(
+            Mission::parse("goto:1,2").expect("valid").on_fail,
+            OnFail::Next
+        );
+        let mission = Mission::parse("goto:1,2:1m,on-fail:return-home,explore").expect("valid");
+        assert_eq!(mission.on_fail, OnFail::ReturnHome);
+        assert_eq!(mission.phases.len(), 2);
+        assert_eq!(
+            mission.phases[1].end,
+            PhaseEnd::RunEnd,
+            "still the last phase"
+        );
+        assert_eq!(
+            Mission::parse("on-fail:stop,goto:node:3")
+                .expect("valid")
+                .on_fail,
+            OnFail::Stop
+        );
+        assert_eq!(
+            Mission::parse("goto:1,2,on-fail:later"),
+            Err(MissionError::BadOnFail {
+                part: "on-fail:later".into()
+            })
+        );
+        assert_eq!(Mission::parse("on-fail:stop"), Err(MissionError::Empty));
     }
 
     #[test]

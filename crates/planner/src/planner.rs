@@ -1,7 +1,7 @@
 //! The planner task: runs a mission phase by phase, acting only through the period table
 //! and the goal.
 
-use crate::mission::{Mission, Mode, Phase, PhaseEnd};
+use crate::mission::{Mission, Mode, OnFail, Phase, PhaseEnd};
 use mage_robot::{RunClock, Stamp};
 use mage_schema::{GoalRequest, MiddleSymbols, PeriodTable, RouteRequest, Waypoint, names};
 use tokio::sync::watch;
@@ -363,6 +363,25 @@ impl Planner {
                 Outcome::BatteryCritical => {
                     tracing::error!("battery critical: the robot stops for good");
                 }
+                Outcome::Unreachable | Outcome::TimedOut => match self.mission.on_fail {
+                    OnFail::Next => {}
+                    OnFail::ReturnHome => {
+                        phases.clear();
+                        if phase.mode != Mode::ReturnHome
+                            && self.config.base_periods.contains(names::GOALPOINT)
+                        {
+                            tracing::warn!(mode = %phase.mode, "the goal failed: returning home (on-fail:return-home)");
+                            phases.push_back(Phase {
+                                mode: Mode::ReturnHome,
+                                end: PhaseEnd::Arrival { timeout: None },
+                            });
+                        }
+                    }
+                    OnFail::Stop => {
+                        tracing::warn!(mode = %phase.mode, "the goal failed: the mission ends (on-fail:stop)");
+                        phases.clear();
+                    }
+                },
                 _ => {}
             }
             if outcome.is_final() && outcome != Outcome::BatteryCritical {

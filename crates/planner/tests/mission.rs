@@ -213,6 +213,29 @@ async fn a_goal_out_of_reach_times_out() {
 }
 
 #[tokio::test(start_paused = true)]
+async fn a_failed_goal_is_followed_as_on_fail_says() {
+    let outcome = fly("goto:100,0:30s,survey:10s,on-fail:stop", None).await;
+    assert_eq!(
+        outcome.records,
+        vec![record("goto:100,0", 0.0, 30.0, "timed out")],
+        "the mission ends"
+    );
+    let outcome = fly(
+        "on-fail:return-home,goto:100,0:30s,survey:10s",
+        Some(secs(50)),
+    )
+    .await;
+    assert_eq!(
+        outcome.records,
+        vec![
+            record("goto:100,0", 0.0, 30.0, "timed out"),
+            record("return-home", 30.0, 50.0, "run ended")
+        ],
+        "home in place of the rest"
+    );
+}
+
+#[tokio::test(start_paused = true)]
 async fn an_open_last_phase_lasts_until_the_run_ends() {
     let outcome = fly("survey:5s,explore", Some(secs(65))).await;
     assert_eq!(
