@@ -47,6 +47,8 @@ pub struct ExperimentArgs {
 pub enum Experiment {
     /// The paper's section 4: the Kalman gain settings compared, with its figures.
     Kalman(KalmanArgs),
+    /// The maps with the true pose: the paper's wander against frontier exploration.
+    Maps(crate::experiment_maps::MapsArgs),
 }
 
 /// The flags of `mage experiment kalman`.
@@ -70,7 +72,7 @@ pub struct KalmanArgs {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct WorldList(pub Vec<WorldChoice>);
 
-fn parse_worlds(text: &str) -> Result<WorldList, String> {
+pub(crate) fn parse_worlds(text: &str) -> Result<WorldList, String> {
     let names: Vec<&str> = text.split(',').map(str::trim).collect();
     if names.iter().any(|name| name.is_empty()) {
         return Err(format!(
@@ -1265,6 +1267,7 @@ fn observed_bounds<'a>(
 pub fn main(args: &ExperimentArgs) -> Result<(), (u8, anyhow::Error)> {
     match &args.experiment {
         Experiment::Kalman(kalman) => kalman_main(kalman),
+        Experiment::Maps(maps) => crate::experiment_maps::main(maps),
     }
 }
 
@@ -1281,7 +1284,7 @@ fn kalman_main(args: &KalmanArgs) -> Result<(), (u8, anyhow::Error)> {
     };
     let out = match &args.out {
         Some(dir) => dir.clone(),
-        None => default_out_dir(),
+        None => default_out_dir("experiment"),
     };
     let results = run_kalman(&plan, true).map_err(fail)?;
     write_kalman(&out, &results).map_err(fail)?;
@@ -1315,13 +1318,14 @@ fn kalman_main(args: &KalmanArgs) -> Result<(), (u8, anyhow::Error)> {
 }
 
 /// `runs/experiment-<UTC time>`.
-fn default_out_dir() -> PathBuf {
+/// `runs/<prefix>-<UTC time>`.
+pub(crate) fn default_out_dir(prefix: &str) -> PathBuf {
     let stamped = crate::output::timestamped_run_dir(Path::new("runs"), crate::unix_seconds_now());
     let stem = stamped
         .file_name()
         .map(|name| name.to_string_lossy().into_owned())
         .unwrap_or_default();
-    Path::new("runs").join(format!("experiment-{stem}"))
+    Path::new("runs").join(format!("{prefix}-{stem}"))
 }
 
 #[cfg(test)]

@@ -37,6 +37,7 @@ pub mod calibrate;
 pub mod dispenser;
 pub mod emulate;
 pub mod experiment;
+pub mod experiment_maps;
 pub mod output;
 pub mod prior;
 pub mod record;

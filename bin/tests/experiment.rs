@@ -1,4 +1,4 @@
-//! `mage experiment kalman` end to end: a tiny experiment leaves its tables and figures,
+//! `mage experiment kalman` and `maps` end to end: a tiny experiment leaves its tables and figures,
 //! and bad flags end with exit code 2.
 
 use std::path::Path;
@@ -162,4 +162,38 @@ fn bad_flags_exit_2_naming_the_flag() {
         );
         assert!(!stderr.contains("panicked"), "{stderr}");
     }
+}
+
+#[test]
+fn a_tiny_maps_experiment_writes_its_table_and_a_world_not_there_is_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("maps");
+    let output = mage(
+        &[
+            "experiment",
+            "maps",
+            "--out",
+            out.to_str().unwrap(),
+            "--seeds",
+            "1",
+            "--minutes",
+            "1",
+            "--worlds",
+            "hicks",
+        ],
+        dir.path(),
+    );
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let table = std::fs::read_to_string(out.join("maps.md")).expect("the table is written");
+    assert!(table.contains("| hicks | wander | 1 |"), "{table}");
+    assert!(table.contains("| hicks | frontier | 1 |"), "{table}");
+    let runs = std::fs::read_to_string(out.join("runs.csv")).expect("the runs are written");
+    assert_eq!(runs.lines().count(), 3, "{runs}");
+    let output = mage(&["experiment", "maps", "--worlds", "atlantis"], dir.path());
+    assert_eq!(output.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&output.stderr).contains("atlantis"));
 }
