@@ -49,10 +49,37 @@ pub struct RunArgs {
     /// Also write summary.json here.
     #[arg(long, value_name = "PATH")]
     pub summary_json: Option<PathBuf>,
+    /// The sonar's model in the evidence grid: `thrun` (constant empty evidence, the
+    /// default) or `moravec` (the paper's). For `mage replay`: as recorded.
+    #[arg(long, value_name = "MODEL", value_enum)]
+    pub grid_model: Option<GridModel>,
     /// Start from the maps an earlier run left in this directory (its map.yaml, topo.json
     /// with named places, rings.json); `goto:place:NAME` then drives to a named node.
     #[arg(long, value_name = "DIR")]
     pub map_in: Option<PathBuf>,
+}
+
+/// `--grid-model`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum GridModel {
+    /// Constant empty evidence before the echo (Thrun, Burgard and Fox 2005).
+    Thrun,
+    /// The paper's Moravec–Elfes profile.
+    Moravec,
+}
+
+impl GridModel {
+    /// The grid configuration `base` with this sonar model.
+    #[must_use]
+    pub fn apply(self, base: mage_grid::GridConfig) -> mage_grid::GridConfig {
+        mage_grid::GridConfig {
+            sonar: match self {
+                Self::Thrun => mage_grid::BeamModel::sonar(),
+                Self::Moravec => mage_grid::BeamModel::sonar_moravec(),
+            },
+            ..base
+        }
+    }
 }
 
 impl RunArgs {

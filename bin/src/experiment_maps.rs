@@ -238,9 +238,8 @@ mod tests {
         );
         assert!(
             table
-                .trim_end()
                 .lines()
-                .nth(4)
+                .find(|line| line.contains("frontier |"))
                 .is_some_and(|line| line.ends_with("| 1 |")),
             "{table}"
         );

@@ -180,6 +180,9 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
     options.mission = args.run.mission_or_explore();
     options.periods.clone_from(&args.run.periods);
     options.map_in.clone_from(&args.run.map_in);
+    if let Some(model) = args.run.grid_model {
+        options.grid = model.apply(options.grid);
+    }
     options.localize = args.run.localize.unwrap_or_default();
     options.mcap.clone_from(&args.run.mcap);
     options.mcap_camera = args.run.mcap_camera;

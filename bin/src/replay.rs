@@ -57,6 +57,8 @@ pub struct ReplayOptions {
     pub stop_on_signal: bool,
     /// Maps of an earlier run to start from (`--map-in`).
     pub map_in: Option<PathBuf>,
+    /// Another sonar model than the recording's.
+    pub grid_model: Option<crate::args::GridModel>,
 }
 
 /// What a replay produced.
@@ -580,13 +582,12 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
         .unwrap_or_else(|| recording.info.mission.clone());
     let [x_m, y_m, theta_rad] = recording.info.start;
     let start = Pose2D::new(x_m, y_m, theta_rad);
-    let (mission_spec, prior) = crate::prior::prepare(
-        options.map_in.as_deref(),
-        &mission_spec,
-        &recording.info.grid,
-        &start,
-    )
-    .map_err(RunError::from)?;
+    let grid = options.grid_model.map_or(recording.info.grid, |model| {
+        model.apply(recording.info.grid)
+    });
+    let (mission_spec, prior) =
+        crate::prior::prepare(options.map_in.as_deref(), &mission_spec, &grid, &start)
+            .map_err(RunError::from)?;
     let mission = Mission::parse(&mission_spec)?;
     let periods = options
         .periods
@@ -666,6 +667,7 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
                 localize: localize.to_string(),
                 mission: mission_spec.clone(),
                 periods: periods.clone(),
+                grid,
                 profile: Some(profile.clone()),
                 capabilities: Some(capabilities),
                 version: env!("CARGO_PKG_VERSION").to_owned(),
@@ -680,7 +682,7 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
             periods,
             localize,
             reactive: mage_reactive::ReactiveParameters::default(),
-            grid: info.grid,
+            grid,
             start_in_map: start,
             realtime: false,
             measure: Measure::ByBase(samples_rx),
@@ -881,6 +883,7 @@ pub fn main(args: &ReplayArgs) -> Result<(), (u8, anyhow::Error)> {
         mcap_camera: args.run.mcap_camera,
         stop_on_signal: true,
         map_in: args.run.map_in.clone(),
+        grid_model: args.run.grid_model,
     };
     let replayed = run_replay(&options).map_err(|error| {
         let code = if error.is_bad_input() { 2 } else { 1 };

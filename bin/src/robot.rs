@@ -57,6 +57,8 @@ pub struct RobotOptions {
     pub stop_on_signal: bool,
     /// Maps of an earlier run to start from (`--map-in`).
     pub map_in: Option<PathBuf>,
+    /// The evidence grid's configuration (`--grid-model`).
+    pub grid: mage_grid::GridConfig,
 }
 
 impl RobotOptions {
@@ -82,6 +84,7 @@ impl RobotOptions {
             mcap_camera: crate::record::CameraRecording::default(),
             stop_on_signal: true,
             map_in: None,
+            grid: mage_grid::GridConfig::default(),
         }
     }
 
@@ -149,7 +152,7 @@ pub fn run_robot(options: &RobotOptions) -> Result<RunResult, RobotError> {
     let (mission, prior) = crate::prior::prepare(
         options.map_in.as_deref(),
         &options.mission,
-        &mage_grid::GridConfig::default(),
+        &options.grid,
         &start,
     )
     .map_err(|error| RobotError::Run(error.into()))?;
@@ -334,7 +337,7 @@ fn sources(
             periods: options.periods.clone(),
             localize: options.localize.to_string(),
             realtime: true,
-            grid: mage_grid::GridConfig::default(),
+            grid: options.grid,
             version: env!("CARGO_PKG_VERSION").to_owned(),
             // Filled in as the recording opens.
             started_at: String::new(),
@@ -355,7 +358,7 @@ fn sources(
         periods: options.periods.clone(),
         localize: options.localize,
         reactive: mage_reactive::ReactiveParameters::default(),
-        grid: mage_grid::GridConfig::default(),
+        grid: options.grid,
         start_in_map: start,
         realtime: true,
         measure: Measure::Every {
@@ -436,6 +439,9 @@ pub fn main(args: &RobotArgs) -> Result<(), (u8, anyhow::Error)> {
     options.mission = args.run.mission_or_explore();
     options.periods = args.run.periods.clone();
     options.map_in = args.run.map_in.clone();
+    if let Some(model) = args.run.grid_model {
+        options.grid = model.apply(options.grid);
+    }
     options.localize = args.run.localize.unwrap_or_default();
     options.duration = args
         .minutes

@@ -60,18 +60,18 @@ fn along_an_80_m_corridor_the_grid_grows_and_its_export_covers_the_whole_path() 
 fn frontier_exploration_of_a_closed_room_ends_explored() {
     let dir = tempfile::tempdir().unwrap();
     let world = write_world(dir.path(), "box", 5.0, 4.0, &[[0.2, 0.2, 4.8, 3.8]]);
-    let mut run = options("box", 10 * 60, 2);
+    let mut run = options("box", 12 * 60, 2);
     run.world = WorldChoice::File(world);
     run.start = Some(Pose2D::new(1.0, 1.0, 0.0));
     run.localize = Localize::Truth;
     run.mission = "frontier".into();
     let result = run_with(&run);
     let phase = &result.summary.mission[0];
-    // Measured (seeds 1–3): explored after 338, 292 and 215 s, coverage 0.84, 0.84, 0.82.
+    // Measured (seeds 1–3): explored after 500, 553 and 491 s, coverage 0.85, 0.88, 0.86.
     assert_eq!(phase.outcome, "explored", "{phase:?}");
-    assert!(phase.ended_s < 9.0 * 60.0, "{phase:?}");
+    assert!(phase.ended_s < 11.0 * 60.0, "{phase:?}");
     let map = result.summary.map.expect("the map schema ran");
-    assert!(map.coverage > 0.75, "{map:?}");
+    assert!(map.coverage > 0.8, "{map:?}");
     assert_eq!(result.summary.contacts, Some(0));
 }
 

@@ -13,7 +13,7 @@ fn thirty_minutes_with_the_true_pose_map_hicks_well() {
     let result = run_with(&explore);
     let map = result.summary.map.expect("the map schema ran");
     let topo = result.summary.topo.expect("the path schema ran");
-    // Measured (seed 1): coverage 0.58, wall precision 0.66, recall 0.55, log loss 1.26
+    // Measured (seed 1): coverage 0.62, wall precision 0.82, recall 0.53, log loss 1.19
     // bits. Coverage is bounded by where the wander goes: in thirty minutes it never
     // enters the west and north rooms. The log loss above one bit is the 55° cone's
     // doing: its occupied arc claims cells beside the echo that later readings do not
@@ -25,6 +25,24 @@ fn thirty_minutes_with_the_true_pose_map_hicks_well() {
     assert!(topo.connected, "{topo:?}");
     assert!(topo.nodes >= 5, "{topo:?}");
     assert!(topo.edges >= topo.nodes - 1, "{topo:?}");
+
+    // The same run with the paper's sonar model (measured: coverage 0.58, precision
+    // 0.68, recall 0.52, log loss 1.27): the default is the better map.
+    let mut paper = explore.clone();
+    paper.grid.sonar = mage_grid::BeamModel::sonar_moravec();
+    let moravec = run_with(&paper).summary.map.expect("the map schema ran");
+    assert!(
+        map.wall_precision > moravec.wall_precision + 0.05,
+        "{map:?} against {moravec:?}"
+    );
+    assert!(
+        map.log_loss_bits < moravec.log_loss_bits,
+        "{map:?} against {moravec:?}"
+    );
+    assert!(
+        map.coverage >= moravec.coverage,
+        "{map:?} against {moravec:?}"
+    );
 }
 
 #[test]

@@ -721,10 +721,11 @@ mod beam_tests {
 
     #[test]
     fn a_reading_empties_the_wedge_and_marks_the_arc() {
+        // Moravec's profile, which empties most near the transducer.
         let mut grid = grid_with(GridConfig {
             sonar: BeamModel {
                 angular_gradient: true,
-                ..BeamModel::sonar()
+                ..BeamModel::sonar_moravec()
             },
             ..small()
         });

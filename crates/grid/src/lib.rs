@@ -2,8 +2,10 @@
 //!
 //! The robot's metric map (paper sections 2.3 and 3.8.1): a 2-D grid of occupancy
 //! evidence, every cell starting at 0.5 ("unknown"), into which the map schema enters the
-//! sonar and infrared readings of the state vector with the Moravec–Elfes beam model,
-//! and the robot's own body as certainly empty.
+//! sonar and infrared readings of the state vector with a beam model (by default constant
+//! empty evidence before the echo, after Thrun, Burgard and Fox; the paper's Moravec–Elfes
+//! profile on request, [`BeamModel::sonar_moravec`]), and the robot's own body as
+//! certainly empty.
 //!
 //! - [`EvidenceGrid`] holds the cells, in tiles of [`TILE_SIDE_CELLS`] square allocated as
 //!   readings reach them, so the map grows with the building; [`GridConfig`] sets the cell
@@ -131,7 +133,9 @@ pub use frontier::{Frontier, FrontierRule, FrontierSearch};
 pub use geometry::{Cell, GridGeometry};
 pub use grid::{BeamKind, EvidenceGrid, GridConfig};
 pub use mapping::{Entered, EntrySummary, MappingRules, NoEchoPolicy, pair_by_heading};
-pub use model::{ANGLE_BINS, BeamModel, LOG_ODDS_UNITS_PER_NAT, units_to_probability};
+pub use model::{
+    ANGLE_BINS, BeamModel, EmptyProfile, LOG_ODDS_UNITS_PER_NAT, units_to_probability,
+};
 pub use quality::{
     FREE_BELOW, MapQuality, OCCUPIED_ABOVE, TruthRaster, WALL_TOLERANCE_M, map_quality,
 };

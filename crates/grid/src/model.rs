@@ -30,13 +30,16 @@ const QUARTER_BINS: usize = HEADING_BINS / 4;
 /// Distance bins are packed with the angle bin into a `u16` table index.
 const MAX_DISTANCE_BINS: usize = 1 << (16 - ANGLE_BITS);
 
-/// One kind of range sensor as the evidence grid sees it (Moravec & Elfes 1985).
+/// One kind of range sensor as the evidence grid sees it.
 ///
 /// A reading at range `R` makes the cells of the cone nearer than `R − ε` more likely
-/// empty, most of all near the transducer (profile `1 − (r / (R − ε))²`), and the cells on
-/// the arc `|r − R| ≤ ε` more likely occupied, most of all at `R` (profile
-/// `1 − ((r − R) / ε)²`). With `angular_gradient`, both are scaled by `1 − (2θ / ω)²`, so
-/// cells on the cone's axis change more than those at its edges.
+/// empty, and the cells on the arc `|r − R| ≤ ε` more likely occupied, most of all at `R`
+/// (profile `1 − ((r − R) / ε)²`). How empty depends on the [`EmptyProfile`]: the same
+/// everywhere in the cone (Thrun, Burgard and Fox 2005, *Probabilistic Robotics* §9.2,
+/// `inverse_range_sensor_model`), or most near the transducer, profile
+/// `1 − (r / (R − ε))²` (Moravec and Elfes 1985, the paper's model). With
+/// `angular_gradient`, both are scaled by `1 − (2θ / ω)²`, so cells on the cone's axis
+/// change more than those at its edges.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct BeamModel {
     /// Full opening angle ω of the beam.
@@ -49,11 +52,50 @@ pub struct BeamModel {
     pub occupied_probability: f64,
     /// Scale the evidence by `1 − (2θ/ω)²` (θ the off-axis angle).
     pub angular_gradient: bool,
+    /// How the empty evidence falls off with distance. Recordings made before there was
+    /// a choice used Moravec's, which is what a missing field reads as.
+    #[serde(default)]
+    pub empty_profile: EmptyProfile,
+}
+
+/// How a reading's empty evidence varies along the cone (see [`BeamModel`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+pub enum EmptyProfile {
+    /// `empty_probability` at the transducer, rising to 0.5 at the arc (Moravec and
+    /// Elfes; the paper's model, `--grid-model moravec`).
+    #[default]
+    Moravec,
+    /// `empty_probability` everywhere before the arc (Thrun, Burgard and Fox).
+    Constant,
 }
 
 impl BeamModel {
-    /// The Magellan Pro's Polaroid-type sonar: a 55° cone (the robot profile's
-    /// `sonar_spec.cone_rad`), a 10 cm arc tolerance, and *no* angular gradient.
+    /// The Magellan Pro's Polaroid-type sonar, the default model (`--grid-model thrun`):
+    /// a 55° cone, a 10 cm arc, the same arc as [`BeamModel::sonar_moravec`], and empty
+    /// evidence of 0.4 everywhere before it ([`EmptyProfile::Constant`]).
+    ///
+    /// Chosen by `mage experiment maps` (the true pose, 20 simulated minutes, seeds 1–3,
+    /// the wander; against Moravec's profile). `hicks`: coverage 0.69 against 0.65, wall
+    /// recall 0.60 against 0.60, precision 0.88 against 0.75, log loss 1.16 against 1.20
+    /// bits; `lab`: 0.86 / 0.83, 0.31 / 0.29, 0.63 / 0.52, 1.42 / 1.51. Better or the same
+    /// on every figure in both worlds. Moravec's profile leaves the cells just before an
+    /// echo nearly unknown (its weight goes to zero at the arc), so walls are seen with
+    /// a thick grey fringe of weak arcs the free space never clears; a constant 0.4 clears
+    /// it. Empty evidence of 0.45 (weaker) gave more recall in `hicks` (0.68) but less
+    /// coverage (0.62); 0.3 (stronger, with the arc narrowed to 15°) erased walls (recall
+    /// 0.26, seed 1).
+    #[must_use]
+    pub fn sonar() -> Self {
+        Self {
+            empty_probability: 0.4,
+            empty_profile: EmptyProfile::Constant,
+            ..Self::sonar_moravec()
+        }
+    }
+
+    /// The paper's sonar model (`--grid-model moravec`): a 55° cone (the robot profile's
+    /// `sonar_spec.cone_rad`), a 10 cm arc tolerance, *no* angular gradient, and
+    /// Moravec's empty profile.
     ///
     /// Chosen by measurement (`examples/gradient_quality.rs`: a simulated robot driven
     /// three times round a box in a 6 × 4 m room, nearest echo over the cone, ±2 cm
@@ -65,13 +107,14 @@ impl BeamModel {
     /// favoured: a 55° cone's arc claims far more cells than hold the echo, and stronger
     /// arcs thickened walls into the free space (precision 0.43 at 0.35 / 0.70).
     #[must_use]
-    pub fn sonar() -> Self {
+    pub fn sonar_moravec() -> Self {
         Self {
             cone_rad: 55.0_f64.to_radians(),
             range_tolerance_m: 0.10,
             empty_probability: 0.25,
             occupied_probability: 0.55,
             angular_gradient: false,
+            empty_profile: EmptyProfile::Moravec,
         }
     }
 
@@ -84,6 +127,7 @@ impl BeamModel {
             empty_probability: 0.25,
             occupied_probability: 0.80,
             angular_gradient: true,
+            empty_profile: EmptyProfile::Moravec,
         }
     }
 
@@ -158,8 +202,14 @@ impl BeamModel {
             None => clear_m,
         };
         if distance_m < empty_until_m {
-            let share = distance_m / empty_until_m;
-            return 0.5 - empty_weight * (1.0 - share * share) * angular;
+            let profile = match self.empty_profile {
+                EmptyProfile::Moravec => {
+                    let share = distance_m / empty_until_m;
+                    1.0 - share * share
+                }
+                EmptyProfile::Constant => 1.0,
+            };
+            return 0.5 - empty_weight * profile * angular;
         }
         if let Some(range_m) = range_m {
             let off_range = (distance_m - range_m) / self.range_tolerance_m;
@@ -655,15 +705,42 @@ mod tests {
 
     #[test]
     fn the_model_is_empty_before_the_range_occupied_at_it_and_silent_beyond() {
-        let model = BeamModel::sonar();
-        let near = model.cell_probability(Some(2.0), 3.0, 0.3, 0.0);
-        let at = model.cell_probability(Some(2.0), 3.0, 2.0, 0.0);
-        let beyond = model.cell_probability(Some(2.0), 3.0, 2.5, 0.0);
-        assert!(near < 0.4, "{near}");
-        assert!((at - model.occupied_probability).abs() < 1e-12, "{at}");
-        assert!((beyond - 0.5).abs() < 1e-12);
-        let outside_cone = model.cell_probability(Some(2.0), 3.0, 1.0, 0.6);
-        assert!((outside_cone - 0.5).abs() < 1e-12);
+        for model in [BeamModel::sonar(), BeamModel::sonar_moravec()] {
+            let near = model.cell_probability(Some(2.0), 3.0, 0.3, 0.0);
+            let at = model.cell_probability(Some(2.0), 3.0, 2.0, 0.0);
+            let beyond = model.cell_probability(Some(2.0), 3.0, 2.5, 0.0);
+            assert!(near < 0.45, "{model:?}: {near}");
+            assert!((at - model.occupied_probability).abs() < 1e-12, "{at}");
+            assert!((beyond - 0.5).abs() < 1e-12);
+            let outside_cone = model.cell_probability(Some(2.0), 3.0, 1.0, 0.6);
+            assert!((outside_cone - 0.5).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn moravec_empties_most_near_the_transducer_thrun_the_same_throughout() {
+        let (thrun, moravec) = (BeamModel::sonar(), BeamModel::sonar_moravec());
+        let along = |model: &BeamModel| {
+            [0.2, 1.0, 1.85]
+                .map(|distance_m| model.cell_probability(Some(2.0), 3.0, distance_m, 0.0))
+        };
+        let [near, mid, late] = along(&moravec);
+        assert!(
+            near < mid && mid < late && late > 0.45,
+            "{near} {mid} {late}"
+        );
+        for p in along(&thrun) {
+            assert!((p - 0.4).abs() < 1e-12, "{p}");
+        }
+        // The arc is the same in both.
+        assert_eq!(
+            thrun.cell_probability(Some(2.0), 3.0, 2.05, 0.1),
+            moravec.cell_probability(Some(2.0), 3.0, 2.05, 0.1)
+        );
+        // A recording from before the choice reads as Moravec's.
+        let old = r#"{"cone_rad":0.96,"range_tolerance_m":0.1,"empty_probability":0.25,"occupied_probability":0.55,"angular_gradient":false}"#;
+        let read: BeamModel = serde_json::from_str(old).expect("an old model reads");
+        assert_eq!(read.empty_profile, EmptyProfile::Moravec);
     }
 
     #[test]
