@@ -40,7 +40,7 @@ pub enum PriorError {
         error: mage_topo::TopoError,
     },
     #[error("--map-in {path}: {error}")]
-    Read {
+    Io {
         path: PathBuf,
         error: std::io::Error,
     },
@@ -143,7 +143,7 @@ impl PriorMap {
             })?),
             Err(error) if error.kind() == std::io::ErrorKind::NotFound => None,
             Err(error) => {
-                return Err(PriorError::Read {
+                return Err(PriorError::Io {
                     path: topo_path,
                     error,
                 });
@@ -163,7 +163,7 @@ impl PriorMap {
                 .collect(),
             Err(error) if error.kind() == std::io::ErrorKind::NotFound => Vec::new(),
             Err(error) => {
-                return Err(PriorError::Read {
+                return Err(PriorError::Io {
                     path: rings_path,
                     error,
                 });
@@ -227,7 +227,7 @@ pub fn resolve_places(mission: &str, prior: Option<&PriorMap>) -> Result<String,
 /// No topo.json, a malformed one, no such node, or a name that is not one word.
 pub fn name_place(dir: &Path, node: usize, name: &str) -> Result<(), PriorError> {
     let path = dir.join("topo.json");
-    let text = std::fs::read_to_string(&path).map_err(|error| PriorError::Read {
+    let text = std::fs::read_to_string(&path).map_err(|error| PriorError::Io {
         path: path.clone(),
         error,
     })?;
@@ -251,7 +251,7 @@ pub fn name_place(dir: &Path, node: usize, name: &str) -> Result<(), PriorError>
         path: path.clone(),
         error,
     })?;
-    std::fs::write(&path, json + "\n").map_err(|error| PriorError::Read { path, error })
+    std::fs::write(&path, json + "\n").map_err(|error| PriorError::Io { path, error })
 }
 
 #[cfg(test)]

@@ -22,7 +22,7 @@
 use crate::error::GridError;
 use crate::geometry::GridGeometry;
 use crate::grid::EvidenceGrid;
-use crate::model::LOG_ODDS_UNITS_PER_NAT;
+use crate::model::log_odds_in_units;
 use serde::{Deserialize, Serialize};
 
 /// Which cells make frontiers.
@@ -74,13 +74,9 @@ impl FrontierRule {
 
     /// The rule in log-odds units: free below the first, a wall from the second on.
     fn units(&self) -> (i16, i16) {
-        let logit = |p: f64| {
-            let p = p.clamp(1.0e-6, 1.0 - 1.0e-6);
-            (p / (1.0 - p)).ln() * LOG_ODDS_UNITS_PER_NAT
-        };
         // For integer units, `units < t` is `units < ceil(t)`.
-        let free = logit(self.free_below_probability).ceil() as i16;
-        let wall = logit(self.wall_above_probability).ceil() as i16;
+        let free = log_odds_in_units(self.free_below_probability).ceil() as i16;
+        let wall = log_odds_in_units(self.wall_above_probability).ceil() as i16;
         (free, wall)
     }
 }
@@ -184,29 +180,20 @@ impl EvidenceGrid {
         let units = self.log_odds_units();
         let (free_units, wall_units) = rule.units();
         let is_free = |index: usize| i16::from(units[index]) < free_units;
-        let is_seen_open = |index: usize| units[index] != 0 && i16::from(units[index]) < wall_units;
         // Off the grid's rectangle is never observed, so a cell on its edge borders the
         // unknown.
-        let unknown_at = |column: i64, row: i64| {
+        let units_at = |column: i64, row: i64| {
             if column < 0 || row < 0 || column >= width as i64 || row >= height as i64 {
-                return true;
+                return 0;
             }
-            units[row as usize * width + column as usize] == 0
+            units[row as usize * width + column as usize]
         };
-        let mut frontier = vec![false; width * height];
-        for row in 0..height {
-            for column in 0..width {
-                let index = row * width + column;
-                if !is_seen_open(index) {
-                    continue;
-                }
-                let (c, r) = (column as i64, row as i64);
-                frontier[index] = unknown_at(c - 1, r)
-                    || unknown_at(c + 1, r)
-                    || unknown_at(c, r - 1)
-                    || unknown_at(c, r + 1);
-            }
-        }
+        let frontier: Vec<bool> = (0..width * height)
+            .map(|index| {
+                let (column, row) = ((index % width) as i64, (index / width) as i64);
+                is_frontier_cell(&units_at, column, row, wall_units)
+            })
+            .collect();
         let (came_from, distance_cells) = match from {
             Some(point) => {
                 let mut room = room_for(&units, free_units, &geometry, clearance_m);
@@ -245,18 +232,10 @@ impl EvidenceGrid {
             members.clear();
             while let Some(index) = stack.pop() {
                 members.push(index);
-                let (column, row) = ((index % width) as i64, (index / width) as i64);
-                for dy in -1..=1 {
-                    for dx in -1..=1 {
-                        let (c, r) = (column + dx, row + dy);
-                        if c < 0 || r < 0 || c >= width as i64 || r >= height as i64 {
-                            continue;
-                        }
-                        let next = r as usize * width + c as usize;
-                        if frontier[next] && !seen[next] {
-                            seen[next] = true;
-                            stack.push(next);
-                        }
+                for next in neighbours(index, width, height, Touching::AlsoCorners) {
+                    if frontier[next] && !seen[next] {
+                        seen[next] = true;
+                        stack.push(next);
                     }
                 }
             }
@@ -310,19 +289,12 @@ impl EvidenceGrid {
         let reach = (radius_m / lattice.resolution_m).ceil() as i64;
         let (_, wall_units) = rule.units();
         let tiles = self.tiles();
-        let units = |c: i64, r: i64| i16::from(tiles.get(c, r));
+        let units_at = |c: i64, r: i64| tiles.get(c, r);
         for r in row - reach..=row + reach {
             for c in column - reach..=column + reach {
                 let (x, y) = lattice.centre_of_signed(c, r);
-                if (x - point.0).hypot(y - point.1) > radius_m {
-                    continue;
-                }
-                let u = units(c, r);
-                if u != 0
-                    && u < wall_units
-                    && [(c - 1, r), (c + 1, r), (c, r - 1), (c, r + 1)]
-                        .iter()
-                        .any(|(nc, nr)| units(*nc, *nr) == 0)
+                if (x - point.0).hypot(y - point.1) <= radius_m
+                    && is_frontier_cell(&units_at, c, r, wall_units)
                 {
                     return true;
                 }
@@ -330,6 +302,57 @@ impl EvidenceGrid {
         }
         false
     }
+}
+
+/// Which cells count as touching.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Touching {
+    Sides,
+    AlsoCorners,
+}
+
+/// The cells of a `width × height` raster (row-major) that touch cell `index`.
+fn neighbours(
+    index: usize,
+    width: usize,
+    height: usize,
+    touching: Touching,
+) -> impl Iterator<Item = usize> {
+    let (column, row) = ((index % width) as i64, (index / width) as i64);
+    let offsets: &[(i64, i64)] = match touching {
+        Touching::Sides => &[(-1, 0), (1, 0), (0, -1), (0, 1)],
+        Touching::AlsoCorners => &[
+            (-1, -1),
+            (0, -1),
+            (1, -1),
+            (-1, 0),
+            (1, 0),
+            (-1, 1),
+            (0, 1),
+            (1, 1),
+        ],
+    };
+    offsets.iter().filter_map(move |(dx, dy)| {
+        let (c, r) = (column + dx, row + dy);
+        (c >= 0 && r >= 0 && c < width as i64 && r < height as i64)
+            .then(|| r as usize * width + c as usize)
+    })
+}
+
+/// The frontier cell of the module's page: observed, not a wall, and beside a cell never
+/// observed. `units_at` gives a cell's log-odds units, 0 where nothing is known.
+fn is_frontier_cell(
+    units_at: &impl Fn(i64, i64) -> i8,
+    column: i64,
+    row: i64,
+    wall_units: i16,
+) -> bool {
+    let units = i16::from(units_at(column, row));
+    units != 0
+        && units < wall_units
+        && [(-1, 0), (1, 0), (0, -1), (0, 1)]
+            .iter()
+            .any(|(dx, dy)| units_at(column + dx, row + dy) == 0)
 }
 
 /// How far from a frontier's target the robot may stand to look past it.
@@ -357,18 +380,10 @@ fn room_for(units: &[i8], free_units: i16, geometry: &GridGeometry, clearance_m:
         if next_distance > needed {
             continue;
         }
-        let (column, row) = ((index % width) as i64, (index / width) as i64);
-        for dy in -1..=1 {
-            for dx in -1..=1 {
-                let (c, r) = (column + dx, row + dy);
-                if c < 0 || r < 0 || c >= width as i64 || r >= height as i64 {
-                    continue;
-                }
-                let next = r as usize * width + c as usize;
-                if distance[next] > next_distance {
-                    distance[next] = next_distance;
-                    queue.push_back(next);
-                }
+        for next in neighbours(index, width, height, Touching::AlsoCorners) {
+            if distance[next] > next_distance {
+                distance[next] = next_distance;
+                queue.push_back(next);
             }
         }
     }
@@ -379,7 +394,7 @@ fn room_for(units: &[i8], free_units: i16, geometry: &GridGeometry, clearance_m:
 /// `point` (within a metre): for each cell, the cell it came from plus one (0: not
 /// reached; the seed points to itself), and its distance in steps.
 fn wavefront(room: &[bool], geometry: &GridGeometry, point: (f64, f64)) -> (Vec<u32>, Vec<u32>) {
-    let (width, height) = (geometry.width_cells as i64, geometry.height_cells as i64);
+    let (width, height) = (geometry.width_cells, geometry.height_cells);
     let mut came_from = vec![0_u32; room.len()];
     let mut steps = vec![u32::MAX; room.len()];
     let Some(seed) = nearest_reached(geometry, point, APPROACH_WITHIN_M, &|index| room[index])
@@ -390,12 +405,7 @@ fn wavefront(room: &[bool], geometry: &GridGeometry, point: (f64, f64)) -> (Vec<
     steps[seed] = 0;
     let mut queue = std::collections::VecDeque::from([seed]);
     while let Some(index) = queue.pop_front() {
-        let (c, r) = ((index as i64) % width, (index as i64) / width);
-        for (nc, nr) in [(c - 1, r), (c + 1, r), (c, r - 1), (c, r + 1)] {
-            if nc < 0 || nr < 0 || nc >= width || nr >= height {
-                continue;
-            }
-            let next = (nr * width + nc) as usize;
+        for next in neighbours(index, width, height, Touching::Sides) {
             if room[next] && came_from[next] == 0 {
                 came_from[next] = index as u32 + 1;
                 steps[next] = steps[index] + 1;

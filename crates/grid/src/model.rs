@@ -221,11 +221,16 @@ impl BeamModel {
     }
 }
 
+/// Log-odds of a probability in the grid's fixed-point units, not rounded: for
+/// thresholds, which round up or down as their comparison needs.
+pub(crate) fn log_odds_in_units(probability: f64) -> f64 {
+    let clamped = probability.clamp(1.0e-6, 1.0 - 1.0e-6);
+    (clamped / (1.0 - clamped)).ln() * LOG_ODDS_UNITS_PER_NAT
+}
+
 /// Log-odds of a probability in the grid's fixed-point units, rounded, within `i8`.
 pub(crate) fn probability_to_units(probability: f64) -> i16 {
-    let clamped = probability.clamp(1.0e-6, 1.0 - 1.0e-6);
-    let units = ((clamped / (1.0 - clamped)).ln() * LOG_ODDS_UNITS_PER_NAT).round();
-    units.clamp(-127.0, 127.0) as i16
+    log_odds_in_units(probability).round().clamp(-127.0, 127.0) as i16
 }
 
 /// The probability of a fixed-point log-odds value (see [`LOG_ODDS_UNITS_PER_NAT`]).

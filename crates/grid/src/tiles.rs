@@ -75,6 +75,16 @@ fn offset_in_tile(column: i64, row: i64) -> usize {
     (((row & TILE_MASK) << TILE_SHIFT) | (column & TILE_MASK)) as usize
 }
 
+/// The tile of a slot ready to write: allocated (and counted) if new, copied if a clone
+/// of the grid still shares it.
+fn writable<'a>(slot: &'a mut Option<Arc<Tile>>, allocated: &mut usize) -> &'a mut Tile {
+    let tile = slot.get_or_insert_with(|| {
+        *allocated += 1;
+        Arc::new([0; TILE_CELLS])
+    });
+    Arc::make_mut(tile)
+}
+
 /// The allocated tiles of a lattice `columns × rows` cells: an index over the bounding
 /// rectangle of the tiles allocated so far, grown when a tile outside it is needed.
 #[derive(Debug, Clone)]
@@ -167,13 +177,8 @@ impl Tiles {
         let Some(index) = self.slot_index(tile_of(column), tile_of(row)) else {
             return;
         };
-        let allocated = &mut self.allocated;
         if let Some(slot) = self.slots.get_mut(index) {
-            let tile = slot.get_or_insert_with(|| {
-                *allocated += 1;
-                Arc::new([0; TILE_CELLS])
-            });
-            Arc::make_mut(tile)[offset_in_tile(column, row)] = units;
+            writable(slot, &mut self.allocated)[offset_in_tile(column, row)] = units;
         }
     }
 
@@ -214,7 +219,6 @@ impl Tiles {
         let first = (rect.first_column - index_rect.first_column) as usize;
         let last = (rect.last_column - index_rect.first_column) as usize;
         let mut tiles = Vec::with_capacity((rect.columns() * rect.rows()) as usize);
-        let allocated = &mut self.allocated;
         for row_slots in self
             .slots
             .chunks_mut(stride)
@@ -222,11 +226,7 @@ impl Tiles {
             .take(rect.rows() as usize)
         {
             for slot in &mut row_slots[first..=last] {
-                let tile = slot.get_or_insert_with(|| {
-                    *allocated += 1;
-                    Arc::new([0; TILE_CELLS])
-                });
-                tiles.push(Arc::make_mut(tile));
+                tiles.push(writable(slot, &mut self.allocated));
             }
         }
         TileWindow {

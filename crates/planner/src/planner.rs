@@ -655,21 +655,12 @@ mod tests {
 
     #[test]
     fn a_goal_mission_needs_the_goalpoint_schema() {
-        let (periods, _) = watch::channel(PeriodTable::new());
-        let (goals, _) = watch::channel(GoalRequest::default());
-        let (_, symbols) = watch::channel(MiddleSymbols::default());
-        let links = PlannerLinks {
-            periods,
-            goals,
-            symbols,
-            clock: RunClock::start(),
-        };
         let config = PlannerConfig::new(
             PeriodTable::paper_default().restricted_to(&[names::WANDER]),
             Waypoint::default(),
         );
         let mission = Mission::parse("explore:1m,return-home").expect("valid");
-        let error = Planner::new(mission, config, links).expect_err("no goalpoint");
+        let error = Planner::new(mission, config, links()).expect_err("no goalpoint");
         assert_eq!(
             error,
             PlannerError::MissingSchema {

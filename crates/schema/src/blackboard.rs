@@ -68,9 +68,8 @@ pub enum RouteRequest {
     OverMap,
     /// Over the topological map to the node with this index.
     Node(usize),
-    /// To one frontier after another, over the topological map: the frontier schema
-    /// chooses each (writing the goal's waypoint and bumping its `revision`) until none is
-    /// left ([`GoalStatus::Explored`]).
+    /// To one frontier after another: the frontier schema chooses each and writes the way
+    /// there as the goal's waypoints, until none is left ([`GoalStatus::Explored`]).
     Frontier,
 }
 
@@ -87,9 +86,6 @@ pub struct Goal {
     pub route: RouteRequest,
     /// The route has been planned (always true for a direct route).
     pub planned: bool,
-    /// Bumped by a schema that changes the destination of the same goal (the frontier
-    /// schema's next frontier), so that the route is planned again.
-    pub revision: u64,
 }
 
 impl Goal {
@@ -112,7 +108,6 @@ impl Goal {
             status,
             route: request.route,
             planned: request.route == RouteRequest::Direct,
-            revision: 0,
         }
     }
 
@@ -334,7 +329,6 @@ mod tests {
             status: GoalStatus::Reached,
             route: RouteRequest::Direct,
             planned: true,
-            revision: 0,
         };
         let symbols = blackboard.symbols(&RobotState::default(), Stamp::ZERO);
         assert!(symbols.reached(7));

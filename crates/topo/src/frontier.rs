@@ -74,13 +74,10 @@ impl Default for FrontierConfig {
     }
 }
 
-/// What the frontier schema has done, and the frontiers it last saw, kept in the
-/// blackboard's products (`products.get::<FrontierState>()`) for the summary and the
-/// viewer.
+/// What the frontier schema has done, kept in the blackboard's products
+/// (`products.get::<FrontierState>()`).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct FrontierState {
-    /// Frontiers found at the last choice (blacklisted ones included).
-    pub frontiers: Vec<Frontier>,
     /// The frontier being driven to: its target, and when it was chosen.
     pub target: Option<(f64, f64)>,
     pub chosen_at: Stamp,
@@ -261,7 +258,6 @@ impl Schema for FrontierSchema {
                     goal.waypoints.push_back(Waypoint::new(target.0, target.1));
                     goal.status = GoalStatus::Active;
                     goal.planned = true;
-                    goal.revision += 1;
                     tracing::info!(
                         target = ?target,
                         cost_m = cost,
@@ -294,7 +290,6 @@ impl Schema for FrontierSchema {
                     );
                 }
             }
-            state.frontiers = search.frontiers;
         }
         products.insert(state);
     }
@@ -348,6 +343,13 @@ mod tests {
         grid
     }
 
+    fn chosen(blackboard: &Blackboard) -> u64 {
+        blackboard
+            .products
+            .get::<FrontierState>()
+            .map_or(0, |state| state.chosen)
+    }
+
     fn frontier_goal(blackboard: &mut Blackboard, id: u64) {
         blackboard.goal = Goal::from_request(&GoalRequest {
             id,
@@ -383,10 +385,10 @@ mod tests {
         );
         assert_eq!(blackboard.goal.status, GoalStatus::Active);
         assert!(blackboard.goal.planned, "routed through free space already");
-        assert_eq!(blackboard.goal.revision, 1);
+        assert_eq!(chosen(&blackboard), 1);
         // Still there, not reached: no new choice.
         run_at(&mut schema, 1, &state, &mut blackboard);
-        assert_eq!(blackboard.goal.revision, 1);
+        assert_eq!(chosen(&blackboard), 1);
         // Arrived (the goalpoint schema's word), and the east end walled off meanwhile:
         // the west end is next.
         blackboard.goal.status = GoalStatus::Reached;
@@ -401,7 +403,7 @@ mod tests {
             .copied()
             .expect("the other end");
         assert!(west.x_m < 0.06, "{west:?}");
-        assert_eq!(blackboard.goal.revision, 2);
+        assert_eq!(chosen(&blackboard), 2);
         // Seen away before arrival: the west end closed, nothing left.
         if let Some(grid) = blackboard.products.get_mut::<EvidenceGrid>() {
             grid.fill_rectangle((-0.1, -1.1), (0.0, 1.1), 0.9);

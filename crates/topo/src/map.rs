@@ -51,7 +51,7 @@ impl TopoNode {
         (self.x_m, self.y_m)
     }
 
-    pub(crate) fn distance_to(&self, point: (f64, f64)) -> f64 {
+    fn distance_to(&self, point: (f64, f64)) -> f64 {
         (self.x_m - point.0).hypot(self.y_m - point.1)
     }
 }

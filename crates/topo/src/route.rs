@@ -31,9 +31,8 @@ impl Default for RouteConfig {
 /// The route being followed, kept in the blackboard's products next to the map.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Route {
-    /// The goal this route serves, and the revision of its destination.
+    /// The goal this route serves.
     pub goal_id: u64,
-    pub goal_revision: u64,
     /// The nodes of the path, in order; the goal's waypoints are their positions, then
     /// the destination for a point goal.
     pub nodes: Vec<NodeIndex>,
@@ -141,11 +140,9 @@ pub fn step(
         return RouteEvent::None;
     }
     let robot = (pose.x_m, pose.y_m);
-    if route.goal_id != goal.id || route.goal_revision != goal.revision {
-        // A new goal, or a schema moved this one's destination.
+    if route.goal_id != goal.id {
         *route = Route {
             goal_id: goal.id,
-            goal_revision: goal.revision,
             destination: match goal.route {
                 RouteRequest::Node(_) => None,
                 _ => goal.waypoints.back().map(|point| (point.x_m, point.y_m)),
