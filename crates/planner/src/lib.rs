@@ -38,4 +38,7 @@ mod mission;
 mod planner;
 
 pub use mission::{Mission, MissionError, Mode, OnFail, Phase, PhaseEnd};
-pub use planner::{CurrentMode, PhaseRecord, Planner, PlannerConfig, PlannerError, PlannerLinks};
+pub use planner::{
+    Command, CommandRequest, CurrentMode, PhaseRecord, Planner, PlannerConfig, PlannerError,
+    PlannerLinks,
+};

@@ -25,6 +25,11 @@ pub enum Mode {
     /// Frontier exploration (Yamauchi 1997; the paper's section 2.5): drive to one
     /// boundary of mapped open space and unknown after another, until none is left.
     Frontier,
+    /// Drive as the operator asks (the `teleop` schema, with a dead-man), the reactive
+    /// layer still having the final say.
+    Teleop,
+    /// Stand still: every motion schema off, the maps still kept.
+    Pause,
 }
 
 impl fmt::Display for Mode {
@@ -36,6 +41,8 @@ impl fmt::Display for Mode {
             Self::GotoNode(node) => write!(formatter, "goto:node:{node}"),
             Self::ReturnHome => formatter.write_str("return-home"),
             Self::Frontier => formatter.write_str("frontier"),
+            Self::Teleop => formatter.write_str("teleop"),
+            Self::Pause => formatter.write_str("pause"),
         }
     }
 }
@@ -68,6 +75,8 @@ pub enum PhaseEnd {
     Arrival { timeout: Option<Duration> },
     /// Only when the run ends (the last phase only).
     RunEnd,
+    /// When the operator says `resume` (a teleop or pause begun at run time).
+    UntilResumed,
 }
 
 /// One phase of a mission.
@@ -85,7 +94,7 @@ pub enum MissionError {
     #[error("phase {number} is empty (two commas in a row?)")]
     EmptyPhase { number: usize },
     #[error(
-        "`{part}`: unknown mode (explore, explore:frontier, frontier, survey, goto:X,Y, goto:node:N, return-home)"
+        "`{part}`: unknown mode (explore, explore:frontier, frontier, survey, goto:X,Y, goto:node:N, return-home, teleop, pause)"
     )]
     UnknownMode { part: String },
     #[error("`{part}`: a duration needs a unit, s or m (as in 90s or 10m)")]
@@ -137,6 +146,8 @@ impl Mission {
     ///   topological map;
     /// - `return-home` ends on arrival at the start pose; `return-home:5m` gives up after
     ///   five minutes;
+    /// - `teleop:5m`, `pause:30s`: driven by the operator, or standing still (without a
+    ///   length, as the last phase, until the run ends);
     /// - `frontier` (or `explore:frontier`) explores frontiers until none is left;
     ///   `frontier:10m` (or `explore:frontier:10m`) for at most ten minutes;
     /// - `on-fail:next|return-home|stop`, anywhere, says what follows a goal phase that
@@ -206,11 +217,12 @@ impl Mission {
                             None => PhaseEnd::Arrival { timeout: None },
                         },
                     },
-                    "explore" | "survey" => {
-                        let mode = if mode_name == "explore" {
-                            Mode::Explore
-                        } else {
-                            Mode::Survey
+                    "explore" | "survey" | "teleop" | "pause" => {
+                        let mode = match mode_name {
+                            "explore" => Mode::Explore,
+                            "survey" => Mode::Survey,
+                            "teleop" => Mode::Teleop,
+                            _ => Mode::Pause,
                         };
                         let end = match argument {
                             Some(length) => PhaseEnd::After(parse_duration(length, piece)?),

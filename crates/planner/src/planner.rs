@@ -4,7 +4,9 @@
 use crate::mission::{Mission, Mode, OnFail, Phase, PhaseEnd};
 use mage_robot::{RunClock, Stamp};
 use mage_schema::{GoalRequest, MiddleSymbols, PeriodTable, RouteRequest, Waypoint, names};
-use tokio::sync::watch;
+use std::collections::VecDeque;
+use std::time::Duration;
+use tokio::sync::{mpsc, oneshot, watch};
 use tokio_util::sync::CancellationToken;
 
 /// How often the `survey` schema runs while the planner surveys: it only keeps the
@@ -31,6 +33,8 @@ pub struct PlannerConfig {
     /// A low battery inserts a return home, a critical one stops the robot; `None`: the
     /// battery is not watched.
     pub battery: Option<mage_robot::BatteryThresholds>,
+    /// The teleop schema's period in teleop.
+    pub teleop_period_ms: u64,
 }
 
 impl PlannerConfig {
@@ -44,6 +48,7 @@ impl PlannerConfig {
             survey_landmark_period_ms: 50,
             frontier_period_ms: 1000,
             battery: None,
+            teleop_period_ms: mage_schema::TELEOP_PERIOD_MS,
         }
     }
 
@@ -55,7 +60,11 @@ impl PlannerConfig {
     ///   base;
     /// - goto, return-home: wander off, goalpoint on, the rest (boredom escapes included)
     ///   as in the base;
-    /// - frontier: as goto, with the `frontier` schema on to choose the goals.
+    /// - frontier: as goto, with the `frontier` schema on to choose the goals;
+    /// - teleop: the motion schemas off but `teleop`, at `teleop_period_ms`;
+    /// - pause: every motion schema off.
+    ///
+    /// Every mode but teleop has `teleop` off.
     #[must_use]
     pub fn periods_for(&self, mode: &Mode) -> PeriodTable {
         let mut table = self.base_periods.clone();
@@ -95,6 +104,19 @@ impl PlannerConfig {
                 };
                 set(names::FRONTIER, frontier_ms);
             }
+            Mode::Teleop | Mode::Pause => {
+                for name in names::MOTION {
+                    set(name, 0);
+                }
+                set(names::SURVEY, 0);
+                set(names::FRONTIER, 0);
+                if *mode == Mode::Teleop {
+                    set(names::TELEOP, self.teleop_period_ms);
+                }
+            }
+        }
+        if *mode != Mode::Teleop {
+            set(names::TELEOP, 0);
         }
         table
     }
@@ -103,8 +125,52 @@ impl PlannerConfig {
         match mode {
             Mode::Goto(point) => Some(*point),
             Mode::ReturnHome => Some(self.home),
-            Mode::Explore | Mode::Survey | Mode::GotoNode(_) | Mode::Frontier => None,
+            Mode::Explore
+            | Mode::Survey
+            | Mode::GotoNode(_)
+            | Mode::Frontier
+            | Mode::Teleop
+            | Mode::Pause => None,
         }
+    }
+
+    /// Whether phase `number` in `mode` can be carried out by the schemas of the base
+    /// table.
+    fn check(&self, number: usize, mode: &Mode) -> Result<(), PlannerError> {
+        let missing = |schema| PlannerError::MissingSchema {
+            number,
+            mode: mode.to_string(),
+            schema,
+        };
+        if mode.has_goal() && !self.base_periods.contains(names::GOALPOINT) {
+            return Err(missing(names::GOALPOINT));
+        }
+        let needs = match mode {
+            Mode::GotoNode(_) => &[names::PATH][..],
+            Mode::Frontier => &[names::PATH, names::MAP, names::FRONTIER][..],
+            Mode::Teleop => &[names::TELEOP][..],
+            _ => &[],
+        };
+        if let Some(schema) = needs
+            .iter()
+            .find(|schema| !self.base_periods.contains(schema))
+        {
+            return Err(missing(schema));
+        }
+        // A map that is there but switched off would leave the phase waiting for ever
+        // for a route.
+        if mode.needs_map() {
+            for schema in [names::MAP, names::PATH] {
+                if self.base_periods.contains(schema) && self.base_periods.period_ms(schema) == 0 {
+                    return Err(PlannerError::SchemaOff {
+                        number,
+                        mode: mode.to_string(),
+                        schema,
+                    });
+                }
+            }
+        }
+        Ok(())
     }
 
     /// Goals go over the topological map when the path schema exists to plan them.
@@ -148,13 +214,40 @@ pub enum PlannerError {
     },
 }
 
+/// What the operator asks of the running planner (`mage ctl`, the console).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Command {
+    /// Break into the mission: this mode now (a goal mode until it arrives or fails,
+    /// any other until `Resume`), then the interrupted phase again for what was left
+    /// of it. An interrupt of a teleop or pause phase replaces it.
+    Interrupt(Mode),
+    /// This mission in place of the current phase and the rest.
+    Mission(Mission),
+    /// Period overrides (`name=ms,...`) for the rest of the run, on top of every mode's
+    /// table.
+    Periods(String),
+    /// End the teleop or pause phase in force.
+    Resume,
+    /// End the mission: every schema off.
+    Stop,
+}
+
+/// A [`Command`] with where its answer goes: `Ok` with what was done, or `Err` with why
+/// nothing was.
+#[derive(Debug)]
+pub struct CommandRequest {
+    pub command: Command,
+    pub reply: oneshot::Sender<Result<String, String>>,
+}
+
 /// What happened in one phase.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PhaseRecord {
     pub mode: String,
     pub started_s: f64,
     pub ended_s: f64,
-    /// "duration elapsed", "goal reached", "timed out", "run ended" or "middle layer ended".
+    /// "duration elapsed", "goal reached", "timed out", "run ended", "middle layer ended",
+    /// or what the operator did: "interrupted", "replaced", "resumed", "stopped".
     pub outcome: String,
 }
 
@@ -182,6 +275,15 @@ enum Outcome {
     BatteryLow,
     /// The battery fell under the stop threshold.
     BatteryCritical,
+    /// The operator broke into the phase; it goes on afterwards.
+    Interrupted,
+    /// The operator replaced the phase (a new mission, or an interrupt of a teleop or
+    /// pause phase).
+    Replaced,
+    /// The operator resumed the mission.
+    Resumed,
+    /// The operator stopped the mission.
+    Stopped,
 }
 
 impl Outcome {
@@ -196,6 +298,10 @@ impl Outcome {
             Self::MiddleLayerEnded => "middle layer ended",
             Self::BatteryLow => "battery low",
             Self::BatteryCritical => "battery critical",
+            Self::Interrupted => "interrupted",
+            Self::Replaced => "replaced",
+            Self::Resumed => "resumed",
+            Self::Stopped => "stopped",
         }
     }
 
@@ -203,7 +309,7 @@ impl Outcome {
     const fn is_final(self) -> bool {
         matches!(
             self,
-            Self::RunEnded | Self::MiddleLayerEnded | Self::BatteryCritical
+            Self::RunEnded | Self::MiddleLayerEnded | Self::BatteryCritical | Self::Stopped
         )
     }
 }
@@ -221,6 +327,9 @@ pub struct Planner {
     config: PlannerConfig,
     links: PlannerLinks,
     mode_sender: watch::Sender<CurrentMode>,
+    commands: Option<mpsc::Receiver<CommandRequest>>,
+    /// The operator's period overrides, in the order given.
+    overrides: Vec<String>,
 }
 
 impl Planner {
@@ -234,42 +343,7 @@ impl Planner {
         links: PlannerLinks,
     ) -> Result<Self, PlannerError> {
         for (index, phase) in mission.phases.iter().enumerate() {
-            if phase.mode.has_goal() && !config.base_periods.contains(names::GOALPOINT) {
-                return Err(PlannerError::MissingSchema {
-                    number: index + 1,
-                    mode: phase.mode.to_string(),
-                    schema: names::GOALPOINT,
-                });
-            }
-            let needs = match phase.mode {
-                Mode::GotoNode(_) => &[names::PATH][..],
-                Mode::Frontier => &[names::PATH, names::MAP, names::FRONTIER][..],
-                _ => &[],
-            };
-            for schema in needs {
-                if !config.base_periods.contains(schema) {
-                    return Err(PlannerError::MissingSchema {
-                        number: index + 1,
-                        mode: phase.mode.to_string(),
-                        schema,
-                    });
-                }
-            }
-            // A map that is there but switched off would leave the phase waiting for
-            // ever for a route.
-            if phase.mode.needs_map() {
-                for schema in [names::MAP, names::PATH] {
-                    if config.base_periods.contains(schema)
-                        && config.base_periods.period_ms(schema) == 0
-                    {
-                        return Err(PlannerError::SchemaOff {
-                            number: index + 1,
-                            mode: phase.mode.to_string(),
-                            schema,
-                        });
-                    }
-                }
-            }
+            config.check(index + 1, &phase.mode)?;
         }
         let (mode_sender, _) = watch::channel(CurrentMode {
             phase_number: None,
@@ -281,7 +355,17 @@ impl Planner {
             config,
             links,
             mode_sender,
+            commands: None,
+            overrides: Vec::new(),
         })
+    }
+
+    /// Takes the operator's commands from `commands` while it runs, and, once the
+    /// mission is done, waits for more of them rather than ending.
+    #[must_use]
+    pub fn with_commands(mut self, commands: mpsc::Receiver<CommandRequest>) -> Self {
+        self.commands = Some(commands);
+        self
     }
 
     /// The mode in force, as it changes.
@@ -298,102 +382,91 @@ impl Planner {
     /// the mission (where the schemas for it exist); under `stop_v` the phase ends
     /// ("battery critical") and the mission with it: every schema off, so the robot
     /// stands still. Both are logged.
+    ///
+    /// With [`Planner::with_commands`], the operator's commands change the phases as
+    /// they come (see [`Command`]), each answered on its own channel, and a planner whose
+    /// mission is done waits for the next command (until `shutdown`, or `stop`) rather
+    /// than returning.
     pub async fn run(mut self, shutdown: CancellationToken) -> Vec<PhaseRecord> {
         let mut records = Vec::with_capacity(self.mission.phases.len());
         let mut goal_id = self.links.goals.borrow().id;
-        let mut phases: std::collections::VecDeque<Phase> =
-            std::mem::take(&mut self.mission.phases).into();
+        let mut phases: VecDeque<Phase> = std::mem::take(&mut self.mission.phases).into();
         let mut battery = BatteryWatch::default();
         let mut number = 0;
-        while let Some(phase) = phases.pop_front() {
-            number += 1;
-            let started = self.links.clock.now();
-            let mode = phase.mode.to_string();
-            goal_id += 1;
-            let waypoints = self.config.goal_of(&phase.mode).into_iter().collect();
-            self.links.goals.send_replace(GoalRequest {
-                id: goal_id,
-                waypoints,
-                route: self.config.route_of(&phase.mode),
-            });
-            self.links
-                .periods
-                .send_replace(self.config.periods_for(&phase.mode));
-            self.mode_sender.send_replace(CurrentMode {
-                phase_number: Some(number),
-                mode: mode.clone(),
-                since: started,
-            });
-            tracing::info!(phase = number, %mode, at_s = started.as_secs_f64(), "phase begins");
+        'mission: loop {
+            while let Some(phase) = phases.pop_front() {
+                number += 1;
+                let started = self.links.clock.now();
+                let mode = phase.mode.to_string();
+                goal_id += 1;
+                let waypoints = self.config.goal_of(&phase.mode).into_iter().collect();
+                self.links.goals.send_replace(GoalRequest {
+                    id: goal_id,
+                    waypoints,
+                    route: self.config.route_of(&phase.mode),
+                });
+                self.links.periods.send_replace(self.table_for(&phase.mode));
+                self.mode_sender.send_replace(CurrentMode {
+                    phase_number: Some(number),
+                    mode: mode.clone(),
+                    since: started,
+                });
+                tracing::info!(phase = number, %mode, at_s = started.as_secs_f64(), "phase begins");
 
-            let outcome = self
-                .wait_for_end(&phase, started, goal_id, &mut battery, &shutdown)
-                .await;
-            let ended = self.links.clock.now();
-            tracing::info!(
-                phase = number,
-                %mode,
-                at_s = ended.as_secs_f64(),
-                outcome = outcome.describe(),
-                "phase ends"
-            );
-            records.push(PhaseRecord {
-                mode,
-                started_s: started.as_secs_f64(),
-                ended_s: ended.as_secs_f64(),
-                outcome: outcome.describe().to_owned(),
-            });
-            match outcome {
-                Outcome::BatteryLow => {
-                    phases.clear();
-                    if self.config.base_periods.contains(names::GOALPOINT) {
-                        tracing::warn!(
-                            "battery low: returning home, and the rest of the mission is dropped"
-                        );
-                        phases.push_back(Phase {
-                            mode: Mode::ReturnHome,
-                            end: PhaseEnd::Arrival { timeout: None },
-                        });
-                    } else {
-                        tracing::warn!(
-                            "battery low, and no goalpoint schema to return home with: the mission ends"
-                        );
-                    }
+                let ended = self
+                    .wait_for_end(&phase, started, goal_id, &mut battery, &shutdown)
+                    .await;
+                let ended_at = self.links.clock.now();
+                let (outcome, operator) = match ended {
+                    Ended::Outcome(outcome) => (outcome, None),
+                    Ended::Operator(pending) => (pending.outcome(&phase), Some(pending)),
+                };
+                tracing::info!(
+                    phase = number,
+                    %mode,
+                    at_s = ended_at.as_secs_f64(),
+                    outcome = outcome.describe(),
+                    "phase ends"
+                );
+                records.push(PhaseRecord {
+                    mode,
+                    started_s: started.as_secs_f64(),
+                    ended_s: ended_at.as_secs_f64(),
+                    outcome: outcome.describe().to_owned(),
+                });
+                if let Some(pending) = operator {
+                    let rest = remainder(&phase, ended_at.saturating_sub(started));
+                    pending.carry_out(&mut phases, rest);
                 }
-                Outcome::BatteryCritical => {
-                    tracing::error!("battery critical: the robot stops for good");
+                self.follow(outcome, &phase, &mut phases);
+                if outcome.is_final() && outcome != Outcome::BatteryCritical {
+                    if outcome == Outcome::Stopped {
+                        self.all_off(goal_id + 1);
+                    }
+                    return records;
                 }
-                Outcome::Unreachable | Outcome::TimedOut => match self.mission.on_fail {
-                    OnFail::Next => {}
-                    OnFail::ReturnHome => {
-                        phases.clear();
-                        if phase.mode != Mode::ReturnHome
-                            && self.config.base_periods.contains(names::GOALPOINT)
-                        {
-                            tracing::warn!(mode = %phase.mode, "the goal failed: returning home (on-fail:return-home)");
-                            phases.push_back(Phase {
-                                mode: Mode::ReturnHome,
-                                end: PhaseEnd::Arrival { timeout: None },
-                            });
-                        }
-                    }
-                    OnFail::Stop => {
-                        tracing::warn!(mode = %phase.mode, "the goal failed: the mission ends (on-fail:stop)");
-                        phases.clear();
-                    }
-                },
-                _ => {}
+                if outcome == Outcome::BatteryCritical {
+                    break 'mission;
+                }
             }
-            if outcome.is_final() && outcome != Outcome::BatteryCritical {
-                return records;
-            }
-            if outcome == Outcome::BatteryCritical {
-                break;
+            self.all_off(goal_id + 1);
+            goal_id += 1;
+            tracing::info!("mission complete");
+            // The operator may still give the robot something to do.
+            match self.wait_idle(&shutdown).await {
+                Some(next) => phases = next,
+                None => return records,
             }
         }
+        self.all_off(goal_id + 1);
+        records
+    }
+
+    /// Every schema off, the goal withdrawn, the mode "done".
+    fn all_off(&self, goal_id: u64) {
         self.links.periods.send_modify(PeriodTable::turn_all_off);
         self.links.goals.send_replace(GoalRequest {
-            id: goal_id + 1,
+            id: goal_id,
             waypoints: Vec::new(),
             route: RouteRequest::Direct,
         });
@@ -402,8 +475,138 @@ impl Planner {
             mode: "done".to_owned(),
             since: self.links.clock.now(),
         });
-        tracing::info!("mission complete");
-        records
+    }
+
+    /// What follows a phase that ended by itself: a return home on a low battery, the
+    /// mission's on-fail policy after a failed goal.
+    fn follow(&self, outcome: Outcome, phase: &Phase, phases: &mut VecDeque<Phase>) {
+        match outcome {
+            Outcome::BatteryLow => {
+                phases.clear();
+                if self.config.base_periods.contains(names::GOALPOINT) {
+                    tracing::warn!(
+                        "battery low: returning home, and the rest of the mission is dropped"
+                    );
+                    phases.push_back(Phase {
+                        mode: Mode::ReturnHome,
+                        end: PhaseEnd::Arrival { timeout: None },
+                    });
+                } else {
+                    tracing::warn!(
+                        "battery low, and no goalpoint schema to return home with: the mission ends"
+                    );
+                }
+            }
+            Outcome::BatteryCritical => {
+                tracing::error!("battery critical: the robot stops for good");
+            }
+            Outcome::Unreachable | Outcome::TimedOut => match self.mission.on_fail {
+                OnFail::Next => {}
+                OnFail::ReturnHome => {
+                    phases.clear();
+                    if phase.mode != Mode::ReturnHome
+                        && self.config.base_periods.contains(names::GOALPOINT)
+                    {
+                        tracing::warn!(mode = %phase.mode, "the goal failed: returning home (on-fail:return-home)");
+                        phases.push_back(Phase {
+                            mode: Mode::ReturnHome,
+                            end: PhaseEnd::Arrival { timeout: None },
+                        });
+                    }
+                }
+                OnFail::Stop => {
+                    tracing::warn!(mode = %phase.mode, "the goal failed: the mission ends (on-fail:stop)");
+                    phases.clear();
+                }
+            },
+            _ => {}
+        }
+    }
+
+    /// The table of `mode` with the operator's overrides on top; pause and teleop keep
+    /// the motion schemas they turn off off whatever the overrides say.
+    fn table_for(&self, mode: &Mode) -> PeriodTable {
+        let mut table = self.config.periods_for(mode);
+        for spec in &self.overrides {
+            // Checked against the base table when given; the names are all here.
+            if let Err(error) = table.apply_overrides(spec) {
+                tracing::warn!(%error, "an operator's period override no longer applies");
+            }
+        }
+        if matches!(mode, Mode::Pause | Mode::Teleop) {
+            for name in names::MOTION {
+                if table.contains(name) && !(*mode == Mode::Teleop && name == names::TELEOP) {
+                    table.set(name, 0);
+                }
+            }
+        }
+        table
+    }
+
+    /// Waits for the operator after the mission: a new mission or an interrupt starts
+    /// phases again; `None` at shutdown, on `stop`, or with no way for commands to come.
+    async fn wait_idle(&mut self, shutdown: &CancellationToken) -> Option<VecDeque<Phase>> {
+        self.commands.as_ref()?;
+        loop {
+            let request = tokio::select! {
+                biased;
+                () = shutdown.cancelled() => return None,
+                request = next_command(self.commands.as_mut()) => request?,
+            };
+            let answer = match request.command {
+                Command::Mission(mission) => self.checked_mission(mission).map(|mission| {
+                    let answer = format!("mission of {} phase(s) begins", mission.phases.len());
+                    (mission.phases.into(), answer)
+                }),
+                Command::Interrupt(mode) => self.checked(&mode).map(|()| {
+                    let answer = format!("{mode} begins");
+                    (VecDeque::from([interrupt_phase(mode)]), answer)
+                }),
+                Command::Periods(spec) => {
+                    let answer = self.add_override(&spec);
+                    let _ = request.reply.send(answer);
+                    continue;
+                }
+                Command::Resume => Err("nothing to resume: the mission is done".to_owned()),
+                Command::Stop => {
+                    let _ = request.reply.send(Ok("stopped".to_owned()));
+                    return None;
+                }
+            };
+            match answer {
+                Ok((phases, answer)) => {
+                    let _ = request.reply.send(Ok(answer));
+                    return Some(phases);
+                }
+                Err(error) => {
+                    let _ = request.reply.send(Err(error));
+                }
+            }
+        }
+    }
+
+    fn checked(&self, mode: &Mode) -> Result<(), String> {
+        self.config
+            .check(1, mode)
+            .map_err(|error| error.to_string())
+    }
+
+    fn checked_mission(&self, mission: Mission) -> Result<Mission, String> {
+        for (index, phase) in mission.phases.iter().enumerate() {
+            self.config
+                .check(index + 1, &phase.mode)
+                .map_err(|error| error.to_string())?;
+        }
+        Ok(mission)
+    }
+
+    fn add_override(&mut self, spec: &str) -> Result<String, String> {
+        let mut table = self.config.base_periods.clone();
+        table
+            .apply_overrides(spec)
+            .map_err(|error| format!("periods: {error}"))?;
+        self.overrides.push(spec.to_owned());
+        Ok(format!("periods {spec} from now on"))
     }
 
     async fn wait_for_end(
@@ -413,40 +616,176 @@ impl Planner {
         goal_id: u64,
         battery: &mut BatteryWatch,
         shutdown: &CancellationToken,
-    ) -> Outcome {
+    ) -> Ended {
         let (deadline, on_deadline) = match phase.end {
             PhaseEnd::After(length) => (Some(started + length), Outcome::DurationElapsed),
             PhaseEnd::Arrival { timeout } => (timeout.map(|t| started + t), Outcome::TimedOut),
-            PhaseEnd::RunEnd => (None, Outcome::RunEnded),
+            PhaseEnd::RunEnd | PhaseEnd::UntilResumed => (None, Outcome::RunEnded),
         };
         let deadline = deadline.map(|stamp| self.links.clock.instant_of(stamp));
         let awaits_goal = phase.mode.has_goal() && phase.mode != Mode::Frontier;
         let awaits_explored = phase.mode == Mode::Frontier;
         let thresholds = self.config.battery;
-        // Going home already: only a critical battery ends the phase.
-        let going_home = phase.mode == Mode::ReturnHome;
+        // Going home already, or driven by hand: only a critical battery ends the phase.
+        let going_home = matches!(phase.mode, Mode::ReturnHome | Mode::Teleop);
         let mut battery_symbols = self.links.symbols.clone();
         let mut explored_symbols = self.links.symbols.clone();
-        let symbols = &mut self.links.symbols;
-        tokio::select! {
-            biased;
-            () = shutdown.cancelled() => Outcome::RunEnded,
-            outcome = battery.next_crossing(&mut battery_symbols, thresholds, going_home), if thresholds.is_some() => outcome,
-            finished = symbols.wait_for(|symbols| symbols.finished(goal_id)), if awaits_goal => {
-                match finished {
-                    Ok(symbols) if symbols.reached(goal_id) => Outcome::GoalReached,
-                    Ok(_) => Outcome::Unreachable,
-                    Err(_) => Outcome::MiddleLayerEnded,
+        let mut symbols = self.links.symbols.clone();
+        loop {
+            let request = tokio::select! {
+                biased;
+                () = shutdown.cancelled() => return Ended::Outcome(Outcome::RunEnded),
+                outcome = battery.next_crossing(&mut battery_symbols, thresholds, going_home), if thresholds.is_some() => return Ended::Outcome(outcome),
+                finished = symbols.wait_for(|symbols| symbols.finished(goal_id)), if awaits_goal => {
+                    return Ended::Outcome(match finished {
+                        Ok(symbols) if symbols.reached(goal_id) => Outcome::GoalReached,
+                        Ok(_) => Outcome::Unreachable,
+                        Err(_) => Outcome::MiddleLayerEnded,
+                    });
                 }
-            }
-            explored = explored_symbols.wait_for(|symbols| symbols.explored(goal_id)), if awaits_explored => {
-                match explored {
-                    Ok(_) => Outcome::Explored,
-                    Err(_) => Outcome::MiddleLayerEnded,
+                explored = explored_symbols.wait_for(|symbols| symbols.explored(goal_id)), if awaits_explored => {
+                    return Ended::Outcome(match explored {
+                        Ok(_) => Outcome::Explored,
+                        Err(_) => Outcome::MiddleLayerEnded,
+                    });
                 }
-            }
-            () = sleep_until_or_forever(deadline) => on_deadline,
+                () = sleep_until_or_forever(deadline) => return Ended::Outcome(on_deadline),
+                Some(request) = next_command(self.commands.as_mut()) => request,
+            };
+            let CommandRequest { command, reply } = request;
+            let refusal = match command {
+                Command::Periods(spec) => {
+                    let answer = self.add_override(&spec);
+                    if answer.is_ok() {
+                        self.links.periods.send_replace(self.table_for(&phase.mode));
+                    }
+                    let _ = reply.send(answer);
+                    continue;
+                }
+                Command::Resume if !matches!(phase.mode, Mode::Teleop | Mode::Pause) => {
+                    format!("nothing to resume: the robot is in {}", phase.mode)
+                }
+                Command::Interrupt(mode) => match self.checked(&mode) {
+                    Ok(()) => return Ended::Operator(Pending::Interrupt(mode, reply)),
+                    Err(error) => error,
+                },
+                Command::Mission(mission) => match self.checked_mission(mission) {
+                    Ok(mission) => return Ended::Operator(Pending::Mission(mission, reply)),
+                    Err(error) => error,
+                },
+                Command::Resume => return Ended::Operator(Pending::Resume(reply)),
+                Command::Stop => return Ended::Operator(Pending::Stop(reply)),
+            };
+            let _ = reply.send(Err(refusal));
         }
+    }
+}
+
+/// How a phase ended.
+enum Ended {
+    Outcome(Outcome),
+    /// An operator's command ended it; it is answered once the phase is recorded.
+    Operator(Pending),
+}
+
+/// An operator's command that ends the phase in force.
+enum Pending {
+    Interrupt(Mode, oneshot::Sender<Result<String, String>>),
+    Mission(Mission, oneshot::Sender<Result<String, String>>),
+    Resume(oneshot::Sender<Result<String, String>>),
+    Stop(oneshot::Sender<Result<String, String>>),
+}
+
+impl Pending {
+    fn outcome(&self, phase: &Phase) -> Outcome {
+        match self {
+            Self::Interrupt(..) if phase.end == PhaseEnd::UntilResumed => Outcome::Replaced,
+            Self::Interrupt(..) => Outcome::Interrupted,
+            Self::Mission(..) => Outcome::Replaced,
+            Self::Resume(_) => Outcome::Resumed,
+            Self::Stop(_) => Outcome::Stopped,
+        }
+    }
+
+    /// Changes the phases to come as the command says, `rest` being what is left of the
+    /// phase it ended, and answers it.
+    fn carry_out(self, phases: &mut VecDeque<Phase>, rest: Option<Phase>) {
+        let (reply, answer) = match self {
+            Self::Interrupt(mode, reply) => {
+                let answer = match &rest {
+                    Some(rest) => format!("{mode} begins, then {} again", rest.mode),
+                    None => format!("{mode} begins"),
+                };
+                if let Some(rest) = rest {
+                    phases.push_front(rest);
+                }
+                phases.push_front(interrupt_phase(mode));
+                (reply, answer)
+            }
+            Self::Mission(mission, reply) => {
+                phases.clear();
+                let answer = format!("mission of {} phase(s) begins", mission.phases.len());
+                phases.extend(mission.phases);
+                (reply, answer)
+            }
+            Self::Resume(reply) => {
+                let answer = phases.front().map_or_else(
+                    || "resumed: the mission is done".to_owned(),
+                    |next| format!("resumed: {}", next.mode),
+                );
+                (reply, answer)
+            }
+            Self::Stop(reply) => {
+                phases.clear();
+                (reply, "stopped".to_owned())
+            }
+        };
+        let _ = reply.send(Ok(answer));
+    }
+}
+
+/// A phase begun by the operator: a goal mode until it arrives or fails, any other
+/// until resumed.
+fn interrupt_phase(mode: Mode) -> Phase {
+    Phase {
+        mode,
+        end: if mode.has_goal() && mode != Mode::Frontier {
+            PhaseEnd::Arrival { timeout: None }
+        } else {
+            PhaseEnd::UntilResumed
+        },
+    }
+}
+
+/// What is left of `phase` after `elapsed`, to carry on with after an interrupt; `None`
+/// if nothing is (its time is up, or it was itself the operator's).
+fn remainder(phase: &Phase, elapsed: Duration) -> Option<Phase> {
+    let end = match phase.end {
+        PhaseEnd::After(length) => {
+            PhaseEnd::After(Some(length.saturating_sub(elapsed)).filter(|left| !left.is_zero())?)
+        }
+        PhaseEnd::Arrival {
+            timeout: Some(timeout),
+        } => PhaseEnd::Arrival {
+            timeout: Some(Some(timeout.saturating_sub(elapsed)).filter(|left| !left.is_zero())?),
+        },
+        PhaseEnd::Arrival { timeout: None } | PhaseEnd::RunEnd => phase.end,
+        PhaseEnd::UntilResumed => return None,
+    };
+    Some(Phase {
+        mode: phase.mode,
+        end,
+    })
+}
+
+/// The operator's next command; `None` (and pending for ever) with no channel or once
+/// every sender is gone.
+async fn next_command(
+    commands: Option<&mut mpsc::Receiver<CommandRequest>>,
+) -> Option<CommandRequest> {
+    match commands {
+        Some(commands) => commands.recv().await,
+        None => std::future::pending().await,
     }
 }
 

@@ -1,15 +1,18 @@
 //! Missions run end to end under paused time: the planner steering the real scheduler
 //! and motor schemas, with a fake base that moves as the combined bias asks.
 
-use mage_planner::{CurrentMode, Mission, PhaseRecord, Planner, PlannerConfig, PlannerLinks};
+use mage_planner::{
+    Command, CommandRequest, CurrentMode, Mission, Mode, PhaseRecord, Planner, PlannerConfig,
+    PlannerLinks,
+};
 use mage_robot::{MotorBias, Odometry, Pose2D, RobotState, RunClock, Stamp, Velocity2D};
 use mage_schema::{
     GoalRequest, Goalpoint, PeriodTable, Scheduler, SchedulerConfig, SchedulerLinks,
-    SchedulerReport, Schema, SchemaContext, Stalled, Wander, Waypoint, names,
+    SchedulerReport, Schema, SchemaContext, Stalled, Teleop, TeleopDemand, Wander, Waypoint, names,
 };
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
-use tokio::sync::watch;
+use tokio::sync::{mpsc, oneshot, watch};
 use tokio_util::sync::CancellationToken;
 
 fn secs(seconds: u64) -> Duration {
@@ -76,6 +79,10 @@ async fn fake_base(
 
 struct Outcome {
     records: Vec<PhaseRecord>,
+    /// The answer to each of the operator's commands.
+    answers: Vec<Result<String, String>>,
+    /// The period table at each command's answer.
+    tables: Vec<PeriodTable>,
     report: SchedulerReport,
     wander_runs: Vec<Stamp>,
     modes_seen: Vec<String>,
@@ -83,8 +90,23 @@ struct Outcome {
 
 /// Runs `mission` from the map origin until it completes, or until `run_for` if given.
 async fn fly(mission: &str, run_for: Option<Duration>) -> Outcome {
+    fly_operated(mission, Vec::new(), run_for).await
+}
+
+/// As [`fly`], with an operator who gives each command of `script` at its instant (and
+/// holds the teleop stick forward all along).
+async fn fly_operated(
+    mission: &str,
+    script: Vec<(Duration, Command)>,
+    run_for: Option<Duration>,
+) -> Outcome {
     let clock = RunClock::start();
-    let existing = [names::WANDER, names::STALLED, names::GOALPOINT];
+    let existing = [
+        names::WANDER,
+        names::STALLED,
+        names::GOALPOINT,
+        names::TELEOP,
+    ];
     let base_periods = PeriodTable::paper_default().restricted_to(&existing);
     let (state_sender, state) = watch::channel(RobotState::default());
     let (periods_sender, periods) = watch::channel(PeriodTable::new());
@@ -99,6 +121,9 @@ async fn fly(mission: &str, run_for: Option<Duration>) -> Outcome {
         Box::new(Stalled::default()),
         Box::new(Goalpoint::default()),
     ];
+    let (demand_sender, demand) = watch::channel(TeleopDemand::default());
+    let mut schemas = schemas;
+    schemas.push(Box::new(Teleop::new(demand)));
     let links = SchedulerLinks {
         state,
         periods,
@@ -108,6 +133,8 @@ async fn fly(mission: &str, run_for: Option<Duration>) -> Outcome {
     };
     let scheduler = Scheduler::new(schemas, SchedulerConfig::default(), links).expect("distinct");
     let symbols = scheduler.symbols();
+    let (command_sender, commands) = mpsc::channel(4);
+    let periods_seen = periods_sender.subscribe();
     let planner = Planner::new(
         Mission::parse(mission).expect("a valid mission"),
         PlannerConfig::new(base_periods, Waypoint::new(0.0, 0.0)),
@@ -119,6 +146,42 @@ async fn fly(mission: &str, run_for: Option<Duration>) -> Outcome {
         },
     )
     .expect("the schemas exist");
+    let planner = if script.is_empty() {
+        planner
+    } else {
+        planner.with_commands(commands)
+    };
+    let operator = tokio::spawn(async move {
+        let mut answers = Vec::new();
+        let mut tables = Vec::new();
+        for (at, command) in script {
+            tokio::time::sleep_until(clock.instant_of(at)).await;
+            let (reply, answer) = oneshot::channel();
+            if command_sender
+                .send(CommandRequest { command, reply })
+                .await
+                .is_err()
+            {
+                break;
+            }
+            answers.push(answer.await.expect("every command is answered"));
+            tokio::task::yield_now().await;
+            tables.push(periods_seen.borrow().clone());
+        }
+        (answers, tables)
+    });
+    let stick = tokio::spawn(async move {
+        let mut ticks = tokio::time::interval(Duration::from_millis(40));
+        loop {
+            ticks.tick().await;
+            if demand_sender
+                .send(TeleopDemand::new(0.2, 0.0, clock.now()))
+                .is_err()
+            {
+                return;
+            }
+        }
+    });
     let mut mode = planner.mode();
     let modes = tokio::spawn(async move {
         let mut seen = Vec::new();
@@ -144,8 +207,12 @@ async fn fly(mission: &str, run_for: Option<Duration>) -> Outcome {
     let report = scheduler.await.expect("the scheduler never panics");
     let modes_seen = modes.await.expect("the mode logger ends");
     let wander_runs = wander_runs.lock().expect("not poisoned").clone();
+    stick.abort();
+    let (answers, tables) = operator.await.expect("the operator ends");
     Outcome {
         records,
+        answers,
+        tables,
         report,
         wander_runs,
         modes_seen,
@@ -247,4 +314,128 @@ async fn an_open_last_phase_lasts_until_the_run_ends() {
     );
     assert_eq!(outcome.report.stats.run_count("wander"), 60);
     assert_eq!(outcome.modes_seen, ["survey", "explore"]);
+}
+
+#[tokio::test(start_paused = true)]
+async fn teleop_breaks_into_the_mission_and_resume_carries_on_where_it_was() {
+    let outcome = fly_operated(
+        "explore:60s,survey:5s",
+        vec![
+            (secs(10), Command::Interrupt(Mode::Teleop)),
+            (secs(20), Command::Resume),
+        ],
+        None,
+    )
+    .await;
+    assert_eq!(
+        outcome.records,
+        vec![
+            record("explore", 0.0, 10.0, "interrupted"),
+            record("teleop", 10.0, 20.0, "resumed"),
+            record("explore", 20.0, 70.0, "duration elapsed"),
+            record("survey", 70.0, 75.0, "duration elapsed"),
+        ],
+        "the explore phase gets the 50 s it had left"
+    );
+    assert_eq!(
+        outcome.answers,
+        [
+            Ok("teleop begins, then explore again".to_owned()),
+            Ok("resumed: explore".to_owned())
+        ]
+    );
+    let teleop = &outcome.tables[0];
+    assert_eq!(teleop.period_ms(names::TELEOP), 50);
+    assert_eq!(teleop.period_ms(names::WANDER), 0);
+    assert_eq!(outcome.tables[1].period_ms(names::TELEOP), 0);
+    assert_eq!(outcome.tables[1].period_ms(names::WANDER), 1000);
+    let teleop_runs = outcome.report.stats.run_count(names::TELEOP);
+    assert!(
+        (195..=205).contains(&teleop_runs),
+        "10 s at 50 ms: {teleop_runs}"
+    );
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_bad_command_is_refused_and_changes_nothing() {
+    let outcome = fly_operated(
+        "explore:30s",
+        vec![
+            (secs(5), Command::Resume),
+            (secs(6), Command::Periods("nosuch=5".to_owned())),
+            (secs(7), Command::Periods("wander=500".to_owned())),
+            (secs(8), Command::Interrupt(Mode::GotoNode(3))),
+        ],
+        None,
+    )
+    .await;
+    let [resume, unknown, wander, node] = outcome.answers.as_slice() else {
+        panic!("four answers: {:?}", outcome.answers);
+    };
+    assert!(
+        resume
+            .as_ref()
+            .is_err_and(|error| error.contains("nothing to resume"))
+    );
+    assert!(
+        unknown
+            .as_ref()
+            .is_err_and(|error| error.contains("nosuch"))
+    );
+    assert_eq!(wander, &Ok("periods wander=500 from now on".to_owned()));
+    assert!(
+        node.as_ref().is_err_and(|error| error.contains("`path`")),
+        "no path schema here: {node:?}"
+    );
+    assert_eq!(outcome.tables[2].period_ms(names::WANDER), 500);
+    assert_eq!(
+        outcome.records,
+        vec![record("explore", 0.0, 30.0, "duration elapsed")],
+        "the refusals left the mission alone"
+    );
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_goal_breaks_in_a_mission_replaces_and_an_idle_planner_takes_a_new_one() {
+    let outcome = fly_operated(
+        "explore:60s",
+        vec![
+            (
+                secs(5),
+                Command::Interrupt(Mode::Goto(Waypoint::new(1.5, 0.0))),
+            ),
+            (
+                secs(40),
+                Command::Mission(Mission::parse("survey:10s").expect("valid")),
+            ),
+            (
+                secs(70),
+                Command::Mission(Mission::parse("pause:5s").expect("valid")),
+            ),
+            (secs(80), Command::Stop),
+        ],
+        None,
+    )
+    .await;
+    let modes: Vec<(&str, &str)> = outcome
+        .records
+        .iter()
+        .map(|record| (record.mode.as_str(), record.outcome.as_str()))
+        .collect();
+    assert_eq!(
+        modes,
+        [
+            ("explore", "interrupted"),
+            ("goto:1.5,0", "goal reached"),
+            ("explore", "replaced"),
+            ("survey", "duration elapsed"),
+            ("pause", "duration elapsed"),
+        ]
+    );
+    assert_eq!(
+        outcome.answers.last(),
+        Some(&Ok("stopped".to_owned())),
+        "an idle planner still answers"
+    );
+    assert_eq!(outcome.modes_seen.last().map(String::as_str), Some("done"));
 }

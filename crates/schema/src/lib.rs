@@ -18,7 +18,7 @@
 //! - [`Scheduler`]: the task that runs them, with its statistics ([`SchedulerStats`]);
 //! - [`Combination`]: how the biases of schemas that run at different rates are merged;
 //! - the motor schemas [`Wander`], [`Stalled`] (boredom) and [`Goalpoint`], and
-//!   [`standard_schemas`].
+//!   [`standard_schemas`]; [`Teleop`], an operator's [`TeleopDemand`] with a dead-man.
 //!
 //! ## Where it sits
 //!
@@ -82,4 +82,7 @@ pub use scheduler::{
     SchedulerReport, SchedulerStats, SchemaStats, next_due,
 };
 pub use schema::{Schema, SchemaContext};
-pub use schemas::{Goalpoint, Stalled, TurnDirection, Wander, standard_schemas};
+pub use schemas::{
+    Goalpoint, Stalled, TELEOP_DEADMAN, TELEOP_PERIOD_MS, Teleop, TeleopDemand, TurnDirection,
+    Wander, standard_schemas,
+};

@@ -26,9 +26,11 @@ pub mod names {
     /// Chooses the next frontier to explore and makes it the goal (the planner's
     /// frontier mode; Yamauchi 1997, which the paper's section 2.5 names).
     pub const FRONTIER: &str = "frontier";
+    /// Drives as an operator asks, with a dead-man (the planner's teleop mode).
+    pub const TELEOP: &str = "teleop";
 
     /// The schemas that post motor biases; the others only gather data.
-    pub const MOTION: [&str; 3] = [WANDER, STALLED, GOALPOINT];
+    pub const MOTION: [&str; 4] = [WANDER, STALLED, GOALPOINT, TELEOP];
 }
 
 /// A bad period table entry or a bad `--periods` override. Each variant names the part
@@ -80,6 +82,7 @@ impl PeriodTable {
             (names::GOALPOINT, 0),
             (names::SURVEY, 0),
             (names::FRONTIER, 0),
+            (names::TELEOP, 0),
         ]
         .into_iter()
         .collect()
@@ -241,7 +244,9 @@ mod tests {
         assert!(table.contains("survey"));
         // Frontier exploration, which the paper did not do: off until the planner asks.
         assert_eq!(table.period_ms("frontier"), 0);
-        assert_eq!(table.names().count(), 9);
+        // Teleop, the operator's: off until the planner is in teleop.
+        assert_eq!(table.period_ms("teleop"), 0);
+        assert_eq!(table.names().count(), 10);
     }
 
     #[test]
@@ -258,9 +263,11 @@ mod tests {
         );
         assert_eq!(
             PeriodTable::paper_default().unknown_names(&["wander", "stalled", "goalpoint"]),
-            ["droplm", "frontier", "lm", "map", "path", "survey"]
-                .map(|name| PeriodError::UnknownSchema { name: name.into() })
-                .to_vec()
+            [
+                "droplm", "frontier", "lm", "map", "path", "survey", "teleop"
+            ]
+            .map(|name| PeriodError::UnknownSchema { name: name.into() })
+            .to_vec()
         );
     }
 

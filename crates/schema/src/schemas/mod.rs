@@ -1,12 +1,15 @@
 //! The motor schemas of paper section 3.6.2 that need no map: wander, boredom and
-//! goalpoint.
+//! goalpoint; and teleop, an operator's hand (not in [`standard_schemas`]: it needs the
+//! operator's input).
 
 mod goalpoint;
 mod stalled;
+mod teleop;
 mod wander;
 
 pub use goalpoint::Goalpoint;
 pub use stalled::{Stalled, TurnDirection};
+pub use teleop::{TELEOP_DEADMAN, TELEOP_PERIOD_MS, Teleop, TeleopDemand};
 pub use wander::Wander;
 
 use crate::schema::Schema;
