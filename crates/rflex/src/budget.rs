@@ -12,7 +12,10 @@
 //! [`USABLE_SHARE`] of the line, but no slower than [`SLOWEST_PERIOD`]. If that is not
 //! enough the sonar ring is slowed next, by lengthening the pause between pings: the
 //! sonar is the reactive layer's safety sensor, so it gives up the least, and last. The
-//! IR and the status requests keep their pace. If nothing fits (a line too slow for the
+//! IR, the status requests and the joystick polls (`RflexBase::with_joystick`) keep
+//! their pace: each of the driver's requests is answered by one reply, whose bytes the
+//! budget counts (the requests themselves go the other way, on a line that carries
+//! little else but the velocity pairs). If nothing fits (a line too slow for the
 //! sonar alone) the driver still runs and says so: the link's health carries the demand
 //! beside the capacity. Every value chosen is free of 0x1B bytes (§7: the host's frames
 //! are not stuffed).
@@ -42,6 +45,9 @@ const SONAR_REPORT_BYTES: f64 = FRAME_OVERHEAD_BYTES + 8.0 + 3.0;
 const DIO_REPORT_BYTES: f64 = 16.0;
 /// The SYS_STATUS reply (§6.7): 18 bytes.
 const STATUS_REPLY_BYTES: f64 = 18.0;
+/// The JSTK_GET_STATE reply (§3.3): 13 bytes of payload, 22 a frame. Its request,
+/// `1B 02 03 00 00 00 03 1B 03` (§6.4), is 9 bytes host to controller.
+pub const JOYSTICK_REPLY_BYTES: f64 = FRAME_OVERHEAD_BYTES + 13.0;
 /// [design] No source gives the IR report's rate (§8); the emulator's ring reads at
 /// about 10 Hz, and a real ring is assumed to be no faster.
 const IR_REPORTS_PER_S: f64 = 10.0;
@@ -55,10 +61,26 @@ pub struct LineBudget {
     pub ir_bytes_per_s: f64,
     pub dio_bytes_per_s: f64,
     pub status_bytes_per_s: f64,
+    /// The replies to the joystick polls; 0 when the stick is not polled.
+    pub joystick_bytes_per_s: f64,
 }
 
 impl LineBudget {
-    /// The budget of `profile` as it stands.
+    /// The budget of `profile` as it stands, with the joystick polled every
+    /// `joystick_period` (`None`: not polled).
+    #[must_use]
+    pub fn with_joystick(profile: &RflexProfile, joystick_period: Option<Duration>) -> Self {
+        let joystick_bytes_per_s = match joystick_period {
+            Some(period) if !period.is_zero() => JOYSTICK_REPLY_BYTES / period.as_secs_f64(),
+            _ => 0.0,
+        };
+        Self {
+            joystick_bytes_per_s,
+            ..Self::of(profile)
+        }
+    }
+
+    /// The budget of `profile` as it stands, with no joystick polled.
     #[must_use]
     pub fn of(profile: &RflexProfile) -> Self {
         let per_s = |period_us: u32| {
@@ -98,6 +120,7 @@ impl LineBudget {
             dio_bytes_per_s: boards * DIO_REPORT_BYTES * per_s(profile.dio.report_period_us),
             status_bytes_per_s: STATUS_REPLY_BYTES
                 / (profile.battery.status_period_ms.max(1) as f64 / 1e3),
+            joystick_bytes_per_s: 0.0,
         }
     }
 
@@ -109,6 +132,7 @@ impl LineBudget {
             + self.ir_bytes_per_s
             + self.dio_bytes_per_s
             + self.status_bytes_per_s
+            + self.joystick_bytes_per_s
     }
 
     /// True if the streams fit the usable share of the line.
@@ -139,13 +163,26 @@ impl Negotiated {
 }
 
 /// Slows the odometry and DIO periods of `profile` so its streams fit the line; `None`
-/// when they already fit (the profile is left as it is).
+/// when they already fit (the profile is left as it is). No joystick is polled.
 pub fn negotiate(profile: &mut RflexProfile) -> Option<Negotiated> {
-    let asked = LineBudget::of(profile);
+    negotiate_with_joystick(profile, None)
+}
+
+/// [`negotiate`], with the joystick polled every `joystick_period` (`None`: not
+/// polled): its replies keep their pace, and the streams make room for them.
+pub fn negotiate_with_joystick(
+    profile: &mut RflexProfile,
+    joystick_period: Option<Duration>,
+) -> Option<Negotiated> {
+    let budget = |profile: &RflexProfile| LineBudget::with_joystick(profile, joystick_period);
+    let asked = budget(profile);
     if asked.fits() {
         return None;
     }
-    let fixed = asked.sonar_bytes_per_s + asked.ir_bytes_per_s + asked.status_bytes_per_s;
+    let fixed = asked.sonar_bytes_per_s
+        + asked.ir_bytes_per_s
+        + asked.status_bytes_per_s
+        + asked.joystick_bytes_per_s;
     let adjustable = asked.odometry_bytes_per_s + asked.dio_bytes_per_s;
     let room = USABLE_SHARE * asked.capacity_bytes_per_s - fixed;
     // The factor by which both periods grow; with no room at all, as far as allowed.
@@ -171,7 +208,7 @@ pub fn negotiate(profile: &mut RflexProfile) -> Option<Negotiated> {
     };
     profile.odometry.report_period_us = stretch(profile.odometry.report_period_us);
     profile.dio.report_period_us = stretch(profile.dio.report_period_us);
-    let slowed = LineBudget::of(profile);
+    let slowed = budget(profile);
     if !slowed.fits() && profile.sonar.enabled {
         let others = slowed.demand_bytes_per_s() - slowed.sonar_bytes_per_s;
         let room = USABLE_SHARE * slowed.capacity_bytes_per_s - others;
@@ -187,7 +224,7 @@ pub fn negotiate(profile: &mut RflexProfile) -> Option<Negotiated> {
     }
     Some(Negotiated {
         asked,
-        chosen: LineBudget::of(profile),
+        chosen: budget(profile),
         odometry_period: Duration::from_micros(u64::from(profile.odometry.report_period_us)),
         dio_period: Duration::from_micros(u64::from(profile.dio.report_period_us)),
         sonar_ping_delay_us: profile.sonar.ping_delay_us,
@@ -259,6 +296,42 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn joystick_polls_are_counted_and_the_streams_make_room_for_them() {
+        let profile = RflexProfile::load("magellan-pro").unwrap();
+        let plain = LineBudget::of(&profile);
+        assert_eq!(plain.joystick_bytes_per_s, 0.0);
+        assert_eq!(LineBudget::with_joystick(&profile, None), plain);
+        assert_eq!(
+            LineBudget::with_joystick(&profile, Some(Duration::ZERO)),
+            plain
+        );
+        // 22 bytes a reply, ten replies a second.
+        let polled = LineBudget::with_joystick(&profile, Some(Duration::from_millis(100)));
+        assert!((polled.joystick_bytes_per_s - 220.0).abs() < 1e-9);
+        assert!((polled.demand_bytes_per_s() - plain.demand_bytes_per_s() - 220.0).abs() < 1e-9);
+        // At 115200 baud it fits as it is.
+        let mut fast = profile.clone();
+        assert_eq!(
+            negotiate_with_joystick(&mut fast, Some(Duration::from_millis(100))),
+            None
+        );
+        // On the 9600-baud Magellan the odometry and DIO reports are as slow as allowed
+        // either way, so the sonar ring gives up more for the stick than without it.
+        let mut without = RflexProfile::load("magellan").unwrap();
+        let mut with = without.clone();
+        let slowed = negotiate(&mut without).unwrap();
+        let polled = negotiate_with_joystick(&mut with, Some(Duration::from_millis(100))).unwrap();
+        assert_eq!(polled.odometry_period, SLOWEST_PERIOD);
+        assert!(
+            polled.sonar_ping_delay_us > slowed.sonar_ping_delay_us,
+            "{polled:?} {slowed:?}"
+        );
+        assert!(polled.chosen.sonar_bytes_per_s < slowed.chosen.sonar_bytes_per_s);
+        assert!((polled.chosen.joystick_bytes_per_s - 220.0).abs() < 1e-9);
+        assert!(!polled.still_overloaded(), "{polled:?}");
     }
 
     #[test]

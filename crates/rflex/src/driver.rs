@@ -10,13 +10,13 @@ use crate::odometry::OdometryIntegrator;
 use crate::profile::RflexProfile;
 use crate::serial::open_serial;
 use mage_robot::{
-    BaseDriver, BaseLink, Battery, BumperReading, DriverError, LinkHealth, MotionCommand,
-    RangeReading, RobotProfile, Stamp, command_is_fresh,
+    BaseDriver, BaseLink, Battery, BumperReading, DriverError, JoystickReading, LinkHealth,
+    MotionCommand, RangeReading, RobotProfile, Stamp, command_is_fresh,
 };
 use std::time::Duration;
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 use tokio::sync::{mpsc, oneshot};
-use tokio::time::{Instant, MissedTickBehavior, interval, sleep, sleep_until};
+use tokio::time::{Instant, Interval, MissedTickBehavior, interval, sleep, sleep_until};
 
 /// Both axes in the odometry stream request.
 pub(crate) const BOTH_AXES: u32 = 0b11;
@@ -26,6 +26,9 @@ const LIVENESS_PERIOD: Duration = Duration::from_millis(100);
 /// A brake reported set while motion is commanded is released again at most this often.
 const BRAKE_RELEASE_PERIOD: Duration = Duration::from_secs(1);
 const READ_BUFFER_BYTES: usize = 1024;
+/// The shortest joystick poll period [`RflexBase::with_joystick`] takes; a shorter one is
+/// raised to it.
+pub const MIN_JOYSTICK_PERIOD: Duration = Duration::from_millis(10);
 /// DIO_SET's offset byte is undocumented (rflex.md §3.2); 0 addresses the output byte
 /// itself, as far as anyone can tell.
 const DIO_SET_OFFSET: u8 = 0;
@@ -104,6 +107,8 @@ pub struct RflexBase {
     profile: RflexProfile,
     source: Source,
     pulses: Option<mpsc::Receiver<DioPulse>>,
+    /// How often the on-board joystick is polled; `None`: never.
+    joystick_period: Option<Duration>,
 }
 
 impl std::fmt::Debug for RflexBase {
@@ -116,6 +121,7 @@ impl std::fmt::Debug for RflexBase {
             .field("profile", &self.profile.name)
             .field("source", &source)
             .field("digital_outputs", &self.pulses.is_some())
+            .field("joystick_period", &self.joystick_period)
             .finish()
     }
 }
@@ -132,6 +138,7 @@ impl RflexBase {
             profile,
             source: Source::Stream(Some(Box::new(stream))),
             pulses: None,
+            joystick_period: None,
         }
     }
 
@@ -142,6 +149,7 @@ impl RflexBase {
             profile,
             source: Source::Serial { path: path.into() },
             pulses: None,
+            joystick_period: None,
         }
     }
 
@@ -154,6 +162,28 @@ impl RflexBase {
     pub fn with_digital_outputs(mut self, pulses: mpsc::Receiver<DioPulse>) -> Self {
         self.pulses = Some(pulses);
         self
+    }
+
+    /// Polls the controller's on-board joystick (port 3, rflex.md §3.2): a
+    /// JSTK_GET_STATE request every `period` (100 ms is a good pace for a dead-man
+    /// switch; under [`MIN_JOYSTICK_PERIOD`] is raised to it), each written between the
+    /// velocity pairs with the profile's command gap on both sides, as a DIO frame is.
+    /// Every reply goes into `RobotState::joystick`, stamped when it arrived; the replies
+    /// count in the line's budget (`budget`), so a slow line slows the other streams to
+    /// make room for them. A controller that never answers leaves `RobotState::joystick`
+    /// `None`; its silence is not judged (the stick is no safety stream, and its link's
+    /// health is the other streams'). Without it no request is sent and
+    /// `RobotState::joystick` stays `None`.
+    #[must_use]
+    pub fn with_joystick(mut self, period: Duration) -> Self {
+        self.joystick_period = Some(period.max(MIN_JOYSTICK_PERIOD));
+        self
+    }
+
+    /// The joystick poll period, if the driver polls it ([`Self::with_joystick`]).
+    #[must_use]
+    pub fn joystick_period(&self) -> Option<Duration> {
+        self.joystick_period
     }
 
     #[must_use]
@@ -172,6 +202,7 @@ impl BaseDriver for RflexBase {
             profile,
             source,
             mut pulses,
+            joystick_period,
         } = self;
         let reopen_path = match &source {
             Source::Serial { path } => Some(path.clone()),
@@ -196,7 +227,7 @@ impl BaseDriver for RflexBase {
             }
         };
         let mut stream = Some(first_stream);
-        let mut session = Session::new(profile, link, pulses);
+        let mut session = Session::new(profile, link, pulses, joystick_period);
         session.publish_health();
         while let Some(current) = stream.as_mut() {
             match session
@@ -269,6 +300,8 @@ struct Session {
     /// Frames dropped for a cause already said once.
     dropped_unknown_said: bool,
     dropped_length_said: bool,
+    /// How often the joystick is polled; `None`: never.
+    joystick_period: Option<Duration>,
 }
 
 impl Session {
@@ -276,8 +309,9 @@ impl Session {
         mut profile: RflexProfile,
         link: BaseLink,
         pulses: Option<mpsc::Receiver<DioPulse>>,
+        joystick_period: Option<Duration>,
     ) -> Self {
-        let negotiated = crate::budget::negotiate(&mut profile);
+        let negotiated = crate::budget::negotiate_with_joystick(&mut profile, joystick_period);
         if let Some(negotiated) = &negotiated {
             let level = if negotiated.still_overloaded() {
                 "still more than the line carries"
@@ -295,7 +329,7 @@ impl Session {
                 "rflex streams too many for the line: odometry and DIO reports (and the sonar ring if need be) slowed, {level}"
             );
         }
-        let budget = crate::budget::LineBudget::of(&profile);
+        let budget = crate::budget::LineBudget::with_joystick(&profile, joystick_period);
         Self {
             decoder: Decoder::new(profile.link.stuffing),
             odometry: OdometryIntegrator::new(profile.odometry.clone()),
@@ -319,6 +353,7 @@ impl Session {
             last_brake_release: None,
             dropped_unknown_said: false,
             dropped_length_said: false,
+            joystick_period,
             profile,
             link,
         }
@@ -346,6 +381,12 @@ impl Session {
         let mut status_tick =
             interval(Duration::from_millis(self.profile.battery.status_period_ms));
         status_tick.set_missed_tick_behavior(MissedTickBehavior::Delay);
+        // Polled like the status, at its own pace; `None` without a joystick.
+        let mut joystick_tick = self.joystick_period.map(|period| {
+            let mut tick = interval(period);
+            tick.set_missed_tick_behavior(MissedTickBehavior::Delay);
+            tick
+        });
         let silence = self.profile.silence_timeout();
         let mut silence_deadline = Instant::now() + silence;
         let mut buffer = [0_u8; READ_BUFFER_BYTES];
@@ -414,6 +455,18 @@ impl Session {
                 },
                 _ = status_tick.tick() => {
                     if self.write(stream, &[Command::SystemStatusRequest]).await.is_err() {
+                        return Ended::Lost;
+                    }
+                }
+                () = next_tick(&mut joystick_tick) => {
+                    // Spaced like a DIO frame: at the resend pace it would otherwise go
+                    // right behind a velocity pair, and back-to-back frames get lost
+                    // (rflex.md §7.5).
+                    if self
+                        .write_spaced(stream, Command::JoystickStateRequest, |_| {})
+                        .await
+                        .is_err()
+                    {
                         return Ended::Lost;
                     }
                 }
@@ -875,6 +928,20 @@ impl Session {
                     state.updated_at = state.updated_at.max(stamp);
                 });
             }
+            Report::Joystick { x, y, buttons, .. } if self.joystick_period.is_some() => {
+                let reading = JoystickReading {
+                    x_raw: *x,
+                    y_raw: *y,
+                    buttons: *buttons,
+                    at: stamp,
+                };
+                tracing::trace!(?reading, "rflex joystick");
+                self.link.state.send_modify(|state| {
+                    state.joystick = Some(reading);
+                    state.updated_at = state.updated_at.max(stamp);
+                });
+            }
+            // A reply nobody asked for (no joystick polled) says nothing to publish.
             Report::Joystick { .. }
             | Report::LcdDump { .. }
             | Report::DioReportsAck { .. }
@@ -961,6 +1028,16 @@ impl Session {
                 Err(reason) => tracing::debug!(path, %reason, "rflex port still unavailable"),
             }
         }
+    }
+}
+
+/// The next tick of an interval; never ready without one.
+async fn next_tick(tick: &mut Option<Interval>) {
+    match tick {
+        Some(tick) => {
+            tick.tick().await;
+        }
+        None => std::future::pending().await,
     }
 }
 

@@ -15,6 +15,29 @@
 //! - **Driver**: [`RflexBase`], a [`mage_robot::BaseDriver`] over any async byte stream,
 //!   or over a serial port that it reopens when the link is lost.
 //!
+//! ## The streams
+//!
+//! The driver asks the controller for each stream on its own (rflex.md §4): odometry,
+//! bumper (DIO) reports, the sonar ring, and the IR ring where it is calibrated, in its
+//! init sequence; the status (battery, brake) by a SYS_STATUS request it repeats every
+//! `battery.status_period_ms`. Each report lands in its slot of
+//! [`mage_robot::RobotState`], and each stream's pace in `RobotState::streams`. On
+//! request it also:
+//!
+//! - pulses digital outputs ([`RflexBase::with_digital_outputs`], DIO_SET), for a ring
+//!   dispenser;
+//! - polls the on-board joystick ([`RflexBase::with_joystick`]): a JSTK_GET_STATE
+//!   request (port 3, opcode 0, no payload: `1B 02 03 00 00 00 03 1B 03`, §6.4) every
+//!   period, written between the velocity pairs with the command gap, and each 13-byte
+//!   reply (timestamp, x, y, buttons, §3.3) published as `RobotState::joystick`, stamped
+//!   at its arrival. The replies count in the line's [`budget`]. How the raw axes read is
+//!   the profile's `[joystick]` table ([`mage_robot::JoystickScale`]). Without it no
+//!   request goes out and `RobotState::joystick` stays `None`.
+//!
+//! A reply or report whose payload does not have its layout's length (a short joystick
+//! reply among them) is dropped and counted in the link's health
+//! (`frames_bad_length`), never acted on.
+//!
 //! `mage robot` runs the driver on a real port; `mage-sim`'s `RflexEmulator` is a virtual
 //! controller that answers it byte for byte from the simulator, for end-to-end tests and
 //! `mage emulate`.
@@ -66,7 +89,7 @@ mod properties;
 mod serial;
 
 pub use decoder::{Decoder, DecoderStats, FrameError, Stuffing};
-pub use driver::{ByteStream, DioError, DioPulse, RflexBase};
+pub use driver::{ByteStream, DioError, DioPulse, MIN_JOYSTICK_PERIOD, RflexBase};
 pub use frame::{Frame, MAX_PAYLOAD_BYTES, PayloadTooLong, port};
 pub use message::{
     Axis, AxisVelocity, Command, DioKind, DioOutput, DioReport, DioSpecError, IrBank, IrReport,
@@ -76,7 +99,7 @@ pub use message::{
 pub use odometry::OdometryIntegrator;
 pub use profile::{
     BUILTIN_PROFILES, BatteryConfig, BodyConfig, BumperConfig, BumperRingConfig, BumperStyle,
-    DioConfig, IrConfig, LinkConfig, MotionConfig, OdometryConfig, ProfileError, RflexProfile,
-    RingConfig, SonarConfig,
+    DioConfig, IrConfig, JoystickSection, LinkConfig, MotionConfig, OdometryConfig, ProfileError,
+    RflexProfile, RingConfig, SonarConfig,
 };
 pub use serial::open_serial;

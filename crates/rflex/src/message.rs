@@ -1118,6 +1118,42 @@ mod tests {
     }
 
     #[test]
+    fn the_joystick_reply_byte_for_byte_and_its_wrong_lengths() {
+        // Computed by hand from §2.1 and §3.3 (no §6 example exists for the reply): frame
+        // id 3D, timestamp 0x12345, x = −40, y = 75, trigger held. XOR: 03^3D = 3E, ^00 =
+        // 3E, ^0D = 33; ^00^01^23^45 = 54; ^FF^FF^FF^D8 = 73; ^00^00^00^4B = 38; ^01 = 39.
+        let bytes =
+            hex("1B 02 | 03 3D 00 0D | 00 01 23 45 | FF FF FF D8 | 00 00 00 4B | 01 | 39 | 1B 03");
+        let reply = Report::Joystick {
+            timestamp: 0x12345,
+            x: -40,
+            y: 75,
+            buttons: 0x01,
+        };
+        let frame = decode_one(&bytes);
+        assert_eq!(Report::from_frame(&frame), Ok(reply.clone()));
+        assert_eq!(reply.to_frame(0x3D).to_bytes(), bytes);
+        // The request has no payload; the reply is 13 bytes, no more and no less.
+        for length in [0, 12, 14] {
+            let wrong =
+                Frame::new(port::JOYSTICK, 0, opcode::JSTK_GET_STATE, &vec![0; length]).unwrap();
+            assert!(
+                matches!(
+                    Report::from_frame(&wrong),
+                    Err(MessageError::WrongLength { port: 3, got, .. }) if got == length
+                ),
+                "{length}"
+            );
+        }
+        let request_with_payload =
+            Frame::new(port::JOYSTICK, 0, opcode::JSTK_GET_STATE, &[0]).unwrap();
+        assert!(matches!(
+            Command::from_frame(&request_with_payload),
+            Err(MessageError::WrongLength { got: 1, .. })
+        ));
+    }
+
+    #[test]
     fn dio_set_and_its_answer_byte_for_byte() {
         // Computed by hand from §2.1 (no §6 example exists for DIO_SET). Bit 0 on at
         // address 0x50: port 05, id 00, opcode 04, N 04, payload 50 00 01 01 (address,

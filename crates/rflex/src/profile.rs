@@ -7,8 +7,8 @@
 use crate::decoder::Stuffing;
 use crate::message::{Axis, AxisVelocity};
 use mage_robot::{
-    BatteryThresholds, BumperPanel, CameraAngleModel, CameraMount, MotionLimits, RangeSensorSpec,
-    RobotProfile, TransducerPose,
+    BatteryThresholds, BumperPanel, CameraAngleModel, CameraMount, JoystickScale, MotionLimits,
+    RangeSensorSpec, RobotProfile, TransducerPose,
 };
 use serde::Deserialize;
 use std::path::Path;
@@ -252,6 +252,32 @@ impl CameraSection {
     }
 }
 
+/// The controller's on-board joystick (`[joystick]`, optional, as is every field): how
+/// its raw axes read ([`JoystickScale`]; a field left out takes its default, a full scale
+/// of 100 raw \[inferred\] and stick right turning clockwise, rflex.md §7 item 8). Whether
+/// the driver polls the stick is the caller's choice (`RflexBase::with_joystick`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JoystickSection {
+    /// The raw reading of either axis at full deflection; positive.
+    #[serde(default)]
+    pub full_scale_raw: Option<f64>,
+    /// 1 if pushing the stick right (x positive) turns the robot counter-clockwise, −1
+    /// if clockwise.
+    #[serde(default)]
+    pub rotation_sign: Option<f64>,
+}
+
+impl JoystickSection {
+    fn scale(&self) -> JoystickScale {
+        let defaults = JoystickScale::default();
+        JoystickScale {
+            full_scale_raw: self.full_scale_raw.unwrap_or(defaults.full_scale_raw),
+            rotation_sign: self.rotation_sign.unwrap_or(defaults.rotation_sign),
+        }
+    }
+}
+
 /// Everything the driver needs to know about one robot.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -270,6 +296,9 @@ pub struct RflexProfile {
     /// The camera, if the robot carries one.
     #[serde(default)]
     pub camera: Option<CameraSection>,
+    /// The on-board joystick's scaling (defaults without the table).
+    #[serde(default)]
+    pub joystick: JoystickSection,
     /// The geometry for the layers, derived from the sections above.
     #[serde(skip)]
     pub robot: RobotProfile,
@@ -394,6 +423,7 @@ impl RflexProfile {
                 }),
                 _ => None,
             },
+            joystick: self.joystick.scale(),
         }
     }
 
@@ -699,6 +729,101 @@ mod camera_section_tests {
         let start = text.find("[camera]").expect("a camera section");
         let without = RflexProfile::from_toml_str(&text[..start], "bare").expect("loads");
         assert_eq!(without.robot.camera, None);
+    }
+}
+
+#[cfg(test)]
+mod joystick_section_tests {
+    use super::*;
+
+    fn with_section(section: &str) -> Result<RflexProfile, ProfileError> {
+        let (_, text) = BUILTIN_PROFILES[0];
+        RflexProfile::from_toml_str(&format!("{text}\n{section}"), "stick.toml")
+    }
+
+    #[test]
+    fn the_joystick_table_is_optional_and_so_is_each_field() {
+        let defaults = JoystickScale::default();
+        for (name, text) in BUILTIN_PROFILES {
+            let profile = RflexProfile::from_toml_str(text, name).expect("loads");
+            assert_eq!(profile.robot.joystick, defaults, "{name}");
+        }
+        let empty = with_section("[joystick]\n").unwrap();
+        assert_eq!(empty.robot.joystick, defaults);
+        let scaled = with_section("[joystick]\nfull_scale_raw = 127.0\n").unwrap();
+        assert_eq!(
+            scaled.robot.joystick,
+            JoystickScale {
+                full_scale_raw: 127.0,
+                ..defaults
+            }
+        );
+        let turned = with_section("[joystick]\nrotation_sign = 1.0\n").unwrap();
+        assert_eq!(
+            turned.robot.joystick,
+            JoystickScale {
+                rotation_sign: 1.0,
+                ..defaults
+            }
+        );
+    }
+
+    #[test]
+    fn a_bad_joystick_table_is_refused_naming_the_field() {
+        for (section, named) in [
+            ("[joystick]\nfull_scale = 100.0\n", "full_scale"),
+            (
+                "[joystick]\nfull_scale_raw = 0.0\n",
+                "joystick.full_scale_raw",
+            ),
+            (
+                "[joystick]\nfull_scale_raw = -3.0\n",
+                "joystick.full_scale_raw",
+            ),
+            (
+                "[joystick]\nfull_scale_raw = nan\n",
+                "joystick.full_scale_raw",
+            ),
+            (
+                "[joystick]\nfull_scale_raw = inf\n",
+                "joystick.full_scale_raw",
+            ),
+            (
+                "[joystick]\nrotation_sign = 0.5\n",
+                "joystick.rotation_sign",
+            ),
+            (
+                "[joystick]\nrotation_sign = 0.0\n",
+                "joystick.rotation_sign",
+            ),
+            ("[joystick]\nrotation_sign = \"left\"\n", "expected f64"),
+        ] {
+            let error = with_section(section).unwrap_err().to_string();
+            assert!(error.contains(named), "{section}: {error}");
+            assert!(!error.contains('\n'), "one line: {error}");
+        }
+    }
+
+    #[test]
+    fn a_robot_profile_recorded_before_the_joystick_reads_with_the_defaults() {
+        // Recordings carry the `RobotProfile` (serde); an old one has no `joystick`.
+        let mut profile = RflexProfile::load("b21r").unwrap().robot;
+        profile.joystick = JoystickScale {
+            full_scale_raw: 64.0,
+            rotation_sign: 1.0,
+        };
+        let text = toml::to_string(&profile).unwrap();
+        let read: RobotProfile = toml::from_str(&text).unwrap();
+        assert_eq!(read, profile);
+        let start = text.find("[joystick]").expect("written as a table");
+        let end = text[start + 1..]
+            .find("\n[")
+            .map_or(text.len(), |at| start + 1 + at + 1);
+        let old = format!("{}{}", &text[..start], &text[end..]);
+        assert!(!old.contains("joystick"), "{old}");
+        let read: RobotProfile = toml::from_str(&old).unwrap();
+        assert_eq!(read.joystick, JoystickScale::default());
+        assert_eq!(read.sonar, profile.sonar);
     }
 }
 

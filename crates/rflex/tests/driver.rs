@@ -58,6 +58,19 @@ impl Rig {
     }
 
     fn start_profile(profile: RflexProfile, pulses: Option<mpsc::Receiver<DioPulse>>) -> Self {
+        Self::start_base(profile, pulses, None)
+    }
+
+    /// A rig whose driver polls the joystick every `period`.
+    fn with_joystick(profile: &str, period: Duration) -> Self {
+        Self::start_base(RflexProfile::load(profile).unwrap(), None, Some(period))
+    }
+
+    fn start_base(
+        profile: RflexProfile,
+        pulses: Option<mpsc::Receiver<DioPulse>>,
+        joystick: Option<Duration>,
+    ) -> Self {
         let init_frames = 5 + usize::from(profile.ir_in_use());
         let (driver_end, controller) = tokio::io::duplex(1 << 16);
         let (state_sender, state) = watch::channel(RobotState::for_profile(&profile.robot));
@@ -73,6 +86,9 @@ impl Rig {
         let mut base = RflexBase::over_stream(profile, driver_end);
         if let Some(pulses) = pulses {
             base = base.with_digital_outputs(pulses);
+        }
+        if let Some(period) = joystick {
+            base = base.with_joystick(period);
         }
         let driver = tokio::spawn(base.run(link));
         Self {
@@ -1057,4 +1073,108 @@ fn every_speed_a_profile_allows_goes_out_without_an_escape_byte() {
             check(0.0, -speed);
         }
     }
+}
+
+fn joystick(x: i32, y: i32, buttons: u8) -> Report {
+    Report::Joystick {
+        timestamp: 0x0001_2345,
+        x,
+        y,
+        buttons,
+    }
+}
+
+#[tokio::test(start_paused = true)]
+async fn a_polled_joystick_is_asked_every_period_and_its_reply_lands_in_the_state() {
+    let mut rig = Rig::with_joystick("magellan-pro", Duration::from_millis(100));
+    rig.skip_init().await;
+    // The first poll follows the first status request, byte for byte as in §6.4.
+    let (request, bytes) = rig.next_command_and_bytes().await;
+    assert_eq!(request, Command::JoystickStateRequest);
+    assert_eq!(bytes, hex("1B 02 03 00 00 00 03 1B 03"));
+    assert_eq!(rig.state.borrow().joystick, None, "nothing before a reply");
+
+    let sent_at = rig.clock.now();
+    rig.send(&joystick(-40, 75, 0b0000_0001)).await;
+    let state = rig.wait_for(|state| state.joystick.is_some()).await;
+    let reading = state.joystick.unwrap();
+    assert_eq!(
+        (reading.x_raw, reading.y_raw, reading.buttons),
+        (-40, 75, 1)
+    );
+    assert!(reading.trigger_held());
+    assert!(reading.at >= sent_at && reading.at <= rig.clock.now());
+    assert!(state.updated_at >= reading.at);
+    // A later reply replaces it: the trigger let go, the stick centred.
+    rig.send(&joystick(0, 0, 0b0000_0010)).await;
+    let state = rig
+        .wait_for(|state| state.joystick.is_some_and(|stick| !stick.trigger_held()))
+        .await;
+    let reading = state.joystick.unwrap();
+    assert_eq!((reading.x_raw, reading.y_raw, reading.buttons), (0, 0, 2));
+
+    // Ten polls a second, among the velocity pairs and whatever else goes out.
+    let seen = feed_odometry(&mut rig, Duration::from_millis(1000)).await;
+    let polls = seen
+        .iter()
+        .filter(|command| **command == Command::JoystickStateRequest)
+        .count();
+    assert!((9..=11).contains(&polls), "{polls} polls: {seen:?}");
+    assert!(!speeds_in(&seen).is_empty(), "the velocity pairs go on");
+
+    // A reply one byte short is a frame of the wrong length: counted, never published.
+    let before = rig.state.borrow().base_link.frames_bad_length;
+    let mut short = Vec::new();
+    mage_rflex::Frame::new(3, 9, 0, &[0x7F; 12])
+        .unwrap()
+        .write_to(&mut short, true);
+    rig.send_raw(&short).await;
+    let state = rig
+        .wait_for(|state| state.base_link.frames_bad_length > before)
+        .await;
+    assert_eq!(state.base_link.frames_bad_length, before + 1);
+    assert_eq!(
+        state.joystick.unwrap().buttons,
+        2,
+        "the last good reply stays"
+    );
+    // The replies are part of the line's budget: 22 bytes, ten times a second.
+    let profile = RflexProfile::load("magellan-pro").unwrap();
+    let plain = mage_rflex::budget::LineBudget::of(&profile).demand_bytes_per_s();
+    assert_eq!(
+        f64::from(state.base_link.line_demand_bytes_per_s),
+        (plain + 220.0).round(),
+        "{:?}",
+        state.base_link
+    );
+}
+
+#[tokio::test(start_paused = true)]
+async fn without_a_polled_joystick_no_request_goes_out_and_no_reply_is_published() {
+    let mut rig = Rig::start("magellan-pro");
+    rig.skip_init().await;
+    rig.link_up().await;
+    let seen = feed_odometry(&mut rig, Duration::from_millis(1500)).await;
+    assert!(!speeds_in(&seen).is_empty());
+    // Then silence, past the timeout: the streams are asked for again, still no poll.
+    let silent = rig.commands_for(Duration::from_millis(2500)).await;
+    assert!(
+        silent
+            .iter()
+            .any(|command| matches!(command, Command::SystemReportRequest { .. })),
+        "{silent:?}"
+    );
+    for command in seen.iter().chain(&silent) {
+        assert_ne!(*command, Command::JoystickStateRequest);
+    }
+    // A reply nobody asked for is not a joystick this driver polls.
+    rig.send(&joystick(10, 20, 1)).await;
+    rig.send(&Report::SystemStatus {
+        timestamp: 0,
+        battery_raw: 2400,
+        brake_engaged: false,
+    })
+    .await;
+    let state = rig.wait_for(|state| state.battery.is_some()).await;
+    assert_eq!(state.joystick, None);
 }

@@ -9,7 +9,8 @@
 //! - **time**: [`RunClock`] and [`Stamp`], a run's time as a duration since its start,
 //!   read from `tokio::time` so a whole run can execute under paused virtual time;
 //! - **sensor readings**: [`RangeReading`] (sonar and IR), [`BumperReading`], [`Odometry`],
-//!   [`Battery`], [`HeadState`] and [`CameraFrame`], each carrying its own timestamp;
+//!   [`Battery`], [`HeadState`], [`CameraFrame`] and the base's on-board
+//!   [`JoystickReading`], each carrying its own timestamp;
 //! - **the state vector**: [`RobotState`], the latest of every reading (paper section 3.2:
 //!   "new readings simply overwrote old information"), published by the drivers into one
 //!   `tokio::sync::watch` channel;
@@ -57,12 +58,14 @@ pub use driver::{
 };
 pub use geometry::{Pose2D, Velocity2D, normalize_angle};
 pub use profile::{
-    BatteryThresholds, BumperPanel, CameraAngleModel, CameraMount, MotionLimits, ProfileError,
-    RangeSensorSpec, RobotProfile, TransducerPose,
+    BatteryThresholds, BumperPanel, CameraAngleModel, CameraMount, JoystickScale, MotionLimits,
+    ProfileError, RangeSensorSpec, RobotProfile, TransducerPose,
 };
 pub use readings::{
     Battery, BumperReading, CameraFrame, DispenserReport, HeadState, LaidRing, Odometry,
     RangeReading,
 };
-pub use state::{LinkHealth, RobotState, StreamHealth, StreamState, StreamsHealth};
+pub use state::{
+    JoystickReading, LinkHealth, RobotState, StreamHealth, StreamState, StreamsHealth,
+};
 pub use time::{RunClock, Stamp};

@@ -242,6 +242,60 @@ impl BatteryThresholds {
     }
 }
 
+/// How the controller's on-board joystick reads (rflex.md §3.3, JSTK_GET_STATE): the raw
+/// x and y of a [`crate::JoystickReading`] scaled to a deflection, and which way x turns.
+///
+/// No source documents the stick's range. Player, the only driver that reads it, scales
+/// y to translation and x to rotation by per-robot ratios; for the B21r those are 6 and
+/// −0.01 (rflex.md §3.3, §7 item 8). \[inferred\] A full scale of 100 raw is what makes
+/// those ratios give speeds a B21r can drive (600 translation units, Player's mm/s, and
+/// 1 rotation unit, rad/s, at full deflection); check it against a real stick.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct JoystickScale {
+    /// The raw reading of either axis at full deflection. \[inferred\] Default 100.
+    pub full_scale_raw: f64,
+    /// Maps the stick's x axis to counter-clockwise (REP-103) rotation: +1 if pushing
+    /// it right (x positive) turns counter-clockwise, −1 if clockwise. Default −1: the
+    /// B21r's negative angular ratio turns the robot clockwise for a stick pushed right
+    /// (rflex.md §7 item 8).
+    pub rotation_sign: f64,
+}
+
+impl JoystickScale {
+    /// \[inferred\] The stick's full scale, in raw units.
+    pub const DEFAULT_FULL_SCALE_RAW: f64 = 100.0;
+    /// Stick right turns clockwise (rflex.md §7 item 8, the B21r).
+    pub const DEFAULT_ROTATION_SIGN: f64 = -1.0;
+
+    fn validate(&self, profile: &str) -> Result<(), ProfileError> {
+        if !(self.full_scale_raw.is_finite() && self.full_scale_raw > 0.0) {
+            return Err(ProfileError::NotPositive {
+                profile: profile.to_owned(),
+                field: "joystick.full_scale_raw",
+                value: self.full_scale_raw,
+            });
+        }
+        if self.rotation_sign != 1.0 && self.rotation_sign != -1.0 {
+            return Err(ProfileError::Invalid {
+                profile: profile.to_owned(),
+                field: "joystick.rotation_sign",
+                value: self.rotation_sign,
+                rule: "must be 1 or -1",
+            });
+        }
+        Ok(())
+    }
+}
+
+impl Default for JoystickScale {
+    fn default() -> Self {
+        Self {
+            full_scale_raw: Self::DEFAULT_FULL_SCALE_RAW,
+            rotation_sign: Self::DEFAULT_ROTATION_SIGN,
+        }
+    }
+}
+
 /// A robot's geometry and limits, shared by the drivers, the simulator and the layers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RobotProfile {
@@ -262,6 +316,10 @@ pub struct RobotProfile {
     /// What a low battery makes the planner do; `None`: nothing.
     #[serde(default)]
     pub battery: Option<BatteryThresholds>,
+    /// How the controller's on-board joystick reads (a profile recorded before it had
+    /// one reads with the defaults).
+    #[serde(default)]
+    pub joystick: JoystickScale,
 }
 
 /// How far a transducer may sit from the hull (the body's radius) and still count as on it.
@@ -345,6 +403,7 @@ impl RobotProfile {
             },
             camera: Some(CameraMount::vcc4_on_magellan()),
             battery: Some(BatteryThresholds::for_24_v()),
+            joystick: JoystickScale::default(),
         }
     }
 
@@ -414,6 +473,7 @@ impl RobotProfile {
                 });
             }
         }
+        self.joystick.validate(&self.name)?;
         // The transducers sit on the hull (rflex.md §5.5: the ring's radius is the best
         // figure for the body's): one inside the hull would see the robot's own shell, one
         // far outside would hang in the air.
@@ -509,6 +569,35 @@ mod tests {
         });
         let message = profile.validate().unwrap_err().to_string();
         assert!(message.contains("battery"), "{message}");
+    }
+
+    #[test]
+    fn the_joystick_scale_must_be_positive_and_its_sign_one() {
+        let defaults = RobotProfile::magellan_pro().joystick;
+        assert_eq!(
+            (defaults.full_scale_raw, defaults.rotation_sign),
+            (100.0, -1.0)
+        );
+        for full_scale_raw in [0.0, -5.0, f64::NAN, f64::INFINITY] {
+            let mut profile = RobotProfile::magellan_pro();
+            profile.joystick.full_scale_raw = full_scale_raw;
+            let message = profile.validate().unwrap_err().to_string();
+            assert!(message.contains("joystick.full_scale_raw"), "{message}");
+        }
+        for rotation_sign in [0.0, 0.5, -2.0, f64::NAN] {
+            let mut profile = RobotProfile::magellan_pro();
+            profile.joystick.rotation_sign = rotation_sign;
+            let message = profile.validate().unwrap_err().to_string();
+            assert!(message.contains("joystick.rotation_sign"), "{message}");
+        }
+        let mut profile = RobotProfile::magellan_pro();
+        profile.joystick = JoystickScale {
+            full_scale_raw: 127.0,
+            rotation_sign: 1.0,
+        };
+        profile
+            .validate()
+            .expect("a stick that turns counter-clockwise is fine");
     }
 
     #[test]

@@ -1,12 +1,58 @@
 //! The state vector: the latest of every reading.
 
-use crate::profile::RobotProfile;
+use crate::profile::{JoystickScale, RobotProfile};
 use crate::readings::{
     Battery, BumperReading, CameraFrame, DispenserReport, HeadState, LaidRing, Odometry,
     RangeReading,
 };
 use crate::time::Stamp;
 use serde::{Deserialize, Serialize};
+
+/// The base controller's on-board joystick, as its last JSTK_GET_STATE reply said
+/// (rflex.md §3.3): the raw axes and buttons, stamped when the reply arrived. The axes'
+/// range is not documented; the profile's [`JoystickScale`] says how to read them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct JoystickReading {
+    /// Left–right, raw (Player turns it into rotation).
+    pub x_raw: i32,
+    /// Forward–back, raw (Player turns it into translation, positive forward).
+    pub y_raw: i32,
+    /// One bit a button; bit 0 is the trigger.
+    pub buttons: u8,
+    /// When the reply arrived.
+    pub at: Stamp,
+}
+
+impl JoystickReading {
+    /// The trigger (button bit 0) is held: Player acts on the stick only then, as a
+    /// dead-man switch (rflex.md §3.3).
+    #[must_use]
+    pub fn trigger_held(&self) -> bool {
+        self.buttons & 0x01 != 0
+    }
+
+    /// The stick's deflection as (forward, counter-clockwise), each in −1 ..= 1 of full
+    /// scale: y forward, and x turned by the scale's rotation sign into REP-103's
+    /// counter-clockwise positive. Whether the trigger is held is the caller's to check.
+    #[must_use]
+    pub fn deflection(&self, scale: &JoystickScale) -> (f64, f64) {
+        let fraction = |raw: i32| {
+            let value = f64::from(raw) / scale.full_scale_raw;
+            if value.is_finite() {
+                value.clamp(-1.0, 1.0)
+            } else {
+                0.0
+            }
+        };
+        let right = fraction(self.x_raw);
+        let counter_clockwise = if scale.rotation_sign < 0.0 {
+            -right
+        } else {
+            right
+        };
+        (fraction(self.y_raw), counter_clockwise)
+    }
+}
 
 /// Whether a stream of readings keeps its pace.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -115,6 +161,10 @@ pub struct RobotState {
     pub streams: StreamsHealth,
     /// The ring dispenser's report; `None` where the robot has no dispenser.
     pub dispenser: Option<DispenserReport>,
+    /// The base controller's on-board joystick, as last polled; `None` where no joystick
+    /// is polled (and until the first reply). A reader acting on its trigger checks the
+    /// reading's `at` and the link's health: a lost link leaves the last reading here.
+    pub joystick: Option<JoystickReading>,
     /// The base driver's link.
     pub base_link: LinkHealth,
     /// The camera head's link (stays default where there is no head).
@@ -248,6 +298,39 @@ mod tests {
         let last = report.last_laid.expect("a ring");
         assert_eq!(last.stamp, Duration::from_secs(3));
         assert_eq!(last.pose_in_odom, Some(crate::Pose2D::new(2.0, 1.0, 0.5)));
+    }
+
+    #[test]
+    fn the_trigger_is_bit_0_and_the_stick_turns_by_the_scale() {
+        let reading = JoystickReading {
+            x_raw: 50,
+            y_raw: -250,
+            buttons: 0b1000_0001,
+            at: Duration::from_millis(5),
+        };
+        assert!(reading.trigger_held());
+        assert!(
+            !JoystickReading {
+                buttons: 0b1111_1110,
+                ..reading
+            }
+            .trigger_held()
+        );
+        // Stick right, pulled back past full scale: backwards at full, clockwise at half.
+        let (forward, counter_clockwise) = reading.deflection(&JoystickScale::default());
+        assert_eq!((forward, counter_clockwise), (-1.0, -0.5));
+        let ccw = JoystickScale {
+            rotation_sign: 1.0,
+            ..JoystickScale::default()
+        };
+        assert_eq!(reading.deflection(&ccw), (-1.0, 0.5));
+        // A scale validation would refuse moves nothing rather than everything.
+        let broken = JoystickScale {
+            full_scale_raw: 0.0,
+            ..JoystickScale::default()
+        };
+        assert_eq!(reading.deflection(&broken), (0.0, 0.0));
+        assert_eq!(RobotState::default().joystick, None);
     }
 
     #[test]

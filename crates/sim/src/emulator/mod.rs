@@ -13,7 +13,9 @@
 //!   stream when the line cannot carry them all ([`ControllerStatus`] counts it). A
 //!   ring dispenser sits on one of its digital outputs ([`DispenserOutput`],
 //!   `dio:0x50:0` by default): a DIO set pulse lays a ring at the robot's true centre,
-//!   published on [`RflexHandle::rings`]. [`RflexFaults`] injects line faults on demand:
+//!   published on [`RflexHandle::rings`]. Its on-board joystick answers JSTK_GET_STATE
+//!   with the state [`RflexHandle::set_joystick`] last set ([`JoystickState`]; centred
+//!   by default). [`RflexFaults`] injects line faults on demand:
 //!   garbage, bad checksums, truncated frames, noise both ways, a stalled output, a
 //!   forgotten sonar run, a brake that engages, a pulled and replugged cable; a
 //!   [`FaultPlan`] (`mage emulate --faults`) injects them at planned moments.
@@ -50,7 +52,7 @@ pub use mage_ptz::emulator::{Camera as Vcc4Camera, Emulator as Vcc4Emulator};
 pub use plan::{FaultKind, FaultPlan, FaultPlanError, FaultSpecProblem, PlannedFault};
 pub use pty::{Pty, PtyError};
 pub use rflex::{
-    ControllerOptions, ControllerStatus, DispenserOutput, ProtocolErrorCounts, RflexEmulator,
-    RflexHandle, TimingMark,
+    ControllerOptions, ControllerStatus, DispenserOutput, JoystickState, ProtocolErrorCounts,
+    RflexEmulator, RflexHandle, TimingMark,
 };
 pub use wire::ProtocolError;

@@ -135,6 +135,19 @@ impl std::fmt::Display for DispenserOutput {
     }
 }
 
+/// The controller's on-board joystick as the emulator's JSTK_GET_STATE replies give it
+/// (rflex.md §3.3): the raw axes and the buttons (bit 0 the trigger). The default is the
+/// stick centred with no button held. Set it at run time with
+/// [`RflexHandle::set_joystick`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct JoystickState {
+    /// Left–right, raw; positive is right.
+    pub x_raw: i32,
+    /// Forward–back, raw; positive is forward.
+    pub y_raw: i32,
+    pub buttons: u8,
+}
+
 /// Host frames the controller did not act on, by cause ([`ProtocolError`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct ProtocolErrorCounts {
@@ -211,6 +224,8 @@ pub struct ControllerStatus {
     pub dio_on: bool,
     /// DIO_SET commands obeyed (each answered with its ack).
     pub dio_sets: u64,
+    /// JSTK_GET_STATE requests answered (each with the joystick's state of the moment).
+    pub joystick_requests: u64,
     /// Rings the dispenser laid.
     pub rings_laid: u64,
     /// The body velocity the host last commanded, m/s and rad/s.
@@ -247,8 +262,8 @@ pub enum TimingMark {
 /// Marks kept at most; older ones are dropped.
 const MAX_TIMING_MARKS: usize = 1 << 20;
 
-/// The caller's side of a running controller: faults, truth, status, and the rings its
-/// dispenser laid.
+/// The caller's side of a running controller: faults, truth, status, the rings its
+/// dispenser laid, and its on-board joystick.
 #[derive(Debug, Clone)]
 pub struct RflexHandle {
     pub faults: RflexFaults,
@@ -260,9 +275,25 @@ pub struct RflexHandle {
     /// to render, and for measuring; the layers never see it.
     pub rings: watch::Receiver<Vec<PlacedRing>>,
     timings: Arc<Mutex<Vec<TimingMark>>>,
+    joystick: watch::Sender<JoystickState>,
 }
 
 impl RflexHandle {
+    /// Moves the on-board joystick: the next JSTK_GET_STATE reply carries these raw axes
+    /// and buttons (bit 0 the trigger), and every one after until it moves again.
+    pub fn set_joystick(&self, x_raw: i32, y_raw: i32, buttons: u8) {
+        self.joystick.send_replace(JoystickState {
+            x_raw,
+            y_raw,
+            buttons,
+        });
+    }
+
+    /// The joystick's state as the next reply will give it.
+    #[must_use]
+    pub fn joystick(&self) -> JoystickState {
+        *self.joystick.borrow()
+    }
     /// The timing marks recorded so far, emptied.
     #[must_use]
     pub fn take_timings(&self) -> Vec<TimingMark> {
@@ -287,7 +318,8 @@ impl RflexHandle {
 /// - **IR**: every bank, at every reading of the simulated ring (every third tick, about
 ///   10 Hz), as the raw bytes the profile's `coefficient / raw²` curve reads back;
 /// - **bumpers**: on every change and at the DIO period, in the profile's bit or address
-///   style; **status** and **joystick** replies when asked;
+///   style; **status** and **joystick** replies when asked (the joystick's state as
+///   [`RflexHandle::set_joystick`] last set it; centred, no button, by default);
 /// - **DIO_SET**: an 8-byte ack for each, and a ring laid in the world when it switches
 ///   the [`ControllerOptions::dispenser`] output on.
 ///
@@ -313,6 +345,8 @@ pub struct RflexEmulator {
     status_tx: watch::Sender<ControllerStatus>,
     rings: watch::Sender<Vec<PlacedRing>>,
     timings: Arc<Mutex<Vec<TimingMark>>>,
+    /// The on-board joystick, as the handle sets it.
+    joystick: watch::Receiver<JoystickState>,
     rng: ChaCha8Rng,
     seed: u64,
     /// Ring index → rFlex sonar id.
@@ -425,12 +459,14 @@ impl RflexEmulator {
         let faults = RflexFaults::default();
         let timings = Arc::new(Mutex::new(Vec::new()));
         let sonar_ids = sonar_ids_of(&profile);
+        let (joystick_tx, joystick) = watch::channel(JoystickState::default());
         let handle = RflexHandle {
             faults: faults.clone(),
             truth: truth_rx,
             status: status_rx,
             rings: rings_rx,
             timings: Arc::clone(&timings),
+            joystick: joystick_tx,
         };
         Ok((
             Self {
@@ -442,6 +478,7 @@ impl RflexEmulator {
                 status_tx,
                 rings,
                 timings,
+                joystick,
                 rng,
                 seed,
                 sonar_ids,
@@ -1026,11 +1063,13 @@ impl RflexEmulator {
                 self.reply(controller, &report);
             }
             HostCommand::JoystickState => {
+                status.joystick_requests += 1;
+                let stick = *self.joystick.borrow();
                 let report = ControllerReport::Joystick {
                     timestamp: Self::timestamp(controller),
-                    x: 0,
-                    y: 0,
-                    buttons: 0,
+                    x: stick.x_raw,
+                    y: stick.y_raw,
+                    buttons: stick.buttons,
                 };
                 self.reply(controller, &report);
             }
@@ -1254,6 +1293,193 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The JSTK_GET_STATE request of rflex.md §6.4, as a host sends it.
+    const JOYSTICK_REQUEST: [u8; 9] = [0x1B, 0x02, 0x03, 0x00, 0x00, 0x00, 0x03, 0x1B, 0x03];
+
+    /// A controller serving one end of a pipe; the other end, and its handle.
+    fn serving() -> (
+        tokio::io::DuplexStream,
+        RflexHandle,
+        CancellationToken,
+        tokio::task::JoinHandle<std::io::Result<()>>,
+    ) {
+        let world = World::builtin_shared("hicks").unwrap();
+        let profile = RflexProfile::load("magellan-pro").unwrap();
+        let start = world.default_start();
+        let (emulator, handle) = RflexEmulator::new(
+            world,
+            profile,
+            SimConfig::new(3, start),
+            ControllerOptions::default(),
+        )
+        .unwrap();
+        let (host, device) = tokio::io::duplex(1 << 16);
+        let shutdown = CancellationToken::new();
+        let served = tokio::spawn(emulator.serve(device, shutdown.clone()));
+        (host, handle, shutdown, served)
+    }
+
+    /// Sends one joystick request and reads frames until the reply; the reply is read
+    /// with the driver's codec, not the emulator's own.
+    async fn ask_joystick(host: &mut tokio::io::DuplexStream) -> mage_rflex::Report {
+        host.write_all(&JOYSTICK_REQUEST).await.unwrap();
+        let mut decoder = mage_rflex::Decoder::new(mage_rflex::Stuffing::Auto);
+        let mut buffer = [0_u8; 256];
+        loop {
+            let read = tokio::time::timeout(Duration::from_secs(1), host.read(&mut buffer))
+                .await
+                .expect("the controller answers")
+                .unwrap();
+            assert!(read > 0, "the controller hung up");
+            decoder.push(&buffer[..read]);
+            while let Some(frame) = decoder.next_frame() {
+                let frame = frame.expect("a well-formed frame");
+                let report = mage_rflex::Report::from_frame(&frame).expect("a known report");
+                if matches!(report, mage_rflex::Report::Joystick { .. }) {
+                    assert_eq!(frame.payload().len(), 13);
+                    return report;
+                }
+            }
+        }
+    }
+
+    fn stick_of(report: &mage_rflex::Report) -> JoystickState {
+        match *report {
+            mage_rflex::Report::Joystick { x, y, buttons, .. } => JoystickState {
+                x_raw: x,
+                y_raw: y,
+                buttons,
+            },
+            _ => panic!("not a joystick reply: {report:?}"),
+        }
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn a_joystick_request_is_answered_with_the_handles_state_of_the_moment() {
+        let (mut host, handle, shutdown, served) = serving();
+        // Centred, no button, until someone moves it.
+        assert_eq!(handle.joystick(), JoystickState::default());
+        let first = ask_joystick(&mut host).await;
+        assert_eq!(stick_of(&first), JoystickState::default());
+
+        handle.set_joystick(-40, 75, 0b0000_0001);
+        assert_eq!(
+            handle.joystick(),
+            JoystickState {
+                x_raw: -40,
+                y_raw: 75,
+                buttons: 1
+            }
+        );
+        let moved = ask_joystick(&mut host).await;
+        assert_eq!(stick_of(&moved), handle.joystick());
+        // A value whose bytes hold 0x1B crosses stuffed and reads back whole.
+        handle.set_joystick(i32::MIN, 0x1B1B, 0x1B);
+        let extreme = ask_joystick(&mut host).await;
+        assert_eq!(
+            stick_of(&extreme),
+            JoystickState {
+                x_raw: i32::MIN,
+                y_raw: 0x1B1B,
+                buttons: 0x1B
+            }
+        );
+        // And it stays where it was left.
+        let again = ask_joystick(&mut host).await;
+        assert_eq!(stick_of(&again), stick_of(&extreme));
+
+        let status = *handle.status.borrow();
+        assert_eq!(status.joystick_requests, 4);
+        assert_eq!(status.frames_rejected, 0);
+        shutdown.cancel();
+        served.await.unwrap().unwrap();
+    }
+
+    /// The real driver against the controller; with `joystick`, it polls at that period.
+    /// Returns the state it publishes, its shutdown and the task.
+    fn driven(
+        host: tokio::io::DuplexStream,
+        joystick: Option<Duration>,
+    ) -> (
+        watch::Receiver<RobotState>,
+        CancellationToken,
+        tokio::task::JoinHandle<Result<(), mage_robot::DriverError>>,
+    ) {
+        use mage_robot::BaseDriver;
+        let profile = RflexProfile::load("magellan-pro").unwrap();
+        let (state, state_rx) = watch::channel(RobotState::for_profile(&profile.robot));
+        let (_commands, commands) = watch::channel(None);
+        let shutdown = CancellationToken::new();
+        let mut base = mage_rflex::RflexBase::over_stream(profile, host);
+        if let Some(period) = joystick {
+            base = base.with_joystick(period);
+        }
+        let link = mage_robot::BaseLink {
+            state,
+            commands,
+            clock: mage_robot::RunClock::start(),
+            shutdown: shutdown.clone(),
+        };
+        let driver = tokio::spawn(async move {
+            // The command sender lives as long as the driver.
+            let _commands = _commands;
+            base.run(link).await
+        });
+        (state_rx, shutdown, driver)
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn the_driver_polling_the_joystick_publishes_what_the_handle_set() {
+        let (host, handle, emulator_shutdown, served) = serving();
+        let (mut state, driver_shutdown, driver) = driven(host, Some(Duration::from_millis(100)));
+        let centred = tokio::time::timeout(
+            Duration::from_secs(2),
+            state.wait_for(|state| state.joystick.is_some()),
+        )
+        .await
+        .unwrap()
+        .unwrap()
+        .joystick
+        .unwrap();
+        assert_eq!((centred.x_raw, centred.y_raw, centred.buttons), (0, 0, 0));
+        handle.set_joystick(30, -60, 1);
+        let held = tokio::time::timeout(
+            Duration::from_secs(2),
+            state.wait_for(|state| state.joystick.is_some_and(|stick| stick.trigger_held())),
+        )
+        .await
+        .unwrap()
+        .unwrap()
+        .joystick
+        .unwrap();
+        assert_eq!((held.x_raw, held.y_raw), (30, -60));
+        assert!(held.at > centred.at);
+        tokio::time::sleep(Duration::from_secs(1)).await;
+        let polls = handle.status.borrow().joystick_requests;
+        assert!((10..=13).contains(&polls), "{polls} polls in about 1.2 s");
+        driver_shutdown.cancel();
+        assert_eq!(driver.await.unwrap(), Ok(()));
+        emulator_shutdown.cancel();
+        served.await.unwrap().unwrap();
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn the_driver_without_a_joystick_never_asks_for_it() {
+        let (host, handle, emulator_shutdown, served) = serving();
+        let (state, driver_shutdown, driver) = driven(host, None);
+        tokio::time::sleep(Duration::from_secs(3)).await;
+        let status = *handle.status.borrow();
+        assert!(status.frames_received > 20, "{status:?}");
+        assert_eq!(status.frames_rejected, 0);
+        assert_eq!(status.joystick_requests, 0);
+        assert_eq!(state.borrow().joystick, None);
+        assert!(state.borrow().odometry.is_some());
+        driver_shutdown.cancel();
+        assert_eq!(driver.await.unwrap(), Ok(()));
+        emulator_shutdown.cancel();
+        served.await.unwrap().unwrap();
     }
 
     #[test]
