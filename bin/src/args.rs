@@ -57,6 +57,16 @@ pub struct RunArgs {
     /// with named places, rings.json); `goto:place:NAME` then drives to a named node.
     #[arg(long, value_name = "DIR")]
     pub map_in: Option<PathBuf>,
+    /// Drive by hand in the planner's teleop mode, with a dead-man: `keys` (arrows or
+    /// WASD, space stops, `t` enters and leaves teleop) or `joystick` (the rFlex stick:
+    /// the trigger drives and enters teleop, the second button leaves it). `mage sim`
+    /// needs --realtime for it.
+    #[arg(long, value_name = "INPUT", value_enum)]
+    pub teleop: Option<crate::teleop::TeleopInput>,
+    /// A live full-screen console: battery, brake, streams, mode, period table, pose,
+    /// rings, warnings, and a command line (`:`) for the control socket's commands.
+    #[arg(long)]
+    pub console: bool,
 }
 
 /// `--grid-model`.
@@ -95,26 +105,53 @@ impl RunArgs {
         self.mission.clone().unwrap_or_else(|| "explore".to_owned())
     }
 
-    /// The run directory: `--out`, or a new folder in `runs/` named by the wall clock.
-    #[must_use]
-    pub fn out_dir(&self) -> PathBuf {
-        match &self.out {
-            Some(dir) => dir.clone(),
-            None => {
-                crate::output::timestamped_run_dir(Path::new("runs"), crate::unix_seconds_now())
-            }
+    /// Makes the run directory before the run (`--out`, or a new folder in `runs/` named
+    /// by the wall clock), so that a directory that cannot be made ends the program before
+    /// the robot moves, and returns it with the operator's ways in: the control socket in
+    /// it ([`crate::control`]).
+    ///
+    /// # Errors
+    /// The directory cannot be made (exit code 2).
+    pub fn start(&self) -> anyhow::Result<(PathBuf, crate::control::OperatorOptions)> {
+        let runs = Path::new("runs");
+        let made = match &self.out {
+            Some(dir) => std::fs::create_dir_all(dir).map(|()| dir.clone()),
+            None => crate::output::create_timestamped_run_dir(runs, crate::unix_seconds_now()),
+        };
+        let dir = made.map_err(|error| {
+            let asked = self.out.as_deref().unwrap_or(runs);
+            anyhow::anyhow!(
+                "--out {}: cannot make the run directory: {error}",
+                asked.display()
+            )
+        })?;
+        let operator = crate::control::OperatorOptions {
+            control: Some(dir.join(crate::control::SOCKET_NAME)),
+            teleop: self.teleop,
+            console: self.console,
+        };
+        Ok((dir, operator))
+    }
+
+    /// Takes back a run directory [`RunArgs::start`] made for a run that did not start
+    /// (only if nothing was written in it), and the default `runs/` with it if it is
+    /// empty then.
+    pub fn abandon(&self, dir: &Path) {
+        if std::fs::remove_dir(dir).is_ok()
+            && self.out.is_none()
+            && let Some(parent) = dir.parent()
+        {
+            let _ = std::fs::remove_dir(parent);
         }
     }
 
-    /// Writes the run directory and `--summary-json`, then prints the report; returns
-    /// the directory.
+    /// Writes the run directory `dir` and `--summary-json`, then prints the report.
     ///
     /// # Errors
     /// A file that could not be written, or the fault that ended the run early (exit code
     /// 1: the run itself is over, and what it did is written).
-    pub fn finish(&self, command: &str, result: &RunResult) -> anyhow::Result<PathBuf> {
-        let dir = self.out_dir();
-        crate::output::write_run_dir(&dir, result)
+    pub fn finish(&self, command: &str, dir: &Path, result: &RunResult) -> anyhow::Result<()> {
+        crate::output::write_run_dir(dir, result)
             .map_err(|error| anyhow::anyhow!("writing the run directory: {error}"))?;
         if let Some(path) = &self.summary_json {
             crate::output::write_summary(path, &result.summary)
@@ -128,7 +165,7 @@ impl RunArgs {
                 dir.display()
             );
         }
-        Ok(dir)
+        Ok(())
     }
 }
 

@@ -38,6 +38,48 @@ pub struct EmulateOptions {
     pub duration: Option<Duration>,
     /// Faults the virtual rFlex controller injects at planned moments (`--faults`).
     pub faults: FaultPlan,
+    /// Where the on-board joystick is moved, and when (`--joystick`).
+    pub joystick: JoystickScript,
+}
+
+/// `--joystick AT:X,Y,BUTTONS;...`: the on-board joystick moved at planned moments (an
+/// operator's hand, for tests and demonstrations), as the raw axes and the buttons byte
+/// the controller reports (bit 0 the trigger).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct JoystickScript {
+    pub moves: Vec<(Duration, i32, i32, u8)>,
+}
+
+impl std::str::FromStr for JoystickScript {
+    type Err = String;
+
+    fn from_str(spec: &str) -> Result<Self, Self::Err> {
+        let mut moves = Vec::new();
+        for part in spec
+            .split(';')
+            .map(str::trim)
+            .filter(|part| !part.is_empty())
+        {
+            let bad = || format!("`{part}`: a move is AT:X,Y,BUTTONS, as in 2s:0,80,1");
+            let (at, values) = part.split_once(':').ok_or_else(bad)?;
+            let seconds: f64 = at
+                .trim()
+                .strip_suffix('s')
+                .and_then(|number| number.trim().parse().ok())
+                .filter(|seconds: &f64| seconds.is_finite() && *seconds >= 0.0 && *seconds <= 1e6)
+                .ok_or_else(|| format!("`{part}`: the time is seconds, as in 2s or 0.5s"))?;
+            let fields: Vec<&str> = values.split(',').map(str::trim).collect();
+            let [x, y, buttons] = fields.as_slice() else {
+                return Err(bad());
+            };
+            let (Ok(x), Ok(y), Ok(buttons)) = (x.parse(), y.parse(), buttons.parse()) else {
+                return Err(bad());
+            };
+            moves.push((Duration::from_secs_f64(seconds), x, y, buttons));
+        }
+        moves.sort_by_key(|(at, ..)| *at);
+        Ok(Self { moves })
+    }
 }
 
 /// Where the emulator can be reached, for the host.
@@ -65,6 +107,7 @@ impl EmulateOptions {
             camera_socket: None,
             duration: None,
             faults: FaultPlan::default(),
+            joystick: JoystickScript::default(),
         }
     }
 }
@@ -185,6 +228,15 @@ pub fn run_emulate(
         let shutdown = CancellationToken::new();
         let mut served = tokio::spawn(controller.serve(rflex.stream, shutdown.clone()));
         let frames = tokio::spawn(camera.serve(shutdown.clone()));
+        let hand = handle.clone();
+        let moves = options.joystick.moves.clone();
+        let started = tokio::time::Instant::now();
+        let joystick = tokio::spawn(async move {
+            for (at, x_raw, y_raw, buttons) in moves {
+                tokio::time::sleep_until(started + at).await;
+                hand.set_joystick(x_raw, y_raw, buttons);
+            }
+        });
         let mut reports = tokio::time::interval(REPORT_PERIOD);
         reports.tick().await;
         let stop = async {
@@ -229,6 +281,7 @@ pub fn run_emulate(
         };
         // The camera's server removes its socket as it ends.
         let _ = frames.await;
+        joystick.abort();
         for link in links {
             // Best effort: the link is ours, and a stale one would mislead the next host.
             let _ = std::fs::remove_file(link);
@@ -301,6 +354,12 @@ pub struct EmulateArgs {
     /// Example: --faults noise:0.001,stall@20s+3s,drop-sonar@30s,brake-on@40s,unplug@60s+5s
     #[arg(long, value_name = "SPEC", verbatim_doc_comment)]
     pub faults: Option<FaultPlan>,
+    /// Move the on-board joystick at planned moments: AT:X,Y,BUTTONS separated by `;`
+    /// (raw axes; buttons bit 0 is the trigger), e.g. `2s:0,80,1;8s:0,0,0` (the stick
+    /// pushed forward with the trigger held at 2 s, let go at 8 s). For `mage robot
+    /// --teleop joystick`.
+    #[arg(long, value_name = "SPEC")]
+    pub joystick: Option<JoystickScript>,
 }
 
 /// `mage emulate`: prints the two device paths and serves them until Ctrl-C.
@@ -316,6 +375,7 @@ pub fn main(args: &EmulateArgs) -> Result<(), (u8, anyhow::Error)> {
     options.camera_socket = args.camera_socket.clone();
     options.start = args.start;
     options.faults = args.faults.clone().unwrap_or_default();
+    options.joystick = args.joystick.clone().unwrap_or_default();
     run_emulate(&options, |devices| {
         let shown = |path: &str, link: &Option<PathBuf>| match link {
             Some(link) => format!("{path} (linked at {})", link.display()),
@@ -354,4 +414,31 @@ pub fn main(args: &EmulateArgs) -> Result<(), (u8, anyhow::Error)> {
         let code = if error.is_bad_input() { 2 } else { 1 };
         (code, anyhow::anyhow!("{error}"))
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_joystick_script_reads_in_time_order_and_bad_moves_are_named() {
+        let script: JoystickScript = "8s:0,0,0; 2s:-5,80,1".parse().expect("valid");
+        assert_eq!(
+            script.moves,
+            [
+                (Duration::from_secs(2), -5, 80, 1),
+                (Duration::from_secs(8), 0, 0, 0)
+            ]
+        );
+        for (spec, named) in [
+            ("2:0,80,1", "seconds"),
+            ("-1s:0,80,1", "seconds"),
+            ("2s:0,80", "AT:X,Y,BUTTONS"),
+            ("2s:0,80,256", "AT:X,Y,BUTTONS"),
+            ("2s", "AT:X,Y,BUTTONS"),
+        ] {
+            let error = spec.parse::<JoystickScript>().expect_err(spec);
+            assert!(error.contains(named), "{spec}: {error}");
+        }
+    }
 }

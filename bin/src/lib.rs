@@ -34,6 +34,8 @@ pub mod bench;
 mod bench_record;
 mod bench_rflex;
 pub mod calibrate;
+pub mod console;
+pub mod control;
 pub mod dispenser;
 pub mod emulate;
 pub mod experiment;
@@ -47,6 +49,8 @@ pub mod run;
 mod sim_run;
 pub mod stack;
 mod summary;
+pub mod teleop;
+pub mod terminal;
 #[cfg(feature = "rerun")]
 mod viz;
 

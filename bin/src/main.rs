@@ -46,6 +46,17 @@ enum Command {
     Experiment(Box<mage_app::experiment::ExperimentArgs>),
     /// List the worlds built into the binary.
     Worlds,
+    /// Send a command to a running run's control socket (RUN_DIR/control.sock) and print
+    /// its answer: `goto X,Y`, `goto place:NAME`, `return-home`, `mission SPEC`,
+    /// `periods NAME=MS,...`, `teleop`, `pause`, `resume`, `stop`, `status`, `help`.
+    /// Exit code 0 when the command is taken, 2 when it is refused.
+    Ctl {
+        /// The run's directory (its --out).
+        run_dir: std::path::PathBuf,
+        /// The command and its argument.
+        #[arg(required = true, num_args = 1.., allow_hyphen_values = true)]
+        command: Vec<String>,
+    },
     /// Work on a run directory's maps: `mage map name DIR NODE NAME` names node NODE of
     /// DIR/topo.json, for `--map-in DIR --mission goto:place:NAME`.
     Map {
@@ -115,13 +126,20 @@ impl From<anyhow::Error> for Failure {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    {
+        use tracing_subscriber::layer::SubscriberExt as _;
+        use tracing_subscriber::util::SubscriberInitExt as _;
+        // The console keeps the warnings it shows; the writer keeps log lines off its
+        // screen (see `terminal::LogWriter`).
+        tracing_subscriber::registry()
+            .with(
+                tracing_subscriber::EnvFilter::try_from_default_env()
+                    .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+            )
+            .with(tracing_subscriber::fmt::layer().with_writer(mage_app::terminal::LogWriter))
+            .with(mage_app::console::WarningsLayer)
+            .init();
+    }
     let result = match cli.command {
         Some(Command::Sim(args)) => sim(&args),
         None => sim(&cli.sim),
@@ -153,6 +171,7 @@ fn main() -> ExitCode {
                 code: 2,
                 error: error.into(),
             }),
+        Some(Command::Ctl { run_dir, command }) => ctl(&run_dir, &command.join(" ")),
         Some(Command::Worlds) => {
             for (name, description) in mage_sim::World::builtin_names() {
                 println!("{name:8} {description}");
@@ -170,13 +189,47 @@ fn main() -> ExitCode {
     }
 }
 
+fn ctl(run_dir: &std::path::Path, command: &str) -> Result<(), Failure> {
+    let (answer, taken) = mage_app::control::client(run_dir, command).map_err(|error| Failure {
+        code: 2,
+        error: anyhow::anyhow!(error),
+    })?;
+    println!("{answer}");
+    if taken {
+        Ok(())
+    } else {
+        Err(Failure {
+            code: 2,
+            error: anyhow::anyhow!("the run refused `{command}`"),
+        })
+    }
+}
+
 fn sim(args: &SimArgs) -> Result<(), Failure> {
+    let refuse = |message: &str| Failure {
+        code: 2,
+        error: anyhow::anyhow!("{message}"),
+    };
+    match args.run.teleop {
+        Some(mage_app::teleop::TeleopInput::Joystick) => {
+            return Err(refuse(
+                "--teleop joystick: the simulator has no joystick; `mage emulate` serves one to `mage robot --teleop joystick`",
+            ));
+        }
+        Some(mage_app::teleop::TeleopInput::Keys) if !args.realtime => {
+            return Err(refuse(
+                "--teleop keys needs --realtime: without it the simulated run is over before a key is pressed",
+            ));
+        }
+        _ => {}
+    }
     let mut options = SimRunOptions::new(WorldChoice::parse(&args.world));
     options.start = args.start;
     options.duration = Duration::from_secs_f64(args.minutes * 60.0);
     options.seed = args.seed;
     options.realtime = args.realtime;
-    options.progress = true;
+    // The console shows the run's time itself; a bar would tear its screen.
+    options.progress = !args.run.console;
     options.mission = args.run.mission_or_explore();
     options.periods.clone_from(&args.run.periods);
     options.map_in.clone_from(&args.run.map_in);
@@ -207,12 +260,20 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
             });
         }
     };
-    let result = run_sim(&options).map_err(|error| Failure {
-        code: if error.is_bad_input() { 2 } else { 1 },
-        // The run error's message already names its cause; no chain to repeat.
-        error: anyhow::anyhow!("{error}"),
+    let (dir, operator) = args
+        .run
+        .start()
+        .map_err(|error| Failure { code: 2, error })?;
+    options.operator = operator;
+    let result = run_sim(&options).map_err(|error| {
+        args.run.abandon(&dir);
+        Failure {
+            code: if error.is_bad_input() { 2 } else { 1 },
+            // The run error's message already names its cause; no chain to repeat.
+            error: anyhow::anyhow!("{error}"),
+        }
     })?;
-    args.run.finish("sim", &result)?;
+    args.run.finish("sim", &dir, &result)?;
     Ok(())
 }
 

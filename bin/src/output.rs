@@ -39,6 +39,34 @@ pub fn timestamped_run_dir(base: &Path, unix_seconds: u64) -> PathBuf {
     candidate
 }
 
+/// Makes a new run directory in `base` named by the UTC time ([`timestamped_run_dir`]),
+/// taking the next suffix when another run made that name first (two runs started in the
+/// same second, even in two processes).
+///
+/// # Errors
+/// `base` or the directory cannot be made.
+pub fn create_timestamped_run_dir(base: &Path, unix_seconds: u64) -> std::io::Result<PathBuf> {
+    let mut last_error = None;
+    for _ in 0..64 {
+        fs::create_dir_all(base)?;
+        let candidate = timestamped_run_dir(base, unix_seconds);
+        match fs::create_dir(&candidate) {
+            Ok(()) => return Ok(candidate),
+            // Taken meanwhile, or `base` taken back by a run that did not start.
+            Err(error)
+                if matches!(
+                    error.kind(),
+                    std::io::ErrorKind::AlreadyExists | std::io::ErrorKind::NotFound
+                ) =>
+            {
+                last_error = Some(error);
+            }
+            Err(error) => return Err(error),
+        }
+    }
+    Err(last_error.unwrap_or_else(|| std::io::Error::other("no free run directory name")))
+}
+
 /// `unix_seconds` as an RFC 3339 date and time in UTC, e.g. `2026-12-13T19:30:00Z`.
 #[must_use]
 pub fn rfc3339(unix_seconds: u64) -> String {

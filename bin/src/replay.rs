@@ -59,6 +59,8 @@ pub struct ReplayOptions {
     pub map_in: Option<PathBuf>,
     /// Another sonar model than the recording's.
     pub grid_model: Option<crate::args::GridModel>,
+    /// The operator's ways in (the control socket, the console).
+    pub operator: crate::control::OperatorOptions,
 }
 
 /// What a replay produced.
@@ -691,6 +693,7 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
             viz: options.viz.clone(),
             floor: floor.clone(),
             prior: prior.clone(),
+            operator: options.operator.clone(),
         };
         crate::run::run(sources, settings).await
     })?;
@@ -873,6 +876,15 @@ pub struct ReplayArgs {
 /// # Errors
 /// The exit code and the error to print.
 pub fn main(args: &ReplayArgs) -> Result<(), (u8, anyhow::Error)> {
+    if args.run.teleop.is_some() {
+        return Err((
+            2,
+            anyhow::anyhow!(
+                "--teleop: a replay drives as the recorded robot drove; teleop is for `mage sim --realtime` and `mage robot`"
+            ),
+        ));
+    }
+    let (dir, operator) = args.run.start().map_err(|error| (2, error))?;
     let options = ReplayOptions {
         path: args.file.clone(),
         localize: args.run.localize,
@@ -884,8 +896,10 @@ pub fn main(args: &ReplayArgs) -> Result<(), (u8, anyhow::Error)> {
         stop_on_signal: true,
         map_in: args.run.map_in.clone(),
         grid_model: args.run.grid_model,
+        operator,
     };
     let replayed = run_replay(&options).map_err(|error| {
+        args.run.abandon(&dir);
         let code = if error.is_bad_input() { 2 } else { 1 };
         (code, anyhow::anyhow!("{error}"))
     })?;
@@ -901,7 +915,7 @@ pub fn main(args: &ReplayArgs) -> Result<(), (u8, anyhow::Error)> {
         replayed.info.source, replayed.info.version
     );
     args.run
-        .finish("replay", &replayed.result)
+        .finish("replay", &dir, &replayed.result)
         .map_err(|error| (1, error))?;
     Ok(())
 }

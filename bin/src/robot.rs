@@ -59,6 +59,8 @@ pub struct RobotOptions {
     pub map_in: Option<PathBuf>,
     /// The evidence grid's configuration (`--grid-model`).
     pub grid: mage_grid::GridConfig,
+    /// The operator's ways in (the control socket, teleop, the console).
+    pub operator: crate::control::OperatorOptions,
 }
 
 impl RobotOptions {
@@ -85,6 +87,7 @@ impl RobotOptions {
             stop_on_signal: true,
             map_in: None,
             grid: mage_grid::GridConfig::default(),
+            operator: crate::control::OperatorOptions::default(),
         }
     }
 
@@ -294,6 +297,9 @@ fn sources(
         None => None,
     };
     let mut base = RflexBase::serial(profile, options.port.clone());
+    if options.operator.teleop == Some(crate::teleop::TeleopInput::Joystick) {
+        base = base.with_joystick(crate::teleop::JOYSTICK_PERIOD);
+    }
     let dispenser = match options.dispenser_choice() {
         DispenserChoice::None => None,
         DispenserChoice::Sim => {
@@ -370,6 +376,7 @@ fn sources(
         viz: options.viz.clone(),
         floor,
         prior: None,
+        operator: options.operator.clone(),
     };
     Ok((sources, settings))
 }
@@ -451,12 +458,15 @@ pub fn main(args: &RobotArgs) -> Result<(), (u8, anyhow::Error)> {
     options.world = args.world.as_deref().map(WorldChoice::parse);
     options.start = args.start;
     options.viz = args.run.viz();
+    let (dir, operator) = args.run.start().map_err(|error| (2, error))?;
+    options.operator = operator;
     let result = run_robot(&options).map_err(|error| {
+        args.run.abandon(&dir);
         let code = if error.is_bad_input() { 2 } else { 1 };
         (code, anyhow::anyhow!("{error}"))
     })?;
     args.run
-        .finish("robot", &result)
+        .finish("robot", &dir, &result)
         .map_err(|error| (1, error))?;
     Ok(())
 }

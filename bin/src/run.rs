@@ -206,6 +206,7 @@ pub fn schema_names(capabilities: Capabilities) -> Result<Vec<&'static str>, Sta
         &profile,
         options.grid,
         options.topo,
+        watch::channel(mage_schema::TeleopDemand::default()).1,
         landmark_schemas(
             &profile,
             capabilities,
@@ -300,6 +301,8 @@ pub struct RunSettings {
     pub floor: Option<Arc<World>>,
     /// Maps of an earlier run to start from (`--map-in`).
     pub prior: Option<crate::prior::PriorMap>,
+    /// The operator's ways in: the control socket, teleop, the console.
+    pub operator: crate::control::OperatorOptions,
 }
 
 /// One sample of the measuring side.
@@ -343,6 +346,16 @@ pub enum RunError {
     Viz(String),
     #[error(transparent)]
     Prior(#[from] crate::prior::PriorError),
+    #[error("the control socket {path}: {error}")]
+    Control {
+        path: PathBuf,
+        error: std::io::Error,
+    },
+    #[error("{flag}: {error}")]
+    Terminal {
+        flag: &'static str,
+        error: std::io::Error,
+    },
 }
 
 impl RunError {
@@ -355,7 +368,9 @@ impl RunError {
             | Self::StartBlocked { .. }
             | Self::Mission(_)
             | Self::Viz(_)
-            | Self::Prior(_) => true,
+            | Self::Prior(_)
+            | Self::Control { .. }
+            | Self::Terminal { .. } => true,
             Self::Stack(error) => error.is_bad_input(),
             Self::Driver { error, .. } => {
                 matches!(error, DriverError::Open { .. } | DriverError::Config(_))
@@ -440,7 +455,13 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
         viz,
         floor,
         prior,
+        operator,
     } = settings;
+    let crate::control::OperatorOptions {
+        control,
+        teleop,
+        console,
+    } = operator;
     let clock = RunClock::start();
     let shutdown = CancellationToken::new();
     let (state_tx, state_rx) = watch::channel(RobotState::for_profile(&profile));
@@ -453,6 +474,7 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
     stack_options.reactive = reactive;
     stack_options.realtime = realtime;
     stack_options.grid = grid;
+    let control_prior = control.as_ref().and(prior.clone()).map(std::sync::Arc::new);
     stack_options.prior = prior;
     stack_options.extra_schemas = landmark_schemas(
         &profile,
@@ -473,6 +495,11 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
         &mut stack_options,
         recorded.as_ref().map(|recorded| &recorded.maps),
     );
+    let landmark_view = console.then(|| {
+        let (observer, counts) = crate::console::landmark_view();
+        stack_options.observers.push(observer);
+        counts
+    });
     let commands_seen = command_rx.clone();
     let stack = Stack::spawn(
         &profile,
@@ -485,8 +512,53 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
         },
     )?;
 
-    // The recording and the view open before any device does: a file or a viewer that
-    // cannot be had ends the run before it drives anything.
+    // The operator's socket, the recording and the view open before any device does: one
+    // that cannot be had ends the run before it drives anything.
+    let end_run = CancellationToken::new();
+    let control_links = crate::control::ControlLinks {
+        commands: stack.commands.clone(),
+        mode: stack.mode.clone(),
+        state: state_rx.clone(),
+        symbols: stack.symbols.clone(),
+        end_run: end_run.clone(),
+        prior: control_prior,
+    };
+    let control_task = match control {
+        Some(path) => match crate::control::ControlSocket::bind(&path)
+            .and_then(|socket| socket.spawn(control_links.clone(), shutdown.clone()))
+        {
+            Ok(thread) => Some(ControlThread {
+                thread: Some(thread),
+                shutdown: shutdown.clone(),
+            }),
+            Err(error) => {
+                shutdown.cancel();
+                let _ = stack.join().await;
+                return Err(RunError::Control { path, error });
+            }
+        },
+        None => None,
+    };
+    let operator_seat = match OperatorSeat::take(
+        teleop,
+        console
+            .then_some(())
+            .zip(landmark_view)
+            .map(|((), rings)| rings),
+        &profile,
+        &stack,
+        &state_rx,
+        &control_links,
+        clock,
+        &shutdown,
+    ) {
+        Ok(seat) => seat,
+        Err(error) => {
+            shutdown.cancel();
+            let _ = stack.join().await;
+            return Err(error);
+        }
+    };
     let recording = match (record, recorded) {
         (Some(plan), Some(recorded)) => Some(crate::record::Recording::start(
             &plan,
@@ -658,6 +730,10 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
                 tracing::info!("stop requested");
                 break Vec::new();
             }
+            () = end_run.cancelled() => {
+                tracing::info!("stop requested over the control socket");
+                break Vec::new();
+            }
             ended = optional(&mut drivers.base), if base_ended.is_none() => {
                 drivers.base = None;
                 let ended = match driver_result(base_name, ended) {
@@ -707,6 +783,9 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
         results.insert(0, ended);
     }
     let layers = stack.join().await;
+    drop(control_task);
+    // The terminal back before the report is printed.
+    operator_seat.finish();
     if let Some(recording) = recording
         && let Err(error) = recording.join().await
     {
@@ -741,6 +820,130 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
     result.fault = faults.first().map(ToString::to_string);
     Ok(result)
 }
+
+/// The control socket's thread: however the run ends, even before it starts, the thread
+/// is stopped and joined, and the socket is gone from the run directory.
+struct ControlThread {
+    thread: Option<std::thread::JoinHandle<()>>,
+    shutdown: CancellationToken,
+}
+
+impl Drop for ControlThread {
+    fn drop(&mut self) {
+        self.shutdown.cancel();
+        if let Some(thread) = self.thread.take() {
+            // Quick: the thread only waits on the token and on clients.
+            let _ = thread.join();
+        }
+    }
+}
+
+/// The operator's seat: the terminal (keys, the console) and the tasks that turn keys,
+/// a joystick and command lines into the teleop demand and the planner's commands.
+struct OperatorSeat {
+    terminal: Option<crate::terminal::TerminalThread>,
+}
+
+impl OperatorSeat {
+    /// Takes the terminal and starts the tasks `teleop` and the console (with its ring
+    /// counts) need.
+    #[allow(clippy::too_many_arguments)]
+    fn take(
+        teleop: Option<crate::teleop::TeleopInput>,
+        console_rings: Option<watch::Receiver<Option<crate::console::LandmarkView>>>,
+        profile: &RobotProfile,
+        stack: &Stack,
+        state: &watch::Receiver<RobotState>,
+        links: &crate::control::ControlLinks,
+        clock: RunClock,
+        shutdown: &CancellationToken,
+    ) -> Result<Self, RunError> {
+        use crate::teleop::TeleopInput;
+        if teleop == Some(TeleopInput::Joystick) {
+            tokio::spawn(crate::teleop::follow_joystick(
+                state.clone(),
+                profile.clone(),
+                stack.teleop.clone(),
+                stack.commands.clone(),
+                stack.mode.clone(),
+                shutdown.clone(),
+            ));
+        }
+        let keys = (teleop == Some(TeleopInput::Keys)).then(|| mpsc::channel(KEY_QUEUE));
+        let console = console_rings.map(|rings| {
+            let (views_tx, views_rx) = watch::channel(crate::console::ConsoleView::default());
+            let (lines_tx, lines_rx) = mpsc::channel(KEY_QUEUE);
+            let sources = crate::console::ConsoleSources {
+                robot: profile.name.clone(),
+                thresholds: profile.battery,
+                state: state.clone(),
+                symbols: stack.symbols.clone(),
+                mode: stack.mode.clone(),
+                periods: stack.periods.clone(),
+                schema_stats: stack.schema_stats.clone(),
+                teleop: stack.teleop.subscribe(),
+                rings,
+            };
+            (sources, views_tx, views_rx, lines_tx, lines_rx)
+        });
+        if keys.is_none() && console.is_none() {
+            return Ok(Self { terminal: None });
+        }
+        let flag = if console.is_some() {
+            "--console"
+        } else {
+            "--teleop keys"
+        };
+        let (keys_tx, keys_rx) = keys.map_or((None, None), |(tx, rx)| (Some(tx), Some(rx)));
+        let (console_plan, console_tasks) = match console {
+            Some((sources, views_tx, views_rx, lines_tx, lines_rx)) => (
+                Some((views_rx, lines_tx)),
+                Some((sources, views_tx, lines_rx)),
+            ),
+            None => (None, None),
+        };
+        let terminal = crate::terminal::TerminalThread::start(crate::terminal::TerminalPlan {
+            keys: keys_tx,
+            console: console_plan,
+        })
+        .map_err(|error| RunError::Terminal { flag, error })?;
+        if let Some(keys) = keys_rx {
+            tokio::spawn(crate::teleop::follow_keys(
+                keys,
+                crate::teleop::KeyTeleop::new(
+                    profile,
+                    crate::terminal::TerminalThread::releases_known(),
+                ),
+                stack.teleop.clone(),
+                stack.commands.clone(),
+                stack.mode.clone(),
+                clock,
+                shutdown.clone(),
+            ));
+        }
+        if let Some((sources, views, lines)) = console_tasks {
+            tokio::spawn(crate::console::gather_views(
+                sources,
+                views,
+                clock,
+                shutdown.clone(),
+            ));
+            tokio::spawn(crate::console::execute_lines(lines, links.clone()));
+        }
+        Ok(Self {
+            terminal: Some(terminal),
+        })
+    }
+
+    fn finish(self) {
+        if let Some(terminal) = self.terminal {
+            terminal.finish();
+        }
+    }
+}
+
+/// How many keys or command lines wait for the run at once.
+const KEY_QUEUE: usize = 64;
 
 /// The names the drivers go by in errors.
 struct DriverName;
@@ -1207,6 +1410,7 @@ mod tests {
                 "wander",
                 "stalled",
                 "goalpoint",
+                "teleop",
                 "map",
                 "path",
                 "frontier",
@@ -1217,7 +1421,15 @@ mod tests {
         );
         assert_eq!(
             schema_names(Capabilities::default()).unwrap(),
-            ["wander", "stalled", "goalpoint", "map", "path", "frontier"]
+            [
+                "wander",
+                "stalled",
+                "goalpoint",
+                "teleop",
+                "map",
+                "path",
+                "frontier"
+            ]
         );
         let camera_only = Capabilities {
             frames: true,

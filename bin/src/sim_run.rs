@@ -133,6 +133,8 @@ pub struct SimRunOptions {
     pub dispenser: bool,
     /// Maps of an earlier run to start from (`--map-in`).
     pub map_in: Option<std::path::PathBuf>,
+    /// The operator's ways in (the control socket, teleop, the console).
+    pub operator: crate::control::OperatorOptions,
 }
 
 impl SimRunOptions {
@@ -149,6 +151,7 @@ impl SimRunOptions {
             mission: "explore".to_owned(),
             periods: None,
             map_in: None,
+            operator: crate::control::OperatorOptions::default(),
             reactive: ReactiveParameters::default(),
             progress: false,
             localize: Localize::default(),
@@ -282,6 +285,7 @@ fn sources(
         viz: options.viz.clone(),
         floor: Some(Arc::clone(world)),
         prior: None,
+        operator: options.operator.clone(),
     };
     (sources, settings)
 }

@@ -5,18 +5,20 @@
 
 use mage_grid::{GridConfig, GridError, MapSchema};
 use mage_planner::{
-    CurrentMode, Mission, PhaseRecord, Planner, PlannerConfig, PlannerError, PlannerLinks,
+    CommandRequest, CurrentMode, Mission, PhaseRecord, Planner, PlannerConfig, PlannerError,
+    PlannerLinks,
 };
 use mage_reactive::{ReactiveLayer, ReactiveParameters, ReactiveReport};
 use mage_robot::Stamp;
 use mage_robot::{MotionCommand, Pose2D, RobotProfile, RobotState, RunClock};
 use mage_schema::{
     Blackboard, GoalRequest, MiddleSymbols, PeriodError, PeriodTable, Scheduler, SchedulerConfig,
-    SchedulerError, SchedulerLinks, SchedulerReport, SchedulerStats, Schema, Waypoint,
+    SchedulerError, SchedulerLinks, SchedulerReport, SchedulerStats, Schema, Teleop, TeleopDemand,
+    Waypoint,
 };
 use mage_topo::{FrontierConfig, FrontierSchema, PathSchema, TopoConfig, TopoError};
 use std::time::Duration;
-use tokio::sync::watch;
+use tokio::sync::{mpsc, watch};
 use tokio::task::JoinHandle;
 use tokio_util::sync::CancellationToken;
 
@@ -122,6 +124,10 @@ pub struct Stack {
     pub schema_stats: watch::Receiver<SchedulerStats>,
     /// The combined bias the middle layer hands the reactive layer.
     pub bias: watch::Receiver<Option<mage_robot::MotorBias>>,
+    /// The operator's commands to the planner ([`crate::control`]).
+    pub commands: mpsc::Sender<CommandRequest>,
+    /// What the operator asks of the teleop schema (keys, a joystick).
+    pub teleop: watch::Sender<TeleopDemand>,
     middle: JoinHandle<SchedulerReport>,
     top: JoinHandle<Vec<PhaseRecord>>,
     reactive: JoinHandle<ReactiveReport>,
@@ -135,8 +141,8 @@ pub struct StackReport {
     pub reactive: ReactiveReport,
 }
 
-/// Every schema the layers run: the motor schemas, then `map`, `path` and `frontier`, then
-/// `extra`.
+/// Every schema the layers run: the motor schemas and `teleop` (over `teleop`), then
+/// `map`, `path` and `frontier`, then `extra`.
 ///
 /// # Errors
 /// A grid or topological-map configuration that cannot work.
@@ -144,9 +150,11 @@ pub fn all_schemas(
     profile: &RobotProfile,
     grid: GridConfig,
     topo: TopoConfig,
+    teleop: watch::Receiver<TeleopDemand>,
     extra: Vec<Box<dyn Schema>>,
 ) -> Result<Vec<Box<dyn Schema>>, StackError> {
     let mut schemas = mage_schema::standard_schemas();
+    schemas.push(Box::new(Teleop::new(teleop)));
     schemas.push(Box::new(MapSchema::new(profile.clone(), grid)?));
     schemas.push(Box::new(PathSchema::new(topo)?));
     schemas.push(Box::new(FrontierSchema::new(FrontierConfig {
@@ -184,8 +192,9 @@ impl Stack {
         let bias_seen = bias_rx.clone();
         let (periods_tx, periods_rx) = watch::channel(PeriodTable::new());
         let (goals_tx, goals_rx) = watch::channel(GoalRequest::default());
+        let (teleop_tx, teleop_rx) = watch::channel(TeleopDemand::default());
         let mut scheduler = Scheduler::new(
-            all_schemas(profile, grid, topo, extra_schemas)?,
+            all_schemas(profile, grid, topo, teleop_rx, extra_schemas)?,
             SchedulerConfig {
                 start_in_map,
                 precise_wake: if realtime {
@@ -241,6 +250,8 @@ impl Stack {
                 clock: links.clock,
             },
         )?;
+        let (commands_tx, commands_rx) = mpsc::channel(OPERATOR_QUEUE);
+        let planner = planner.with_commands(commands_rx);
         let mode = planner.mode();
         let reactive = tokio::spawn(mage_reactive::run(
             links.state,
@@ -258,6 +269,8 @@ impl Stack {
             periods: periods_seen,
             schema_stats,
             bias: bias_seen,
+            commands: commands_tx,
+            teleop: teleop_tx,
             middle,
             top,
             reactive,
@@ -283,6 +296,9 @@ impl Stack {
 fn joined<T>(result: Result<T, tokio::task::JoinError>) -> Result<T, StackError> {
     result.map_err(|error| StackError::TaskPanicked(error.to_string()))
 }
+
+/// How many operator commands wait for the planner at once.
+const OPERATOR_QUEUE: usize = 8;
 
 /// `droplm` drops a ring when the nearest known one is farther than this (paper 3.6.2).
 pub const RING_SPACING_M: f64 = 3.0;

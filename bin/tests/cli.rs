@@ -252,3 +252,47 @@ fn a_bad_mission_or_period_table_is_bad_input() {
     );
     assert_bad_input(&mage(&["--localize", "guess"], dir.path()), "guess");
 }
+
+#[test]
+fn a_run_directory_that_cannot_be_made_and_teleop_without_its_input_are_bad_input_before_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    // A file where the run directory's parent should be.
+    std::fs::write(dir.path().join("taken"), "not a directory").unwrap();
+    let output = mage(&["--minutes", "0.1", "--out", "taken/run"], dir.path());
+    assert_bad_input(&output, "--out taken/run");
+    let output = mage(&["sim", "--teleop", "keys", "--minutes", "0.1"], dir.path());
+    assert_bad_input(&output, "--teleop keys needs --realtime");
+    let output = mage(
+        &["sim", "--teleop", "joystick", "--minutes", "0.1"],
+        dir.path(),
+    );
+    assert_bad_input(&output, "no joystick");
+    // Keys need a terminal; a test has none.
+    let output = mage(
+        &[
+            "sim",
+            "--realtime",
+            "--console",
+            "--minutes",
+            "0.1",
+            "--out",
+            "console",
+        ],
+        dir.path(),
+    );
+    assert_bad_input(
+        &output,
+        "--console: standard input and output must be a terminal",
+    );
+    assert!(
+        !dir.path().join("runs").exists() && !dir.path().join("console").exists(),
+        "nothing is left of runs that did not start"
+    );
+}
+
+#[test]
+fn ctl_answers_for_a_run_that_is_not_there() {
+    let dir = tempfile::tempdir().unwrap();
+    let output = mage(&["ctl", ".", "status"], dir.path());
+    assert_bad_input(&output, "no run listens there");
+}

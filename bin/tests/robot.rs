@@ -222,6 +222,7 @@ fn the_robot_drops_a_ring_through_the_emulator_sees_it_again_and_corrects_and_ev
         "path",
         "stalled",
         "survey",
+        "teleop",
         "wander",
     ];
     for listed in &all {
@@ -311,4 +312,66 @@ fn a_camera_socket_nobody_serves_an_unknown_dispenser_and_a_camera_section_missi
     assert_bad_input(&output, "height_m");
     // And nothing was written for runs that never started.
     assert!(!dir.path().join("runs").exists());
+}
+
+#[test]
+fn the_emulators_joystick_drives_the_robot_in_teleop_and_a_released_trigger_stops_it() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let world = corridor(dir.path());
+    // The stick forward with the trigger held from 3 s to 9 s, then let go.
+    let emulator = emulate_with(&world, dir.path(), &["--joystick", "3s:0,60,1;9s:0,60,0"]);
+    let robot_dir = dir.path().join("robot");
+    let output = mage()
+        .args([
+            "robot",
+            "--minutes",
+            "0.3",
+            "--mission",
+            "pause",
+            "--teleop",
+            "joystick",
+            "--port",
+        ])
+        .arg(dir.path().join("rflex"))
+        .arg("--out")
+        .arg(&robot_dir)
+        .current_dir(dir.path())
+        .output()
+        .expect("mage robot runs");
+    drop(emulator);
+    succeeded(&output);
+    let robot = summary(&robot_dir);
+    let modes: Vec<&str> = robot["mission"]
+        .as_array()
+        .expect("phases")
+        .iter()
+        .filter_map(|phase| phase["mode"].as_str())
+        .collect();
+    assert_eq!(modes.first(), Some(&"pause"), "{robot}");
+    assert!(
+        modes.contains(&"teleop"),
+        "the trigger entered teleop: {modes:?}"
+    );
+    let driven_m = robot["odometry_distance_m"].as_f64().unwrap_or_default();
+    assert!(driven_m > 0.5, "the stick drove the robot: {driven_m} m");
+    // After the trigger is let go (and the robot has braked), it stands still.
+    let trajectory = std::fs::read_to_string(robot_dir.join("trajectory.csv")).expect("trajectory");
+    let late: Vec<(f64, f64)> = trajectory
+        .lines()
+        .skip(1)
+        .filter_map(|line| {
+            let fields: Vec<f64> = line
+                .split(',')
+                .filter_map(|field| field.parse().ok())
+                .collect();
+            (fields.first() > Some(&12.0)).then(|| (fields[1], fields[2]))
+        })
+        .collect();
+    assert!(late.len() >= 3, "samples after the release: {trajectory}");
+    let (first_x, first_y) = late[0];
+    assert!(
+        late.iter()
+            .all(|(x, y)| (x - first_x).hypot(y - first_y) < 0.02),
+        "still after the release: {late:?}"
+    );
 }

@@ -48,6 +48,7 @@ fuzz_target!(|data: &[u8]| {
                 let _ = write!(written, ":{}", seconds(length));
             }
             PhaseEnd::Arrival { timeout: None } | PhaseEnd::RunEnd => {}
+            PhaseEnd::UntilResumed => panic!("a mission's phase waits for an operator: `{text}`"),
         }
     }
     let again = Mission::parse(&written)

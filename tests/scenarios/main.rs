@@ -7,5 +7,6 @@ mod determinism;
 mod landmarks;
 mod layers;
 mod maps;
+mod operator;
 mod support;
 mod wander;

@@ -97,7 +97,8 @@ pub use geometry::{
 pub use mode::{LocalizeMode, LocalizeModeError};
 pub use schema::{
     CorrectionEvent, DropLandmarkSchema, DropRecord, HeadMode, KnownRing, KnownRings,
-    LandmarkSchema, LandmarkStats, SURVEY, SightingOutcome, SightingRecord, SurveySchema,
+    LandmarkSchema, LandmarkStats, PoseUncertainty, SURVEY, SightingOutcome, SightingRecord,
+    SurveySchema,
 };
 
 use std::time::Duration;

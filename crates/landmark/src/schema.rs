@@ -31,6 +31,16 @@ pub struct KnownRing {
     pub dropped_at: Stamp,
 }
 
+/// How uncertain the pose estimate is: the standard deviations of the EKF's covariance
+/// (in the blackboard's products with `--localize ekf`; the fixed gains of the other modes
+/// carry no uncertainty).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseUncertainty {
+    pub std_x_m: f64,
+    pub std_y_m: f64,
+    pub std_theta_rad: f64,
+}
+
 /// The landmark list (paper 3.6.2: "every time a landmark was dropped, the robot stored
 /// the location in a landmark list"), in the blackboard's products.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -588,14 +598,20 @@ impl Schema for LandmarkSchema {
             self.remember_odometry(odometry, context.blackboard);
         }
         self.steer_head(context);
-        let Some(frame) = context.state.camera.as_ref() else {
-            return;
-        };
-        if self.last_frame == Some(frame.stamp) {
-            return;
+        if let Some(frame) = context.state.camera.as_ref()
+            && self.last_frame != Some(frame.stamp)
+        {
+            self.last_frame = Some(frame.stamp);
+            self.process_frame(frame, context.blackboard);
         }
-        self.last_frame = Some(frame.stamp);
-        self.process_frame(frame, context.blackboard);
+        if self.mode == LocalizeMode::Ekf {
+            let covariance = &self.filter.covariance;
+            context.blackboard.products.insert(PoseUncertainty {
+                std_x_m: covariance[(0, 0)].max(0.0).sqrt(),
+                std_y_m: covariance[(1, 1)].max(0.0).sqrt(),
+                std_theta_rad: covariance[(2, 2)].max(0.0).sqrt(),
+            });
+        }
     }
 
     fn start(&mut self, context: &mut SchemaContext<'_>) {

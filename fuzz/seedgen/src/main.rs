@@ -160,7 +160,7 @@ async fn rflex_streams(seeds: &mut Seeds, profile_name: &str) -> Result<()> {
     let profile = RflexProfile::load(profile_name)?;
     let options = ControllerOptions::default();
     let dispenser: Option<DioOutput> = options.dispenser.and_then(|output| output.dio_output());
-    let (controller, _handle) = RflexEmulator::new(
+    let (controller, handle) = RflexEmulator::new(
         Arc::clone(&world),
         profile.clone(),
         SimConfig::new(7, world.default_start()),
@@ -178,6 +178,7 @@ async fn rflex_streams(seeds: &mut Seeds, profile_name: &str) -> Result<()> {
     let driver = tokio::spawn(
         RflexBase::over_stream(profile, host)
             .with_digital_outputs(pulse_rx)
+            .with_joystick(Duration::from_millis(100))
             .run(BaseLink {
                 state,
                 commands: command_rx,
@@ -186,6 +187,10 @@ async fn rflex_streams(seeds: &mut Seeds, profile_name: &str) -> Result<()> {
             }),
     );
     for step in 0..40_u32 {
+        if step == 12 {
+            // An operator's hand on the stick: the joystick replies carry it.
+            handle.set_joystick(-40, 75, 1);
+        }
         let (translate_m_per_s, rotate_rad_per_s) = match step / 10 {
             0 => (0.0, 0.0),
             1 => (0.3, 0.0),
@@ -575,7 +580,21 @@ fn world_seeds(seeds: &mut Seeds) -> Result<()> {
 
 /// The spellings of the command line's specs, from their docs and tests.
 fn spec_seeds(seeds: &mut Seeds) -> Result<()> {
-    let specs: [(&str, &[&str]); 5] = [
+    let specs: [(&str, &[&str]); 6] = [
+        (
+            "operator_input",
+            &[
+                "status",
+                "goto 3, -1.5",
+                "goto place:kitchen",
+                "goto node:4",
+                "mission explore:5m,return-home,on-fail:stop",
+                "periods wander=500,map=200",
+                "teleop",
+                "resume",
+                "2s:0,80,1;8s:0,0,0",
+            ],
+        ),
         (
             "mission_spec",
             &[
