@@ -150,6 +150,81 @@ fn parse_goto(argument: &str, prior: Option<&PriorMap>) -> Result<Request, Strin
     }
 }
 
+/// The line that asks for `command`, as [`parse`] reads it: what a recording keeps of
+/// the operator's commands. `None` for an interrupt no input can ask for (explore, survey
+/// or frontier as an interrupt).
+#[must_use]
+pub fn line_of(command: &Command) -> Option<String> {
+    Some(match command {
+        Command::Interrupt(Mode::Goto(point)) => format!("goto {},{}", point.x_m, point.y_m),
+        Command::Interrupt(Mode::GotoNode(node)) => format!("goto node:{node}"),
+        Command::Interrupt(Mode::ReturnHome) => "return-home".to_owned(),
+        Command::Interrupt(Mode::Teleop) => "teleop".to_owned(),
+        Command::Interrupt(Mode::Pause) => "pause".to_owned(),
+        Command::Interrupt(Mode::Explore | Mode::Survey | Mode::Frontier) => return None,
+        Command::Mission(mission) => format!("mission {mission}"),
+        Command::Periods(spec) => format!("periods {spec}"),
+        Command::Resume => "resume".to_owned(),
+        Command::Stop => "stop".to_owned(),
+    })
+}
+
+/// What the operator did, as a recording keeps it and a replay gives it again.
+#[derive(Debug, Clone, PartialEq)]
+pub enum OperatorInput {
+    /// A command the planner took, as its line.
+    Command(String),
+    /// The teleop demand, whenever it changed.
+    Teleop(mage_schema::TeleopDemand),
+}
+
+/// The operator's inputs of a recorded run, at their instants.
+pub type OperatorScript = Vec<(mage_robot::Stamp, OperatorInput)>;
+
+/// Gives `script` again at its instants: each command to the planner (a refusal is
+/// logged), each teleop demand to the teleop schema; until `shutdown`.
+pub async fn play_operator_script(
+    script: OperatorScript,
+    commands: mpsc::Sender<CommandRequest>,
+    teleop: watch::Sender<mage_schema::TeleopDemand>,
+    clock: mage_robot::RunClock,
+    shutdown: CancellationToken,
+) {
+    for (at, input) in script {
+        tokio::select! {
+            biased;
+            () = shutdown.cancelled() => return,
+            () = tokio::time::sleep_until(clock.instant_of(at)) => {}
+        }
+        match input {
+            OperatorInput::Teleop(demand) => {
+                teleop.send_replace(demand);
+            }
+            OperatorInput::Command(line) => {
+                let command = match parse(&line, None) {
+                    Ok(Request::Planner(command)) => command,
+                    Ok(_) => continue,
+                    Err(error) => {
+                        tracing::warn!(%line, %error, "replay: a recorded command does not parse");
+                        continue;
+                    }
+                };
+                let (reply, answer) = oneshot::channel();
+                if commands
+                    .send(CommandRequest { command, reply })
+                    .await
+                    .is_err()
+                {
+                    return;
+                }
+                if let Ok(Err(refusal)) = answer.await {
+                    tracing::warn!(%line, %refusal, "replay: the planner refused a recorded command");
+                }
+            }
+        }
+    }
+}
+
 /// What the socket and the console need of the run.
 #[derive(Debug, Clone)]
 pub struct ControlLinks {
@@ -428,6 +503,31 @@ pub fn client(run_dir: &Path, command: &str) -> Result<(String, bool), String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_commands_line_parses_back_to_it() {
+        for command in [
+            Command::Interrupt(Mode::Goto(Waypoint::new(0.1, -2.5e-3))),
+            Command::Interrupt(Mode::GotoNode(7)),
+            Command::Interrupt(Mode::ReturnHome),
+            Command::Interrupt(Mode::Teleop),
+            Command::Interrupt(Mode::Pause),
+            Command::Mission(
+                Mission::parse("survey:12.5s,goto:1,2:1m,explore,on-fail:stop").expect("valid"),
+            ),
+            Command::Periods("wander=500".to_owned()),
+            Command::Resume,
+            Command::Stop,
+        ] {
+            let line = line_of(&command).expect("a line");
+            assert_eq!(
+                parse(&line, None),
+                Ok(Request::Planner(command)),
+                "`{line}`"
+            );
+        }
+        assert_eq!(line_of(&Command::Interrupt(Mode::Explore)), None);
+    }
 
     #[test]
     fn commands_parse_and_bad_ones_are_named() {

@@ -166,6 +166,8 @@ channels! {
     Corrections CORRECTIONS = "/landmark/corrections", "mage.Correction", Json;
     KnownRings KNOWN_RINGS = "/landmark/known", "mage.KnownRings", Json;
     Dispenser DISPENSER = "/robot/dispenser", "mage.DispenserReport", Json;
+    OperatorCommand OPERATOR_COMMAND = "/operator/command", "mage.OperatorCommand", Json;
+    OperatorTeleop OPERATOR_TELEOP = "/operator/teleop", "mage.TeleopDemand", Json;
 }
 
 /// How camera frames are recorded (`--mcap-camera`). Sizes per minute of the simulated
@@ -419,6 +421,44 @@ pub struct Sources {
     pub landmarks: mpsc::Receiver<LandmarkEvents>,
     /// The measuring side's samples, sent once when a simulated run ends.
     pub samples: watch::Receiver<Vec<TruthSample>>,
+    /// The commands the planner took from the operator.
+    pub operator: tokio::sync::broadcast::Receiver<(Stamp, String)>,
+    /// The operator's teleop demand.
+    pub teleop: watch::Receiver<mage_schema::TeleopDemand>,
+}
+
+/// `/operator/command`: a command the planner took, as the control socket spells it.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, serde::Deserialize)]
+pub struct OperatorCommandRecord {
+    pub line: String,
+}
+
+/// `/operator/teleop`: the teleop demand, whenever it changed.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
+pub struct TeleopRecord {
+    pub translate_m_per_s: f64,
+    pub rotate_rad_per_s: f64,
+    pub confirmed_at: Option<Stamp>,
+}
+
+impl From<mage_schema::TeleopDemand> for TeleopRecord {
+    fn from(demand: mage_schema::TeleopDemand) -> Self {
+        Self {
+            translate_m_per_s: demand.translate_m_per_s,
+            rotate_rad_per_s: demand.rotate_rad_per_s,
+            confirmed_at: demand.confirmed_at,
+        }
+    }
+}
+
+impl From<TeleopRecord> for mage_schema::TeleopDemand {
+    fn from(record: TeleopRecord) -> Self {
+        Self {
+            translate_m_per_s: record.translate_m_per_s,
+            rotate_rad_per_s: record.rotate_rad_per_s,
+            confirmed_at: record.confirmed_at,
+        }
+    }
 }
 
 /// An open recording: the queue to the writer thread, and what the recorder keeps
@@ -555,6 +595,7 @@ impl Recorder {
             Duration::ZERO,
             odometry_start.unwrap_or_else(Pose2D::identity),
         );
+        let mut operator_open = true;
         loop {
             // One change at a time, the first in this order when several are ready, so
             // that the file's order depends on the run alone.
@@ -602,6 +643,18 @@ impl Recorder {
                     }
                 }
                 Some(events) = sources.landmarks.recv() => self.record_landmarks(events, clock.now()),
+                taken = sources.operator.recv(), if operator_open => match taken {
+                    Ok((at, line)) => self.send(Topic::OperatorCommand, at, json_of(OperatorCommandRecord { line })),
+                    Err(tokio::sync::broadcast::error::RecvError::Lagged(missed)) => {
+                        tracing::warn!(missed, "mcap: operator commands were not recorded");
+                    }
+                    // The stack is gone: nothing more will come.
+                    Err(tokio::sync::broadcast::error::RecvError::Closed) => operator_open = false,
+                },
+                Ok(()) = sources.teleop.changed() => {
+                    let demand = *sources.teleop.borrow_and_update();
+                    self.send(Topic::OperatorTeleop, clock.now(), json_of(TeleopRecord::from(demand)));
+                }
             }
         }
         let now = clock.now();
@@ -1469,6 +1522,8 @@ impl Recording {
             truth: truth.cloned(),
             landmarks: observed.landmarks,
             samples: samples_rx,
+            operator: stack.operator_log.subscribe(),
+            teleop: stack.teleop.subscribe(),
         };
         let task = tokio::spawn(recorder.run(sources, clock, shutdown.clone()));
         Ok(Self { task, samples })

@@ -159,6 +159,8 @@ pub struct Recording {
     odometry_before_truth: bool,
     /// Where the recorded run believed each ring it laid lay (its last `/landmark/known`).
     believed_rings_m: Vec<(f64, f64)>,
+    /// What the recorded run's operator did (`/operator/*`), given again at its instants.
+    operator: crate::control::OperatorScript,
     /// The file, for [`Self::moments`]; none for a recording decoded from bytes.
     path: Option<PathBuf>,
 }
@@ -290,6 +292,7 @@ impl Recording {
         let mut info: Option<RunInfo> = None;
         let mut samples = Vec::new();
         let mut believed_rings_m = Vec::new();
+        let mut operator = Vec::new();
         let mut camera_head: Option<HeadState> = None;
         let mut seen = Capabilities::default();
         let (mut seen_sonar, mut seen_truth, mut seen_odometry) = (false, false, false);
@@ -318,6 +321,25 @@ impl Recording {
                     samples.push(
                         parse_json(&message.data).map_err(|reason| decode_error(topic, reason))?,
                     );
+                    continue;
+                }
+                topics::OPERATOR_COMMAND | topics::OPERATOR_TELEOP => {
+                    let at = info
+                        .as_ref()
+                        .map_or(Duration::from_nanos(message.log_time), |info| {
+                            info.run_time(message.log_time)
+                        });
+                    let input = if topic == topics::OPERATOR_COMMAND {
+                        let record: crate::record::OperatorCommandRecord =
+                            parse_json(&message.data)
+                                .map_err(|reason| decode_error(topic, reason))?;
+                        crate::control::OperatorInput::Command(record.line)
+                    } else {
+                        let record: crate::record::TeleopRecord = parse_json(&message.data)
+                            .map_err(|reason| decode_error(topic, reason))?;
+                        crate::control::OperatorInput::Teleop(record.into())
+                    };
+                    operator.push((at, input));
                     continue;
                 }
                 topics::KNOWN_RINGS => {
@@ -366,6 +388,7 @@ impl Recording {
             has_truth: seen_truth,
             odometry_before_truth,
             believed_rings_m,
+            operator,
             path: None,
         })
     }
@@ -603,8 +626,14 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
         .info
         .duration_s
         .map_or(recording.last_at, Duration::from_secs_f64);
-    // A run cut short (killed, or Ctrl-C) is replayed up to where its file ends.
-    let duration = recorded_end.min(recording.last_at);
+    // A run cut short (killed, or Ctrl-C) is replayed up to where its file ends; and
+    // past the operator's last command (a `stop` ends the run at the instant it is taken:
+    // the replay must take it before its readings run out at that same instant).
+    let operator_end = recording
+        .operator
+        .last()
+        .map_or(Duration::ZERO, |(at, _)| *at + Duration::from_millis(1));
+    let duration = recorded_end.min(recording.last_at).max(operator_end);
     let profile = recording
         .info
         .profile
@@ -627,6 +656,7 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
         let (samples_tx, samples_rx) = tokio::sync::oneshot::channel();
         let recorded_samples = recording.samples;
         let believed_rings_m = recording.believed_rings_m;
+        let operator_script = recording.operator;
         let player = BaseSource::with_symbols("the recording", move |link, symbols| {
             Box::pin(async move {
                 let trajectory = play(
@@ -660,6 +690,7 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
                 truth: truth_rx,
                 rings: None,
             }),
+            operator: Some(operator_script),
         };
         let record = options.mcap.as_ref().map(|path| RecordPlan {
             path: path.clone(),

@@ -168,6 +168,8 @@ pub struct RunSources {
     pub camera: Option<CameraSource>,
     pub dispenser: Option<DispenserSource>,
     pub measuring: Option<Measuring>,
+    /// An operator's recorded inputs, given again at their instants (a replay's).
+    pub operator: Option<crate::control::OperatorScript>,
 }
 
 /// What the sources make possible; the schemas installed follow from it alone.
@@ -437,6 +439,7 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
         camera,
         mut dispenser,
         measuring,
+        operator: operator_script,
     } = sources;
     let RunSettings {
         source,
@@ -539,6 +542,15 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
         },
         None => None,
     };
+    if let Some(script) = operator_script {
+        tokio::spawn(crate::control::play_operator_script(
+            script,
+            stack.commands.clone(),
+            stack.teleop.clone(),
+            clock,
+            shutdown.clone(),
+        ));
+    }
     let operator_seat = match OperatorSeat::take(
         teleop,
         console
@@ -725,7 +737,11 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
                     }
                 }
             }
-            samples = optional(&mut samples_by_base) => break samples.unwrap_or_default(),
+            samples = optional(&mut samples_by_base) => {
+                // Taken: a oneshot is not polled again once it has answered.
+                samples_by_base = None;
+                break samples.unwrap_or_default();
+            }
             () = &mut stop => {
                 tracing::info!("stop requested");
                 break Vec::new();

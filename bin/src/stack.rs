@@ -128,6 +128,9 @@ pub struct Stack {
     pub commands: mpsc::Sender<CommandRequest>,
     /// What the operator asks of the teleop schema (keys, a joystick).
     pub teleop: watch::Sender<TeleopDemand>,
+    /// Each command the planner took, as its line ([`crate::control::line_of`]), with
+    /// when: for the recording.
+    pub operator_log: tokio::sync::broadcast::Sender<(Stamp, String)>,
     middle: JoinHandle<SchedulerReport>,
     top: JoinHandle<Vec<PhaseRecord>>,
     reactive: JoinHandle<ReactiveReport>,
@@ -251,7 +254,15 @@ impl Stack {
             },
         )?;
         let (commands_tx, commands_rx) = mpsc::channel(OPERATOR_QUEUE);
-        let planner = planner.with_commands(commands_rx);
+        let (planner_tx, planner_rx) = mpsc::channel(OPERATOR_QUEUE);
+        let (operator_log, _) = tokio::sync::broadcast::channel(OPERATOR_LOG);
+        tokio::spawn(log_commands(
+            commands_rx,
+            planner_tx,
+            operator_log.clone(),
+            links.clock,
+        ));
+        let planner = planner.with_commands(planner_rx);
         let mode = planner.mode();
         let reactive = tokio::spawn(mage_reactive::run(
             links.state,
@@ -271,6 +282,7 @@ impl Stack {
             bias: bias_seen,
             commands: commands_tx,
             teleop: teleop_tx,
+            operator_log,
             middle,
             top,
             reactive,
@@ -299,6 +311,42 @@ fn joined<T>(result: Result<T, tokio::task::JoinError>) -> Result<T, StackError>
 
 /// How many operator commands wait for the planner at once.
 const OPERATOR_QUEUE: usize = 8;
+
+/// How many taken commands the log holds for a reader that falls behind.
+const OPERATOR_LOG: usize = 64;
+
+/// Hands each operator command to the planner and its answer back, and logs the commands
+/// the planner took, with the instant it took them.
+async fn log_commands(
+    mut commands: mpsc::Receiver<CommandRequest>,
+    planner: mpsc::Sender<CommandRequest>,
+    log: tokio::sync::broadcast::Sender<(Stamp, String)>,
+    clock: RunClock,
+) {
+    while let Some(CommandRequest { command, reply }) = commands.recv().await {
+        let line = crate::control::line_of(&command);
+        let (planner_reply, answer) = tokio::sync::oneshot::channel();
+        if planner
+            .send(CommandRequest {
+                command,
+                reply: planner_reply,
+            })
+            .await
+            .is_err()
+        {
+            return;
+        }
+        let Ok(answer) = answer.await else {
+            continue;
+        };
+        if answer.is_ok()
+            && let Some(line) = line
+        {
+            let _ = log.send((clock.now(), line));
+        }
+        let _ = reply.send(answer);
+    }
+}
 
 /// `droplm` drops a ring when the nearest known one is farther than this (paper 3.6.2).
 pub const RING_SPACING_M: f64 = 3.0;

@@ -13,12 +13,16 @@ fuzz_target!(|data: &[u8]| {
     let Ok(text) = std::str::from_utf8(data) else {
         return;
     };
-    match parse(text, None) {
-        Ok(Request::Planner(Command::Interrupt(Mode::Goto(point)))) => {
-            assert!(point.x_m.is_finite() && point.y_m.is_finite());
+    // `parse` takes one line: the control socket splits what it reads at '\n' and `mage
+    // ctl` sends its words with their newlines made spaces, so a line never holds one.
+    for line in text.split('\n') {
+        match parse(line, None) {
+            Ok(Request::Planner(Command::Interrupt(Mode::Goto(point)))) => {
+                assert!(point.x_m.is_finite() && point.y_m.is_finite());
+            }
+            Ok(_) => {}
+            Err(error) => assert!(!error.contains('\n'), "one line: {error}"),
         }
-        Ok(_) => {}
-        Err(error) => assert!(!error.contains('\n'), "one line: {error}"),
     }
     if let Ok(script) = text.parse::<JoystickScript>() {
         assert!(script.moves.windows(2).all(|pair| pair[0].0 <= pair[1].0));

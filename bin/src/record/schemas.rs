@@ -121,6 +121,17 @@ pub fn schema_definition(name: &str) -> Option<Value> {
             name,
             json!({ "periods_ms": { "type": "object", "additionalProperties": integer } }),
         ),
+        "mage.OperatorCommand" => object(
+            name,
+            json!({ "line": { "type": "string", "description": "as the control socket takes it" } }),
+        ),
+        "mage.TeleopDemand" => object(
+            name,
+            json!({
+                "translate_m_per_s": number, "rotate_rad_per_s": number,
+                "confirmed_at": { "type": ["object", "null"], "properties": { "secs": integer, "nanos": integer } },
+            }),
+        ),
         "mage.PlannerMode" => object(
             name,
             json!({ "phase_number": { "type": ["integer", "null"] }, "mode": string, "since": stamp }),

@@ -297,6 +297,37 @@ impl Mission {
     }
 }
 
+/// The mission as `--mission` spells it: [`Mission::parse`] reads it back to the same
+/// phases (durations to the nanosecond).
+impl fmt::Display for Mission {
+    fn fmt(&self, formatter: &mut fmt::Formatter<'_>) -> fmt::Result {
+        for (index, phase) in self.phases.iter().enumerate() {
+            if index > 0 {
+                formatter.write_str(",")?;
+            }
+            write!(formatter, "{}", phase.mode)?;
+            match phase.end {
+                PhaseEnd::After(length)
+                | PhaseEnd::Arrival {
+                    timeout: Some(length),
+                } => write!(
+                    formatter,
+                    ":{}.{:09}s",
+                    length.as_secs(),
+                    length.subsec_nanos()
+                )?,
+                PhaseEnd::Arrival { timeout: None } | PhaseEnd::RunEnd | PhaseEnd::UntilResumed => {
+                }
+            }
+        }
+        match self.on_fail {
+            OnFail::Next => Ok(()),
+            OnFail::ReturnHome => formatter.write_str(",on-fail:return-home"),
+            OnFail::Stop => formatter.write_str(",on-fail:stop"),
+        }
+    }
+}
+
 impl FromStr for Mission {
     type Err = MissionError;
 
@@ -348,6 +379,24 @@ mod tests {
 
     fn minutes(count: u64) -> Duration {
         Duration::from_secs(60 * count)
+    }
+
+    #[test]
+    fn a_mission_written_out_parses_back_to_itself() {
+        for spec in [
+            "explore:10m,survey:1m,explore:4m",
+            "goto:3,-1.5:90s,goto:node:4,return-home:2m,frontier:10m,teleop:5s,pause:1.5s,explore",
+            "on-fail:return-home,goto:0.1,0.2,survey:30s",
+            "frontier,pause",
+        ] {
+            let mission = Mission::parse(spec).expect(spec);
+            let written = mission.to_string();
+            assert_eq!(
+                Mission::parse(&written),
+                Ok(mission),
+                "`{spec}` as `{written}`"
+            );
+        }
     }
 
     #[test]
