@@ -180,6 +180,10 @@ async fn keys_drive_in_teleop_and_the_deadman_stops_within_200_ms() {
         .map(at)
         .next()
         .expect("a stop after the last key");
+    eprintln!(
+        "the dead-man stopped the robot {:.3} s after the last key",
+        stopped_s - last_key_s
+    );
     assert!(
         stopped_s - last_key_s <= 0.2,
         "the dead-man stopped {:.3} s after the last key",
