@@ -102,7 +102,7 @@ pub static WARNINGS: Warnings = Warnings {
 };
 
 impl Warnings {
-    /// Keeps `line`, forgetting the oldest past [`KEPT_LINES`].
+    /// Keeps `line`, forgetting the oldest once eight are kept.
     pub fn push(&self, line: String) {
         let Ok(mut lines) = self.lines.lock() else {
             return;
