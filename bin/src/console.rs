@@ -39,6 +39,8 @@ pub struct StreamLine {
     /// Seconds since its last report; `None`: none yet.
     pub age_s: Option<f64>,
     pub gaps: u64,
+    /// Reports a second over the last refresh.
+    pub per_s: Option<f64>,
 }
 
 /// One schema's line.
@@ -226,21 +228,39 @@ pub fn gather(
 ) -> (ConsoleView, Sample) {
     let state = sources.state.borrow();
     let now = Duration::from_secs_f64(now_s);
+    let elapsed_s = previous
+        .map(|previous| now_s - previous.at_s)
+        .filter(|dt| *dt > 0.0);
     let streams = state
         .streams
         .named()
         .iter()
-        .map(|(name, health)| StreamLine {
+        .enumerate()
+        .map(|(index, (name, health))| StreamLine {
             name,
             state: health.state,
             age_s: health
                 .last_at
                 .map(|at| now.saturating_sub(at).as_secs_f64()),
             gaps: health.gaps,
+            // A source that counts no reports (the simulator) has no rate to show.
+            per_s: previous
+                .zip(elapsed_s)
+                .filter(|_| health.reports > 0)
+                .and_then(|(previous, dt)| {
+                    let before = previous.stream_reports.get(index)?;
+                    Some(health.reports.saturating_sub(*before) as f64 / dt)
+                }),
         })
         .collect();
     let sample = Sample {
         at_s: now_s,
+        stream_reports: state
+            .streams
+            .named()
+            .iter()
+            .map(|(_, health)| health.reports)
+            .collect(),
         frames_ok: state.base_link.frames_ok,
         sonar_stamps: state
             .sonar
@@ -248,9 +268,6 @@ pub fn gather(
             .map(|reading| reading.map(|reading| reading.stamp))
             .collect(),
     };
-    let elapsed_s = previous
-        .map(|previous| now_s - previous.at_s)
-        .filter(|dt| *dt > 0.0);
     let link_frames_per_s = previous
         .zip(elapsed_s)
         .map(|(previous, dt)| sample.frames_ok.saturating_sub(previous.frames_ok) as f64 / dt);
@@ -310,6 +327,7 @@ pub fn gather(
 #[derive(Debug, Clone, PartialEq)]
 pub struct Sample {
     at_s: f64,
+    stream_reports: Vec<u64>,
     frames_ok: u64,
     sonar_stamps: Vec<Option<mage_robot::Stamp>>,
 }
@@ -490,7 +508,11 @@ pub fn draw(frame: &mut Frame<'_>, view: &ConsoleView, editor: &LineEditor) {
                 format!("{:7}", format!("{:?}", stream.state).to_lowercase()),
                 stream_style(stream.state),
             ),
-            Span::raw(format!(" last {age}, {} gap(s)", stream.gaps)),
+            Span::raw(format!(
+                " {} {age}, {} gaps",
+                rate(stream.per_s),
+                stream.gaps
+            )),
         ]));
     }
     frame.render_widget(
@@ -569,6 +591,7 @@ mod tests {
                 state: StreamState::Silent,
                 age_s: Some(3.25),
                 gaps: 2,
+                per_s: Some(0.0),
             }],
             link_connected: true,
             link_stale: false,
@@ -635,7 +658,7 @@ mod tests {
             "x 1.25 m  y -0.50 m",
             "4 known, 4 dropped, seen 21/30, 7 corrections",
             "silent",
-            "last 3.25 s ago, 2 gap(s)",
+            "0/s 3.25 s ago, 2 gaps",
             "31/s frames",
             "goalpoint",
             "500 ms",

@@ -456,3 +456,42 @@ fn a_replay_gives_the_operators_commands_again_at_their_instants() {
         "the replay's planner went through the same phases at the same instants"
     );
 }
+
+#[test]
+fn a_named_place_of_a_loaded_map_is_a_goal_over_the_socket() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let saved = dir.path().join("saved");
+    let built = support::run("hicks", 2, 1);
+    mage_app::output::write_run_dir(&saved, &built).expect("the run directory is written");
+    mage_app::prior::name_place(&saved, 0, "start").expect("named");
+    let socket = dir.path().join(mage_app::control::SOCKET_NAME);
+    let mut options = support::options("hicks", 120 * 60, 1);
+    options.map_in = Some(saved);
+    options.operator.control = Some(socket.clone());
+    let client = std::thread::Builder::new()
+        .name("client".to_owned())
+        .spawn(move || {
+            converse(
+                &socket,
+                &[b"goto place:nowhere\n", b"goto place:start\n", b"stop\n"],
+            )
+        })
+        .expect("the client starts");
+    let result = support::run_with(&options);
+    let answers = client.join().expect("the client ends");
+    let error = answers[0]["error"].as_str().unwrap_or_default();
+    assert!(
+        error.contains("nowhere") && error.contains("start"),
+        "refused, naming the places there are: {error}"
+    );
+    assert_eq!(answers[1]["ok"], true, "{:?}", answers[1]);
+    assert!(
+        result
+            .summary
+            .mission
+            .iter()
+            .any(|phase| phase.mode == "goto:node:0"),
+        "{:?}",
+        result.summary.mission
+    );
+}

@@ -86,7 +86,7 @@ pub fn schema_definition(name: &str) -> Option<Value> {
                 "base": link, "head": link,
                 "streams": {
                     "type": "object",
-                    "description": "each of the base's streams: state (unknown, fresh, late, silent), last_at, gaps, longest_gap_s, rerequests",
+                    "description": "each of the base's streams: state (unknown, fresh, late, silent), last_at, gaps, longest_gap_s, rerequests, reports",
                 },
                 "brake_engaged": { "type": ["boolean", "null"] },
             }),

@@ -158,6 +158,7 @@ impl Liveness {
         watch.since = Some(now);
         watch.seen = true;
         watch.health.last_at = Some(stamp);
+        watch.health.reports += 1;
         watch.health.state = if watch.period.is_some() {
             StreamState::Fresh
         } else {
@@ -286,6 +287,8 @@ mod tests {
         assert_eq!(asked, 1, "asked again once silent");
         assert_eq!(liveness.health().sonar.state, StreamState::Silent);
         assert_eq!(liveness.health().sonar.gaps, 1);
+        assert_eq!(liveness.health().sonar.reports, 1, "one report so far");
+        assert_eq!(liveness.health().odometry.reports, 0);
         // Not again before the first pause of a second, then after it; then two seconds.
         let silent_at = ring * 3 + Duration::from_millis(1);
         assert_eq!(

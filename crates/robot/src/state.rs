@@ -82,6 +82,10 @@ pub struct StreamHealth {
     pub longest_gap_s: f64,
     /// Times the driver asked for the stream again.
     pub rerequests: u64,
+    /// Reports that arrived (a rate is the change over a time; recordings made before
+    /// it read as 0).
+    #[serde(default)]
+    pub reports: u64,
 }
 
 /// The health of each of a base's streams (rflex.md §4: each is asked for on its own).
