@@ -125,6 +125,21 @@ impl RunArgs {
                 asked.display()
             )
         })?;
+        if let Some(path) = &self.summary_json {
+            // Opened, not truncated: a summary that cannot be written is found now, and
+            // the one that is there stays until the run writes its own.
+            if let Err(error) = std::fs::OpenOptions::new()
+                .append(true)
+                .create(true)
+                .open(path)
+            {
+                self.abandon(&dir);
+                anyhow::bail!(
+                    "--summary-json {}: cannot be written: {error}",
+                    path.display()
+                );
+            }
+        }
         let operator = crate::control::OperatorOptions {
             control: Some(dir.join(crate::control::SOCKET_NAME)),
             teleop: self.teleop,
@@ -137,6 +152,11 @@ impl RunArgs {
     /// (only if nothing was written in it), and the default `runs/` with it if it is
     /// empty then.
     pub fn abandon(&self, dir: &Path) {
+        if let Some(path) = &self.summary_json
+            && std::fs::metadata(path).is_ok_and(|meta| meta.len() == 0)
+        {
+            let _ = std::fs::remove_file(path);
+        }
         if std::fs::remove_dir(dir).is_ok()
             && self.out.is_none()
             && let Some(parent) = dir.parent()

@@ -209,15 +209,7 @@ pub async fn play_operator_script(
                         continue;
                     }
                 };
-                let (reply, answer) = oneshot::channel();
-                if commands
-                    .send(CommandRequest { command, reply })
-                    .await
-                    .is_err()
-                {
-                    return;
-                }
-                if let Ok(Err(refusal)) = answer.await {
+                if let Err(refusal) = ask(&commands, command).await {
                     tracing::warn!(%line, %refusal, "replay: the planner refused a recorded command");
                 }
             }
@@ -249,27 +241,32 @@ pub async fn execute(line: &str, links: &ControlLinks) -> String {
         Request::Status => status(links),
         Request::Planner(command) => {
             let stopping = command == Command::Stop;
-            let (reply, answer) = oneshot::channel();
-            if links
-                .commands
-                .send(CommandRequest { command, reply })
-                .await
-                .is_err()
-            {
-                return refusal("the planner has ended");
-            }
-            match answer.await {
-                Ok(Ok(answer)) => {
+            match ask(&links.commands, command).await {
+                Ok(answer) => {
                     if stopping {
                         links.end_run.cancel();
                     }
                     taken(&answer)
                 }
-                Ok(Err(error)) => refusal(&error),
-                Err(_) => refusal("the planner has ended"),
+                Err(error) => refusal(&error),
             }
         }
     }
+}
+
+/// Hands `command` to the planner and waits for its answer: `Ok` with what it did, `Err`
+/// with why it did nothing (or that it has ended).
+pub async fn ask(
+    commands: &mpsc::Sender<CommandRequest>,
+    command: Command,
+) -> Result<String, String> {
+    let ended = || "the planner has ended".to_owned();
+    let (reply, answer) = oneshot::channel();
+    commands
+        .send(CommandRequest { command, reply })
+        .await
+        .map_err(|_| ended())?;
+    answer.await.map_err(|_| ended())?
 }
 
 fn taken(answer: &str) -> String {

@@ -24,7 +24,7 @@ use mage_robot::{JoystickReading, RobotProfile, RobotState, RunClock, Stamp};
 use mage_schema::TeleopDemand;
 use std::collections::BTreeSet;
 use std::time::Duration;
-use tokio::sync::{mpsc, oneshot, watch};
+use tokio::sync::{mpsc, watch};
 use tokio_util::sync::CancellationToken;
 
 /// `--teleop`.
@@ -185,21 +185,11 @@ pub fn joystick_demand(reading: &JoystickReading, profile: &RobotProfile) -> Tel
 /// The second button leaves teleop.
 const JOYSTICK_LEAVE_BIT: u8 = 1 << 1;
 
-/// Asks the planner for `command`, logging a refusal; the answer is not waited on
-/// longer than the planner takes.
+/// Asks the planner for `command`, logging its answer.
 async fn ask(commands: &mpsc::Sender<CommandRequest>, command: Command) {
-    let (reply, answer) = oneshot::channel();
-    if commands
-        .send(CommandRequest { command, reply })
-        .await
-        .is_err()
-    {
-        return;
-    }
-    match answer.await {
-        Ok(Ok(answer)) => tracing::info!("teleop: {answer}"),
-        Ok(Err(refusal)) => tracing::warn!("teleop: {refusal}"),
-        Err(_) => {}
+    match crate::control::ask(commands, command).await {
+        Ok(answer) => tracing::info!("teleop: {answer}"),
+        Err(refusal) => tracing::warn!("teleop: {refusal}"),
     }
 }
 

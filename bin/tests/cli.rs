@@ -260,6 +260,16 @@ fn a_run_directory_that_cannot_be_made_and_teleop_without_its_input_are_bad_inpu
     std::fs::write(dir.path().join("taken"), "not a directory").unwrap();
     let output = mage(&["--minutes", "0.1", "--out", "taken/run"], dir.path());
     assert_bad_input(&output, "--out taken/run");
+    for (flag, path) in [
+        ("--summary-json", "taken/summary.json"),
+        ("--mcap", "taken/run.mcap"),
+        ("--rrd", "taken/run.rrd"),
+    ] {
+        let output = mage(&["--minutes", "0.1", flag, path], dir.path());
+        assert_bad_input(&output, path);
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert_eq!(stderr.trim().lines().count(), 1, "one line: {stderr}");
+    }
     let output = mage(&["sim", "--teleop", "keys", "--minutes", "0.1"], dir.path());
     assert_bad_input(&output, "--teleop keys needs --realtime");
     let output = mage(
