@@ -128,11 +128,18 @@ impl RunArgs {
         if let Some(path) = &self.summary_json {
             // Opened, not truncated: a summary that cannot be written is found now, and
             // the one that is there stays until the run writes its own.
-            if let Err(error) = std::fs::OpenOptions::new()
-                .append(true)
-                .create(true)
-                .open(path)
-            {
+            let parent = path
+                .parent()
+                .filter(|parent| !parent.as_os_str().is_empty());
+            let opened = parent
+                .map_or(Ok(()), std::fs::create_dir_all)
+                .and_then(|()| {
+                    std::fs::OpenOptions::new()
+                        .append(true)
+                        .create(true)
+                        .open(path)
+                });
+            if let Err(error) = opened {
                 self.abandon(&dir);
                 anyhow::bail!(
                     "--summary-json {}: cannot be written: {error}",
