@@ -1366,6 +1366,8 @@ pub fn stop_on_signal() -> Pin<Box<dyn Future<Output = ()> + Send>> {
                     stop_signal().await;
                     if first.elapsed() >= SECOND_SIGNAL_GRACE {
                         eprintln!("interrupted again: exiting at once");
+                        // No destructor runs: the terminal is given back here.
+                        crate::terminal::restore();
                         std::process::exit(130);
                     }
                     eprintln!(

@@ -194,14 +194,14 @@ async fn ask(commands: &mpsc::Sender<CommandRequest>, command: Command) {
 }
 
 /// Enters teleop, or leaves it (`resume`), as the mode in force says.
-pub async fn toggle(commands: &mpsc::Sender<CommandRequest>, mode: &watch::Receiver<CurrentMode>) {
+pub async fn toggle(commands: mpsc::Sender<CommandRequest>, mode: watch::Receiver<CurrentMode>) {
     let in_teleop = mode.borrow().mode == Mode::Teleop.to_string();
     let command = if in_teleop {
         Command::Resume
     } else {
         Command::Interrupt(Mode::Teleop)
     };
-    ask(commands, command).await;
+    ask(&commands, command).await;
 }
 
 /// The joystick's task: every new joystick reading of the state becomes the demand, and
@@ -277,7 +277,10 @@ pub async fn follow_keys(
                     KeyOutcome::Demand(asked) => {
                         demand.send_replace(asked);
                     }
-                    KeyOutcome::Toggle => toggle(&commands, &mode).await,
+                    // Not waited on: keys (a release above all) keep coming meanwhile.
+                    KeyOutcome::Toggle => {
+                        tokio::spawn(toggle(commands.clone(), mode.clone()));
+                    }
                     KeyOutcome::Nothing => {}
                 }
             }

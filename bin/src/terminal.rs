@@ -162,8 +162,9 @@ impl Drop for TerminalThread {
 static RELEASES_ASKED: AtomicBool = AtomicBool::new(false);
 
 /// The terminal as it was: keyboard flags popped, the main screen, the cursor, cooked
-/// mode. Safe to call twice.
-fn restore() {
+/// mode. Safe to call twice, and from anywhere (a panic, an exit at once); the terminal's
+/// thread sees it and ends, so keys stop reaching teleop.
+pub fn restore() {
     let mode = TERMINAL_MODE.swap(COOKED, Ordering::Relaxed);
     if mode == COOKED {
         return;
@@ -211,7 +212,8 @@ fn serve(plan: TerminalPlan, stop: &AtomicBool) {
     };
     let mut editor = console::LineEditor::default();
     let mut redraw = true;
-    while !stop.load(Ordering::Relaxed) {
+    // Cooked again (a panic's hook, an exit at once): the terminal is no longer ours.
+    while !stop.load(Ordering::Relaxed) && TERMINAL_MODE.load(Ordering::Relaxed) != COOKED {
         match event::poll(POLL) {
             Ok(true) => match event::read() {
                 Ok(Event::Key(key)) => {
@@ -234,6 +236,9 @@ fn serve(plan: TerminalPlan, stop: &AtomicBool) {
             }
         }
     }
+    // Given back at once, so that Ctrl-C works again even while the run goes on (the
+    // terminal's read failed); the keys' sender goes with this thread, and teleop stops.
+    restore();
 }
 
 /// One key: Ctrl-C raises SIGINT; with the console, `:` opens its command line and the
@@ -253,14 +258,29 @@ fn take_key(
     }
     if let Some(lines) = lines {
         if editor.is_open() {
-            if key.kind != KeyEventKind::Release
-                && let Some(line) = editor.take(key.code)
+            if key.kind == KeyEventKind::Release {
+                // A key let go while typing is let go for teleop too.
+                if let (Some(keys), Some(press)) = (keys, key_press(key)) {
+                    let _ = keys.try_send(press);
+                }
+            } else if let Some(line) = editor.take(key.code)
+                && lines.try_send(line).is_err()
             {
-                let _ = lines.try_send(line);
+                crate::console::WARNINGS.push(
+                    "console: the run is still busy with the last commands; this one was not sent"
+                        .to_owned(),
+                );
             }
             return true;
         }
         if key.code == KeyCode::Char(':') && key.kind == KeyEventKind::Press {
+            // Typing is not driving: whatever is held stops.
+            if let Some(keys) = keys {
+                let _ = keys.try_send(KeyPress {
+                    meaning: KeyMeaning::Halt,
+                    phase: KeyPhase::Press,
+                });
+            }
             editor.open();
             return true;
         }

@@ -37,7 +37,7 @@
 mod mission;
 mod planner;
 
-pub use mission::{Mission, MissionError, Mode, OnFail, Phase, PhaseEnd};
+pub use mission::{MAX_PHASE, Mission, MissionError, Mode, OnFail, Phase, PhaseEnd};
 pub use planner::{
     Command, CommandRequest, CurrentMode, PhaseRecord, Planner, PlannerConfig, PlannerError,
     PlannerLinks,

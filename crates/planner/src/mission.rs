@@ -113,6 +113,8 @@ pub enum MissionError {
     UnboundedPhase { part: String },
     #[error("`{part}`: on-fail takes next, return-home or stop")]
     BadOnFail { part: String },
+    #[error("`{part}`: a phase lasts at most ten years")]
+    TooLong { part: String },
 }
 
 /// What the mission does after a goal phase fails (its goal found unreachable, or not
@@ -368,9 +370,17 @@ fn parse_duration(text: &str, part: &str) -> Result<Duration, MissionError> {
     if value < 0.0 {
         return Err(MissionError::NegativeDuration { part: part() });
     }
-    Duration::try_from_secs_f64(value * seconds_per_unit)
-        .map_err(|_| MissionError::BadDuration { part: part() })
+    let length = Duration::try_from_secs_f64(value * seconds_per_unit)
+        .map_err(|_| MissionError::BadDuration { part: part() })?;
+    // Far past any battery, and a bound that keeps every deadline's arithmetic finite.
+    if length > MAX_PHASE {
+        return Err(MissionError::TooLong { part: part() });
+    }
+    Ok(length)
 }
+
+/// The longest a phase may be given.
+pub const MAX_PHASE: Duration = Duration::from_secs(10 * 365 * 24 * 3600);
 
 #[cfg(test)]
 mod tests {
@@ -379,6 +389,20 @@ mod tests {
 
     fn minutes(count: u64) -> Duration {
         Duration::from_secs(60 * count)
+    }
+
+    #[test]
+    fn a_phase_longer_than_ten_years_is_refused() {
+        for spec in ["explore:1e19s", "goto:1,2:1e9m", "teleop:6000000m"] {
+            assert!(
+                matches!(Mission::parse(spec), Err(MissionError::TooLong { .. })),
+                "{spec}"
+            );
+        }
+        assert!(
+            Mission::parse("explore:5000000m").is_ok(),
+            "under ten years"
+        );
     }
 
     #[test]

@@ -535,10 +535,20 @@ impl Planner {
         }
         if matches!(mode, Mode::Pause | Mode::Teleop) {
             for name in names::MOTION {
-                if table.contains(name) && !(*mode == Mode::Teleop && name == names::TELEOP) {
+                if table.contains(name) {
                     table.set(name, 0);
                 }
             }
+        }
+        // The dead-man's 200 ms holds only at teleop's own period, and only teleop posts
+        // the operator's demand: no override changes either.
+        if table.contains(names::TELEOP) {
+            let teleop_ms = if *mode == Mode::Teleop {
+                self.config.teleop_period_ms
+            } else {
+                0
+            };
+            table.set(names::TELEOP, teleop_ms);
         }
         table
     }

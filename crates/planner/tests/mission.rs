@@ -322,6 +322,7 @@ async fn teleop_breaks_into_the_mission_and_resume_carries_on_where_it_was() {
         "explore:60s,survey:5s",
         vec![
             (secs(10), Command::Interrupt(Mode::Teleop)),
+            (secs(15), Command::Periods("teleop=0".to_owned())),
             (secs(20), Command::Resume),
         ],
         None,
@@ -341,14 +342,20 @@ async fn teleop_breaks_into_the_mission_and_resume_carries_on_where_it_was() {
         outcome.answers,
         [
             Ok("teleop begins, then explore again".to_owned()),
+            Ok("periods teleop=0 from now on".to_owned()),
             Ok("resumed: explore".to_owned())
         ]
+    );
+    assert_eq!(
+        outcome.tables[1].period_ms(names::TELEOP),
+        50,
+        "no override moves the dead-man's period"
     );
     let teleop = &outcome.tables[0];
     assert_eq!(teleop.period_ms(names::TELEOP), 50);
     assert_eq!(teleop.period_ms(names::WANDER), 0);
-    assert_eq!(outcome.tables[1].period_ms(names::TELEOP), 0);
-    assert_eq!(outcome.tables[1].period_ms(names::WANDER), 1000);
+    assert_eq!(outcome.tables[2].period_ms(names::TELEOP), 0);
+    assert_eq!(outcome.tables[2].period_ms(names::WANDER), 1000);
     let teleop_runs = outcome.report.stats.run_count(names::TELEOP);
     assert!(
         (195..=205).contains(&teleop_runs),
