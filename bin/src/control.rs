@@ -96,12 +96,8 @@ pub fn parse(line: &str, prior: Option<&PriorMap>) -> Result<Request, String> {
             Err("`mission` needs a mission, as in `mission explore:5m,return-home`".to_owned())
         }
         "mission" => {
-            let resolved = crate::prior::resolve_places(argument, prior).map_err(|error| {
-                error
-                    .to_string()
-                    .trim_start_matches("--mission: ")
-                    .to_owned()
-            })?;
+            let resolved = crate::prior::resolve_places(argument, prior)
+                .map_err(|error| place_error(&error))?;
             let mission = Mission::parse(&resolved).map_err(|error| format!("mission: {error}"))?;
             Ok(Request::Planner(Command::Mission(mission)))
         }
@@ -113,20 +109,19 @@ pub fn parse(line: &str, prior: Option<&PriorMap>) -> Result<Request, String> {
     }
 }
 
+/// A place's error without the command-line flag it names (the socket has none).
+fn place_error(error: &crate::prior::PriorError) -> String {
+    error
+        .to_string()
+        .trim_start_matches("--mission: ")
+        .to_owned()
+}
+
 fn parse_goto(argument: &str, prior: Option<&PriorMap>) -> Result<Request, String> {
     let goto = |mode| Ok(Request::Planner(Command::Interrupt(mode)));
     if let Some(name) = argument.strip_prefix("place:") {
-        let resolved = crate::prior::resolve_places(&format!("goto:place:{}", name.trim()), prior)
-            .map_err(|error| {
-                error
-                    .to_string()
-                    .trim_start_matches("--mission: ")
-                    .to_owned()
-            })?;
-        let node = resolved
-            .strip_prefix("goto:node:")
-            .and_then(|node| node.parse().ok())
-            .ok_or_else(|| format!("the place `{name}` has no node"))?;
+        let node =
+            crate::prior::place_node(name.trim(), prior).map_err(|error| place_error(&error))?;
         return goto(Mode::GotoNode(node));
     }
     if let Some(node) = argument.strip_prefix("node:") {

@@ -195,30 +195,39 @@ pub fn resolve_places(mission: &str, prior: Option<&PriorMap>) -> Result<String,
             Some((name, timeout)) => (name.trim(), Some(timeout)),
             None => (rest.trim(), None),
         };
-        let Some(prior) = prior else {
-            return Err(PriorError::NoPlaces { name: name.into() });
-        };
-        let topo = prior.topo.as_ref();
-        let node = topo.and_then(|topo| topo.place(name)).ok_or_else(|| {
-            let known: Vec<&str> = topo
-                .map(|topo| topo.places().map(|(name, _)| name).collect())
-                .unwrap_or_default();
-            PriorError::UnknownPlace {
-                name: name.into(),
-                dir: prior.dir.display().to_string(),
-                known: if known.is_empty() {
-                    "none".into()
-                } else {
-                    known.join(", ")
-                },
-            }
-        })?;
+        let node = place_node(name, prior)?;
         phases.push(match timeout {
-            Some(timeout) => format!("goto:node:{}:{timeout}", node.index()),
-            None => format!("goto:node:{}", node.index()),
+            Some(timeout) => format!("goto:node:{node}:{timeout}"),
+            None => format!("goto:node:{node}"),
         });
     }
     Ok(phases.join(","))
+}
+
+/// The index of the node `name` names on `prior`'s graph.
+///
+/// # Errors
+/// No map, or a place the map does not name (the error lists those it does).
+pub fn place_node(name: &str, prior: Option<&PriorMap>) -> Result<usize, PriorError> {
+    let Some(prior) = prior else {
+        return Err(PriorError::NoPlaces { name: name.into() });
+    };
+    let topo = prior.topo.as_ref();
+    let node = topo.and_then(|topo| topo.place(name)).ok_or_else(|| {
+        let known: Vec<&str> = topo
+            .map(|topo| topo.places().map(|(name, _)| name).collect())
+            .unwrap_or_default();
+        PriorError::UnknownPlace {
+            name: name.into(),
+            dir: prior.dir.display().to_string(),
+            known: if known.is_empty() {
+                "none".into()
+            } else {
+                known.join(", ")
+            },
+        }
+    })?;
+    Ok(node.index())
 }
 
 /// `mage map name DIR NODE NAME`: names node `node` of `dir/topo.json`.

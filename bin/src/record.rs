@@ -433,34 +433,6 @@ pub struct OperatorCommandRecord {
     pub line: String,
 }
 
-/// `/operator/teleop`: the teleop demand, whenever it changed.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
-pub struct TeleopRecord {
-    pub translate_m_per_s: f64,
-    pub rotate_rad_per_s: f64,
-    pub confirmed_at: Option<Stamp>,
-}
-
-impl From<mage_schema::TeleopDemand> for TeleopRecord {
-    fn from(demand: mage_schema::TeleopDemand) -> Self {
-        Self {
-            translate_m_per_s: demand.translate_m_per_s,
-            rotate_rad_per_s: demand.rotate_rad_per_s,
-            confirmed_at: demand.confirmed_at,
-        }
-    }
-}
-
-impl From<TeleopRecord> for mage_schema::TeleopDemand {
-    fn from(record: TeleopRecord) -> Self {
-        Self {
-            translate_m_per_s: record.translate_m_per_s,
-            rotate_rad_per_s: record.rotate_rad_per_s,
-            confirmed_at: record.confirmed_at,
-        }
-    }
-}
-
 /// An open recording: the queue to the writer thread, and what the recorder keeps
 /// between changes to record each reading once.
 pub struct Recorder {
@@ -653,7 +625,7 @@ impl Recorder {
                 },
                 Ok(()) = sources.teleop.changed() => {
                     let demand = *sources.teleop.borrow_and_update();
-                    self.send(Topic::OperatorTeleop, clock.now(), json_of(TeleopRecord::from(demand)));
+                    self.send(Topic::OperatorTeleop, clock.now(), json_of(demand));
                 }
             }
         }

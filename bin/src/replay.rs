@@ -310,6 +310,11 @@ impl Recording {
             };
             message_count += 1;
             let topic = message.channel.topic.as_str();
+            let at = info
+                .as_ref()
+                .map_or(Duration::from_nanos(message.log_time), |info| {
+                    info.run_time(message.log_time)
+                });
             match topic {
                 topics::RUN => {
                     info = Some(
@@ -324,20 +329,16 @@ impl Recording {
                     continue;
                 }
                 topics::OPERATOR_COMMAND | topics::OPERATOR_TELEOP => {
-                    let at = info
-                        .as_ref()
-                        .map_or(Duration::from_nanos(message.log_time), |info| {
-                            info.run_time(message.log_time)
-                        });
                     let input = if topic == topics::OPERATOR_COMMAND {
                         let record: crate::record::OperatorCommandRecord =
                             parse_json(&message.data)
                                 .map_err(|reason| decode_error(topic, reason))?;
                         crate::control::OperatorInput::Command(record.line)
                     } else {
-                        let record: crate::record::TeleopRecord = parse_json(&message.data)
-                            .map_err(|reason| decode_error(topic, reason))?;
-                        crate::control::OperatorInput::Teleop(record.into())
+                        crate::control::OperatorInput::Teleop(
+                            parse_json(&message.data)
+                                .map_err(|reason| decode_error(topic, reason))?,
+                        )
                     };
                     operator.push((at, input));
                     continue;
@@ -360,11 +361,6 @@ impl Recording {
             }
             updates_of(topic, &message.data, &mut camera_head)
                 .map_err(|reason| decode_error(topic, reason))?;
-            let at = info
-                .as_ref()
-                .map_or(Duration::from_nanos(message.log_time), |info| {
-                    info.run_time(message.log_time)
-                });
             last_at = last_at.max(at);
         }
         let missing = |topic| ReplayError::Missing {
@@ -690,7 +686,7 @@ pub fn run_replay(options: &ReplayOptions) -> Result<ReplayResult, ReplayError> 
                 truth: truth_rx,
                 rings: None,
             }),
-            operator: Some(operator_script),
+            operator_script: Some(operator_script),
         };
         let record = options.mcap.as_ref().map(|path| RecordPlan {
             path: path.clone(),

@@ -329,7 +329,7 @@ fn sources(
         camera,
         dispenser,
         measuring: None,
-        operator: None,
+        operator_script: None,
     };
     let record = options.mcap.as_ref().map(|path| RecordPlan {
         path: path.clone(),

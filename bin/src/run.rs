@@ -169,7 +169,7 @@ pub struct RunSources {
     pub dispenser: Option<DispenserSource>,
     pub measuring: Option<Measuring>,
     /// An operator's recorded inputs, given again at their instants (a replay's).
-    pub operator: Option<crate::control::OperatorScript>,
+    pub operator_script: Option<crate::control::OperatorScript>,
 }
 
 /// What the sources make possible; the schemas installed follow from it alone.
@@ -439,7 +439,7 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
         camera,
         mut dispenser,
         measuring,
-        operator: operator_script,
+        operator_script,
     } = sources;
     let RunSettings {
         source,
@@ -553,10 +553,7 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
     }
     let operator_seat = match OperatorSeat::take(
         teleop,
-        console
-            .then_some(())
-            .zip(landmark_view)
-            .map(|((), rings)| rings),
+        landmark_view,
         &profile,
         &stack,
         &state_rx,
@@ -866,7 +863,7 @@ impl OperatorSeat {
     #[allow(clippy::too_many_arguments)]
     fn take(
         teleop: Option<crate::teleop::TeleopInput>,
-        console_rings: Option<watch::Receiver<Option<crate::console::LandmarkView>>>,
+        landmark_view: Option<watch::Receiver<Option<crate::console::LandmarkView>>>,
         profile: &RobotProfile,
         stack: &Stack,
         state: &watch::Receiver<RobotState>,
@@ -885,47 +882,26 @@ impl OperatorSeat {
                 shutdown.clone(),
             ));
         }
-        let keys = (teleop == Some(TeleopInput::Keys)).then(|| mpsc::channel(KEY_QUEUE));
-        let console = console_rings.map(|rings| {
-            let (views_tx, views_rx) = watch::channel(crate::console::ConsoleView::default());
-            let (lines_tx, lines_rx) = mpsc::channel(KEY_QUEUE);
-            let sources = crate::console::ConsoleSources {
-                robot: profile.name.clone(),
-                thresholds: profile.battery,
-                state: state.clone(),
-                symbols: stack.symbols.clone(),
-                mode: stack.mode.clone(),
-                periods: stack.periods.clone(),
-                schema_stats: stack.schema_stats.clone(),
-                teleop: stack.teleop.subscribe(),
-                rings,
-            };
-            (sources, views_tx, views_rx, lines_tx, lines_rx)
-        });
-        if keys.is_none() && console.is_none() {
+        let wants_keys = teleop == Some(TeleopInput::Keys);
+        if !wants_keys && landmark_view.is_none() {
             return Ok(Self { terminal: None });
         }
-        let flag = if console.is_some() {
+        let flag = if landmark_view.is_some() {
             "--console"
         } else {
             "--teleop keys"
         };
-        let (keys_tx, keys_rx) = keys.map_or((None, None), |(tx, rx)| (Some(tx), Some(rx)));
-        let (console_plan, console_tasks) = match console {
-            Some((sources, views_tx, views_rx, lines_tx, lines_rx)) => (
-                Some((views_rx, lines_tx)),
-                Some((sources, views_tx, lines_rx)),
-            ),
-            None => (None, None),
-        };
+        let (keys_tx, keys_rx) = mpsc::channel(KEY_QUEUE);
+        let (views_tx, views_rx) = watch::channel(crate::console::ConsoleView::default());
+        let (lines_tx, lines_rx) = mpsc::channel(KEY_QUEUE);
         let terminal = crate::terminal::TerminalThread::start(crate::terminal::TerminalPlan {
-            keys: keys_tx,
-            console: console_plan,
+            keys: wants_keys.then_some(keys_tx),
+            console: landmark_view.is_some().then_some((views_rx, lines_tx)),
         })
         .map_err(|error| RunError::Terminal { flag, error })?;
-        if let Some(keys) = keys_rx {
+        if wants_keys {
             tokio::spawn(crate::teleop::follow_keys(
-                keys,
+                keys_rx,
                 crate::teleop::KeyTeleop::new(
                     profile,
                     crate::terminal::TerminalThread::releases_known(),
@@ -937,14 +913,25 @@ impl OperatorSeat {
                 shutdown.clone(),
             ));
         }
-        if let Some((sources, views, lines)) = console_tasks {
+        if let Some(rings) = landmark_view {
+            let sources = crate::console::ConsoleSources {
+                robot: profile.name.clone(),
+                thresholds: profile.battery,
+                state: state.clone(),
+                symbols: stack.symbols.clone(),
+                mode: stack.mode.clone(),
+                periods: stack.periods.clone(),
+                schema_stats: stack.schema_stats.clone(),
+                teleop: stack.teleop.subscribe(),
+                rings,
+            };
             tokio::spawn(crate::console::gather_views(
                 sources,
-                views,
+                views_tx,
                 clock,
                 shutdown.clone(),
             ));
-            tokio::spawn(crate::console::execute_lines(lines, links.clone()));
+            tokio::spawn(crate::console::execute_lines(lines_rx, links.clone()));
         }
         Ok(Self {
             terminal: Some(terminal),

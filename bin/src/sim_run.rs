@@ -241,7 +241,7 @@ fn sources(
             truth,
             rings: Some(head_channels.rings),
         }),
-        operator: None,
+        operator_script: None,
     };
     let record = options.mcap.as_ref().map(|path| RecordPlan {
         path: path.clone(),

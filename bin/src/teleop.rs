@@ -193,10 +193,14 @@ async fn ask(commands: &mpsc::Sender<CommandRequest>, command: Command) {
     }
 }
 
+/// True while the planner is in teleop.
+fn in_teleop(mode: &watch::Receiver<CurrentMode>) -> bool {
+    mode.borrow().mode == Mode::Teleop.to_string()
+}
+
 /// Enters teleop, or leaves it (`resume`), as the mode in force says.
 pub async fn toggle(commands: mpsc::Sender<CommandRequest>, mode: watch::Receiver<CurrentMode>) {
-    let in_teleop = mode.borrow().mode == Mode::Teleop.to_string();
-    let command = if in_teleop {
+    let command = if in_teleop(&mode) {
         Command::Resume
     } else {
         Command::Interrupt(Mode::Teleop)
@@ -229,7 +233,7 @@ pub async fn follow_joystick(
         }
         let pressed = |bit: u8, reading: &JoystickReading| reading.buttons & bit != 0;
         let was = |bit: u8| last.is_some_and(|last| pressed(bit, &last));
-        let in_teleop = mode.borrow().mode == Mode::Teleop.to_string();
+        let in_teleop = in_teleop(&mode);
         if reading.trigger_held() && !was(1) && !in_teleop {
             ask(&commands, Command::Interrupt(Mode::Teleop)).await;
         } else if pressed(JOYSTICK_LEAVE_BIT, &reading) && !was(JOYSTICK_LEAVE_BIT) && in_teleop {

@@ -230,6 +230,23 @@ fn the_robot_drops_a_ring_through_the_emulator_sees_it_again_and_corrects_and_ev
     }
 }
 
+/// Eighteen seconds of `mage robot` with `extra` flags on the emulator `emulate` serves
+/// in `dir`; its output and its run directory.
+fn robot_on_the_emulator(dir: &Path, extra: &[&str]) -> (Output, PathBuf) {
+    let robot_dir = dir.join("robot");
+    let output = mage()
+        .args(["robot", "--minutes", "0.3"])
+        .args(extra)
+        .arg("--port")
+        .arg(dir.join("rflex"))
+        .arg("--out")
+        .arg(&robot_dir)
+        .current_dir(dir)
+        .output()
+        .expect("mage robot runs");
+    (output, robot_dir)
+}
+
 fn assert_bad_input(output: &Output, must_name: &str) {
     let stderr = String::from_utf8_lossy(&output.stderr);
     assert_eq!(output.status.code(), Some(2), "stderr: {stderr}");
@@ -246,15 +263,7 @@ fn over_the_pseudo_terminal_a_lost_sonar_and_a_set_brake_are_noticed_and_survive
         dir.path(),
         &["--faults", "drop-sonar@4s,brake-on@10s"],
     );
-    let robot_dir = dir.path().join("robot");
-    let output = mage()
-        .args(["robot", "--minutes", "0.3", "--port"])
-        .arg(dir.path().join("rflex"))
-        .arg("--out")
-        .arg(&robot_dir)
-        .current_dir(dir.path())
-        .output()
-        .expect("mage robot runs");
+    let (output, robot_dir) = robot_on_the_emulator(dir.path(), &[]);
     drop(emulator);
     succeeded(&output);
     let robot = summary(&robot_dir);
@@ -320,24 +329,8 @@ fn the_emulators_joystick_drives_the_robot_in_teleop_and_a_released_trigger_stop
     let world = corridor(dir.path());
     // The stick forward with the trigger held from 3 s to 9 s, then let go.
     let emulator = emulate_with(&world, dir.path(), &["--joystick", "3s:0,60,1;9s:0,60,0"]);
-    let robot_dir = dir.path().join("robot");
-    let output = mage()
-        .args([
-            "robot",
-            "--minutes",
-            "0.3",
-            "--mission",
-            "pause",
-            "--teleop",
-            "joystick",
-            "--port",
-        ])
-        .arg(dir.path().join("rflex"))
-        .arg("--out")
-        .arg(&robot_dir)
-        .current_dir(dir.path())
-        .output()
-        .expect("mage robot runs");
+    let (output, robot_dir) =
+        robot_on_the_emulator(dir.path(), &["--mission", "pause", "--teleop", "joystick"]);
     drop(emulator);
     succeeded(&output);
     let robot = summary(&robot_dir);

@@ -526,29 +526,25 @@ impl Planner {
     /// The table of `mode` with the operator's overrides on top; pause and teleop keep
     /// the motion schemas they turn off off whatever the overrides say.
     fn table_for(&self, mode: &Mode) -> PeriodTable {
-        let mut table = self.config.periods_for(mode);
+        let own = self.config.periods_for(mode);
+        let mut table = own.clone();
         for spec in &self.overrides {
             // Checked against the base table when given; the names are all here.
             if let Err(error) = table.apply_overrides(spec) {
                 tracing::warn!(%error, "an operator's period override no longer applies");
             }
         }
-        if matches!(mode, Mode::Pause | Mode::Teleop) {
-            for name in names::MOTION {
-                if table.contains(name) {
-                    table.set(name, 0);
-                }
+        // What pause and teleop turn off stays off, and teleop keeps the mode's own period
+        // (the dead-man's 200 ms holds only at it; only teleop posts the operator's demand).
+        let kept: &[&str] = if matches!(mode, Mode::Pause | Mode::Teleop) {
+            &names::MOTION
+        } else {
+            &[names::TELEOP]
+        };
+        for name in kept {
+            if own.contains(name) {
+                table.set(name, own.period_ms(name));
             }
-        }
-        // The dead-man's 200 ms holds only at teleop's own period, and only teleop posts
-        // the operator's demand: no override changes either.
-        if table.contains(names::TELEOP) {
-            let teleop_ms = if *mode == Mode::Teleop {
-                self.config.teleop_period_ms
-            } else {
-                0
-            };
-            table.set(names::TELEOP, teleop_ms);
         }
         table
     }

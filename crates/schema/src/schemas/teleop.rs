@@ -19,8 +19,9 @@ pub const TELEOP_DEADMAN: Duration = Duration::from_millis(150);
 /// dead-man's 200 ms holds with [`TELEOP_DEADMAN`].
 pub const TELEOP_PERIOD_MS: u64 = 50;
 
-/// What the operator asks for, and when the input last confirmed it.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+/// What the operator asks for, and when the input last confirmed it (recorded as it is,
+/// `/operator/teleop`).
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct TeleopDemand {
     pub translate_m_per_s: f64,
     pub rotate_rad_per_s: f64,
