@@ -40,6 +40,10 @@ pub struct EmulateOptions {
     pub faults: FaultPlan,
     /// Where the on-board joystick is moved, and when (`--joystick`).
     pub joystick: JoystickScript,
+    /// The simulator's models (`--sim-config`): the base's sensors and odometry, and the
+    /// camera's image. The head is the VC-C4 emulator's, so `[camera.errors]` and the
+    /// head's speeds and ranges do not apply.
+    pub model: mage_sim::SimFile,
 }
 
 /// `--joystick AT:X,Y,BUTTONS;...`: the on-board joystick moved at planned moments (an
@@ -108,6 +112,7 @@ impl EmulateOptions {
             duration: None,
             faults: FaultPlan::default(),
             joystick: JoystickScript::default(),
+            model: mage_sim::SimFile::default(),
         }
     }
 }
@@ -165,11 +170,12 @@ pub fn run_emulate(
         .camera
         .unwrap_or_else(CameraMount::vcc4_on_magellan);
     let camera_config = CameraConfig::for_mount(&mount);
-    let camera_config = CameraConfig {
+    let camera_config = options.model.camera_for(&CameraConfig {
         seed: options.seed,
         ..camera_config
-    };
-    let config = SimConfig::new(options.seed, start);
+    });
+    let mut config = SimConfig::new(options.seed, start);
+    options.model.apply_to_base(&mut config);
     let controller_options = ControllerOptions {
         faults: options.faults.clone(),
         ..ControllerOptions::default()
@@ -360,6 +366,10 @@ pub struct EmulateArgs {
     /// --teleop joystick`.
     #[arg(long, value_name = "SPEC")]
     pub joystick: Option<JoystickScript>,
+    /// The simulator's models, as `mage sim --sim-config` takes them (the head is the
+    /// VC-C4 emulator's: `[camera.errors]` does not apply).
+    #[arg(long, value_name = "FILE.toml")]
+    pub sim_config: Option<PathBuf>,
 }
 
 /// `mage emulate`: prints the two device paths and serves them until Ctrl-C.
@@ -376,6 +386,10 @@ pub fn main(args: &EmulateArgs) -> Result<(), (u8, anyhow::Error)> {
     options.start = args.start;
     options.faults = args.faults.clone().unwrap_or_default();
     options.joystick = args.joystick.clone().unwrap_or_default();
+    if let Some(path) = &args.sim_config {
+        options.model = mage_sim::SimFile::load(path)
+            .map_err(|error| (2, anyhow::anyhow!("--sim-config: {error}")))?;
+    }
     run_emulate(&options, |devices| {
         let shown = |path: &str, link: &Option<PathBuf>| match link {
             Some(link) => format!("{path} (linked at {})", link.display()),

@@ -108,6 +108,14 @@ struct SimArgs {
     /// true centre) or `none`.
     #[arg(long, default_value = "sim", value_name = "KIND")]
     dispenser: String,
+    /// The simulated robot: a built-in profile (magellan-pro, magellan, b21r) or an rFlex
+    /// profile TOML file, as `mage robot --profile` takes (default: the Magellan Pro).
+    #[arg(long, value_name = "NAME|FILE.toml")]
+    profile: Option<String>,
+    /// Every model parameter of the simulator, each optional (see
+    /// crates/sim/sim-config.example.toml for the fields and their defaults).
+    #[arg(long, value_name = "FILE.toml")]
+    sim_config: Option<std::path::PathBuf>,
     #[command(flatten)]
     run: args::RunArgs,
 }
@@ -224,6 +232,15 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
         _ => {}
     }
     let mut options = SimRunOptions::new(WorldChoice::parse(&args.world));
+    if let Some(name) = &args.profile {
+        options.profile = mage_rflex::RflexProfile::load(name)
+            .map_err(|error| refuse(&format!("--profile: {error}")))?
+            .robot;
+    }
+    if let Some(path) = &args.sim_config {
+        options.model = mage_sim::SimFile::load(path)
+            .map_err(|error| refuse(&format!("--sim-config: {error}")))?;
+    }
     options.start = args.start;
     options.duration = Duration::from_secs_f64(args.minutes * 60.0);
     options.seed = args.seed;

@@ -250,6 +250,10 @@ pub struct RunInfo {
     /// What the run's sources could do, which decides the schemas a replay installs.
     #[serde(default)]
     pub capabilities: Option<crate::run::Capabilities>,
+    /// The simulator's models, in the form of a `--sim-config` file (a simulated run's
+    /// only), so that a recording says what world of errors it was made in.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sim_model: Option<mage_sim::SimFile>,
     /// The run's wall-clock start, RFC 3339 in UTC (set as the recording opens).
     #[serde(default)]
     pub started_at: String,

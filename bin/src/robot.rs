@@ -352,6 +352,7 @@ fn sources(
             command_line: Vec::new(),
             profile: Some(robot.clone()),
             capabilities: Some(sources.capabilities()),
+            sim_model: None,
         },
     });
     let settings = RunSettings {

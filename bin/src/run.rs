@@ -830,6 +830,7 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
         wall_seconds: wall_start.elapsed().as_secs_f64(),
     };
     let mut result = summarize(outcome, source, label, seed, start_in_map, floor);
+    result.summary.robot.clone_from(&profile.name);
     result.fault = faults.first().map(ToString::to_string);
     Ok(result)
 }
@@ -1176,6 +1177,7 @@ fn summarize(
     let summary = Summary {
         world: label,
         source: source.to_owned(),
+        robot: String::new(),
         seed,
         start: [start.x_m, start.y_m, start.theta_rad],
         sim_seconds,

@@ -11,7 +11,7 @@ use mage_grid::GridConfig;
 use mage_planner::Mission;
 use mage_reactive::ReactiveParameters;
 use mage_robot::{Pose2D, RobotProfile};
-use mage_sim::{CameraConfig, SimBase, SimConfig, SimHead, World, WorldError};
+use mage_sim::{CameraConfig, SimBase, SimConfig, SimFile, SimHead, World, WorldError};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
@@ -124,8 +124,10 @@ pub struct SimRunOptions {
     pub mcap: Option<PathBuf>,
     /// How `--mcap` records the camera (`--mcap-camera`).
     pub mcap_camera: crate::record::CameraRecording,
-    /// The robot (`magellan-pro` unless a test or a flag says otherwise).
+    /// The robot (`magellan-pro` unless a test or `--profile` says otherwise).
     pub profile: RobotProfile,
+    /// Every model of the simulator (`--sim-config`; the documented defaults).
+    pub model: SimFile,
     /// Ctrl-C and SIGTERM end the run early, as on the robot (the command line's runs).
     pub stop_on_signal: bool,
     /// The simulator's ring dispenser (`--dispenser sim`, the default); without it
@@ -159,6 +161,7 @@ impl SimRunOptions {
             mcap: None,
             mcap_camera: crate::record::CameraRecording::default(),
             profile: RobotProfile::magellan_pro(),
+            model: SimFile::default(),
             stop_on_signal: false,
             dispenser: true,
         }
@@ -216,17 +219,18 @@ fn sources(
     let mut config = SimConfig::new(options.seed, start);
     config.profile = profile.clone();
     config.perfect_odometry = options.localize == Localize::Truth;
+    options.model.apply_to_base(&mut config);
     let (base, truth) = SimBase::new(Arc::clone(world), config);
-    let camera = profile
+    let mount = profile
         .camera
         .as_ref()
         .map_or_else(CameraConfig::default, CameraConfig::for_mount);
     let (head, head_channels) = SimHead::new(
         Arc::clone(world),
-        CameraConfig {
+        options.model.camera_for(&CameraConfig {
             seed: options.seed,
-            ..camera
-        },
+            ..mount
+        }),
         truth.clone(),
     );
     let sources = RunSources {
@@ -264,6 +268,7 @@ fn sources(
             command_line: Vec::new(),
             profile: Some(profile.clone()),
             capabilities: Some(sources.capabilities()),
+            sim_model: Some(options.model.clone()),
         },
     });
     let settings = RunSettings {

@@ -177,6 +177,9 @@ pub struct Summary {
     /// What ran: `sim`, `robot` or `replay`.
     #[serde(default)]
     pub source: String,
+    /// The robot's profile by name (`magellan-pro`, `b21r`, or a profile file's own).
+    #[serde(default)]
+    pub robot: String,
     pub seed: u64,
     /// The start pose in the map frame: [x_m, y_m, theta_rad].
     pub start: [f64; 3],

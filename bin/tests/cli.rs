@@ -306,3 +306,70 @@ fn ctl_answers_for_a_run_that_is_not_there() {
     let output = mage(&["ctl", ".", "status"], dir.path());
     assert_bad_input(&output, "no run listens there");
 }
+
+#[test]
+fn a_bad_simulator_file_or_profile_is_bad_input_before_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("typo.toml"),
+        "[sonar]\nnoise_bse_m = 0.05\n",
+    )
+    .unwrap();
+    std::fs::write(
+        dir.path().join("range.toml"),
+        "[odometry]\ncontact_slip_fraction = 2.0\n",
+    )
+    .unwrap();
+    for (arguments, named) in [
+        (vec!["--sim-config", "typo.toml"], "noise_bse_m"),
+        (vec!["--sim-config", "range.toml"], "contact_slip_fraction"),
+        (vec!["--sim-config", "missing.toml"], "missing.toml"),
+        (vec!["--profile", "roomba"], "roomba"),
+    ] {
+        let mut full = vec!["sim", "--minutes", "0.1", "--out", "run"];
+        full.extend(arguments);
+        let output = mage(&full, dir.path());
+        assert_bad_input(&output, named);
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert_eq!(stderr.trim().lines().count(), 1, "one line: {stderr}");
+        assert!(
+            !dir.path().join("run").exists(),
+            "nothing was run: {stderr}"
+        );
+    }
+}
+
+#[test]
+fn a_simulator_file_and_a_profile_change_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(
+        dir.path().join("noisy.toml"),
+        "[odometry]\nwheel_diameter_error = 0.02\n",
+    )
+    .unwrap();
+    let run = |name: &str, extra: &[&str]| -> serde_json::Value {
+        let mut arguments = vec!["sim", "--minutes", "1", "--out", name];
+        arguments.extend(extra);
+        assert_success(&mage(&arguments, dir.path()));
+        serde_json::from_str(
+            &std::fs::read_to_string(dir.path().join(name).join("summary.json")).unwrap(),
+        )
+        .unwrap()
+    };
+    let plain = run("plain", &[]);
+    let noisy = run(
+        "noisy",
+        &["--sim-config", "noisy.toml", "--localize", "off"],
+    );
+    let plain_off = run("plain-off", &["--localize", "off"]);
+    let error = |summary: &serde_json::Value| summary["pose_error_m"]["final"].as_f64().unwrap();
+    assert!(
+        error(&noisy) > 2.0 * error(&plain_off),
+        "a 2 % wheel error drifts farther: {} against {}",
+        error(&noisy),
+        error(&plain_off)
+    );
+    assert_eq!(plain["robot"], "magellan-pro");
+    let big = run("b21r", &["--profile", "b21r"]);
+    assert_eq!(big["robot"], "b21r");
+}

@@ -242,9 +242,18 @@ mod tests {
         }
     }
 
+    /// The default camera moved over the robot's centre, where the formulas are simplest.
+    fn over_the_centre() -> CameraGeometry {
+        CameraGeometry {
+            mount_x_m: 0.0,
+            mount_y_m: 0.0,
+            ..CameraGeometry::default()
+        }
+    }
+
     #[test]
     fn the_image_centre_is_on_the_optical_axis() {
-        let geometry = CameraGeometry::default();
+        let geometry = over_the_centre();
         let tilt = (-30.0_f64).to_radians();
         let seen = geometry
             .observe(80.0, 60.0, 160.0, 120.0, &head(0.3, tilt))
@@ -257,7 +266,7 @@ mod tests {
 
     #[test]
     fn left_of_centre_is_counter_clockwise_and_higher_is_farther() {
-        let geometry = CameraGeometry::default();
+        let geometry = over_the_centre();
         let head = head(0.0, (-25.0_f64).to_radians());
         let centre = geometry.observe(80.0, 60.0, 160.0, 120.0, &head).unwrap();
         let left = geometry.observe(40.0, 60.0, 160.0, 120.0, &head).unwrap();
@@ -275,7 +284,7 @@ mod tests {
 
     #[test]
     fn both_models_agree_on_the_axis_and_differ_off_it() {
-        let paper = CameraGeometry::default();
+        let paper = over_the_centre();
         let pinhole = CameraGeometry {
             angle_model: AngleModel::Pinhole,
             ..paper
@@ -298,7 +307,7 @@ mod tests {
 
     #[test]
     fn a_mount_ahead_of_the_centre_ranges_from_the_centre() {
-        let over_centre = CameraGeometry::default();
+        let over_centre = over_the_centre();
         let ahead = CameraGeometry {
             mount_x_m: 0.2,
             ..over_centre
@@ -327,7 +336,7 @@ mod tests {
         let geometry = CameraGeometry {
             pan_offset_rad: 0.1,
             tilt_offset_rad: -0.05,
-            ..CameraGeometry::default()
+            ..over_the_centre()
         };
         let seen = geometry
             .observe(

@@ -110,13 +110,15 @@ pub struct CameraMount {
 }
 
 impl CameraMount {
-    /// A Canon VC-C4 on top of a Magellan Pro: the lens 0.45 m above the floor, over the
-    /// centre, 45° wide at the wide end (ARIA's figure), 16× optical zoom (vcc4.md §3.4).
+    /// A Canon VC-C4 on top of a Magellan Pro: the lens 0.45 m above the floor, 10 cm
+    /// ahead of the centre (in front of the ring dispenser, which drops rings through the
+    /// body's middle), 45° wide at the wide end (ARIA's figure), 16× optical zoom
+    /// (vcc4.md §3.4).
     #[must_use]
     pub fn vcc4_on_magellan() -> Self {
         Self {
             height_m: 0.45,
-            x_m: 0.0,
+            x_m: 0.1,
             y_m: 0.0,
             pan_offset_rad: 0.0,
             tilt_offset_rad: 0.0,

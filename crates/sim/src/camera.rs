@@ -4,7 +4,7 @@
 //!
 //! ## The camera model
 //!
-//! The lens sits `height_m` above the floor, straight above the robot's centre. The head
+//! The lens sits `height_m` above the floor, above the mount point (the profile's). The head
 //! turns it by pan ρ (counter-clockwise positive, REP-103) and tilt (up positive; the
 //! paper's declination δ is the angle below the horizon, `δ = −tilt`). A pixel (column
 //! `c`, row `r`, row 0 at the top) looks along
@@ -38,6 +38,9 @@ use mage_robot::{
     CameraFrame, CameraMount, DispenserLink, DriverError, HeadCommand, HeadDriver, HeadLink,
     HeadState, LinkHealth, Pose2D, RingDispenser, Stamp,
 };
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use std::time::Duration;
@@ -45,25 +48,39 @@ use tokio::sync::watch;
 use tokio::time::MissedTickBehavior;
 
 /// Everything about the simulated head and camera, with documented defaults.
+///
+/// As the `[camera]` section of a simulator file (`--sim-config`) every field may be set
+/// but those that come from the robot's profile (the lens height, the mount, the lens)
+/// and the seed: a file naming one of those is refused.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct CameraConfig {
     /// Seeds the pixel noise, brightness changes and speckles. Default 1.
+    #[serde(skip)]
     pub seed: u64,
     /// Image size τ × υ. Default 160 × 120, the paper's frame grabber.
     pub width_px: u32,
     pub height_px: u32,
     /// Lens height H above the floor. Default 0.45 m (a VC-C4 on a Magellan Pro's top).
+    #[serde(skip)]
     pub height_m: f64,
-    /// The pan axis in `base_link` (x forward, y left). Default over the centre.
+    /// The pan axis in `base_link` (x forward, y left). Default the Magellan Pro's: 10 cm
+    /// ahead of the centre.
+    #[serde(skip)]
     pub mount_x_m: f64,
+    #[serde(skip)]
     pub mount_y_m: f64,
     /// Where the head's zero pan and zero tilt truly point on this mount, added to the
     /// head's angles. Default 0.
+    #[serde(skip)]
     pub pan_offset_rad: f64,
+    #[serde(skip)]
     pub tilt_offset_rad: f64,
     /// Time between frames. Default 200 ms (5 Hz).
+    #[serde(rename = "frame_period_s", with = "crate::seconds")]
     pub frame_period: Duration,
     /// Time between head-state updates while the head moves. Default 100 ms.
+    #[serde(rename = "head_period_s", with = "crate::seconds")]
     pub head_period: Duration,
     /// Where the head points before anyone commands it: ahead, looking down at the
     /// floor. Default pan 0, tilt −25° (then the floor from 0.5 to 3.3 m fills the image).
@@ -82,7 +99,9 @@ pub struct CameraConfig {
     /// Horizontal field of view at the wide and tele ends (ARIA's 45°, and the VC-C4's
     /// 16× zoom: 2.97°); the vertical one follows from the image's aspect ratio, as for
     /// one focal length.
+    #[serde(skip)]
     pub wide_horizontal_fov_rad: f64,
+    #[serde(skip)]
     pub tele_horizontal_fov_rad: f64,
     /// Rings and distractors farther than this are not drawn. Default 6 m.
     pub max_view_m: f64,
@@ -101,6 +120,155 @@ pub struct CameraConfig {
     pub speckles_per_frame: f64,
     /// Rings already on the floor at start, in the map frame (none by default).
     pub initial_rings: Vec<(f64, f64)>,
+    /// What the real head and lens do that the profile and the head's reports do not say.
+    pub errors: CameraErrorModel,
+    /// Where a dropped ring lands (a simulator file's own `[dispenser]` section).
+    #[serde(skip)]
+    pub dispenser: DispenserModel,
+}
+
+/// The camera's error sources, each on by default: the bearing and range of a ring come
+/// out of the head's reported angles and the profile's lens height through the
+/// ground-plane geometry, so every one of these reaches the landmark fix as the paper's
+/// robot met it. The magnitudes are judgements (no source measures a VC-C4 on a
+/// Magellan); set any to 0 for a perfect camera.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct CameraErrorModel {
+    /// The head reports its angles in whole steps of this (the VC-C4's 0.1125° count,
+    /// vcc4.md §3.2). Default 0.1125°.
+    pub readback_step_rad: f64,
+    /// This run's offsets between where the head says it points and where it points
+    /// (gear backlash, the home switch's repeatability), drawn uniformly from ±these.
+    /// Defaults 0.3° each.
+    pub pan_bias_max_rad: f64,
+    pub tilt_bias_max_rad: f64,
+    /// Read-back noise σ on pan and tilt, drawn per frame. Default 0.05°.
+    pub angle_noise_rad: f64,
+    /// The lens's true height differs from the profile's by a uniform draw from ±this
+    /// (a tape measure's error). Default 1 cm.
+    pub lens_height_error_max_m: f64,
+    /// The floor is not flat: the body pitches (tile joints, a caster on a seam) by up to
+    /// this, varying smoothly over the floor; the camera's true tilt moves with it.
+    /// Default 0.5°.
+    pub floor_pitch_max_rad: f64,
+    /// The floor's undulations repeat over this distance. Default 4 m.
+    pub floor_wavelength_m: f64,
+}
+
+impl Default for CameraErrorModel {
+    fn default() -> Self {
+        Self {
+            readback_step_rad: 0.1125_f64.to_radians(),
+            pan_bias_max_rad: 0.3_f64.to_radians(),
+            tilt_bias_max_rad: 0.3_f64.to_radians(),
+            angle_noise_rad: 0.05_f64.to_radians(),
+            lens_height_error_max_m: 0.01,
+            floor_pitch_max_rad: 0.5_f64.to_radians(),
+            floor_wavelength_m: 4.0,
+        }
+    }
+}
+
+impl CameraErrorModel {
+    /// No error at all: the head reports its true angles, the lens is where the profile
+    /// says, the floor is flat.
+    #[must_use]
+    pub fn none() -> Self {
+        Self {
+            readback_step_rad: 0.0,
+            pan_bias_max_rad: 0.0,
+            tilt_bias_max_rad: 0.0,
+            angle_noise_rad: 0.0,
+            lens_height_error_max_m: 0.0,
+            floor_pitch_max_rad: 0.0,
+            floor_wavelength_m: 4.0,
+        }
+    }
+
+    /// This run's draws, from the camera's seed.
+    #[must_use]
+    pub fn draw(&self, seed: u64) -> CameraTruth {
+        let mut rng = ChaCha8Rng::seed_from_u64(mix(seed ^ 0xCA3E_2A00));
+        let mut symmetric = |max: f64| max * rng.random_range(-1.0..=1.0);
+        CameraTruth {
+            pan_bias_rad: symmetric(self.pan_bias_max_rad),
+            tilt_bias_rad: symmetric(self.tilt_bias_max_rad),
+            lens_height_error_m: symmetric(self.lens_height_error_max_m),
+            floor_phase_rad: [
+                symmetric(std::f64::consts::PI),
+                symmetric(std::f64::consts::PI),
+            ],
+            model: *self,
+            noise: rng,
+        }
+    }
+}
+
+/// One run's draws of the [`CameraErrorModel`]: the true offsets, the floor's shape, and
+/// the generator of the per-frame read-back noise.
+#[derive(Debug, Clone)]
+pub struct CameraTruth {
+    /// The true pan and tilt are the reported ones plus these.
+    pub pan_bias_rad: f64,
+    pub tilt_bias_rad: f64,
+    /// The true lens height is the profile's plus this.
+    pub lens_height_error_m: f64,
+    floor_phase_rad: [f64; 2],
+    model: CameraErrorModel,
+    noise: ChaCha8Rng,
+}
+
+impl CameraTruth {
+    /// How far the body is pitched nose-up when standing at (`x_m`, `y_m`) and looking
+    /// along `heading_rad`: the floor's height is a sum of two cosines, so its slope
+    /// along a heading is `A·(sin(kx + φx)·cos ψ + sin(ky + φy)·sin ψ)`.
+    #[must_use]
+    pub fn floor_pitch_rad(&self, x_m: f64, y_m: f64, heading_rad: f64) -> f64 {
+        let amplitude = self.model.floor_pitch_max_rad / std::f64::consts::SQRT_2;
+        if amplitude == 0.0 {
+            return 0.0;
+        }
+        let k = std::f64::consts::TAU / self.model.floor_wavelength_m;
+        let (sin, cos) = heading_rad.sin_cos();
+        amplitude
+            * ((k * x_m + self.floor_phase_rad[0]).sin() * cos
+                + (k * y_m + self.floor_phase_rad[1]).sin() * sin)
+    }
+
+    /// What the head reports for a true angle: the offset removed, the frame's noise
+    /// (`noisy`) added, rounded to the read-back step.
+    fn report(&mut self, true_rad: f64, bias_rad: f64, noisy: bool) -> f64 {
+        let noise = if noisy && self.model.angle_noise_rad > 0.0 {
+            self.model.angle_noise_rad * self.noise.sample::<f64, _>(StandardNormal)
+        } else {
+            0.0
+        };
+        let reported = true_rad - bias_rad + noise;
+        let step = self.model.readback_step_rad;
+        if step > 0.0 {
+            (reported / step).round() * step
+        } else {
+            reported
+        }
+    }
+}
+
+/// Where a dropped ring lands: the dispenser lets it fall through the body's middle and
+/// it rolls or bounces a little. Default σ 3 cm per axis (a judgement; the paper's rings
+/// were taped down where they fell).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DispenserModel {
+    pub scatter_sigma_m: f64,
+}
+
+impl Default for DispenserModel {
+    fn default() -> Self {
+        Self {
+            scatter_sigma_m: 0.03,
+        }
+    }
 }
 
 impl Default for CameraConfig {
@@ -136,6 +304,8 @@ impl Default for CameraConfig {
             brightness_spread: 0.12,
             speckles_per_frame: 1.5,
             initial_rings: Vec::new(),
+            errors: CameraErrorModel::default(),
+            dispenser: DispenserModel::default(),
         }
     }
 }
@@ -253,6 +423,33 @@ impl CameraConfig {
                 value: self.speckles_per_frame,
             });
         }
+        let errors = &self.errors;
+        for (name, value, limit) in [
+            ("errors.readback_step_rad", errors.readback_step_rad, 0.1),
+            ("errors.pan_bias_max_rad", errors.pan_bias_max_rad, 0.5),
+            ("errors.tilt_bias_max_rad", errors.tilt_bias_max_rad, 0.5),
+            ("errors.angle_noise_rad", errors.angle_noise_rad, 0.5),
+            (
+                "errors.lens_height_error_max_m",
+                errors.lens_height_error_max_m,
+                self.height_m / 2.0,
+            ),
+            (
+                "errors.floor_pitch_max_rad",
+                errors.floor_pitch_max_rad,
+                0.2,
+            ),
+            (
+                "dispenser.scatter_sigma_m",
+                self.dispenser.scatter_sigma_m,
+                1.0,
+            ),
+        ] {
+            if !(value.is_finite() && (0.0..=limit).contains(&value)) {
+                return Err(CameraError::InvalidParameter { name, value });
+            }
+        }
+        positive("errors.floor_wavelength_m", errors.floor_wavelength_m)?;
         Ok(())
     }
 }
@@ -318,10 +515,10 @@ impl View {
         let yaw = pose.robot.theta_rad + (pose.pan_rad + config.pan_offset_rad);
         let (sin_yaw, cos_yaw) = yaw.sin_cos();
         let (sin_tilt, cos_tilt) = (pose.tilt_rad + config.tilt_offset_rad).sin_cos();
-        let (sin_theta, cos_theta) = pose.robot.theta_rad.sin_cos();
+        let (eye_x_m, eye_y_m) = mount_position(config, &pose.robot);
         Self {
-            eye_x_m: pose.robot.x_m + (cos_theta * config.mount_x_m - sin_theta * config.mount_y_m),
-            eye_y_m: pose.robot.y_m + (sin_theta * config.mount_x_m + cos_theta * config.mount_y_m),
+            eye_x_m,
+            eye_y_m,
             height_m: config.height_m,
             forward: [cos_tilt * cos_yaw, cos_tilt * sin_yaw, sin_tilt],
             left: [-sin_yaw, cos_yaw, 0.0],
@@ -1050,6 +1247,7 @@ impl SimHead {
             })
             .collect();
         let (rings, ring_receiver) = watch::channel(initial);
+        let (config_seed, config_scatter_sigma_m) = (config.seed, config.dispenser.scatter_sigma_m);
         (
             SimHead {
                 world,
@@ -1058,7 +1256,12 @@ impl SimHead {
                 rings: ring_receiver.clone(),
             },
             SimHeadChannels {
-                dispenser: SimDispenser { truth, rings },
+                dispenser: SimDispenser {
+                    truth,
+                    rings,
+                    scatter_sigma_m: config_scatter_sigma_m,
+                    rng: ChaCha8Rng::seed_from_u64(mix(config_seed ^ 0xD15_9E45)),
+                },
                 rings: ring_receiver,
             },
         )
@@ -1067,15 +1270,17 @@ impl SimHead {
 
 /// The simulated ring dispenser: a [`RingDispenser`] that lays each requested ring at
 /// the robot's **true centre** (it drops the ring through the body's middle), whatever
-/// the robot believes, at once.
+/// the robot believes, at once, give or take the [`DispenserModel`]'s scatter.
 #[derive(Debug)]
 pub struct SimDispenser {
     truth: watch::Receiver<GroundTruth>,
     rings: watch::Sender<Vec<PlacedRing>>,
+    scatter_sigma_m: f64,
+    rng: ChaCha8Rng,
 }
 
 impl RingDispenser for SimDispenser {
-    async fn run(self, mut link: DispenserLink) -> Result<(), DriverError> {
+    async fn run(mut self, mut link: DispenserLink) -> Result<(), DriverError> {
         link.state
             .send_modify(|state| state.dispenser_ready(link.clock.now()));
         while let Some(request) = link.next_request().await {
@@ -1084,17 +1289,19 @@ impl RingDispenser for SimDispenser {
             }
             let now = link.clock.now();
             let truth = *self.truth.borrow();
+            let mut scatter = || self.scatter_sigma_m * self.rng.sample::<f64, _>(StandardNormal);
+            let (x_m, y_m) = (truth.pose.x_m + scatter(), truth.pose.y_m + scatter());
             self.rings.send_modify(|rings| {
                 rings.push(PlacedRing {
-                    x_m: truth.pose.x_m,
-                    y_m: truth.pose.y_m,
+                    x_m,
+                    y_m,
                     dropped_at: now,
                     estimated_in_map: Some(request.estimated_in_map),
                 });
             });
             tracing::debug!(
-                true_x_m = truth.pose.x_m,
-                true_y_m = truth.pose.y_m,
+                true_x_m = x_m,
+                true_y_m = y_m,
                 believed_x_m = request.estimated_in_map.x_m,
                 believed_y_m = request.estimated_in_map.y_m,
                 "ring dropped"
@@ -1105,12 +1312,30 @@ impl RingDispenser for SimDispenser {
     }
 }
 
-fn head_state(config: &CameraConfig, head: &HeadMechanics, stamp: Stamp) -> HeadState {
+/// The pan axis in the map frame for a robot at `robot`.
+fn mount_position(config: &CameraConfig, robot: &Pose2D) -> (f64, f64) {
+    let (sin, cos) = robot.theta_rad.sin_cos();
+    (
+        robot.x_m + cos * config.mount_x_m - sin * config.mount_y_m,
+        robot.y_m + sin * config.mount_x_m + cos * config.mount_y_m,
+    )
+}
+
+/// The head's report of itself: its angles as the head reads them back (with this run's
+/// offsets, a frame's noise when `noisy`, and the read-back step).
+fn head_state(
+    config: &CameraConfig,
+    head: &HeadMechanics,
+    errors: &mut CameraTruth,
+    noisy: bool,
+    stamp: Stamp,
+) -> HeadState {
     let zoom_ratio = head.zoom_ratio(config);
     let (horizontal_fov_rad, vertical_fov_rad) = config.fields_of_view_rad(zoom_ratio);
+    let (pan_bias_rad, tilt_bias_rad) = (errors.pan_bias_rad, errors.tilt_bias_rad);
     HeadState {
-        pan_rad: head.pan_rad,
-        tilt_rad: head.tilt_rad,
+        pan_rad: errors.report(head.pan_rad, pan_bias_rad, noisy),
+        tilt_rad: errors.report(head.tilt_rad, tilt_bias_rad, noisy),
         zoom_ratio,
         horizontal_fov_rad,
         vertical_fov_rad,
@@ -1157,13 +1382,20 @@ impl HeadDriver for SimHead {
             zoom_travel: 0.0,
             target: (start_pan, start_tilt, 0.0),
         };
-        let renderer = CameraRenderer::new(config.clone());
+        // The renderer sees the lens where it truly is; the reports and the profile say
+        // where it should be.
+        let mut truth_errors = config.errors.draw(config.seed);
+        let renderer = CameraRenderer::new(CameraConfig {
+            height_m: config.height_m + truth_errors.lens_height_error_m,
+            ..config.clone()
+        });
         let mut last_command: Option<HeadCommand> = None;
         let mut last_advance = link.clock.now();
         let mut frame_index = 0u64;
         let mut frames = FramePool::default();
+        let first_report = head_state(&config, &head, &mut truth_errors, false, last_advance);
         link.state.send_modify(|state| {
-            state.head = Some(head_state(&config, &head, last_advance));
+            state.head = Some(first_report);
             state.head_link = LinkHealth {
                 connected: true,
                 ..LinkHealth::default()
@@ -1202,16 +1434,20 @@ impl HeadDriver for SimHead {
             match event {
                 Event::Head => {
                     if was_moving || head.moving() {
-                        let state_now = head_state(&config, &head, now);
+                        let state_now = head_state(&config, &head, &mut truth_errors, false, now);
                         link.state.send_modify(|state| state.head = Some(state_now));
                     }
                 }
                 Event::Frame => {
                     let truth = *self.truth.borrow();
+                    let (eye_x_m, eye_y_m) = mount_position(&config, &truth.pose);
+                    let view_heading_rad =
+                        truth.pose.theta_rad + head.pan_rad + config.pan_offset_rad;
                     let pose = CameraPose {
                         robot: truth.pose,
                         pan_rad: head.pan_rad,
-                        tilt_rad: head.tilt_rad,
+                        tilt_rad: head.tilt_rad
+                            + truth_errors.floor_pitch_rad(eye_x_m, eye_y_m, view_heading_rad),
                         zoom_ratio: head.zoom_ratio(&config),
                     };
                     // With no free frame, an empty one: the renderer sizes it.
@@ -1224,7 +1460,7 @@ impl HeadDriver for SimHead {
                         recycled,
                     );
                     frame_index += 1;
-                    let state_now = head_state(&config, &head, now);
+                    let state_now = head_state(&config, &head, &mut truth_errors, true, now);
                     let frame = CameraFrame {
                         image: frames.publish(image),
                         head: state_now,
@@ -1239,7 +1475,7 @@ impl HeadDriver for SimHead {
             }
         }
         head.target = (head.pan_rad, head.tilt_rad, head.zoom_travel);
-        let stopped = head_state(&config, &head, link.clock.now());
+        let stopped = head_state(&config, &head, &mut truth_errors, false, link.clock.now());
         link.state.send_modify(|state| state.head = Some(stopped));
         Ok(())
     }
@@ -1327,7 +1563,15 @@ mod tests {
             pose: truth_pose,
             ..GroundTruth::default()
         });
-        let (head, channels) = SimHead::new(world, CameraConfig::default(), truth);
+        // A perfect head and dispenser, to see the mechanics exactly.
+        let perfect = CameraConfig {
+            errors: CameraErrorModel::none(),
+            dispenser: DispenserModel {
+                scatter_sigma_m: 0.0,
+            },
+            ..CameraConfig::default()
+        };
+        let (head, channels) = SimHead::new(world, perfect, truth);
         let (state_sender, state) = watch::channel(RobotState::default());
         let (commands_sender, commands) = watch::channel(None);
         let (drops, requests) = tokio::sync::mpsc::channel(4);
@@ -1399,6 +1643,121 @@ mod tests {
         assert_eq!(dispenser.await.expect("no panic"), Ok(()));
     }
 
+    /// The head under `config` pointed at pan 0.5, tilt −0.4 for two seconds, a ring
+    /// dropped: the last frame, the head's reports at each frame, and the ring.
+    async fn pointed_head(config: CameraConfig) -> (CameraFrame, Vec<HeadState>, PlacedRing) {
+        let world = Arc::new(World::builtin("hicks").expect("built in"));
+        let truth_pose = Pose2D::new(5.0, 4.45, 0.0);
+        let (_truth_sender, truth) = watch::channel(GroundTruth {
+            pose: truth_pose,
+            ..GroundTruth::default()
+        });
+        let (head, channels) = SimHead::new(world, config, truth);
+        let (state_sender, mut state) = watch::channel(RobotState::default());
+        let (_commands_sender, commands) = watch::channel(Some(HeadCommand {
+            pan_rad: 0.5,
+            tilt_rad: -0.4,
+            zoom_ratio: 1.0,
+            issued_at: Duration::ZERO,
+        }));
+        let (drops, requests) = tokio::sync::mpsc::channel(4);
+        let shutdown = CancellationToken::new();
+        let clock = RunClock::start();
+        let dispenser = tokio::spawn(channels.dispenser.run(DispenserLink {
+            state: state_sender.clone(),
+            requests,
+            clock,
+            shutdown: shutdown.clone(),
+        }));
+        let task = tokio::spawn(head.run(HeadLink {
+            state: state_sender,
+            commands,
+            clock,
+            shutdown: shutdown.clone(),
+        }));
+        let mut reports = Vec::new();
+        let mut last_frame = None;
+        while clock.now() < Duration::from_secs(4) {
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            let frame = state.borrow_and_update().camera.clone();
+            if let Some(frame) = frame
+                && clock.now() > Duration::from_secs(2)
+            {
+                reports.push(frame.head);
+                last_frame = Some(frame);
+            }
+        }
+        drops
+            .send(mage_robot::RingDrop {
+                estimated_in_map: truth_pose,
+                requested_at: clock.now(),
+            })
+            .await
+            .expect("the dispenser listens");
+        tokio::time::sleep(Duration::from_millis(1)).await;
+        let ring = channels.rings.borrow()[0];
+        shutdown.cancel();
+        assert_eq!(task.await.expect("no panic"), Ok(()));
+        assert_eq!(dispenser.await.expect("no panic"), Ok(()));
+        (last_frame.expect("frames"), reports, ring)
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn the_head_reports_its_angles_with_an_offset_noise_and_steps_and_rings_scatter() {
+        let perfect = CameraConfig {
+            errors: CameraErrorModel::none(),
+            dispenser: DispenserModel {
+                scatter_sigma_m: 0.0,
+            },
+            ..CameraConfig::default()
+        };
+        let (exact_frame, exact_reports, exact_ring) = pointed_head(perfect).await;
+        assert!(
+            exact_reports
+                .iter()
+                .all(|report| report.pan_rad == 0.5 && report.tilt_rad == -0.4)
+        );
+        assert_eq!((exact_ring.x_m, exact_ring.y_m), (5.0, 4.45));
+
+        let config = CameraConfig::default();
+        let model = config.errors;
+        let (frame, reports, ring) = pointed_head(config).await;
+        let bound =
+            |bias_max: f64| bias_max + 4.0 * model.angle_noise_rad + model.readback_step_rad;
+        let mut pan_errors = Vec::new();
+        for report in &reports {
+            for (reported, truth, bias_max) in [
+                (report.pan_rad, 0.5, model.pan_bias_max_rad),
+                (report.tilt_rad, -0.4, model.tilt_bias_max_rad),
+            ] {
+                assert!(
+                    (reported - truth).abs() <= bound(bias_max),
+                    "{reported} for {truth}"
+                );
+                let steps = reported / model.readback_step_rad;
+                assert!(
+                    (steps - steps.round()).abs() < 1e-6,
+                    "{reported} is not a whole step"
+                );
+            }
+            pan_errors.push(report.pan_rad - 0.5);
+        }
+        // One offset for the run, noise from frame to frame.
+        assert!(
+            pan_errors.iter().any(|error| *error != pan_errors[0]),
+            "{pan_errors:?}"
+        );
+        let mean = pan_errors.iter().sum::<f64>() / pan_errors.len() as f64;
+        assert!(mean.abs() > 0.0 && mean.abs() <= bound(model.pan_bias_max_rad));
+        // The lens's true height and the floor's pitch change what the camera sees.
+        assert_ne!(frame.image.as_raw(), exact_frame.image.as_raw());
+        let scatter_m = (ring.x_m - 5.0).hypot(ring.y_m - 4.45);
+        assert!(
+            scatter_m > 0.0 && scatter_m < 0.15,
+            "landed {scatter_m} m away"
+        );
+    }
+
     #[test]
     fn a_mount_ahead_of_the_centre_sees_what_a_camera_moved_ahead_sees() {
         let world = World::builtin("hicks").expect("built in");
@@ -1408,10 +1767,14 @@ mod tests {
             dropped_at: Duration::ZERO,
             estimated_in_map: None,
         };
+        let centre = CameraConfig {
+            mount_x_m: 0.0,
+            ..CameraConfig::default()
+        };
         let ahead = CameraConfig {
             mount_x_m: 0.3,
             pan_offset_rad: 0.1,
-            ..CameraConfig::default()
+            ..centre.clone()
         };
         let pose = |x_m: f64, pan_rad: f64| CameraPose {
             robot: Pose2D::new(x_m, 4.45, 0.0),
@@ -1420,19 +1783,11 @@ mod tests {
             zoom_ratio: 1.0,
         };
         let (mounted, _) = CameraRenderer::new(ahead).render(&world, &pose(5.0, 0.0), &[ring], 0);
-        let (moved, _) = CameraRenderer::new(CameraConfig::default()).render(
-            &world,
-            &pose(5.3, 0.1),
-            &[ring],
-            0,
-        );
+        let (moved, _) =
+            CameraRenderer::new(centre.clone()).render(&world, &pose(5.3, 0.1), &[ring], 0);
         assert_eq!(mounted, moved);
-        let (centred, _) = CameraRenderer::new(CameraConfig::default()).render(
-            &world,
-            &pose(5.0, 0.0),
-            &[ring],
-            0,
-        );
+        let (centred, _) =
+            CameraRenderer::new(centre.clone()).render(&world, &pose(5.0, 0.0), &[ring], 0);
         assert_ne!(mounted, centred);
     }
 

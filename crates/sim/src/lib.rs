@@ -69,18 +69,46 @@ mod driver;
 pub mod emulator;
 mod error;
 mod map_file;
+mod sim_file;
 mod simulation;
 mod world;
 
 pub use camera::{
-    CameraConfig, CameraError, CameraPose, CameraRenderer, FrameContents, PlacedRing, SimDispenser,
-    SimHead, SimHeadChannels, render_frame,
+    CameraConfig, CameraError, CameraErrorModel, CameraPose, CameraRenderer, CameraTruth,
+    DispenserModel, FrameContents, PlacedRing, SimDispenser, SimHead, SimHeadChannels,
+    render_frame,
 };
 pub use driver::SimBase;
 pub use emulator::{ControllerOptions, RflexEmulator, RflexFaults, RflexHandle};
 pub use error::WorldError;
+pub use sim_file::{SimFile, SimFileError};
 pub use simulation::{
     BatteryModel, ContactModel, GroundTruth, InfraredModel, OdometryBias, OdometryErrorModel,
     SimConfig, SimError, Simulation, SonarModel,
 };
 pub use world::{Cell, Distractor, RayHit, World};
+
+/// A `Duration` as seconds in a file (`publish_period_s = 1.0`): what people write in a
+/// configuration, where serde's own form is a `{ secs, nanos }` table.
+pub(crate) mod seconds {
+    use serde::{Deserialize, Deserializer, Serializer, de::Error as _};
+    use std::time::Duration;
+
+    pub(crate) fn serialize<S: Serializer>(
+        value: &Duration,
+        serializer: S,
+    ) -> Result<S::Ok, S::Error> {
+        serializer.serialize_f64(value.as_secs_f64())
+    }
+
+    pub(crate) fn deserialize<'de, D: Deserializer<'de>>(
+        deserializer: D,
+    ) -> Result<Duration, D::Error> {
+        let seconds = f64::deserialize(deserializer)?;
+        Duration::try_from_secs_f64(seconds).map_err(|_| {
+            D::Error::custom(format!(
+                "expected a non-negative number of seconds, got {seconds}"
+            ))
+        })
+    }
+}

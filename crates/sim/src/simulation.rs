@@ -16,6 +16,7 @@ use std::time::Duration;
 
 /// The sonar model (notes §1: Stage's cone sampling, Webots' specular rule).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct SonarModel {
     /// Rays spread evenly over the cone, the outer two on its edges; the reading is the
     /// nearest echo. Default 7.
@@ -28,6 +29,14 @@ pub struct SonarModel {
     pub specular_limit_rad: f64,
     /// Chance that a reading is a false echo at a uniformly random range. Default 0.03.
     pub false_echo_probability: f64,
+    /// Chance that a ping with a ray reflected away by a mirror-like wall hears it come
+    /// back off a second wall (met within the specular limit): a "long" reading, the
+    /// length of the whole path. Default 0 (off).
+    pub multipath_probability: f64,
+    /// Chance that a transducer hears the ping of the one fired just before it, and reads
+    /// that echo's range if it is shorter than its own. Default 0 (off: the rFlex fires
+    /// the ring one transducer at a time).
+    pub crosstalk_probability: f64,
 }
 
 impl Default for SonarModel {
@@ -38,12 +47,15 @@ impl Default for SonarModel {
             noise_fraction: 0.01,
             specular_limit_rad: 22.5_f64.to_radians(),
             false_echo_probability: 0.03,
+            multipath_probability: 0.0,
+            crosstalk_probability: 0.0,
         }
     }
 }
 
 /// The IR model: a narrow beam, small noise, and no specular loss.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct InfraredModel {
     /// Rays over the profile's IR cone. Default 3.
     pub rays_per_beam: usize,
@@ -62,12 +74,17 @@ impl Default for InfraredModel {
     }
 }
 
-/// How the odometry errs: a systematic part drawn once per run (UMBmark's E_d and E_b)
-/// and a random part per step (Probabilistic Robotics' odometry motion model).
+/// How the odometry errs: a systematic part drawn once per run (UMBmark's E_d and E_b),
+/// a random part that grows with the distance and the angle travelled (Probabilistic
+/// Robotics' odometry motion model, with variances per metre and per radian so that the
+/// accumulated error does not depend on how often the odometry is integrated), and the
+/// wheels slipping while the body pushes against a wall (the paper's section 4 names
+/// slip as a main source of its odometry error).
 ///
 /// The defaults leave five minutes of wander (~70 m) about a metre off, with the heading
 /// creeping counter-clockwise, as in the paper's figures 11, 20 and 28.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct OdometryErrorModel {
     /// Typical E_d − 1: how much farther the odometry believes the right wheel travels
     /// than the left for the same true travel. Positive makes the heading drift
@@ -79,10 +96,17 @@ pub struct OdometryErrorModel {
     /// This run's E_b − 1 (the wheelbase the odometry believes, relative to the true one)
     /// is drawn uniformly from ±this. Default 0.005.
     pub wheelbase_error_max: f64,
-    /// α1 (rotation from rotation, rad²/rad²), α2 (rotation from translation, rad²/m²),
-    /// α3 (translation from translation, m²/m²), α4 (translation from rotation, m²/rad²):
-    /// variances per step. Defaults 0.01, 0.002, 0.01, 0.001.
+    /// α1 (rotation from rotation, rad²/rad), α2 (rotation from translation, rad²/m),
+    /// α3 (translation from translation, m²/m), α4 (translation from rotation, m²/rad):
+    /// the random error's variance per radian turned and per metre driven. Defaults
+    /// 1e-4, 3e-5, 1.5e-4, 1e-5: over 70 m and 100 rad of wander about 0.1 m and 0.1 rad
+    /// (1σ) on top of the systematic drift, what the per-step model this replaced gave at
+    /// the Magellan Pro's default sonar period.
     pub alpha: [f64; 4],
+    /// While the body is blocked by a wall, this fraction of the travel the wheels were
+    /// driven to make but the body did not is still counted by the encoders (the wheels
+    /// spin on the floor). 0 is a perfect stall. Default 0.5.
+    pub contact_slip_fraction: f64,
 }
 
 impl Default for OdometryErrorModel {
@@ -91,19 +115,22 @@ impl Default for OdometryErrorModel {
             wheel_diameter_error: 0.0007,
             wheel_diameter_spread: 0.5,
             wheelbase_error_max: 0.005,
-            alpha: [0.01, 0.002, 0.01, 0.001],
+            alpha: [1e-4, 3e-5, 1.5e-4, 1e-5],
+            contact_slip_fraction: 0.5,
         }
     }
 }
 
 /// A slowly draining battery.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct BatteryModel {
     /// Default 24 V.
     pub full_voltage_v: f64,
     /// Default 1 V per hour.
     pub drain_v_per_hour: f64,
     /// Default one second.
+    #[serde(rename = "publish_period_s", with = "crate::seconds")]
     pub publish_period: Duration,
 }
 
@@ -119,6 +146,7 @@ impl Default for BatteryModel {
 
 /// When the body counts as touching, and which bumpers a touch presses.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct ContactModel {
     /// Closer to a wall than the body radius plus this is a contact. Default 5 mm.
     pub margin_m: f64,
@@ -265,6 +293,8 @@ pub struct Simulation {
     bumpers: Vec<bool>,
 
     odometry: Odometry,
+    /// The echo the previous ping heard, for crosstalk.
+    previous_echo_m: Option<f64>,
     /// Odometry travel and turn over the current tick, for the measured velocity.
     measured_motion: (f64, f64),
     readings: Readings,
@@ -331,6 +361,7 @@ impl Simulation {
                 distance_travelled_m: 0.0,
                 stamp: Stamp::ZERO,
             },
+            previous_echo_m: None,
             measured_motion: (0.0, 0.0),
             readings: Readings::default(),
             world,
@@ -494,9 +525,17 @@ impl Simulation {
         );
         let (x_m, y_m) = self.move_body(wanted);
         let (moved_x, moved_y) = (x_m - self.pose.x_m, y_m - self.pose.y_m);
-        // The wheels turn only as far as the body rolls forward; sliding along a wall
-        // is lost to the encoders.
+        // The wheels turn as far as the body rolls forward, and, while a wall holds the
+        // body back, part of the way the motors drive them on: they spin on the floor.
+        // Sliding sideways along a wall is lost to the encoders.
         let forward_m = moved_x * cos + moved_y * sin;
+        let driven_m = target.translate_m_per_s * dt;
+        let blocked_m = if driven_m.abs() > forward_m.abs() && driven_m * forward_m >= 0.0 {
+            driven_m - forward_m
+        } else {
+            0.0
+        };
+        let encoder_forward_m = forward_m + self.config.odometry.contact_slip_fraction * blocked_m;
         self.pose = Pose2D::new(x_m, y_m, self.pose.theta_rad + turn_rad);
         self.distance_m += moved_x.hypot(moved_y);
         // A blocked base stalls: its speed restarts from what it achieved.
@@ -508,7 +547,7 @@ impl Simulation {
             },
             rotate,
         );
-        self.update_odometry(forward_m, turn_rad);
+        self.update_odometry(forward_m, encoder_forward_m, turn_rad);
     }
 
     /// The farthest the body gets toward `wanted`: all the way if free; else up to the
@@ -569,10 +608,12 @@ impl Simulation {
         }
     }
 
-    /// Dead reckoning over one step of true wheel motion: through this run's wheel and
+    /// Dead reckoning over one step of wheel motion (`encoder_forward_m`, which slip may
+    /// make longer than the body's true `forward_m`): through this run's wheel and
     /// wheelbase errors, then the odometry motion model's noise (rot1, trans, rot2 with
-    /// each rotation half the step's turn, exact for an arc).
-    fn update_odometry(&mut self, forward_m: f64, turn_rad: f64) {
+    /// each rotation half the step's turn, exact for an arc), its variance proportional
+    /// to the step's length and turn.
+    fn update_odometry(&mut self, forward_m: f64, encoder_forward_m: f64, turn_rad: f64) {
         if self.config.perfect_odometry {
             self.odometry.pose_in_odom = self.config.start.relative(&self.pose);
             self.odometry.distance_travelled_m += forward_m.abs();
@@ -581,16 +622,16 @@ impl Simulation {
             return;
         }
         let half_base_m = self.config.profile.wheel_base_m / 2.0;
-        let right_m = (forward_m + turn_rad * half_base_m) * self.bias.right_wheel_scale;
-        let left_m = (forward_m - turn_rad * half_base_m) * self.bias.left_wheel_scale;
+        let right_m = (encoder_forward_m + turn_rad * half_base_m) * self.bias.right_wheel_scale;
+        let left_m = (encoder_forward_m - turn_rad * half_base_m) * self.bias.left_wheel_scale;
         let translation_m = (right_m + left_m) / 2.0;
         let rotation_rad = (right_m - left_m) / self.bias.believed_wheel_base_m;
         let [alpha1, alpha2, alpha3, alpha4] = self.config.odometry.alpha;
         let half_turn = rotation_rad / 2.0;
+        // Each half turn carries half the step's rotational variance.
         let rotation_sigma =
-            (alpha1 * half_turn * half_turn + alpha2 * translation_m * translation_m).sqrt();
-        let translation_sigma =
-            (alpha3 * translation_m * translation_m + alpha4 * 2.0 * half_turn * half_turn).sqrt();
+            ((alpha1 * rotation_rad.abs() + alpha2 * translation_m.abs()) / 2.0).sqrt();
+        let translation_sigma = (alpha3 * translation_m.abs() + alpha4 * rotation_rad.abs()).sqrt();
         let first_turn = half_turn + rotation_sigma * self.gaussian();
         let travelled = translation_m + translation_sigma * self.gaussian();
         let second_turn = half_turn + rotation_sigma * self.gaussian();
@@ -665,14 +706,38 @@ impl Simulation {
         let transducer = self.config.profile.sonar[index];
         let spec = self.config.profile.sonar_spec;
         let model = self.config.sonar;
-        let nearest = nearest_echo(
+        let min_cosine = model.specular_limit_rad.cos();
+        let mut nearest = nearest_echo(
             &self.world,
             &self.pose,
             (transducer.x_m, transducer.y_m),
             &self.sonar_rays[index],
             spec.max_range_m,
-            model.specular_limit_rad.cos(),
+            min_cosine,
         );
+        // Draws only for the effects that are on, so a model without them runs as before.
+        let chance = |rng: &mut ChaCha8Rng, probability: f64| {
+            probability > 0.0 && rng.random::<f64>() < probability
+        };
+        if chance(&mut self.rng, model.multipath_probability)
+            && let Some(long_m) = long_return(
+                &self.world,
+                &self.pose,
+                (transducer.x_m, transducer.y_m),
+                &self.sonar_rays[index],
+                spec.max_range_m,
+                min_cosine,
+            )
+        {
+            nearest = Some(nearest.map_or(long_m, |direct_m| direct_m.min(long_m)));
+        }
+        let own_echo_m = nearest;
+        if chance(&mut self.rng, model.crosstalk_probability)
+            && let Some(heard_m) = self.previous_echo_m
+        {
+            nearest = Some(nearest.map_or(heard_m, |own_m| own_m.min(heard_m)));
+        }
+        self.previous_echo_m = own_echo_m;
         let false_echo = self.rng.random::<f64>() < model.false_echo_probability;
         let range_m = if false_echo {
             Some(
@@ -765,6 +830,59 @@ fn nearest_echo(
     nearest
 }
 
+/// The shortest path over a beam's rays that a mirror-like wall turns away and a second
+/// wall sends back (met within the specular limit): the reading a multipath echo gives.
+fn long_return(
+    world: &World,
+    robot: &Pose2D,
+    transducer_in_robot: (f64, f64),
+    rays_in_robot: &[(f64, f64)],
+    max_range_m: f64,
+    min_cosine: f64,
+) -> Option<f64> {
+    let (sin, cos) = robot.theta_rad.sin_cos();
+    let (along_m, left_m) = transducer_in_robot;
+    let sensor_x = robot.x_m + cos * along_m - sin * left_m;
+    let sensor_y = robot.y_m + sin * along_m + cos * left_m;
+    let back_off_m = world.resolution_m();
+    let mut shortest: Option<f64> = None;
+    for &(ray_x, ray_y) in rays_in_robot {
+        let (dx, dy) = (cos * ray_x - sin * ray_y, sin * ray_x + cos * ray_y);
+        let Some((first_m, cosine)) = world.cast_ray_along(sensor_x, sensor_y, dx, dy, max_range_m)
+        else {
+            continue;
+        };
+        if cosine >= min_cosine || first_m <= back_off_m {
+            continue;
+        }
+        // The bounce leaves from just in front of the mirror, along the mirror image of
+        // the ray about the wall's normal.
+        let (bounce_x, bounce_y) = (
+            sensor_x + dx * (first_m - back_off_m),
+            sensor_y + dy * (first_m - back_off_m),
+        );
+        let Some((normal_x, normal_y)) = world.away_from_walls(bounce_x, bounce_y) else {
+            continue;
+        };
+        let along_normal = dx * normal_x + dy * normal_y;
+        let (out_x, out_y) = (
+            dx - 2.0 * along_normal * normal_x,
+            dy - 2.0 * along_normal * normal_y,
+        );
+        let reach_m = shortest.unwrap_or(max_range_m) - first_m;
+        if reach_m <= 0.0 {
+            continue;
+        }
+        if let Some((second_m, second_cosine)) =
+            world.cast_ray_along(bounce_x, bounce_y, out_x, out_y, reach_m)
+            && second_cosine >= min_cosine
+        {
+            shortest = Some(first_m + second_m);
+        }
+    }
+    shortest
+}
+
 /// Each transducer's ray directions in the robot frame: `count` rays over `cone_rad`,
 /// the outer two on its edges, listed from the axis outwards (the axis ray usually
 /// finds the nearest echo, which shortens the rest).
@@ -797,6 +915,37 @@ fn beam_directions(
 }
 
 fn validate(world: &World, config: &SimConfig) -> Result<(), SimError> {
+    config.validate_models()?;
+    let start = config.start;
+    let clearance_m = world.clearance_at(start.x_m, start.y_m);
+    let needed_m = config.profile.body_radius_m;
+    if !(start.x_m.is_finite() && start.y_m.is_finite() && start.theta_rad.is_finite())
+        || clearance_m.is_nan()
+        || clearance_m < needed_m
+    {
+        return Err(SimError::StartInWall {
+            world: world.name().to_owned(),
+            x_m: start.x_m,
+            y_m: start.y_m,
+            clearance_m,
+            needed_m,
+        });
+    }
+    Ok(())
+}
+
+impl SimConfig {
+    /// Checks the profile and every model parameter (not the start, which needs the
+    /// world).
+    ///
+    /// # Errors
+    /// [`SimError::InvalidParameter`] naming the first bad one, or the profile's error.
+    pub fn validate_models(&self) -> Result<(), SimError> {
+        validate_models(self)
+    }
+}
+
+fn validate_models(config: &SimConfig) -> Result<(), SimError> {
     config.profile.validate()?;
     let check = |name: &'static str, value: f64, ok: bool| {
         if ok && value.is_finite() {
@@ -824,6 +973,14 @@ fn validate(world: &World, config: &SimConfig) -> Result<(), SimError> {
         "sonar.false_echo_probability",
         config.sonar.false_echo_probability,
     )?;
+    probability(
+        "sonar.multipath_probability",
+        config.sonar.multipath_probability,
+    )?;
+    probability(
+        "sonar.crosstalk_probability",
+        config.sonar.crosstalk_probability,
+    )?;
     non_negative("infrared.noise_base_m", config.infrared.noise_base_m)?;
     non_negative("infrared.noise_fraction", config.infrared.noise_fraction)?;
     non_negative(
@@ -837,6 +994,10 @@ fn validate(world: &World, config: &SimConfig) -> Result<(), SimError> {
     probability(
         "odometry.wheelbase_error_max",
         config.odometry.wheelbase_error_max,
+    )?;
+    probability(
+        "odometry.contact_slip_fraction",
+        config.odometry.contact_slip_fraction,
     )?;
     for (name, alpha) in [
         "odometry.alpha1",
@@ -863,21 +1024,6 @@ fn validate(world: &World, config: &SimConfig) -> Result<(), SimError> {
     )?;
     non_negative("contact.margin_m", config.contact.margin_m)?;
     non_negative("contact.half_arc_rad", config.contact.half_arc_rad)?;
-    let start = config.start;
-    let clearance_m = world.clearance_at(start.x_m, start.y_m);
-    let needed_m = config.profile.body_radius_m;
-    if !(start.x_m.is_finite() && start.y_m.is_finite() && start.theta_rad.is_finite())
-        || clearance_m.is_nan()
-        || clearance_m < needed_m
-    {
-        return Err(SimError::StartInWall {
-            world: world.name().to_owned(),
-            x_m: start.x_m,
-            y_m: start.y_m,
-            clearance_m,
-            needed_m,
-        });
-    }
     Ok(())
 }
 

@@ -556,3 +556,98 @@ fn perfect_odometry_reports_the_true_pose_relative_to_the_start() {
     assert!(believed.distance_to(&truth.pose) < 1e-9);
     assert!(truth.pose.heading_difference(&believed).abs() < 1e-9);
 }
+
+/// The random part of the odometry alone (no systematic error): rms position and heading
+/// error over `seeds` five-minute wanders at a sonar ring period.
+fn random_drift(ring_period: Duration, seeds: u64) -> (f64, f64) {
+    let (mut position_sq, mut heading_sq) = (0.0, 0.0);
+    for seed in 1..=seeds {
+        let world = open_room(80.0, 0.1);
+        let start = Pose2D::new(40.0, 40.0, 0.3);
+        let mut config = SimConfig::new(seed, start);
+        config.sonar_ring_period = ring_period;
+        config.odometry.wheel_diameter_error = 0.0;
+        config.odometry.wheelbase_error_max = 0.0;
+        let mut simulation = Simulation::new(world, config.clone()).unwrap();
+        let script = WanderScript::new(seed, 300.0);
+        let period = config.tick_period();
+        let ticks = (300.0 / period.as_secs_f64()) as u32;
+        for tick in 0..=ticks {
+            let now = period * tick;
+            let (translate, rotate) = script.at(now.as_secs_f64());
+            simulation.step(Some(&command(translate, rotate, now)), now);
+        }
+        let truth = simulation.ground_truth();
+        let believed = start.compose(&simulation.odometry().pose_in_odom);
+        position_sq += believed.distance_to(&truth.pose).powi(2);
+        heading_sq += truth.pose.heading_difference(&believed).powi(2);
+    }
+    let runs = seeds as f64;
+    ((position_sq / runs).sqrt(), (heading_sq / runs).sqrt())
+}
+
+#[test]
+fn the_random_odometry_error_does_not_depend_on_the_sonar_period() {
+    // Four times as many integration steps: with a variance per step in the step's
+    // square the error would halve; per metre and per radian it stays.
+    let seeds = 24;
+    let slow = random_drift(Duration::from_millis(500), seeds);
+    let fast = random_drift(Duration::from_millis(125), seeds);
+    println!("rms at 0.5 s: {slow:?}; at 0.125 s: {fast:?}");
+    for (name, a, b) in [("position", slow.0, fast.0), ("heading", slow.1, fast.1)] {
+        assert!(a > 0.0 && b > 0.0, "{name}: no random error at all");
+        let ratio = a / b;
+        assert!(
+            (0.7..=1.43).contains(&ratio),
+            "{name}: rms {a:.4} at 0.5 s against {b:.4} at 0.125 s"
+        );
+    }
+}
+
+/// Drives the robot into the east wall of a 6 m room, then pushes on for `push_s`: the
+/// odometry's and the truth's distance over the pushing alone.
+fn push_into_wall(slip_fraction: f64, push_s: f64) -> (f64, f64) {
+    let world = open_room(6.0, 0.05);
+    let mut config = quiet_sonar(SimConfig::new(3, Pose2D::new(4.5, 3.0, 0.0)));
+    config.odometry = OdometryErrorModel {
+        wheel_diameter_error: 0.0,
+        wheelbase_error_max: 0.0,
+        alpha: [0.0; 4],
+        contact_slip_fraction: slip_fraction,
+        ..OdometryErrorModel::default()
+    };
+    let mut simulation = Simulation::new(world, config.clone()).unwrap();
+    let mut state = RobotState::for_profile(&config.profile);
+    let mut tick = 0;
+    drive(&mut simulation, &mut state, &mut tick, 6.0, 0.3, 0.0);
+    assert!(
+        simulation.ground_truth().in_contact,
+        "the robot reached the wall"
+    );
+    let before = (
+        simulation.odometry().distance_travelled_m,
+        simulation.ground_truth().distance_m,
+    );
+    drive(&mut simulation, &mut state, &mut tick, push_s, 0.3, 0.0);
+    (
+        simulation.odometry().distance_travelled_m - before.0,
+        simulation.ground_truth().distance_m - before.1,
+    )
+}
+
+#[test]
+fn wheels_pushing_against_a_wall_slip_and_the_odometry_counts_it() {
+    let (stalled_odometry_m, stalled_truth_m) = push_into_wall(0.0, 5.0);
+    let (slipping_odometry_m, slipping_truth_m) = push_into_wall(0.5, 5.0);
+    // The body goes nowhere either way.
+    assert!(stalled_truth_m < 0.01 && slipping_truth_m < 0.01);
+    assert!(
+        stalled_odometry_m < 0.01,
+        "a perfect stall counts nothing: {stalled_odometry_m} m"
+    );
+    // Five seconds of pushing at 0.3 m/s with half of it slipping: 0.75 m.
+    assert!(
+        (0.7..=0.8).contains(&slipping_odometry_m),
+        "the encoders counted {slipping_odometry_m} m the body never went"
+    );
+}

@@ -12,6 +12,7 @@
 //!   (without its camera frames and grids, or only its first messages, in zstd, lz4 and
 //!   uncompressed, and cut short);
 //! - `rflex_profile`: the built-in profile TOMLs;
+//! - `sim_config`: the shipped example simulator file;
 //! - `world_map`: built-in worlds written as map_server YAML and PGM (the target's input
 //!   is the YAML, a NUL byte, then the image), in several modes and image formats;
 //! - the command-line specs: the spellings their docs and tests use.
@@ -499,6 +500,11 @@ fn profile_seeds(seeds: &mut Seeds) -> Result<()> {
     for (name, text) in BUILTIN_PROFILES {
         seeds.write("rflex_profile", name, text.as_bytes())?;
     }
+    seeds.write(
+        "sim_config",
+        "example",
+        include_bytes!("../../../crates/sim/sim-config.example.toml"),
+    )?;
     Ok(())
 }
 
