@@ -58,7 +58,7 @@ pub struct KalmanArgs {
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
     /// Seeds per world and setting (seeds 1..=N).
-    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u64).range(1..))]
+    #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u64).range(1..))]
     pub seeds: u64,
     /// Simulated minutes per run.
     #[arg(long, default_value_t = 20.0, value_parser = parse_positive_minutes, allow_hyphen_values = true)]
@@ -66,6 +66,30 @@ pub struct KalmanArgs {
     /// The worlds, comma-separated (built-in names or map_server YAML files).
     #[arg(long, default_value = "hicks,lab", value_name = "A,B", value_parser = parse_worlds)]
     pub worlds: WorldList,
+    /// Also sweep the constant gains, Kxy × Kθ over 0.05, 0.1, 0.2, 0.3, 0.5, and `jump`.
+    #[arg(long)]
+    pub sweep: bool,
+    /// The simulator's error sources: `on` (the defaults), `off`, `both`, or `ablate`
+    /// (both, and each source alone on top of `off`, over the settings the findings
+    /// need: odometry alone, Kxy 0.3 with every Kθ, and 0.5/0.5).
+    #[arg(long, default_value = "on", value_name = "on|off|both|ablate")]
+    pub sources: SourcesChoice,
+    /// Runs at once (default: the machine's cores).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    pub jobs: Option<u64>,
+    /// Write the findings' table into this README, between its
+    /// `<!-- kalman-findings:begin -->` and `<!-- kalman-findings:end -->` lines.
+    #[arg(long, value_name = "README.md")]
+    pub readme: Option<PathBuf>,
+}
+
+/// `--sources`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum SourcesChoice {
+    On,
+    Off,
+    Both,
+    Ablate,
 }
 
 /// The `--worlds` list.
@@ -101,6 +125,8 @@ pub struct Setting {
     pub localize: Localize,
     /// The paper's figure of its map after three passes, if the paper ran it.
     pub paper_figure: Option<u32>,
+    /// Only in the gain sweep (`--sweep`): no map figure of its own.
+    pub sweep_only: bool,
 }
 
 impl Setting {
@@ -126,26 +152,31 @@ pub fn kalman_settings() -> Vec<Setting> {
             label: "K = 0 (odometry alone)",
             localize: Localize::Off,
             paper_figure: Some(20),
+            sweep_only: false,
         },
         Setting {
             label: "Kxy 0.3, Kθ 0.1",
             localize: constant(0.3, 0.1),
             paper_figure: Some(21),
+            sweep_only: false,
         },
         Setting {
             label: "Kxy 0.3, Kθ 0.3",
             localize: constant(0.3, 0.3),
             paper_figure: Some(22),
+            sweep_only: false,
         },
         Setting {
             label: "Kxy 0.5, Kθ 0.3",
             localize: constant(0.5, 0.3),
             paper_figure: Some(23),
+            sweep_only: false,
         },
         Setting {
             label: "Kxy 0.5, Kθ 0.5",
             localize: constant(0.5, 0.5),
             paper_figure: Some(24),
+            sweep_only: false,
         },
         Setting {
             label: "K rising 0.3→0.7 with distance",
@@ -154,6 +185,7 @@ pub fn kalman_settings() -> Vec<Setting> {
                 far: 0.7,
             },
             paper_figure: Some(25),
+            sweep_only: false,
         },
         Setting {
             label: "K falling 0.4→0.1 with distance",
@@ -162,23 +194,176 @@ pub fn kalman_settings() -> Vec<Setting> {
                 far: 0.1,
             },
             paper_figure: Some(26),
+            sweep_only: false,
         },
         Setting {
             label: "ours: per-axis K",
             localize: Localize::PerAxis,
             paper_figure: None,
+            sweep_only: false,
         },
         Setting {
             label: "ours: growing P, K = P/(P+R)",
             localize: Localize::Growing,
             paper_figure: None,
+            sweep_only: false,
         },
         Setting {
             label: "ours: full EKF",
             localize: Localize::Ekf,
             paper_figure: None,
+            sweep_only: false,
         },
     ]
+}
+
+/// The gains the sweep tries on each axis.
+pub const SWEEP_GAINS: [f64; 5] = [0.05, 0.1, 0.2, 0.3, 0.5];
+
+/// [`kalman_settings`], then `jump` and every Kxy × Kθ of [`SWEEP_GAINS`] not already
+/// there.
+#[must_use]
+pub fn sweep_settings() -> Vec<Setting> {
+    let mut settings = kalman_settings();
+    settings.push(Setting {
+        label: "K = 1 (jump)",
+        localize: Localize::Jump,
+        paper_figure: None,
+        sweep_only: true,
+    });
+    for position in SWEEP_GAINS {
+        for heading in SWEEP_GAINS {
+            let localize = Localize::Constant { position, heading };
+            if settings.iter().all(|setting| setting.localize != localize) {
+                settings.push(Setting {
+                    label: "sweep",
+                    localize,
+                    paper_figure: None,
+                    sweep_only: true,
+                });
+            }
+        }
+    }
+    settings
+}
+
+/// The simulator a set of runs is made in: its models and the robot.
+#[derive(Debug, Clone)]
+pub struct Condition {
+    /// How tables name it: `sources on`, `sources off`, `only floor pitch`, ...
+    pub name: String,
+    pub model: mage_sim::SimFile,
+    pub profile: mage_robot::RobotProfile,
+}
+
+/// The error sources one at a time, as `--sources ablate` adds them to `sources off`.
+const SOURCES: [&str; 6] = [
+    "camera ahead",
+    "read-back",
+    "lens height",
+    "floor pitch",
+    "slip",
+    "ring scatter",
+];
+
+impl Condition {
+    /// The simulator's defaults: every error source on.
+    #[must_use]
+    pub fn sources_on() -> Self {
+        Self {
+            name: "sources on".to_owned(),
+            model: mage_sim::SimFile::default(),
+            profile: mage_robot::RobotProfile::magellan_pro(),
+        }
+    }
+
+    /// Every error source off, the camera over the robot's centre.
+    #[must_use]
+    pub fn sources_off() -> Self {
+        let mut profile = mage_robot::RobotProfile::magellan_pro();
+        if let Some(camera) = &mut profile.camera {
+            camera.x_m = 0.0;
+            camera.y_m = 0.0;
+        }
+        Self {
+            name: "sources off".to_owned(),
+            model: mage_sim::SimFile::without_error_sources(),
+            profile,
+        }
+    }
+
+    /// `sources off` with one of [`SOURCES`] on, as the defaults have it.
+    fn only(source: &str) -> Self {
+        let mut condition = Self::sources_off();
+        let defaults = Self::sources_on();
+        let errors = &mut condition.model.camera.errors;
+        let on = defaults.model.camera.errors;
+        match source {
+            "camera ahead" => condition.profile = defaults.profile,
+            "read-back" => {
+                errors.readback_step_rad = on.readback_step_rad;
+                errors.pan_bias_max_rad = on.pan_bias_max_rad;
+                errors.tilt_bias_max_rad = on.tilt_bias_max_rad;
+                errors.angle_noise_rad = on.angle_noise_rad;
+            }
+            "lens height" => errors.lens_height_error_max_m = on.lens_height_error_max_m,
+            "floor pitch" => errors.floor_pitch_max_rad = on.floor_pitch_max_rad,
+            "slip" => {
+                condition.model.odometry.contact_slip_fraction =
+                    defaults.model.odometry.contact_slip_fraction;
+            }
+            _ => condition.model.dispenser = defaults.model.dispenser,
+        }
+        condition.name = format!("only {source}");
+        condition
+    }
+}
+
+/// The conditions `--sources` asks for, and which settings (by index into `settings`)
+/// run in each.
+#[must_use]
+pub fn conditions_for(
+    choice: SourcesChoice,
+    settings: &[Setting],
+) -> (Vec<Condition>, Vec<(usize, usize)>) {
+    let all: Vec<usize> = (0..settings.len()).collect();
+    let every = |conditions: &[Condition]| -> Vec<(usize, usize)> {
+        (0..conditions.len())
+            .flat_map(|condition| all.iter().map(move |setting| (condition, *setting)))
+            .collect()
+    };
+    match choice {
+        SourcesChoice::On => {
+            let conditions = vec![Condition::sources_on()];
+            let cells = every(&conditions);
+            (conditions, cells)
+        }
+        SourcesChoice::Off => {
+            let conditions = vec![Condition::sources_off()];
+            let cells = every(&conditions);
+            (conditions, cells)
+        }
+        SourcesChoice::Both | SourcesChoice::Ablate => {
+            let mut conditions = vec![Condition::sources_on(), Condition::sources_off()];
+            let mut cells = every(&conditions);
+            if choice == SourcesChoice::Ablate {
+                let needed: Vec<usize> = settings
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, setting)| {
+                        crate::experiment_findings::needed_for_attribution(setting.localize)
+                    })
+                    .map(|(index, _)| index)
+                    .collect();
+                for source in SOURCES {
+                    let condition = conditions.len();
+                    conditions.push(Condition::only(source));
+                    cells.extend(needed.iter().map(|setting| (condition, *setting)));
+                }
+            }
+            (conditions, cells)
+        }
+    }
 }
 
 /// The setting whose corrections Figures 27–29 show: the falling gain, as the paper's
@@ -211,6 +396,30 @@ pub struct KalmanPlan {
     pub seeds: u64,
     pub duration: Duration,
     pub settings: Vec<Setting>,
+    /// The simulators the runs are made in; the first one's runs draw the figures.
+    pub conditions: Vec<Condition>,
+    /// Which (condition, setting) pairs run, for every world and seed.
+    pub cells: Vec<(usize, usize)>,
+    /// Runs at once.
+    pub jobs: usize,
+}
+
+impl KalmanPlan {
+    /// The paper's settings and ours, with the error sources on, one run at a time.
+    #[must_use]
+    pub fn papers(worlds: Vec<WorldChoice>, seeds: u64, duration: Duration) -> Self {
+        let settings = kalman_settings();
+        let (conditions, cells) = conditions_for(SourcesChoice::On, &settings);
+        Self {
+            worlds,
+            seeds,
+            duration,
+            settings,
+            conditions,
+            cells,
+            jobs: 1,
+        }
+    }
 }
 
 /// One run's measurements, kept for the tables and figures.
@@ -218,6 +427,8 @@ pub struct KalmanPlan {
 pub struct RunRecord {
     pub world: String,
     pub seed: u64,
+    /// Index into [`KalmanPlan::conditions`].
+    pub condition: usize,
     /// Index into [`KalmanPlan::settings`].
     pub setting: usize,
     pub summary: Summary,
@@ -263,6 +474,8 @@ pub enum ExperimentError {
     Write { path: PathBuf, reason: String },
     #[error("the embedded font does not load")]
     Font,
+    #[error("a run of the experiment did not finish (its worker thread could not start)")]
+    Unfinished,
 }
 
 impl ExperimentError {
@@ -272,7 +485,7 @@ impl ExperimentError {
         match self {
             Self::World(_) => true,
             Self::Run { source, .. } => source.is_bad_input(),
-            Self::Write { .. } | Self::Font => false,
+            Self::Write { .. } | Self::Font | Self::Unfinished => false,
         }
     }
 }
@@ -284,10 +497,13 @@ fn write_failed(path: &Path, reason: impl std::fmt::Display) -> ExperimentError 
     }
 }
 
-/// Runs every world × seed × setting, one after another on this thread.
+/// Runs every world × seed × (condition, setting), `plan.jobs` at a time, each on a
+/// thread of its own with its own current-thread runtime: a run depends only on its
+/// inputs, so the results are the same at any number of jobs.
 ///
 /// # Errors
-/// A world that does not load (checked before anything runs), or a run that fails.
+/// A world that does not load (checked before anything runs), or a run that fails (the
+/// first in the plan's order).
 pub fn run_kalman(plan: &KalmanPlan, progress: bool) -> Result<KalmanResults, ExperimentError> {
     for world in &plan.worlds {
         world.load()?;
@@ -299,9 +515,16 @@ pub fn run_kalman(plan: &KalmanPlan, progress: bool) -> Result<KalmanResults, Ex
         .find(|label| label == "hicks")
         .or_else(|| plan.worlds.first().map(WorldChoice::label))
         .unwrap_or_default();
-    let total = plan.worlds.len() as u64 * plan.seeds * plan.settings.len() as u64;
+    let mut jobs = Vec::new();
+    for world in &plan.worlds {
+        for seed in 1..=plan.seeds {
+            for &(condition, setting) in &plan.cells {
+                jobs.push((world, seed, condition, setting));
+            }
+        }
+    }
     let bar = if progress {
-        let bar = indicatif::ProgressBar::new(total);
+        let bar = indicatif::ProgressBar::new(jobs.len() as u64);
         if let Ok(style) = indicatif::ProgressStyle::with_template(
             "{spinner} run {pos}/{len} [{bar:40}] eta {eta}  {msg}",
         ) {
@@ -311,57 +534,47 @@ pub fn run_kalman(plan: &KalmanPlan, progress: bool) -> Result<KalmanResults, Ex
     } else {
         indicatif::ProgressBar::hidden()
     };
-    let mut runs = Vec::new();
-    let mut maps = Vec::new();
-    for world in &plan.worlds {
-        for seed in 1..=plan.seeds {
-            for (index, setting) in plan.settings.iter().enumerate() {
-                bar.set_message(format!("{} seed {seed} {}", world.label(), setting.name()));
-                let mut options = SimRunOptions::new(world.clone());
-                options.seed = seed;
-                options.duration = plan.duration;
-                options.localize = setting.localize;
-                let result = run_sim(&options).map_err(|source| ExperimentError::Run {
-                    world: world.label(),
-                    seed,
-                    setting: setting.name(),
-                    source: Box::new(source),
-                })?;
-                let errors = result
-                    .trajectory
-                    .iter()
-                    .filter_map(|sample| {
-                        let truth = sample.truth?;
-                        Some(ErrorSample {
-                            sim_seconds: sample.sim_seconds,
-                            position_m: truth.distance_to(&sample.estimate),
-                            heading_rad: truth.heading_difference(&sample.estimate),
-                        })
-                    })
-                    .collect();
-                let corrections = result
-                    .landmark_stats
-                    .map(|stats| stats.correction_log)
-                    .unwrap_or_default();
-                if seed == 1
-                    && world.label() == map_world
-                    && let Some(grid) = result.grid
-                {
-                    maps.push((index, grid));
-                }
-                runs.push(RunRecord {
-                    world: world.label(),
-                    seed,
-                    setting: index,
-                    summary: result.summary,
-                    errors,
-                    corrections,
-                });
-                bar.inc(1);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let done: std::sync::Mutex<Vec<Option<RunOutcome>>> =
+        std::sync::Mutex::new((0..jobs.len()).map(|_| None).collect());
+    let work = || {
+        loop {
+            let index = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            let Some(&(world, seed, condition, setting)) = jobs.get(index) else {
+                break;
+            };
+            let outcome = one_run(plan, world, seed, condition, setting, &map_world);
+            bar.set_message(format!(
+                "{} seed {seed} {} {}",
+                world.label(),
+                plan.conditions[condition].name,
+                plan.settings[setting].name()
+            ));
+            bar.inc(1);
+            if let Ok(mut done) = done.lock() {
+                done[index] = Some(outcome);
             }
         }
-    }
+    };
+    std::thread::scope(|scope| {
+        for worker in 0..plan.jobs.max(1) {
+            // A worker that cannot start leaves its share to the others.
+            let _ = std::thread::Builder::new()
+                .name(format!("experiment-{worker}"))
+                .spawn_scoped(scope, work);
+        }
+    });
     bar.finish_and_clear();
+    let mut runs = Vec::new();
+    let mut maps = Vec::new();
+    let done = done.into_inner().unwrap_or_default();
+    for outcome in done {
+        let (record, grid) = outcome.ok_or(ExperimentError::Unfinished)??;
+        if let Some(grid) = grid {
+            maps.push((record.setting, grid));
+        }
+        runs.push(record);
+    }
     Ok(KalmanResults {
         plan: plan.clone(),
         runs,
@@ -370,19 +583,82 @@ pub fn run_kalman(plan: &KalmanPlan, progress: bool) -> Result<KalmanResults, Ex
     })
 }
 
-/// Mean and standard deviation over runs (NaN for no values).
+/// A run's record, and its grid when it is one the map figures show.
+type RunOutcome = Result<(RunRecord, Option<EvidenceGrid>), ExperimentError>;
+
+/// One run of the plan, and its grid when it is one the map figures show.
+fn one_run(
+    plan: &KalmanPlan,
+    world: &WorldChoice,
+    seed: u64,
+    condition: usize,
+    setting: usize,
+    map_world: &str,
+) -> RunOutcome {
+    let simulator = &plan.conditions[condition];
+    let chosen = &plan.settings[setting];
+    let mut options = SimRunOptions::new(world.clone());
+    options.seed = seed;
+    options.duration = plan.duration;
+    options.localize = chosen.localize;
+    options.model = simulator.model.clone();
+    options.profile = simulator.profile.clone();
+    let result = run_sim(&options).map_err(|source| ExperimentError::Run {
+        world: world.label(),
+        seed,
+        setting: format!("{} ({})", chosen.name(), simulator.name),
+        source: Box::new(source),
+    })?;
+    let errors = result
+        .trajectory
+        .iter()
+        .filter_map(|sample| {
+            let truth = sample.truth?;
+            Some(ErrorSample {
+                sim_seconds: sample.sim_seconds,
+                position_m: truth.distance_to(&sample.estimate),
+                heading_rad: truth.heading_difference(&sample.estimate),
+            })
+        })
+        .collect();
+    let corrections = result
+        .landmark_stats
+        .map(|stats| stats.correction_log)
+        .unwrap_or_default();
+    let grid = (seed == 1 && condition == 0 && !chosen.sweep_only && world.label() == map_world)
+        .then_some(result.grid)
+        .flatten();
+    Ok((
+        RunRecord {
+            world: world.label(),
+            seed,
+            condition,
+            setting,
+            summary: result.summary,
+            errors,
+            corrections,
+        },
+        grid,
+    ))
+}
+
+/// Mean, sample standard deviation and the half-width of the 95 % confidence interval
+/// of the mean (Student's t) over runs (NaN for no values; the spread NaN for one).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Spread {
     pub mean: f64,
     pub sd: f64,
+    pub ci95: f64,
 }
 
 impl Spread {
-    fn of(values: &[f64]) -> Self {
+    #[must_use]
+    pub fn of(values: &[f64]) -> Self {
         if values.is_empty() {
             return Self {
                 mean: f64::NAN,
                 sd: f64::NAN,
+                ci95: f64::NAN,
             };
         }
         let count = values.len() as f64;
@@ -391,18 +667,30 @@ impl Spread {
             .iter()
             .map(|value| (value - mean).powi(2))
             .sum::<f64>()
-            / count;
+            / (count - 1.0);
+        let sd = variance.sqrt();
         Self {
             mean,
-            sd: variance.sqrt(),
+            sd,
+            ci95: crate::experiment_findings::student_t95(values.len() - 1) * sd / count.sqrt(),
         }
     }
 
-    fn markdown(self, decimals: usize) -> String {
+    /// The interval's ends.
+    #[must_use]
+    pub fn interval(self) -> (f64, f64) {
+        (self.mean - self.ci95, self.mean + self.ci95)
+    }
+
+    /// `mean ± half-width of the 95 % interval`.
+    #[must_use]
+    pub fn markdown(self, decimals: usize) -> String {
         if self.mean.is_nan() {
             "–".to_owned()
+        } else if self.ci95.is_nan() {
+            format!("{:.*}", decimals, self.mean)
         } else {
-            format!("{:.*} ± {:.*}", decimals, self.mean, decimals, self.sd)
+            format!("{:.*} ± {:.*}", decimals, self.mean, decimals, self.ci95)
         }
     }
 }
@@ -410,6 +698,7 @@ impl Spread {
 /// One row of `table.csv`: a setting over the runs of one world, or of all (`all`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct TableRow {
+    pub condition: usize,
     pub setting: usize,
     pub world: String,
     pub runs: usize,
@@ -421,7 +710,8 @@ pub struct TableRow {
     pub corrections: Spread,
 }
 
-/// The rows: per setting over all worlds (only when there are several), then per world.
+/// The rows, per condition: per setting over all worlds (only when there are several),
+/// then per world; a setting that did not run under a condition has no row.
 #[must_use]
 pub fn table_rows(results: &KalmanResults) -> Vec<TableRow> {
     let worlds: Vec<String> = results.plan.worlds.iter().map(WorldChoice::label).collect();
@@ -431,42 +721,50 @@ pub fn table_rows(results: &KalmanResults) -> Vec<TableRow> {
     }
     groups.extend(worlds.iter().map(|world| Some(world.as_str())));
     let mut rows = Vec::new();
-    for group in groups {
-        for setting in 0..results.plan.settings.len() {
-            let runs: Vec<&RunRecord> = results
-                .runs
-                .iter()
-                .filter(|run| {
-                    run.setting == setting && group.is_none_or(|world| run.world == world)
-                })
-                .collect();
-            let spread = |value: &dyn Fn(&Summary) -> Option<f64>| {
-                Spread::of(
-                    &runs
-                        .iter()
-                        .filter_map(|run| value(&run.summary))
-                        .collect::<Vec<_>>(),
-                )
-            };
-            rows.push(TableRow {
-                setting,
-                world: group.unwrap_or("all").to_owned(),
-                runs: runs.len(),
-                pose_rms_m: spread(&|summary| summary.pose_error_m.map(|error| error.rms)),
-                pose_max_m: spread(&|summary| summary.pose_error_m.map(|error| error.max)),
-                heading_rms_rad: spread(&|summary| {
-                    summary.heading_error_rad.map(|error| error.rms)
-                }),
-                wall_precision: spread(&|summary| summary.map.map(|map| map.wall_precision)),
-                wall_recall: spread(&|summary| summary.map.map(|map| map.wall_recall)),
-                corrections: spread(&|summary| {
-                    Some(
-                        summary
-                            .landmarks
-                            .map_or(0.0, |landmarks| landmarks.corrections as f64),
+    for condition in 0..results.plan.conditions.len() {
+        for &group in &groups {
+            for setting in 0..results.plan.settings.len() {
+                let runs: Vec<&RunRecord> = results
+                    .runs
+                    .iter()
+                    .filter(|run| {
+                        run.condition == condition
+                            && run.setting == setting
+                            && group.is_none_or(|world| run.world == world)
+                    })
+                    .collect();
+                if runs.is_empty() {
+                    continue;
+                }
+                let spread = |value: &dyn Fn(&Summary) -> Option<f64>| {
+                    Spread::of(
+                        &runs
+                            .iter()
+                            .filter_map(|run| value(&run.summary))
+                            .collect::<Vec<_>>(),
                     )
-                }),
-            });
+                };
+                rows.push(TableRow {
+                    condition,
+                    setting,
+                    world: group.unwrap_or("all").to_owned(),
+                    runs: runs.len(),
+                    pose_rms_m: spread(&|summary| summary.pose_error_m.map(|error| error.rms)),
+                    pose_max_m: spread(&|summary| summary.pose_error_m.map(|error| error.max)),
+                    heading_rms_rad: spread(&|summary| {
+                        summary.heading_error_rad.map(|error| error.rms)
+                    }),
+                    wall_precision: spread(&|summary| summary.map.map(|map| map.wall_precision)),
+                    wall_recall: spread(&|summary| summary.map.map(|map| map.wall_recall)),
+                    corrections: spread(&|summary| {
+                        Some(
+                            summary
+                                .landmarks
+                                .map_or(0.0, |landmarks| landmarks.corrections as f64),
+                        )
+                    }),
+                });
+            }
         }
     }
     rows
@@ -477,15 +775,17 @@ pub fn table_rows(results: &KalmanResults) -> Vec<TableRow> {
 #[must_use]
 pub fn table_csv(results: &KalmanResults, rows: &[TableRow]) -> String {
     let mut text = String::from(
-        "setting,localize,paper_figure,world,runs,pose_rms_m,pose_rms_sd_m,pose_max_m,pose_max_sd_m,\
-         heading_rms_rad,heading_rms_sd_rad,wall_precision,wall_precision_sd,wall_recall,wall_recall_sd,\
-         corrections,corrections_sd\n",
+        "condition,setting,localize,paper_figure,world,runs,pose_rms_m,pose_rms_sd_m,pose_rms_ci95_m,\
+         pose_max_m,pose_max_sd_m,pose_max_ci95_m,heading_rms_rad,heading_rms_sd_rad,heading_rms_ci95_rad,\
+         wall_precision,wall_precision_sd,wall_precision_ci95,wall_recall,wall_recall_sd,wall_recall_ci95,\
+         corrections,corrections_sd,corrections_ci95\n",
     );
     for row in rows {
         let setting = &results.plan.settings[row.setting];
         let _ = write!(
             text,
-            "{},{},{},{},{}",
+            "{},{},{},{},{},{}",
+            results.plan.conditions[row.condition].name,
             setting.label.replace(',', ";"),
             setting.name().replace(',', ";"),
             setting
@@ -502,7 +802,11 @@ pub fn table_csv(results: &KalmanResults, rows: &[TableRow]) -> String {
             row.wall_recall,
             row.corrections,
         ] {
-            let _ = write!(text, ",{:.4},{:.4}", spread.mean, spread.sd);
+            let _ = write!(
+                text,
+                ",{:.4},{:.4},{:.4}",
+                spread.mean, spread.sd, spread.ci95
+            );
         }
         text.push('\n');
     }
@@ -513,7 +817,7 @@ pub fn table_csv(results: &KalmanResults, rows: &[TableRow]) -> String {
 #[must_use]
 pub fn runs_csv(results: &KalmanResults) -> String {
     let mut text = String::from(
-        "world,seed,localize,pose_rms_m,pose_max_m,pose_final_m,heading_rms_rad,wall_precision,\
+        "condition,world,seed,localize,pose_rms_m,pose_max_m,pose_final_m,heading_rms_rad,wall_precision,\
          wall_recall,rings_dropped,sightings,rejected,corrections\n",
     );
     for run in &results.runs {
@@ -524,7 +828,8 @@ pub fn runs_csv(results: &KalmanResults) -> String {
         let heading_error = summary.heading_error_rad.unwrap_or_default();
         let _ = writeln!(
             text,
-            "{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{},{},{},{}",
+            "{},{},{},{},{:.4},{:.4},{:.4},{:.4},{:.4},{:.4},{},{},{},{}",
+            results.plan.conditions[run.condition].name,
             run.world,
             run.seed,
             results.plan.settings[run.setting].name().replace(',', ";"),
@@ -561,21 +866,24 @@ pub fn table_markdown(results: &KalmanResults, rows: &[TableRow]) -> String {
     let mut text = format!(
         "# The paper's experiment (section 4): Kalman gain settings\n\n\
          Worlds {}, seeds 1..={}, {:.0} simulated minutes per run, explore mission. \
-         Each cell: mean ± standard deviation over the runs. Pose error: the estimate's \
+         Each cell: mean ± the half-width of its 95 % confidence interval (Student's t) over \
+         the runs. Pose error: the estimate's \
          distance from the truth, sampled every second; wall precision and recall: the \
          evidence grid against the true walls (10 cm tolerance); corrections: per run.\n",
         worlds.join(", "),
         plan.seeds,
         plan.duration.as_secs_f64() / 60.0
     );
-    let mut current_world = None;
+    let mut current_group = None;
     for row in rows {
-        if current_world.as_deref() != Some(row.world.as_str()) {
-            current_world = Some(row.world.clone());
+        let group = (row.condition, row.world.clone());
+        if current_group.as_ref() != Some(&group) {
+            current_group = Some(group);
+            let condition = &plan.conditions[row.condition].name;
             let title = if row.world == "all" {
-                "All worlds".to_owned()
+                format!("All worlds, {condition}")
             } else {
-                format!("World `{}`", row.world)
+                format!("World `{}`, {condition}", row.world)
             };
             let _ = write!(
                 text,
@@ -605,7 +913,7 @@ pub fn table_markdown(results: &KalmanResults, rows: &[TableRow]) -> String {
     text.push_str(
         "\n## Correction size by sighting number (Figure 29)\n\n\
          Mean position correction in millimetres (count) by how many times the ring had \
-         corrected the estimate before, over all runs.\n\n| setting |",
+         corrected the estimate before, over the runs of the first condition.\n\n| setting |",
     );
     for (_, _, name) in SIGHTING_BUCKETS {
         let _ = write!(text, " {name} |");
@@ -614,7 +922,7 @@ pub fn table_markdown(results: &KalmanResults, rows: &[TableRow]) -> String {
     text.push_str(&"---|".repeat(SIGHTING_BUCKETS.len()));
     text.push('\n');
     for (index, setting) in plan.settings.iter().enumerate() {
-        if !setting.localize.corrects() {
+        if !setting.localize.corrects() || setting.sweep_only {
             continue;
         }
         let _ = write!(text, "| `{}` |", setting.name());
@@ -642,7 +950,7 @@ fn corrections_of(
     results
         .runs
         .iter()
-        .filter(move |run| run.setting == setting)
+        .filter(move |run| run.setting == setting && run.condition == 0)
         .flat_map(|run| run.corrections.iter())
 }
 
@@ -665,17 +973,31 @@ pub fn write_kalman(dir: &Path, results: &KalmanResults) -> Result<(), Experimen
         ("table.csv", table_csv(results, &rows)),
         ("table.md", table_markdown(results, &rows)),
         ("runs.csv", runs_csv(results)),
+        (
+            "findings.md",
+            crate::experiment_findings::findings_markdown(results),
+        ),
     ] {
         let path = dir.join(name);
         fs::write(&path, text).map_err(|error| write_failed(&path, error))?;
     }
+    // The figures are the paper's, of the first condition's runs of its settings.
+    let shown = KalmanResults {
+        runs: results
+            .runs
+            .iter()
+            .filter(|run| run.condition == 0 && !results.plan.settings[run.setting].sweep_only)
+            .cloned()
+            .collect(),
+        ..results.clone()
+    };
     register_font()?;
-    plot_odometry_error(&dir.join("fig11-odometry-error.png"), results)?;
-    plot_pose_error(&dir.join("pose-error.png"), results)?;
-    plot_correction_against_time(&dir.join("fig27-correction-vs-time.png"), results)?;
-    plot_heading_total(&dir.join("fig28-heading-correction.png"), results)?;
-    plot_correction_per_sighting(&dir.join("fig29-correction-per-sighting.png"), results)?;
-    write_maps(dir, results)
+    plot_odometry_error(&dir.join("fig11-odometry-error.png"), &shown)?;
+    plot_pose_error(&dir.join("pose-error.png"), &shown)?;
+    plot_correction_against_time(&dir.join("fig27-correction-vs-time.png"), &shown)?;
+    plot_heading_total(&dir.join("fig28-heading-correction.png"), &shown)?;
+    plot_correction_per_sighting(&dir.join("fig29-correction-per-sighting.png"), &shown)?;
+    write_maps(dir, &shown)
 }
 
 // ------------------------------------------------------------------------------------
@@ -857,6 +1179,9 @@ fn plot_pose_error(path: &Path, results: &KalmanResults) -> Result<(), Experimen
                 .iter()
                 .filter(|run| run.setting == index && &run.world == world)
                 .collect();
+            if runs.is_empty() {
+                continue;
+            }
             let length = runs.iter().map(|run| run.errors.len()).min().unwrap_or(0);
             let curve: Vec<(f64, f64)> = (0..length)
                 .map(|sample| {
@@ -1276,25 +1601,46 @@ fn kalman_main(args: &KalmanArgs) -> Result<(), (u8, anyhow::Error)> {
         let code = if error.is_bad_input() { 2 } else { 1 };
         (code, anyhow::anyhow!("{error}"))
     };
+    let settings = if args.sweep {
+        sweep_settings()
+    } else {
+        kalman_settings()
+    };
+    let (conditions, cells) = conditions_for(args.sources, &settings);
+    let jobs = args.jobs.map_or_else(
+        || std::thread::available_parallelism().map_or(1, std::num::NonZero::get),
+        |jobs| usize::try_from(jobs).unwrap_or(1),
+    );
     let plan = KalmanPlan {
         worlds: args.worlds.0.clone(),
         seeds: args.seeds,
         duration: Duration::from_secs_f64(args.minutes * 60.0),
-        settings: kalman_settings(),
+        settings,
+        conditions,
+        cells,
+        jobs,
     };
+    if let Some(readme) = &args.readme {
+        // Found wanting before the runs, not after them.
+        crate::experiment_findings::check_readme(readme).map_err(|error| (2, error))?;
+    }
     let out = match &args.out {
         Some(dir) => dir.clone(),
         None => default_out_dir("experiment"),
     };
     let results = run_kalman(&plan, true).map_err(fail)?;
     write_kalman(&out, &results).map_err(fail)?;
+    if let Some(readme) = &args.readme {
+        crate::experiment_findings::write_readme(readme, &results).map_err(|error| (1, error))?;
+        println!("  findings written into {}", readme.display());
+    }
     let rows = table_rows(&results);
     println!(
-        "mage experiment kalman: {} runs ({} world(s) × {} seed(s) × {} settings, {:.0} simulated minutes each)",
+        "mage experiment kalman: {} runs ({} world(s) × {} seed(s) × {} condition/setting pairs, {:.0} simulated minutes each)",
         results.runs.len(),
         plan.worlds.len(),
         plan.seeds,
-        plan.settings.len(),
+        plan.cells.len(),
         args.minutes
     );
     let first_group = rows.first().map(|row| row.world.clone());
@@ -1365,7 +1711,10 @@ mod tests {
     #[test]
     fn spread_and_correlation() {
         let spread = Spread::of(&[1.0, 3.0]);
-        assert_eq!((spread.mean, spread.sd), (2.0, 1.0));
+        assert_eq!(spread.mean, 2.0);
+        assert!((spread.sd - 2.0_f64.sqrt()).abs() < 1e-12, "the sample sd");
+        // t(1) = 12.706: sd / √2 · 12.706.
+        assert!((spread.ci95 - 12.706).abs() < 1e-3, "{spread:?}");
         assert!(Spread::of(&[]).mean.is_nan());
         assert_eq!(Spread::of(&[]).markdown(2), "–");
         assert!((correlation(&[(0.0, 1.0), (1.0, 3.0), (2.0, 5.0)]) - 1.0).abs() < 1e-12);

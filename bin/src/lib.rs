@@ -39,6 +39,7 @@ pub mod control;
 pub mod dispenser;
 pub mod emulate;
 pub mod experiment;
+pub mod experiment_findings;
 pub mod experiment_maps;
 pub mod output;
 pub mod prior;

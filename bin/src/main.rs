@@ -116,6 +116,10 @@ struct SimArgs {
     /// crates/sim/sim-config.example.toml for the fields and their defaults).
     #[arg(long, value_name = "FILE.toml")]
     sim_config: Option<std::path::PathBuf>,
+    /// People walking and doors opening and closing (default: a map_server world's
+    /// sidecar, STEM.people.yaml beside STEM.yaml, if there is one).
+    #[arg(long, value_name = "FILE.yaml")]
+    people: Option<std::path::PathBuf>,
     #[command(flatten)]
     run: args::RunArgs,
 }
@@ -240,6 +244,10 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
     if let Some(path) = &args.sim_config {
         options.model = mage_sim::SimFile::load(path)
             .map_err(|error| refuse(&format!("--sim-config: {error}")))?;
+    }
+    options.people.clone_from(&args.people);
+    if let Some(path) = &args.people {
+        mage_sim::Actors::load(path).map_err(|error| refuse(&format!("--people: {error}")))?;
     }
     options.start = args.start;
     options.duration = Duration::from_secs_f64(args.minutes * 60.0);

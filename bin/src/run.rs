@@ -322,6 +322,8 @@ pub struct TrajectorySample {
 pub enum RunError {
     #[error(transparent)]
     World(#[from] mage_sim::WorldError),
+    #[error("--people: {0}")]
+    Actors(#[from] mage_sim::ActorsError),
     #[error(
         "--start {x_m},{y_m},{theta_rad}: the robot does not fit there (a wall is within its body radius of {radius_m} m)"
     )]
@@ -367,6 +369,7 @@ impl RunError {
     pub fn is_bad_input(&self) -> bool {
         match self {
             Self::World(_)
+            | Self::Actors(_)
             | Self::StartBlocked { .. }
             | Self::Mission(_)
             | Self::Viz(_)
@@ -1190,6 +1193,7 @@ fn summarize(
         distance_m: outcome.truth.map(|truth| truth.distance_m),
         odometry_distance_m,
         contacts: outcome.truth.map(|truth| truth.contacts),
+        closest_actor_m: outcome.truth.and_then(|truth| truth.closest_actor_m),
         pose_error_m,
         heading_error_rad,
         schemas: schema_summaries(&outcome.middle),

@@ -128,6 +128,9 @@ pub struct SimRunOptions {
     pub profile: RobotProfile,
     /// Every model of the simulator (`--sim-config`; the documented defaults).
     pub model: SimFile,
+    /// People and doors (`--people FILE.yaml`); without it, a map_server world's sidecar
+    /// `STEM.people.yaml` if there is one.
+    pub people: Option<PathBuf>,
     /// Ctrl-C and SIGTERM end the run early, as on the robot (the command line's runs).
     pub stop_on_signal: bool,
     /// The simulator's ring dispenser (`--dispenser sim`, the default); without it
@@ -162,6 +165,7 @@ impl SimRunOptions {
             mcap_camera: crate::record::CameraRecording::default(),
             profile: RobotProfile::magellan_pro(),
             model: SimFile::default(),
+            people: None,
             stop_on_signal: false,
             dispenser: true,
         }
@@ -178,6 +182,11 @@ pub type SimRunResult = RunResult;
 /// a task of the run.
 pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
     let world = Arc::new(options.world.load()?);
+    let actors = Arc::new(match (&options.people, &options.world) {
+        (Some(path), _) => mage_sim::Actors::load(path)?,
+        (None, WorldChoice::File(path)) => mage_sim::Actors::sidecar_of(path)?.unwrap_or_default(),
+        (None, WorldChoice::Builtin(_)) => mage_sim::Actors::default(),
+    });
     let profile = options.profile.clone();
     let start = options.start.unwrap_or_else(|| world.default_start());
     let (mission, prior) = crate::prior::prepare(
@@ -202,7 +211,7 @@ pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
         .build()
         .map_err(RunError::Runtime)?;
     runtime.block_on(async {
-        let (sources, mut settings) = sources(options, mission, &world, &profile, start);
+        let (sources, mut settings) = sources(options, mission, &world, &actors, &profile, start);
         settings.prior = prior;
         crate::run::run(sources, settings).await
     })
@@ -213,6 +222,7 @@ fn sources(
     options: &SimRunOptions,
     mission: Mission,
     world: &Arc<World>,
+    actors: &Arc<mage_sim::Actors>,
     profile: &RobotProfile,
     start: Pose2D,
 ) -> (RunSources, RunSettings) {
@@ -221,6 +231,8 @@ fn sources(
     config.perfect_odometry = options.localize == Localize::Truth;
     options.model.apply_to_base(&mut config);
     let (base, truth) = SimBase::new(Arc::clone(world), config);
+    let base = base.with_actors(Arc::clone(actors));
+    let obstacles = base.obstacles();
     let mount = profile
         .camera
         .as_ref()
@@ -233,6 +245,11 @@ fn sources(
         }),
         truth.clone(),
     );
+    let head = if actors.is_empty() {
+        head
+    } else {
+        head.with_obstacles(obstacles)
+    };
     let sources = RunSources {
         profile: profile.clone(),
         base: BaseSource::driver("the simulated base", base),

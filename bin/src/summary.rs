@@ -197,6 +197,10 @@ pub struct Summary {
     /// Bumper contact events (a contact begins).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub contacts: Option<u64>,
+    /// The nearest the body came to a person or a closed door, surface to surface
+    /// (absent where nothing moves).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub closest_actor_m: Option<f64>,
     /// The robot's own pose estimate against the truth, sampled every simulated second.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub pose_error_m: Option<ErrorStats>,

@@ -320,11 +320,18 @@ fn a_bad_simulator_file_or_profile_is_bad_input_before_the_run() {
         "[odometry]\ncontact_slip_fraction = 2.0\n",
     )
     .unwrap();
+    std::fs::write(
+        dir.path().join("still.yaml"),
+        "people:\n  - path: [[1, 1]]\n    speed_m_per_s: 0\n",
+    )
+    .unwrap();
     for (arguments, named) in [
         (vec!["--sim-config", "typo.toml"], "noise_bse_m"),
         (vec!["--sim-config", "range.toml"], "contact_slip_fraction"),
         (vec!["--sim-config", "missing.toml"], "missing.toml"),
         (vec!["--profile", "roomba"], "roomba"),
+        (vec!["--people", "still.yaml"], "speed_m_per_s"),
+        (vec!["--people", "nobody.yaml"], "nobody.yaml"),
     ] {
         let mut full = vec!["sim", "--minutes", "0.1", "--out", "run"];
         full.extend(arguments);

@@ -130,6 +130,149 @@ fn a_tiny_experiment_writes_one_row_per_setting_and_the_figures() {
 }
 
 #[test]
+fn the_sweep_with_every_error_source_writes_its_findings_into_a_readme() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("sweep");
+    let readme = dir.path().join("README.md");
+    let outside = "# A readme\n\nbefore\n";
+    std::fs::write(
+        &readme,
+        format!(
+            "{outside}<!-- kalman-findings:begin -->\nold\n<!-- kalman-findings:end -->\nafter\n"
+        ),
+    )
+    .unwrap();
+    let output = mage(
+        &[
+            "experiment",
+            "kalman",
+            "--sweep",
+            "--sources",
+            "ablate",
+            "--out",
+            out.to_str().unwrap(),
+            "--seeds",
+            "2",
+            "--minutes",
+            "1",
+            "--worlds",
+            "hicks",
+            "--jobs",
+            "2",
+            "--readme",
+            readme.to_str().unwrap(),
+        ],
+        dir.path(),
+    );
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "stderr: {stderr}");
+    let csv = std::fs::read_to_string(out.join("table.csv")).unwrap();
+    let rows_of = |condition: &str| {
+        csv.lines()
+            .filter(|line| line.starts_with(&format!("{condition},")))
+            .count()
+    };
+    // The paper's ten, `jump`, and the 21 sweep cells the paper's four do not cover.
+    assert_eq!(rows_of("sources on"), 32);
+    assert_eq!(rows_of("sources off"), 32);
+    // Odometry alone, Kxy 0.3 with five Kθ (0.1 and 0.3 among the paper's), and 0.5/0.5.
+    for source in [
+        "only camera ahead",
+        "only read-back",
+        "only lens height",
+        "only floor pitch",
+        "only slip",
+        "only ring scatter",
+    ] {
+        assert_eq!(rows_of(source), 7, "{source}");
+    }
+    let findings = std::fs::read_to_string(out.join("findings.md")).unwrap();
+    for claim in [
+        "beats odometry alone",
+        "K between 0.1 and 0.3 is best",
+        "over-corrects",
+        "0.5/0.5 is lost",
+        "falling gain",
+        "corrections shrink",
+        "only floor pitch",
+        "Kxy \\ Kθ",
+    ] {
+        assert!(
+            findings.contains(claim),
+            "findings.md has `{claim}`:\n{findings}"
+        );
+    }
+    let written = std::fs::read_to_string(&readme).unwrap();
+    assert!(written.starts_with(outside), "{written}");
+    assert!(
+        written.ends_with("<!-- kalman-findings:end -->\nafter\n"),
+        "{written}"
+    );
+    assert!(!written.contains("\nold\n"), "the old block is replaced");
+    assert!(
+        written.contains(findings.trim_end()),
+        "the block is findings.md"
+    );
+}
+
+#[test]
+fn an_experiment_gives_the_same_runs_at_any_number_of_jobs() {
+    let dir = tempfile::tempdir().unwrap();
+    let runs = |jobs: &str| {
+        let out = dir.path().join(format!("jobs-{jobs}"));
+        let output = mage(
+            &[
+                "experiment",
+                "kalman",
+                "--sources",
+                "both",
+                "--out",
+                out.to_str().unwrap(),
+                "--seeds",
+                "1",
+                "--minutes",
+                "1",
+                "--worlds",
+                "hicks",
+                "--jobs",
+                jobs,
+            ],
+            dir.path(),
+        );
+        assert!(
+            output.status.success(),
+            "{}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        std::fs::read_to_string(out.join("runs.csv")).unwrap()
+    };
+    let (one, two) = (runs("1"), runs("2"));
+    assert_eq!(one.lines().count(), 1 + 2 * SETTINGS.len());
+    assert_eq!(one, two);
+}
+
+#[test]
+fn a_readme_without_the_markers_is_refused_before_the_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("README.md"), "# no markers here\n").unwrap();
+    let output = mage(
+        &[
+            "experiment",
+            "kalman",
+            "--readme",
+            "README.md",
+            "--out",
+            "never",
+        ],
+        dir.path(),
+    );
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert_eq!(output.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("kalman-findings:begin"), "{stderr}");
+    assert!(!dir.path().join("never").exists());
+}
+
+#[test]
 fn bad_flags_exit_2_naming_the_flag() {
     let dir = tempfile::tempdir().unwrap();
     for (arguments, must_name) in [

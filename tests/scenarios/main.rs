@@ -8,5 +8,6 @@ mod landmarks;
 mod layers;
 mod maps;
 mod operator;
+mod people;
 mod support;
 mod wander;

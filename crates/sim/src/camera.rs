@@ -31,6 +31,7 @@
 //! pixels of their bounding boxes onto the floor, and only where the column sees floor
 //! (not wall) at that row, which hides them behind walls.
 
+use crate::actors::Obstacles;
 use crate::simulation::GroundTruth;
 use crate::world::World;
 use image::RgbImage;
@@ -724,7 +725,15 @@ impl CameraRenderer {
         rings: &[PlacedRing],
         frame_index: u64,
     ) -> (RgbImage, FrameContents) {
-        render_with(self, world, pose, rings, frame_index, Vec::new())
+        render_with(
+            self,
+            world,
+            &Obstacles::default(),
+            pose,
+            rings,
+            frame_index,
+            Vec::new(),
+        )
     }
 
     /// [`CameraRenderer::render`] into the pixels of a frame no one holds any more,
@@ -739,7 +748,37 @@ impl CameraRenderer {
         frame_index: u64,
         recycled: RgbImage,
     ) -> (RgbImage, FrameContents) {
-        render_with(self, world, pose, rings, frame_index, recycled.into_raw())
+        self.render_among(
+            world,
+            &Obstacles::default(),
+            pose,
+            rings,
+            frame_index,
+            recycled,
+        )
+    }
+
+    /// [`CameraRenderer::render_into`] in a world where people walk and doors close:
+    /// they hide what is behind them as walls do (they stand taller than the lens).
+    #[must_use]
+    pub fn render_among(
+        &self,
+        world: &World,
+        obstacles: &Obstacles,
+        pose: &CameraPose,
+        rings: &[PlacedRing],
+        frame_index: u64,
+        recycled: RgbImage,
+    ) -> (RgbImage, FrameContents) {
+        render_with(
+            self,
+            world,
+            obstacles,
+            pose,
+            rings,
+            frame_index,
+            recycled.into_raw(),
+        )
     }
 }
 
@@ -791,6 +830,7 @@ impl FramePool {
 fn render_with(
     renderer: &CameraRenderer,
     world: &World,
+    obstacles: &Obstacles,
     pose: &CameraPose,
     rings: &[PlacedRing],
     frame_index: u64,
@@ -842,6 +882,25 @@ fn render_with(
                     *distance = from_distance + fraction * (to_distance - from_distance);
                 }
                 sampled = (next, to_distance);
+            }
+        }
+    }
+    // What moves is cast column by column (it is narrow: interpolating would smear it).
+    if !obstacles.is_empty() {
+        for (column, distance) in wall_distance.iter_mut().enumerate() {
+            let (nx, _) = view.normalised(column, 0);
+            let ray = view.ray(nx, 0.0);
+            let length = (ray[0] * ray[0] + ray[1] * ray[1]).sqrt();
+            if length > 1e-12
+                && let Some((hit_m, _)) = obstacles.cast(
+                    view.eye_x_m,
+                    view.eye_y_m,
+                    ray[0] / length,
+                    ray[1] / length,
+                    *distance,
+                )
+            {
+                *distance = hit_m;
             }
         }
     }
@@ -1216,6 +1275,7 @@ pub struct SimHead {
     config: CameraConfig,
     truth: watch::Receiver<GroundTruth>,
     rings: watch::Receiver<Vec<PlacedRing>>,
+    obstacles: Option<watch::Receiver<Obstacles>>,
 }
 
 /// What comes with a [`SimHead`]: the dispenser that lays the rings it sees.
@@ -1254,6 +1314,7 @@ impl SimHead {
                 config,
                 truth: truth.clone(),
                 rings: ring_receiver.clone(),
+                obstacles: None,
             },
             SimHeadChannels {
                 dispenser: SimDispenser {
@@ -1345,6 +1406,14 @@ fn head_state(
 }
 
 impl SimHead {
+    /// The camera in a world where people walk and doors open and close, where the
+    /// base ([`crate::SimBase::obstacles`]) says they are.
+    #[must_use]
+    pub fn with_obstacles(mut self, obstacles: watch::Receiver<Obstacles>) -> Self {
+        self.obstacles = Some(obstacles);
+        self
+    }
+
     fn clamp_target(&self, command: &HeadCommand) -> (f64, f64, f64) {
         let config = &self.config;
         let finite_or =
@@ -1452,8 +1521,14 @@ impl HeadDriver for SimHead {
                     };
                     // With no free frame, an empty one: the renderer sizes it.
                     let recycled = frames.take_free().unwrap_or_default();
-                    let (image, _) = renderer.render_into(
+                    let obstacles = self
+                        .obstacles
+                        .as_ref()
+                        .map(|obstacles| obstacles.borrow().clone())
+                        .unwrap_or_default();
+                    let (image, _) = renderer.render_among(
                         &self.world,
+                        &obstacles,
                         &pose,
                         &self.rings.borrow(),
                         frame_index,
@@ -1756,6 +1831,40 @@ mod tests {
             scatter_m > 0.0 && scatter_m < 0.15,
             "landed {scatter_m} m away"
         );
+    }
+
+    #[test]
+    fn a_person_in_front_hides_a_ring_as_a_wall_would() {
+        let world = World::builtin("hicks").expect("built in");
+        let ring = PlacedRing {
+            x_m: 7.0,
+            y_m: 4.45,
+            dropped_at: Duration::ZERO,
+            estimated_in_map: None,
+        };
+        let pose = CameraPose {
+            robot: Pose2D::new(5.0, 4.45, 0.0),
+            pan_rad: 0.0,
+            tilt_rad: -0.25,
+            zoom_ratio: 1.0,
+        };
+        let renderer = CameraRenderer::new(CameraConfig::default());
+        let render = |obstacles: &Obstacles| {
+            renderer.render_among(&world, obstacles, &pose, &[ring], 0, RgbImage::new(0, 0))
+        };
+        let (open_view, seen) = render(&Obstacles::default());
+        assert!(seen.ring_pixels[0] > 20, "{seen:?}");
+        let person = Obstacles {
+            discs: vec![crate::Disc {
+                x_m: 6.0,
+                y_m: 4.45,
+                radius_m: 0.25,
+            }],
+            slabs: Vec::new(),
+        };
+        let (blocked_view, hidden) = render(&person);
+        assert_eq!(hidden.ring_pixels[0], 0, "{hidden:?}");
+        assert_ne!(open_view, blocked_view);
     }
 
     #[test]

@@ -23,6 +23,8 @@ pub struct SimBase {
     world: Arc<World>,
     config: SimConfig,
     truth: watch::Sender<GroundTruth>,
+    actors: Option<Arc<crate::Actors>>,
+    obstacles: watch::Sender<crate::Obstacles>,
 }
 
 impl SimBase {
@@ -40,9 +42,28 @@ impl SimBase {
                 world,
                 config,
                 truth,
+                actors: None,
+                obstacles: watch::Sender::new(crate::Obstacles::default()),
             },
             truth_receiver,
         )
+    }
+}
+
+impl SimBase {
+    /// The base in a world where people walk and doors open and close.
+    #[must_use]
+    pub fn with_actors(mut self, actors: Arc<crate::Actors>) -> Self {
+        self.obstacles.send_replace(actors.at(0.0));
+        self.actors = Some(actors);
+        self
+    }
+
+    /// Where the people and closed doors are, as the base moves them: what
+    /// [`crate::SimHead::with_obstacles`] renders.
+    #[must_use]
+    pub fn obstacles(&self) -> watch::Receiver<crate::Obstacles> {
+        self.obstacles.subscribe()
     }
 }
 
@@ -54,6 +75,9 @@ impl BaseDriver for SimBase {
     async fn run(self, link: BaseLink) -> Result<(), DriverError> {
         let mut simulation = Simulation::new(self.world, self.config)
             .map_err(|error| DriverError::Config(error.to_string()))?;
+        if let Some(actors) = self.actors {
+            simulation = simulation.with_actors(actors);
+        }
         let mut ticks = tokio::time::interval(simulation.tick_period());
         // A late tick is integrated over the time that really passed.
         ticks.set_missed_tick_behavior(MissedTickBehavior::Delay);
@@ -71,6 +95,9 @@ impl BaseDriver for SimBase {
             let command = *link.commands.borrow();
             simulation.step(command.as_ref(), now);
             link.state.send_modify(|state| simulation.publish(state));
+            if self.obstacles.receiver_count() > 0 && !simulation.obstacles().is_empty() {
+                self.obstacles.send_replace(simulation.obstacles().clone());
+            }
             self.truth.send_replace(simulation.ground_truth());
         }
         simulation.stop_motors();

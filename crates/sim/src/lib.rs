@@ -10,12 +10,17 @@
 //!   distance to the first wall and the angle at which the ray meets it.
 //! - [`Simulation`]: the robot, stepped one sonar firing at a time: differential drive
 //!   with acceleration limits and wall contact, the sonar (a 55° cone of rays, nearest
-//!   echo, noise, specular loss past 22.5°, false echoes), IR, bumpers, odometry with a
-//!   per-run systematic error plus per-step noise, the battery.
+//!   echo, noise, specular loss past 22.5°, false echoes, optional multipath and
+//!   crosstalk), IR, bumpers, odometry with a per-run systematic error, noise per metre
+//!   and per radian and slip on contact, the battery.
 //! - [`SimBase`]: the simulation as a [`mage_robot::BaseDriver`] on a tokio interval, and
 //!   its [`GroundTruth`] channel for scoring the layers above.
 //! - [`SimConfig`]: the seed, the start pose, the robot profile and every model's
-//!   parameters, with documented defaults.
+//!   parameters, with documented defaults; [`SimFile`], the same models as a
+//!   `--sim-config` TOML file, each field optional, checked before a run.
+//! - [`Actors`]: people walking their paths (stopping for the robot, [`Crowd`]) and doors
+//!   closing on a schedule, from a sidecar YAML; the sensors, the body and the camera
+//!   meet them as they meet walls.
 //! - [`SimHead`]: the camera head as a [`mage_robot::HeadDriver`]: VC-C4 pan, tilt and
 //!   zoom at the device's speeds, 160 × 120 frames rendered from the true pose at 5 Hz
 //!   ([`CameraRenderer`], about 25 µs a frame: floor, walls, the green rings hidden behind
@@ -63,6 +68,7 @@
 //! assert!(simulation.ground_truth().distance_m > 0.05);
 //! ```
 
+mod actors;
 mod builtin;
 mod camera;
 mod driver;
@@ -73,6 +79,7 @@ mod sim_file;
 mod simulation;
 mod world;
 
+pub use actors::{Actors, ActorsError, Crowd, Disc, Door, Obstacles, Person, Slab, YIELD_GAP_M};
 pub use camera::{
     CameraConfig, CameraError, CameraErrorModel, CameraPose, CameraRenderer, CameraTruth,
     DispenserModel, FrameContents, PlacedRing, SimDispenser, SimHead, SimHeadChannels,

@@ -87,6 +87,20 @@ impl SimFile {
         Ok(file)
     }
 
+    /// The defaults with every error source the paper's robot met switched off: a head
+    /// that reports its true angles, the lens where the profile says, a flat floor, no
+    /// slip, rings landing exactly at the centre. (The camera's place on the robot is the
+    /// profile's; the odometry's systematic error and noise stay: they are what the
+    /// corrections are for.)
+    #[must_use]
+    pub fn without_error_sources() -> Self {
+        let mut file = Self::default();
+        file.camera.errors = crate::CameraErrorModel::none();
+        file.odometry.contact_slip_fraction = 0.0;
+        file.dispenser.scatter_sigma_m = 0.0;
+        file
+    }
+
     /// The file's models on `config`, keeping its seed, start, profile and oracle.
     pub fn apply_to_base(&self, config: &mut SimConfig) {
         config.sonar_ring_period = self.sonar_ring_period;

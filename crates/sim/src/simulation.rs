@@ -2,6 +2,7 @@
 //! with collisions, the sonar, IR and bumper models, drifting odometry and the battery.
 //! [`crate::SimBase`] drives it from a tokio interval; tests and benches step it directly.
 
+use crate::actors::{Actors, Crowd, Obstacles};
 use crate::world::World;
 use mage_robot::{
     Battery, BumperReading, MotionCommand, Odometry, Pose2D, ProfileError, RangeReading,
@@ -223,6 +224,10 @@ pub struct GroundTruth {
     /// Bumper contact events: each change from no contact to contact.
     pub contacts: u64,
     pub in_contact: bool,
+    /// The nearest the body has come to a person or a closed door (surface to surface)
+    /// so far; `None` in a world where nothing moves.
+    #[serde(default)]
+    pub closest_actor_m: Option<f64>,
     pub stamp: Stamp,
 }
 
@@ -295,6 +300,11 @@ pub struct Simulation {
     odometry: Odometry,
     /// The echo the previous ping heard, for crosstalk.
     previous_echo_m: Option<f64>,
+    /// The people and doors of the world, and where they are at this tick.
+    crowd: Option<Crowd>,
+    obstacles: Obstacles,
+    /// The nearest the body has come to a person or a closed door.
+    closest_actor_m: Option<f64>,
     /// Odometry travel and turn over the current tick, for the measured velocity.
     measured_motion: (f64, f64),
     readings: Readings,
@@ -362,6 +372,9 @@ impl Simulation {
                 stamp: Stamp::ZERO,
             },
             previous_echo_m: None,
+            crowd: None,
+            obstacles: Obstacles::default(),
+            closest_actor_m: None,
             measured_motion: (0.0, 0.0),
             readings: Readings::default(),
             world,
@@ -370,9 +383,40 @@ impl Simulation {
         })
     }
 
+    /// The same robot in a world where people walk and doors open and close: every
+    /// sensor, the body and its bumpers meet them as they meet walls.
+    #[must_use]
+    pub fn with_actors(mut self, actors: Arc<Actors>) -> Self {
+        self.obstacles = actors.at(0.0);
+        self.crowd = (!actors.is_empty()).then(|| Crowd::new(actors));
+        self
+    }
+
+    /// Where the people and the closed doors are now.
+    #[must_use]
+    pub fn obstacles(&self) -> &Obstacles {
+        &self.obstacles
+    }
+
     #[must_use]
     pub fn config(&self) -> &SimConfig {
         &self.config
+    }
+
+    /// The distance from a point to the nearest wall, person or closed door.
+    fn clearance_at(&self, x_m: f64, y_m: f64) -> f64 {
+        self.world
+            .clearance_at(x_m, y_m)
+            .min(self.obstacles.clearance(x_m, y_m))
+    }
+
+    /// The direction away from the nearest wall, person or closed door.
+    fn away_from_obstacles(&self, x_m: f64, y_m: f64) -> Option<(f64, f64)> {
+        if self.obstacles.clearance(x_m, y_m) < self.world.clearance_at(x_m, y_m) {
+            self.obstacles.away(x_m, y_m)
+        } else {
+            self.world.away_from_walls(x_m, y_m)
+        }
     }
 
     #[must_use]
@@ -400,6 +444,7 @@ impl Simulation {
             distance_m: self.distance_m,
             contacts: self.contacts,
             in_contact: self.in_contact,
+            closest_actor_m: self.closest_actor_m,
             stamp: self.last_stamp.unwrap_or_default(),
         }
     }
@@ -418,6 +463,17 @@ impl Simulation {
             .last_stamp
             .map_or(Duration::ZERO, |last| now.saturating_sub(last));
         self.last_stamp = Some(now);
+        if let Some(crowd) = &mut self.crowd {
+            let robot = (self.pose.x_m, self.pose.y_m);
+            let now_s = now.as_secs_f64();
+            crowd.advance(
+                now_s,
+                elapsed.as_secs_f64().min(1.0),
+                robot,
+                self.config.profile.body_radius_m,
+            );
+            self.obstacles = crowd.obstacles(now_s);
+        }
         let target = command
             .filter(|command| command_is_fresh(command, now))
             .map_or(Velocity2D::zero(), |command| self.clamp_command(command));
@@ -553,12 +609,11 @@ impl Simulation {
     /// The farthest the body gets toward `wanted`: all the way if free; else up to the
     /// wall, then sliding along it.
     fn move_body(&self, wanted: (f64, f64)) -> (f64, f64) {
-        let world = &self.world;
         let radius_m = self.config.profile.body_radius_m;
         let start = (self.pose.x_m, self.pose.y_m);
         // A body already touching may move anywhere that does not push it deeper.
-        let needed_m = radius_m.min(world.clearance_at(start.0, start.1));
-        let allowed = |(x, y): (f64, f64)| world.clearance_at(x, y) >= needed_m;
+        let needed_m = radius_m.min(self.clearance_at(start.0, start.1));
+        let allowed = |(x, y): (f64, f64)| self.clearance_at(x, y) >= needed_m;
         if allowed(wanted) {
             return wanted;
         }
@@ -586,7 +641,7 @@ impl Simulation {
             )
         };
         let (at_wall, remaining) = towards(start, wanted);
-        let Some((normal_x, normal_y)) = world.away_from_walls(wanted.0, wanted.1) else {
+        let Some((normal_x, normal_y)) = self.away_from_obstacles(wanted.0, wanted.1) else {
             return at_wall;
         };
         let rest = (
@@ -673,7 +728,7 @@ impl Simulation {
         if ring_due {
             // Far from every wall no IR beam can reach one: skip the casting (a beam that
             // sees nothing draws no noise, so the run is the same either way).
-            let clearance_m = self.world.clearance_at(self.pose.x_m, self.pose.y_m);
+            let clearance_m = self.clearance_at(self.pose.x_m, self.pose.y_m);
             let ring_blind = clearance_m > self.infrared_reach_m;
             for index in 0..self.config.profile.ir.len() {
                 let range_m = if ring_blind {
@@ -709,6 +764,7 @@ impl Simulation {
         let min_cosine = model.specular_limit_rad.cos();
         let mut nearest = nearest_echo(
             &self.world,
+            &self.obstacles,
             &self.pose,
             (transducer.x_m, transducer.y_m),
             &self.sonar_rays[index],
@@ -757,6 +813,7 @@ impl Simulation {
         let model = self.config.infrared;
         let nearest = nearest_echo(
             &self.world,
+            &self.obstacles,
             &self.pose,
             (transducer.x_m, transducer.y_m),
             &self.infrared_rays[index],
@@ -775,9 +832,18 @@ impl Simulation {
         let profile = &self.config.profile;
         let contact = self.config.contact;
         let (x_m, y_m) = (self.pose.x_m, self.pose.y_m);
-        let touching = self.world.clearance_at(x_m, y_m) < profile.body_radius_m + contact.margin_m;
+        if self.crowd.is_some() {
+            let gap_m = self.obstacles.clearance(x_m, y_m) - profile.body_radius_m;
+            if gap_m.is_finite() {
+                self.closest_actor_m = Some(
+                    self.closest_actor_m
+                        .map_or(gap_m, |closest| closest.min(gap_m)),
+                );
+            }
+        }
+        let touching = self.clearance_at(x_m, y_m) < profile.body_radius_m + contact.margin_m;
         let touch_bearing = touching
-            .then(|| self.world.away_from_walls(x_m, y_m))
+            .then(|| self.away_from_obstacles(x_m, y_m))
             .flatten()
             .map(|(away_x, away_y)| {
                 normalize_angle((-away_y).atan2(-away_x) - self.pose.theta_rad)
@@ -805,6 +871,7 @@ impl Simulation {
 /// echo so far: nothing beyond it can change the answer.
 fn nearest_echo(
     world: &World,
+    obstacles: &Obstacles,
     robot: &Pose2D,
     transducer_in_robot: (f64, f64),
     rays_in_robot: &[(f64, f64)],
@@ -819,8 +886,20 @@ fn nearest_echo(
     for &(ray_x, ray_y) in rays_in_robot {
         let reach_m = nearest.unwrap_or(max_range_m);
         let direction = (cos * ray_x - sin * ray_y, sin * ray_x + cos * ray_y);
-        if let Some((distance_m, cosine)) =
-            world.cast_ray_along(sensor_x, sensor_y, direction.0, direction.1, reach_m)
+        let wall = world.cast_ray_along(sensor_x, sensor_y, direction.0, direction.1, reach_m);
+        // Only the first surface along the ray can send the echo back.
+        let first = if obstacles.is_empty() {
+            wall
+        } else {
+            match (
+                wall,
+                obstacles.cast(sensor_x, sensor_y, direction.0, direction.1, reach_m),
+            ) {
+                (Some(wall), Some(moving)) => Some(if moving.0 < wall.0 { moving } else { wall }),
+                (wall, moving) => wall.or(moving),
+            }
+        };
+        if let Some((distance_m, cosine)) = first
             && cosine >= min_cosine
             && distance_m < reach_m
         {

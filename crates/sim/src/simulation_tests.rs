@@ -651,3 +651,67 @@ fn wheels_pushing_against_a_wall_slip_and_the_odometry_counts_it() {
         "the encoders counted {slipping_odometry_m} m the body never went"
     );
 }
+
+fn actors(yaml: &str) -> Arc<Actors> {
+    Arc::new(Actors::from_yaml_str(yaml, std::path::Path::new("people.yaml")).unwrap())
+}
+
+#[test]
+fn a_person_ahead_is_heard_by_the_sonar_and_stops_the_body() {
+    let world = open_room(10.0, 0.05);
+    // Standing still 2 m ahead of the front transducer (the person's near side at 8.2 m).
+    let person = actors("people:\n  - path: [[8.45, 5.0]]\n");
+    let config = quiet_sonar(SimConfig::new(3, Pose2D::new(6.0, 5.0, 0.0)));
+    let mut alone = Simulation::new(Arc::clone(&world), config.clone()).unwrap();
+    let mut with_person = Simulation::new(world, config.clone())
+        .unwrap()
+        .with_actors(person);
+    let mean = |simulation: &mut Simulation| {
+        (0..50)
+            .map(|_| simulation.fire_sonar(FRONT).expect("an echo"))
+            .sum::<f64>()
+            / 50.0
+    };
+    assert!((mean(&mut alone) - 3.75).abs() < 0.02, "the wall");
+    assert!((mean(&mut with_person) - 2.0).abs() < 0.02, "the person");
+    // Driving on: the body stops at the person and the front bumpers press.
+    let mut state = RobotState::for_profile(&config.profile);
+    let mut tick = 0;
+    drive(&mut with_person, &mut state, &mut tick, 12.0, 0.4, 0.0);
+    let truth = with_person.ground_truth();
+    assert!(truth.in_contact && truth.contacts == 1, "{truth:?}");
+    assert!(
+        (truth.pose.x_m - (8.45 - 0.25 - 0.2)).abs() < 0.02,
+        "stopped at the person: {truth:?}"
+    );
+    let front_pressed = state
+        .bumpers
+        .iter()
+        .flatten()
+        .filter(|bumper| bumper.pressed)
+        .count();
+    assert!(front_pressed > 0);
+}
+
+#[test]
+fn a_closed_door_blocks_the_way_until_it_opens() {
+    let world = open_room(10.0, 0.05);
+    // Across the whole room at x = 7 m, closed for the first 20 s.
+    let door = actors("doors:\n  - from: [7.0, 0.0]\n    to: [7.0, 10.0]\n    closed: [[0, 20]]\n");
+    let config = quiet_sonar(SimConfig::new(3, Pose2D::new(5.0, 5.0, 0.0)));
+    let mut simulation = Simulation::new(world, config.clone())
+        .unwrap()
+        .with_actors(door);
+    let mut state = RobotState::for_profile(&config.profile);
+    let mut tick = 0;
+    drive(&mut simulation, &mut state, &mut tick, 15.0, 0.4, 0.0);
+    let held = simulation.ground_truth();
+    assert!(held.in_contact, "{held:?}");
+    assert!(held.pose.x_m < 7.0 - 0.2, "held at the door: {held:?}");
+    drive(&mut simulation, &mut state, &mut tick, 8.0, 0.4, 0.0);
+    let through = simulation.ground_truth();
+    assert!(
+        through.pose.x_m > 7.5,
+        "through once it opened: {through:?}"
+    );
+}

@@ -13,6 +13,7 @@
 //!   uncompressed, and cut short);
 //! - `rflex_profile`: the built-in profile TOMLs;
 //! - `sim_config`: the shipped example simulator file;
+//! - `people_yaml`: a person and a door;
 //! - `world_map`: built-in worlds written as map_server YAML and PGM (the target's input
 //!   is the YAML, a NUL byte, then the image), in several modes and image formats;
 //! - the command-line specs: the spellings their docs and tests use.
@@ -500,6 +501,11 @@ fn profile_seeds(seeds: &mut Seeds) -> Result<()> {
     for (name, text) in BUILTIN_PROFILES {
         seeds.write("rflex_profile", name, text.as_bytes())?;
     }
+    seeds.write(
+        "people_yaml",
+        "person-and-door",
+        b"people:\n  - path: [[1.0, 4.5], [9.0, 4.5]]\n    speed_m_per_s: 0.8\ndoors:\n  - from: [3.0, 1.0]\n    to: [3.0, 2.0]\n    closed: [[10, 20]]\n",
+    )?;
     seeds.write(
         "sim_config",
         "example",
