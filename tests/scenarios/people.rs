@@ -1,6 +1,6 @@
 //! People and doors in the simulator, end to end: a person crossing the floor the robot
-//! wanders is avoided, and the run is the same without the sidecar file only where the
-//! person never was.
+//! wanders is met and avoided; a door closed mid-run across the only route to a goal holds
+//! the robot back, without a contact, until it opens and the blocked edge is tried again.
 
 use crate::support::{run_with, write_world};
 use mage_app::{SimRunOptions, WorldChoice};
@@ -69,4 +69,77 @@ fn a_people_file_that_cannot_walk_is_bad_input() {
     let error = mage_app::run_sim(&options).expect_err("a person who cannot walk");
     assert!(error.is_bad_input(), "{error}");
     assert!(error.to_string().contains("speed_m_per_s"), "{error}");
+}
+
+/// Two 4 m rooms joined by a doorway a metre wide in the wall between them (x 4.0–4.2 m,
+/// y 1.5–2.5 m), where a door may stand.
+fn two_rooms(dir: &std::path::Path) -> std::path::PathBuf {
+    write_world(
+        dir,
+        "rooms",
+        8.4,
+        4.4,
+        &[
+            [0.2, 0.2, 4.0, 4.2],
+            [4.2, 0.2, 8.2, 4.2],
+            [4.0, 1.5, 4.2, 2.5],
+        ],
+    )
+}
+
+#[test]
+fn a_door_closed_mid_run_blocks_the_route_through_it_until_it_opens() {
+    let dir = tempfile::tempdir().unwrap();
+    let world = two_rooms(dir.path());
+    // A map of both rooms, made with the door open.
+    let mut first = SimRunOptions::new(WorldChoice::File(world.clone()));
+    // Started in the doorway, so that the string runs through it.
+    first.start = Some(Pose2D::new(4.1, 2.0, 0.0));
+    first.duration = Duration::from_secs(12 * 60);
+    first.seed = 2;
+    first.localize = mage_app::Localize::Truth;
+    let built = run_with(&first);
+    let saved = dir.path().join("map");
+    mage_app::output::write_run_dir(&saved, &built).expect("the run directory is written");
+    let topo = built.topo.as_ref().expect("the path schema ran");
+    let far = topo.nearest_node((6.5, 2.0)).expect("a node");
+    let place = topo.node(far).expect("there").position();
+    assert!(
+        place.0 > 4.5,
+        "the first run mapped the east room: {place:?}"
+    );
+    mage_app::prior::name_place(&saved, far.index(), "east").expect("named");
+
+    let go_east = |door: Option<&str>| {
+        let run_dir = tempfile::tempdir().unwrap();
+        let mut run = SimRunOptions::new(WorldChoice::File(world.clone()));
+        run.start = Some(Pose2D::new(2.0, 2.0, 0.0));
+        run.duration = Duration::from_secs(10 * 60);
+        run.seed = 3;
+        run.localize = mage_app::Localize::Truth;
+        run.map_in = Some(saved.clone());
+        run.mission = "goto:place:east:8m".into();
+        if let Some(door) = door {
+            let path = run_dir.path().join("door.yaml");
+            std::fs::write(&path, door).expect("the door is written");
+            run.people = Some(path);
+        }
+        run_with(&run)
+    };
+    let open = go_east(None);
+    // Closed three seconds in, as the robot sets off towards it, and open again at three
+    // minutes.
+    let closed = go_east(Some(
+        "doors:\n  - from: [4.1, 1.5]\n    to: [4.1, 2.5]\n    thickness_m: 0.2\n    closed: [[3, 180]]\n",
+    ));
+    let (open_phase, closed_phase) = (&open.summary.mission[0], &closed.summary.mission[0]);
+    println!("open: {open_phase:?}\nclosed: {closed_phase:?}");
+    assert_eq!(open_phase.outcome, "goal reached", "{open_phase:?}");
+    assert!(open_phase.ended_s < 180.0, "{open_phase:?}");
+    assert_eq!(closed_phase.outcome, "goal reached", "{closed_phase:?}");
+    assert!(
+        closed_phase.ended_s > 180.0,
+        "not through the door before it opened: {closed_phase:?}"
+    );
+    assert_eq!(closed.summary.contacts, Some(0), "{:?}", closed.summary);
 }
