@@ -227,6 +227,20 @@ pub fn report(command: &str, result: &RunResult) {
         ),
         _ => println!("  {travelled}; no truth to measure the estimate against"),
     }
+    // A fleet: one line a robot (the rest of the report is robot 0's).
+    for (index, robot) in summary.robots.iter().enumerate() {
+        println!(
+            "  robot {index}: travelled {:.1} m, {} contact(s), nearest another robot or person {}, pose error rms {}",
+            robot.distance_m.unwrap_or(0.0),
+            robot.contacts.unwrap_or(0),
+            robot
+                .closest_actor_m
+                .map_or_else(|| "–".to_owned(), |gap| format!("{gap:.2} m")),
+            robot
+                .pose_error_m
+                .map_or_else(|| "–".to_owned(), |error| format!("{:.2} m", error.rms)),
+        );
+    }
     if summary.mission.len() > 1 {
         for phase in &summary.mission {
             println!(

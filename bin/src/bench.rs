@@ -62,6 +62,33 @@ pub fn stack_real_time_factor(repeats: usize) -> Result<f64, crate::RunError> {
     real_time_factor(repeats, None)
 }
 
+/// `robots` robots in one world (`--robots`), `minutes` simulated minutes, best of
+/// `repeats`: the simulator and the reactive layer only (`bare`: wander and boredom, as
+/// [`sim_real_time_factor`]) or every layer.
+///
+/// # Errors
+/// The run failed.
+pub fn fleet_real_time_factor(
+    world: &str,
+    robots: usize,
+    minutes: u64,
+    bare: bool,
+    repeats: usize,
+) -> Result<f64, crate::RunError> {
+    let mut best: f64 = 0.0;
+    for repeat in 0..repeats.max(1) {
+        let mut options = SimRunOptions::new(WorldChoice::Builtin(world.into()));
+        options.duration = Duration::from_secs(minutes * 60);
+        options.seed = 1 + repeat as u64;
+        options.robots = robots;
+        if bare {
+            options.periods = Some("map=0,path=0,lm=0,droplm=0".to_owned());
+        }
+        best = best.max(run_sim(&options)?.summary.real_time_factor);
+    }
+    Ok(best)
+}
+
 /// The whole stack over sixty simulated minutes on the built-in `offices` floor (80 m
 /// long, started at its west end), against the same stack's first ten minutes there: the
 /// sixty-minute real-time factor, the ratio of the two, and the topological map's node
@@ -358,6 +385,15 @@ pub fn all_figures(only: Option<&str>) -> anyhow::Result<Figures> {
     if wanted("sim") {
         figures.insert("sim.rays_per_s".into(), rays_per_second(2_000_000)?);
         figures.insert("sim.real_time_factor".into(), sim_real_time_factor(3)?);
+        figures.insert(
+            "sim.robots10_real_time_factor".into(),
+            fleet_real_time_factor("hicks", 10, 10, true, 2)?,
+        );
+        // A hundred robots need the room of the 80 m `offices` floor.
+        figures.insert(
+            "sim.robots100_real_time_factor".into(),
+            fleet_real_time_factor("offices", 100, 2, true, 1)?,
+        );
     }
     if wanted("schema") {
         if figure("schema.dispatch_overhead_us") {
@@ -386,6 +422,10 @@ pub fn all_figures(only: Option<&str>) -> anyhow::Result<Figures> {
     }
     if wanted("stack") {
         figures.insert("stack.real_time_factor".into(), stack_real_time_factor(3)?);
+        figures.insert(
+            "stack.robots10_real_time_factor".into(),
+            fleet_real_time_factor("hicks", 10, 10, false, 2)?,
+        );
         let (long_run, ratio, nodes) = stack_long_run()?;
         figures.insert("stack.long_run_real_time_factor".into(), long_run);
         figures.insert("stack.long_run_over_ten_minutes".into(), ratio);

@@ -92,9 +92,14 @@ struct SimArgs {
     /// A built-in world (see `mage worlds`) or a ROS map_server YAML file.
     #[arg(long, default_value = "hicks", value_name = "NAME|PATH.yaml")]
     world: String,
-    /// Start pose in the map frame, metres and radians (default: the world's start).
+    /// Start pose in the map frame, metres and radians (default: the world's start);
+    /// repeated with `--robots`, one for each robot in turn.
     #[arg(long, value_name = "X,Y,THETA", value_parser = args::parse_pose, allow_hyphen_values = true)]
-    start: Option<Pose2D>,
+    start: Vec<Pose2D>,
+    /// Robots in the world, each with its own drivers and layers, seeing each other
+    /// (those without a `--start` are placed near the first).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=1000))]
+    robots: u64,
     /// Simulated minutes to run.
     #[arg(long, default_value_t = 10.0, value_parser = args::parse_minutes, allow_hyphen_values = true)]
     minutes: f64,
@@ -249,7 +254,16 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
     if let Some(path) = &args.people {
         mage_sim::Actors::load(path).map_err(|error| refuse(&format!("--people: {error}")))?;
     }
-    options.start = args.start;
+    if args.start.len() as u64 > args.robots {
+        return Err(refuse(&format!(
+            "--start is given {} times for --robots {}: one start a robot at most",
+            args.start.len(),
+            args.robots
+        )));
+    }
+    options.start = args.start.first().copied();
+    options.more_starts = args.start.iter().skip(1).copied().collect();
+    options.robots = usize::try_from(args.robots).unwrap_or(1);
     options.duration = Duration::from_secs_f64(args.minutes * 60.0);
     options.seed = args.seed;
     options.realtime = args.realtime;

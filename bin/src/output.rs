@@ -131,6 +131,10 @@ pub fn write_summary(path: &Path, summary: &Summary) -> Result<(), OutputError> 
 pub fn write_run_dir(dir: &Path, result: &RunResult) -> Result<(), OutputError> {
     fs::create_dir_all(dir).map_err(|error| failed(dir, error))?;
     write_summary(&dir.join("summary.json"), &result.summary)?;
+    // The other robots of a `--robots N` run, each in a folder of its own.
+    for (index, other) in result.others.iter().enumerate() {
+        write_run_dir(&dir.join(format!("robot-{}", index + 1)), other)?;
+    }
     write_trajectory_csv(&dir.join("trajectory.csv"), &result.trajectory)?;
     if let Some(grid) = &result.grid {
         let png = dir.join("map.png");

@@ -324,6 +324,8 @@ pub enum RunError {
     World(#[from] mage_sim::WorldError),
     #[error("--people: {0}")]
     Actors(#[from] mage_sim::ActorsError),
+    #[error("--robots {robots}: the world has room for only {placed} robots near the start")]
+    FleetDoesNotFit { robots: usize, placed: usize },
     #[error(
         "--start {x_m},{y_m},{theta_rad}: the robot does not fit there (a wall is within its body radius of {radius_m} m)"
     )]
@@ -370,6 +372,7 @@ impl RunError {
         match self {
             Self::World(_)
             | Self::Actors(_)
+            | Self::FleetDoesNotFit { .. }
             | Self::StartBlocked { .. }
             | Self::Mission(_)
             | Self::Viz(_)
@@ -1124,6 +1127,8 @@ pub struct RunResult {
     /// What ended the run early, when a fault did (the base's, the recorder's): the
     /// command reports it, after writing the run directory.
     pub fault: Option<String>,
+    /// The other robots of a `--robots N` run, 1 to N − 1 (this result is robot 0's).
+    pub others: Vec<RunResult>,
 }
 
 /// Turns what the run's tasks handed back into the run's result and its summary.
@@ -1209,6 +1214,7 @@ fn summarize(
         base_link: (!has_truth).then_some(outcome.final_state.base_link),
         streams: crate::summary::StreamSummary::of(&outcome.final_state.streams),
         battery_v: outcome.final_state.battery.map(|battery| battery.voltage_v),
+        robots: Vec::new(),
     };
     RunResult {
         summary,
@@ -1221,6 +1227,7 @@ fn summarize(
         known_rings,
         final_state: outcome.final_state,
         fault: None,
+        others: Vec::new(),
     }
 }
 

@@ -131,6 +131,11 @@ pub struct SimRunOptions {
     /// People and doors (`--people FILE.yaml`); without it, a map_server world's sidecar
     /// `STEM.people.yaml` if there is one.
     pub people: Option<PathBuf>,
+    /// Robots in the world (`--robots N`), each with its own drivers and three layers on
+    /// the one runtime, seeing the others with every sensor. Robot 0 starts at `start`;
+    /// robot `i` at `more_starts[i - 1]`, or else at a free place near robot 0.
+    pub robots: usize,
+    pub more_starts: Vec<Pose2D>,
     /// Ctrl-C and SIGTERM end the run early, as on the robot (the command line's runs).
     pub stop_on_signal: bool,
     /// The simulator's ring dispenser (`--dispenser sim`, the default); without it
@@ -166,6 +171,8 @@ impl SimRunOptions {
             profile: RobotProfile::magellan_pro(),
             model: SimFile::default(),
             people: None,
+            robots: 1,
+            more_starts: Vec::new(),
             stop_on_signal: false,
             dispenser: true,
         }
@@ -205,16 +212,238 @@ pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
             radius_m: profile.body_radius_m,
         });
     }
+    let starts = fleet_starts(options, &world, start, profile.body_radius_m)?;
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_time()
         .start_paused(!options.realtime)
         .build()
         .map_err(RunError::Runtime)?;
     runtime.block_on(async {
-        let (sources, mut settings) = sources(options, mission, &world, &actors, &profile, start);
-        settings.prior = prior;
-        crate::run::run(sources, settings).await
+        // Every robot's devices first, so that each can be handed the others' truth and
+        // rings.
+        let robots: Vec<SimRobot> = starts
+            .iter()
+            .enumerate()
+            .map(|(index, start)| {
+                SimRobot::new(
+                    &robot_options(options, index),
+                    &world,
+                    &actors,
+                    &profile,
+                    *start,
+                )
+            })
+            .collect();
+        let truths: Vec<_> = robots.iter().map(|robot| robot.truth.clone()).collect();
+        let rings: Vec<_> = robots
+            .iter()
+            .map(|robot| robot.channels.rings.clone())
+            .collect();
+        // One Ctrl-C ends every robot's run.
+        let (stop_sender, stop_receiver) = tokio::sync::watch::channel(false);
+        if options.stop_on_signal {
+            tokio::spawn(async move {
+                crate::run::stop_on_signal().await;
+                stop_sender.send_replace(true);
+            });
+        }
+        let mut runs = Vec::new();
+        for (index, (mut robot, start)) in robots.into_iter().zip(&starts).enumerate() {
+            if starts.len() > 1 {
+                let peers = all_but(&truths, index)
+                    .into_iter()
+                    .map(|truth| (truth, profile.body_radius_m))
+                    .collect();
+                robot.base = robot.base.with_peers(peers);
+                robot.head = robot.head.with_obstacles(robot.base.obstacles());
+                robot.head = robot.head.with_other_rings(all_but(&rings, index));
+            }
+            let (sources, mut settings) = sources(
+                &robot_options(options, index),
+                mission.clone(),
+                &world,
+                robot,
+                &profile,
+                *start,
+            );
+            settings.prior.clone_from(&prior);
+            if options.stop_on_signal {
+                let mut stop = stop_receiver.clone();
+                settings.stop = Some(Box::pin(async move {
+                    let _ = stop.wait_for(|stopped| *stopped).await;
+                }));
+            }
+            runs.push(crate::run::run(sources, settings));
+        }
+        // Every robot's run on this one thread, side by side.
+        let together = tokio::task::LocalSet::new();
+        let handles: Vec<_> = runs
+            .into_iter()
+            .map(|run| together.spawn_local(run))
+            .collect();
+        let joined = together
+            .run_until(async {
+                let mut results = Vec::with_capacity(handles.len());
+                for handle in handles {
+                    results.push(
+                        handle
+                            .await
+                            .map_err(|error| RunError::TaskPanicked(error.to_string()))
+                            .and_then(|result| result),
+                    );
+                }
+                results
+            })
+            .await;
+        let mut results = joined.into_iter();
+        let mut first = results
+            .next()
+            .unwrap_or(Err(RunError::TaskPanicked("no robot".into())))?;
+        if starts.len() > 1 {
+            let others = results.collect::<Result<Vec<_>, _>>()?;
+            first.summary.robots = std::iter::once(first.summary.clone())
+                .chain(others.iter().map(|other| other.summary.clone()))
+                .collect();
+            first.others = others;
+        }
+        Ok(first)
     })
+}
+
+/// Every item but the `index`th.
+fn all_but<T: Clone>(all: &[T], index: usize) -> Vec<T> {
+    all.iter()
+        .enumerate()
+        .filter(|(other, _)| *other != index)
+        .map(|(_, item)| item.clone())
+        .collect()
+}
+
+/// Robot `index`'s options: its own seed; only robot 0 has the operator, the progress
+/// bar, the recording and the view.
+fn robot_options(options: &SimRunOptions, index: usize) -> SimRunOptions {
+    if index == 0 {
+        return options.clone();
+    }
+    SimRunOptions {
+        seed: options.seed.wrapping_add((index as u64) << 32),
+        progress: false,
+        viz: VizTarget::None,
+        mcap: None,
+        stop_on_signal: false,
+        operator: crate::control::OperatorOptions::default(),
+        ..options.clone()
+    }
+}
+
+/// Where each robot starts: robot 0 at `first`, the next at the starts given, the rest
+/// at free places spiralling out from robot 0, each with room for its body and a metre
+/// from every other.
+///
+/// # Errors
+/// A start given where a robot does not fit, or a world with no room for them all.
+fn fleet_starts(
+    options: &SimRunOptions,
+    world: &World,
+    first: Pose2D,
+    radius_m: f64,
+) -> Result<Vec<Pose2D>, RunError> {
+    let mut starts = vec![first];
+    for start in options
+        .more_starts
+        .iter()
+        .take(options.robots.saturating_sub(1))
+    {
+        if world.clearance_at(start.x_m, start.y_m) < radius_m {
+            return Err(RunError::StartBlocked {
+                x_m: start.x_m,
+                y_m: start.y_m,
+                theta_rad: start.theta_rad,
+                radius_m,
+            });
+        }
+        starts.push(*start);
+    }
+    const SPACING_M: f64 = 1.0;
+    let mut ring = 1_u32;
+    while starts.len() < options.robots {
+        if ring > 200 {
+            return Err(RunError::FleetDoesNotFit {
+                robots: options.robots,
+                placed: starts.len(),
+            });
+        }
+        let radius = f64::from(ring) * 0.5;
+        let places = (std::f64::consts::TAU * radius / 0.5).ceil().max(6.0) as u32;
+        for k in 0..places {
+            if starts.len() >= options.robots {
+                break;
+            }
+            let angle = std::f64::consts::TAU * f64::from(k) / f64::from(places);
+            let candidate = Pose2D::new(
+                first.x_m + radius * angle.cos(),
+                first.y_m + radius * angle.sin(),
+                first.theta_rad,
+            );
+            let roomy = world.clearance_at(candidate.x_m, candidate.y_m) >= radius_m + 0.2;
+            let apart = starts
+                .iter()
+                .all(|other| other.distance_to(&candidate) >= SPACING_M);
+            if roomy && apart {
+                starts.push(candidate);
+            }
+        }
+        ring += 1;
+    }
+    Ok(starts)
+}
+
+/// One simulated robot's devices: its base, its head with its dispenser, and its truth.
+struct SimRobot {
+    base: SimBase,
+    truth: tokio::sync::watch::Receiver<mage_sim::GroundTruth>,
+    head: SimHead,
+    channels: mage_sim::SimHeadChannels,
+}
+
+impl SimRobot {
+    fn new(
+        options: &SimRunOptions,
+        world: &Arc<World>,
+        actors: &Arc<mage_sim::Actors>,
+        profile: &RobotProfile,
+        start: Pose2D,
+    ) -> Self {
+        let mut config = SimConfig::new(options.seed, start);
+        config.profile = profile.clone();
+        config.perfect_odometry = options.localize == Localize::Truth;
+        options.model.apply_to_base(&mut config);
+        let (base, truth) = SimBase::new(Arc::clone(world), config);
+        let base = base.with_actors(Arc::clone(actors));
+        let mount = profile
+            .camera
+            .as_ref()
+            .map_or_else(CameraConfig::default, CameraConfig::for_mount);
+        let (head, channels) = SimHead::new(
+            Arc::clone(world),
+            options.model.camera_for(&CameraConfig {
+                seed: options.seed,
+                ..mount
+            }),
+            truth.clone(),
+        );
+        let head = if base.meets_obstacles() {
+            head.with_obstacles(base.obstacles())
+        } else {
+            head
+        };
+        Self {
+            base,
+            truth,
+            head,
+            channels,
+        }
+    }
 }
 
 /// The simulated robot's sources and the run's settings.
@@ -222,34 +451,16 @@ fn sources(
     options: &SimRunOptions,
     mission: Mission,
     world: &Arc<World>,
-    actors: &Arc<mage_sim::Actors>,
+    robot: SimRobot,
     profile: &RobotProfile,
     start: Pose2D,
 ) -> (RunSources, RunSettings) {
-    let mut config = SimConfig::new(options.seed, start);
-    config.profile = profile.clone();
-    config.perfect_odometry = options.localize == Localize::Truth;
-    options.model.apply_to_base(&mut config);
-    let (base, truth) = SimBase::new(Arc::clone(world), config);
-    let base = base.with_actors(Arc::clone(actors));
-    let obstacles = base.obstacles();
-    let mount = profile
-        .camera
-        .as_ref()
-        .map_or_else(CameraConfig::default, CameraConfig::for_mount);
-    let (head, head_channels) = SimHead::new(
-        Arc::clone(world),
-        options.model.camera_for(&CameraConfig {
-            seed: options.seed,
-            ..mount
-        }),
-        truth.clone(),
-    );
-    let head = if actors.is_empty() {
-        head
-    } else {
-        head.with_obstacles(obstacles)
-    };
+    let SimRobot {
+        base,
+        truth,
+        head,
+        channels: head_channels,
+    } = robot;
     let sources = RunSources {
         profile: profile.clone(),
         base: BaseSource::driver("the simulated base", base),

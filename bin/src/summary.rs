@@ -241,6 +241,9 @@ pub struct Summary {
     /// The battery's last voltage.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub battery_v: Option<f64>,
+    /// With `--robots N` (N > 1): every robot's summary, robot 0 (this one) first.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub robots: Vec<Summary>,
 }
 
 /// One of the base's streams over a run (`streams` in `summary.json`).

@@ -380,3 +380,58 @@ fn a_simulator_file_and_a_profile_change_the_run() {
     let big = run("b21r", &["--profile", "b21r"]);
     assert_eq!(big["robot"], "b21r");
 }
+
+#[test]
+fn several_robots_leave_one_folder_each_and_more_starts_than_robots_is_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let output = mage(
+        &[
+            "sim",
+            "--robots",
+            "3",
+            "--start",
+            "3,4.45,0",
+            "--start",
+            "12,4.45,3.14",
+            "--minutes",
+            "0.5",
+            "--out",
+            "run",
+        ],
+        dir.path(),
+    );
+    assert_success(&output);
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join("run/summary.json")).unwrap(),
+    )
+    .unwrap();
+    let robots = summary["robots"].as_array().expect("robots[]");
+    assert_eq!(robots.len(), 3);
+    assert_eq!(robots[0]["start"][0], 3.0);
+    assert_eq!(robots[1]["start"][0], 12.0);
+    for robot in 1..3 {
+        assert!(
+            dir.path()
+                .join(format!("run/robot-{robot}/summary.json"))
+                .is_file(),
+            "robot {robot} has its folder"
+        );
+    }
+    let output = mage(
+        &[
+            "sim",
+            "--robots",
+            "1",
+            "--start",
+            "3,4.45,0",
+            "--start",
+            "12,4.45,0",
+            "--out",
+            "no",
+        ],
+        dir.path(),
+    );
+    assert_bad_input(&output, "--start");
+    assert!(!dir.path().join("no").exists());
+    assert_bad_input(&mage(&["sim", "--robots", "0"], dir.path()), "--robots");
+}

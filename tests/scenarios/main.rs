@@ -4,6 +4,7 @@
 
 mod building;
 mod determinism;
+mod fleet;
 mod landmarks;
 mod layers;
 mod maps;

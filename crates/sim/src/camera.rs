@@ -1276,6 +1276,8 @@ pub struct SimHead {
     truth: watch::Receiver<GroundTruth>,
     rings: watch::Receiver<Vec<PlacedRing>>,
     obstacles: Option<watch::Receiver<Obstacles>>,
+    /// The rings other robots' dispensers laid on the same floor.
+    other_rings: Vec<watch::Receiver<Vec<PlacedRing>>>,
 }
 
 /// What comes with a [`SimHead`]: the dispenser that lays the rings it sees.
@@ -1315,6 +1317,7 @@ impl SimHead {
                 truth: truth.clone(),
                 rings: ring_receiver.clone(),
                 obstacles: None,
+                other_rings: Vec::new(),
             },
             SimHeadChannels {
                 dispenser: SimDispenser {
@@ -1414,6 +1417,14 @@ impl SimHead {
         self
     }
 
+    /// The camera on a floor other robots lay rings on too: it sees theirs as its own
+    /// (they are alike).
+    #[must_use]
+    pub fn with_other_rings(mut self, rings: Vec<watch::Receiver<Vec<PlacedRing>>>) -> Self {
+        self.other_rings = rings;
+        self
+    }
+
     fn clamp_target(&self, command: &HeadCommand) -> (f64, f64, f64) {
         let config = &self.config;
         let finite_or =
@@ -1462,6 +1473,7 @@ impl HeadDriver for SimHead {
         let mut last_advance = link.clock.now();
         let mut frame_index = 0u64;
         let mut frames = FramePool::default();
+        let mut floor_rings: Vec<PlacedRing> = Vec::new();
         let first_report = head_state(&config, &head, &mut truth_errors, false, last_advance);
         link.state.send_modify(|state| {
             state.head = Some(first_report);
@@ -1521,6 +1533,11 @@ impl HeadDriver for SimHead {
                     };
                     // With no free frame, an empty one: the renderer sizes it.
                     let recycled = frames.take_free().unwrap_or_default();
+                    floor_rings.clear();
+                    floor_rings.extend_from_slice(&self.rings.borrow());
+                    for other in &self.other_rings {
+                        floor_rings.extend_from_slice(&other.borrow());
+                    }
                     let obstacles = self
                         .obstacles
                         .as_ref()
@@ -1530,7 +1547,7 @@ impl HeadDriver for SimHead {
                         &self.world,
                         &obstacles,
                         &pose,
-                        &self.rings.borrow(),
+                        &floor_rings,
                         frame_index,
                         recycled,
                     );

@@ -25,6 +25,8 @@ pub struct SimBase {
     truth: watch::Sender<GroundTruth>,
     actors: Option<Arc<crate::Actors>>,
     obstacles: watch::Sender<crate::Obstacles>,
+    /// The other robots' truth, and their bodies' radii.
+    peers: Vec<(watch::Receiver<GroundTruth>, f64)>,
 }
 
 impl SimBase {
@@ -44,6 +46,7 @@ impl SimBase {
                 truth,
                 actors: None,
                 obstacles: watch::Sender::new(crate::Obstacles::default()),
+                peers: Vec::new(),
             },
             truth_receiver,
         )
@@ -57,6 +60,25 @@ impl SimBase {
         self.obstacles.send_replace(actors.at(0.0));
         self.actors = Some(actors);
         self
+    }
+
+    /// The base in a world shared with other robots: each tick it reads where they truly
+    /// are (their [`GroundTruth`] channels, with their bodies' radii) and meets them as
+    /// obstacles.
+    #[must_use]
+    pub fn with_peers(mut self, peers: Vec<(watch::Receiver<GroundTruth>, f64)>) -> Self {
+        self.peers = peers;
+        self
+    }
+
+    /// True when people, doors or other robots share the world.
+    #[must_use]
+    pub fn meets_obstacles(&self) -> bool {
+        !self.peers.is_empty()
+            || self
+                .actors
+                .as_ref()
+                .is_some_and(|actors| !actors.is_empty())
     }
 
     /// Where the people and closed doors are, as the base moves them: what
@@ -78,6 +100,15 @@ impl BaseDriver for SimBase {
         if let Some(actors) = self.actors {
             simulation = simulation.with_actors(actors);
         }
+        let mut peer_discs = Vec::with_capacity(self.peers.len());
+        let sensing_reach_m = {
+            let profile = &simulation.config().profile;
+            profile
+                .sonar_spec
+                .max_range_m
+                .max(profile.ir_spec.max_range_m)
+                + profile.body_radius_m
+        };
         let mut ticks = tokio::time::interval(simulation.tick_period());
         // A late tick is integrated over the time that really passed.
         ticks.set_missed_tick_behavior(MissedTickBehavior::Delay);
@@ -93,9 +124,27 @@ impl BaseDriver for SimBase {
             }
             let now = link.clock.now();
             let command = *link.commands.borrow();
+            if !self.peers.is_empty() {
+                // Only the robots a sensor or the body could meet before the next tick:
+                // every ray is tested against each, so a hundred far away would cost.
+                let here = simulation.ground_truth().pose;
+                let reach_m = sensing_reach_m + 1.0;
+                peer_discs.clear();
+                peer_discs.extend(self.peers.iter().filter_map(|(truth, radius_m)| {
+                    let pose = truth.borrow().pose;
+                    (pose.distance_to(&here) <= reach_m + radius_m).then_some(crate::Disc {
+                        x_m: pose.x_m,
+                        y_m: pose.y_m,
+                        radius_m: *radius_m,
+                    })
+                }));
+                simulation.set_peers(&peer_discs);
+            }
             simulation.step(command.as_ref(), now);
             link.state.send_modify(|state| simulation.publish(state));
-            if self.obstacles.receiver_count() > 0 && !simulation.obstacles().is_empty() {
+            if self.obstacles.receiver_count() > 0
+                && (!simulation.obstacles().is_empty() || !self.obstacles.borrow().is_empty())
+            {
                 self.obstacles.send_replace(simulation.obstacles().clone());
             }
             self.truth.send_replace(simulation.ground_truth());

@@ -303,8 +303,10 @@ pub struct Simulation {
     /// The people and doors of the world, and where they are at this tick.
     crowd: Option<Crowd>,
     obstacles: Obstacles,
-    /// The nearest the body has come to a person or a closed door.
+    /// The nearest the body has come to a person, a closed door or another robot.
     closest_actor_m: Option<f64>,
+    /// The other robots in the world, where they were at the last tick.
+    peers: Vec<crate::actors::Disc>,
     /// Odometry travel and turn over the current tick, for the measured velocity.
     measured_motion: (f64, f64),
     readings: Readings,
@@ -375,6 +377,7 @@ impl Simulation {
             crowd: None,
             obstacles: Obstacles::default(),
             closest_actor_m: None,
+            peers: Vec::new(),
             measured_motion: (0.0, 0.0),
             readings: Readings::default(),
             world,
@@ -390,6 +393,13 @@ impl Simulation {
         self.obstacles = actors.at(0.0);
         self.crowd = (!actors.is_empty()).then(|| Crowd::new(actors));
         self
+    }
+
+    /// Where the other robots of the world are (round bodies), for this tick on: the
+    /// sensors, the body and the bumpers meet them as they meet people.
+    pub fn set_peers(&mut self, peers: &[crate::actors::Disc]) {
+        self.peers.clear();
+        self.peers.extend_from_slice(peers);
     }
 
     /// Where the people and the closed doors are now.
@@ -473,6 +483,9 @@ impl Simulation {
                 self.config.profile.body_radius_m,
             );
             self.obstacles = crowd.obstacles(now_s);
+            self.obstacles.discs.extend_from_slice(&self.peers);
+        } else if !self.peers.is_empty() || !self.obstacles.is_empty() {
+            self.obstacles.discs.clone_from(&self.peers);
         }
         let target = command
             .filter(|command| command_is_fresh(command, now))
@@ -832,7 +845,7 @@ impl Simulation {
         let profile = &self.config.profile;
         let contact = self.config.contact;
         let (x_m, y_m) = (self.pose.x_m, self.pose.y_m);
-        if self.crowd.is_some() {
+        if self.crowd.is_some() || !self.peers.is_empty() {
             let gap_m = self.obstacles.clearance(x_m, y_m) - profile.body_radius_m;
             if gap_m.is_finite() {
                 self.closest_actor_m = Some(
