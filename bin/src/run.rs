@@ -483,6 +483,7 @@ pub async fn run(sources: RunSources, settings: RunSettings) -> Result<RunResult
     stack_options.reactive = reactive;
     stack_options.realtime = realtime;
     stack_options.grid = grid;
+    stack_options.watch_schema_stats = viz != crate::VizTarget::None || console;
     let control_prior = control.as_ref().and(prior.clone()).map(std::sync::Arc::new);
     stack_options.prior = prior;
     stack_options.extra_schemas = landmark_schemas(

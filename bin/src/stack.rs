@@ -41,6 +41,10 @@ pub struct StackOptions {
     pub observers: Vec<mage_schema::Observer>,
     /// Maps of an earlier run the blackboard starts with (`--map-in`).
     pub prior: Option<crate::prior::PriorMap>,
+    /// Someone reads the schemas' statistics as the run goes (the view, the console):
+    /// without one the scheduler skips their percentiles (`mage bench`: 9 % of a
+    /// thirty-robot run's time was spent on them).
+    pub watch_schema_stats: bool,
 }
 
 impl std::fmt::Debug for StackOptions {
@@ -74,6 +78,7 @@ impl StackOptions {
             extra_schemas: Vec::new(),
             observers: Vec::new(),
             prior: None,
+            watch_schema_stats: true,
         }
     }
 }
@@ -190,6 +195,7 @@ impl Stack {
             extra_schemas,
             observers,
             prior,
+            watch_schema_stats,
         } = options;
         let (bias_tx, bias_rx) = watch::channel(None);
         let bias_seen = bias_rx.clone();
@@ -239,7 +245,11 @@ impl Stack {
             base_periods.apply_overrides(spec)?;
         }
         let symbols = scheduler.symbols();
-        let schema_stats = scheduler.stats();
+        let schema_stats = if watch_schema_stats {
+            scheduler.stats()
+        } else {
+            watch::channel(mage_schema::SchedulerStats::default()).1
+        };
         let periods_seen = periods_tx.subscribe();
         let mut planner_config = PlannerConfig::new(base_periods, Waypoint::of_pose(&start_in_map));
         planner_config.battery = profile.battery;
