@@ -7,9 +7,11 @@
 //! every setting and only the estimate (and the map built from it) differs.
 //!
 //! It writes, in the output folder:
-//! - `table.csv`, `table.md`: per setting (over all runs, and per world) the pose error
-//!   rms and max, the heading error rms, the map's wall precision and recall and the
-//!   number of corrections, as mean ± standard deviation over the runs; `table.md` also
+//! - `table.csv`, `table.md`: per condition and setting (over all runs, and per world)
+//!   the pose error rms and max, the heading error rms, the map's wall precision and
+//!   recall and the number of corrections: `table.md` as mean ± the 95 % confidence
+//!   interval, `table.csv` with the sample sd too; `findings.md`, the paper's findings
+//!   judged (see `experiment_findings`); `table.md` also
 //!   has the mean correction by sighting number (the paper's Figure 29 in numbers);
 //! - `runs.csv`: the same measurements for each run;
 //! - the paper's figures as PNG: `fig11-odometry-error.png`,

@@ -5,7 +5,10 @@
 //!
 //! A finding is *reproduced* when the runs show it beyond their 95 % confidence intervals
 //! where it compares two settings; *not reproduced* otherwise; *not measured* when the
-//! settings it needs did not run under that condition.
+//! settings it needs did not run under that condition, or one seed gave no interval. "K
+//! between 0.1 and 0.3 is best" is judged on the best mean, with how many gains outside
+//! the band lie within its interval. The interval of the correction sizes pools every
+//! correction of the runs, which are not independent: it is narrower than it should be.
 
 use crate::experiment::{KalmanResults, RunRecord, SWEEP_GAINS, Spread};
 use crate::sim_run::{Localize, WorldChoice};
@@ -24,9 +27,11 @@ pub fn student_t95(degrees: usize) -> f64 {
     match degrees {
         0 => f64::NAN,
         1..=30 => TABLE[degrees - 1],
-        31..=60 => 2.000,
-        61..=120 => 1.980,
-        _ => 1.960,
+        // Between the table's rows, the value at the band's low end: never too narrow.
+        31..=40 => 2.042,
+        41..=60 => 2.021,
+        61..=120 => 2.000,
+        _ => 1.980,
     }
 }
 
@@ -113,7 +118,7 @@ fn heading_rms(runs: &[&RunRecord]) -> Vec<f64> {
         .collect()
 }
 
-/// `a` is below `b` beyond both intervals.
+/// `a` is below `b` beyond both intervals (never with an interval unknown: one run).
 fn clearly_below(a: Spread, b: Spread) -> bool {
     let (_, a_high) = a.interval();
     let (b_low, _) = b.interval();
@@ -259,7 +264,7 @@ pub fn judge(results: &KalmanResults, condition: usize, world: &str) -> Vec<Find
             .count();
         Finding {
             claim: CLAIMS[3],
-            verdict: if strong.mean > off.mean {
+            verdict: if clearly_below(off, strong) {
                 Verdict::Reproduced
             } else {
                 Verdict::NotReproduced
@@ -325,6 +330,15 @@ pub fn judge(results: &KalmanResults, condition: usize, world: &str) -> Vec<Find
             ),
         }
     });
+    // One seed gives no interval: the comparisons are no verdict (the best gain still is).
+    if results.plan.seeds < 2 {
+        for (index, finding) in findings.iter_mut().enumerate() {
+            if index != 1 && finding.verdict != Verdict::NotMeasured {
+                finding.verdict = Verdict::NotMeasured;
+                finding.evidence.push_str(" (one seed: no interval)");
+            }
+        }
+    }
     findings
 }
 
@@ -540,7 +554,9 @@ mod tests {
     fn the_t_values_are_students() {
         assert!(student_t95(0).is_nan());
         assert_eq!(student_t95(9), 2.262);
-        assert_eq!(student_t95(1000), 1.960);
+        // Between rows, the band's low end: 31 degrees take 2.042, never the narrower 2.000.
+        assert_eq!(student_t95(31), 2.042);
+        assert_eq!(student_t95(1000), 1.980);
     }
 
     #[test]

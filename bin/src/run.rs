@@ -327,6 +327,17 @@ pub enum RunError {
     #[error("--robots {robots}: the world has room for only {placed} robots near the start")]
     FleetDoesNotFit { robots: usize, placed: usize },
     #[error(
+        "--start {x_m},{y_m}: another robot starts at {other_x_m},{other_y_m}, within a body of it"
+    )]
+    StartsOverlap {
+        x_m: f64,
+        y_m: f64,
+        other_x_m: f64,
+        other_y_m: f64,
+    },
+    #[error("--sim-config: for this robot's camera, {0}")]
+    SimConfig(String),
+    #[error(
         "--start {x_m},{y_m},{theta_rad}: the robot does not fit there (a wall is within its body radius of {radius_m} m)"
     )]
     StartBlocked {
@@ -373,6 +384,8 @@ impl RunError {
             Self::World(_)
             | Self::Actors(_)
             | Self::FleetDoesNotFit { .. }
+            | Self::StartsOverlap { .. }
+            | Self::SimConfig(_)
             | Self::StartBlocked { .. }
             | Self::Mission(_)
             | Self::Viz(_)

@@ -213,6 +213,17 @@ pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
         });
     }
     let starts = fleet_starts(options, &world, start, profile.body_radius_m)?;
+    // The simulator file against this robot's camera (its limits depend on the lens
+    // height), before anything runs.
+    let mount = profile
+        .camera
+        .as_ref()
+        .map_or_else(CameraConfig::default, CameraConfig::for_mount);
+    options
+        .model
+        .camera_for(&mount)
+        .validate()
+        .map_err(|error| RunError::SimConfig(error.to_string()))?;
     let runtime = tokio::runtime::Builder::new_current_thread()
         .enable_time()
         .start_paused(!options.realtime)
@@ -354,6 +365,17 @@ fn fleet_starts(
         .iter()
         .take(options.robots.saturating_sub(1))
     {
+        if let Some(other) = starts
+            .iter()
+            .find(|other| other.distance_to(start) < 2.0 * radius_m + 0.05)
+        {
+            return Err(RunError::StartsOverlap {
+                x_m: start.x_m,
+                y_m: start.y_m,
+                other_x_m: other.x_m,
+                other_y_m: other.y_m,
+            });
+        }
         if world.clearance_at(start.x_m, start.y_m) < radius_m {
             return Err(RunError::StartBlocked {
                 x_m: start.x_m,

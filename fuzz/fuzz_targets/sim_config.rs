@@ -37,7 +37,8 @@ fuzz_target!(|data: &[u8]| {
         rotate_rad_per_s: 0.2,
         issued_at: Duration::ZERO,
     };
-    let period = config.tick_period().max(Duration::from_millis(1));
+    let period = config.tick_period();
+    assert!(period >= Duration::from_millis(1), "a checked file ticks at most every millisecond");
     for tick in 0..16u32 {
         let now = period * tick;
         simulation.step(

@@ -250,7 +250,7 @@ impl Person {
             .windows(2)
             .map(|pair| (pair[0], pair[1], leg_length(pair[0], pair[1])))
             .collect();
-        if self.round && points.len() > 2 {
+        if self.round && points.len() >= 2 {
             let (last, start) = (points[points.len() - 1], points[0]);
             legs.push((last, start, leg_length(last, start)));
         }
@@ -456,7 +456,9 @@ impl Obstacles {
                 leave = leave.min(far);
             }
             if hit && enter <= leave && leave >= 0.0 {
-                keep(enter.max(0.0), normal_cosine);
+                // A ray from inside the door meets it at once, head-on as with a person.
+                let cosine = if enter < 0.0 { 1.0 } else { normal_cosine };
+                keep(enter.max(0.0), cosine);
             }
         }
         nearest
@@ -519,6 +521,9 @@ mod tests {
         assert_eq!(person.position_at(3.0), (4.0, 0.0));
         assert_eq!(person.position_at(4.0), (2.0, 0.0), "on the way back");
         assert_eq!(person.position_at(5.0), (0.0, 0.0));
+        // Round a two-point path: there and straight back, no jump.
+        let pair = parse("people:\n  - path: [[0, 0], [2, 0]]\n    loop: true\n").unwrap();
+        assert_eq!(pair.people[0].position_at(3.0), (1.0, 0.0));
         let round = parse("people:\n  - path: [[0, 0], [2, 0], [2, 2]]\n    loop: true\n").unwrap();
         let corner = round.people[0].position_at(4.0 + 2.0 * 2f64.sqrt());
         assert!(corner.0.abs() < 1e-9 && corner.1.abs() < 1e-9, "{corner:?}");

@@ -127,6 +127,8 @@ impl BaseDriver for SimBase {
             if !self.peers.is_empty() {
                 // Only the robots a sensor or the body could meet before the next tick:
                 // every ray is tested against each, so a hundred far away would cost.
+                // The camera sees only these too: a robot farther than the sonar's reach
+                // is not drawn (a known limit).
                 let here = simulation.ground_truth().pose;
                 let reach_m = sensing_reach_m + 1.0;
                 peer_discs.clear();

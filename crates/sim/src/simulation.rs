@@ -224,8 +224,8 @@ pub struct GroundTruth {
     /// Bumper contact events: each change from no contact to contact.
     pub contacts: u64,
     pub in_contact: bool,
-    /// The nearest the body has come to a person or a closed door (surface to surface)
-    /// so far; `None` in a world where nothing moves.
+    /// The nearest the body has come to a person, a closed door or another robot
+    /// (surface to surface) so far; `None` in a world where nothing moves.
     #[serde(default)]
     pub closest_actor_m: Option<f64>,
     pub stamp: Stamp,
@@ -598,8 +598,10 @@ impl Simulation {
         // body back, part of the way the motors drive them on: they spin on the floor.
         // Sliding sideways along a wall is lost to the encoders.
         let forward_m = moved_x * cos + moved_y * sin;
+        // Only where a wall held the body back: speeding up in open floor is no slip.
+        let held = (forward_m - travel_m).abs() > 1e-12;
         let driven_m = target.translate_m_per_s * dt;
-        let blocked_m = if driven_m.abs() > forward_m.abs() && driven_m * forward_m >= 0.0 {
+        let blocked_m = if held && driven_m.abs() > forward_m.abs() && driven_m * forward_m >= 0.0 {
             driven_m - forward_m
         } else {
             0.0
@@ -1051,12 +1053,18 @@ fn validate_models(config: &SimConfig) -> Result<(), SimError> {
     check(
         "sonar.rays_per_cone",
         config.sonar.rays_per_cone as f64,
-        config.sonar.rays_per_cone >= 1,
+        (1..=1000).contains(&config.sonar.rays_per_cone),
     )?;
     check(
         "infrared.rays_per_beam",
         config.infrared.rays_per_beam as f64,
-        config.infrared.rays_per_beam >= 1,
+        (1..=1000).contains(&config.infrared.rays_per_beam),
+    )?;
+    // A tick shorter than a millisecond would be a simulator that never catches up.
+    check(
+        "sonar_ring_period_s",
+        config.sonar_ring_period.as_secs_f64(),
+        config.tick_period() >= Duration::from_millis(1),
     )?;
     non_negative("sonar.noise_base_m", config.sonar.noise_base_m)?;
     non_negative("sonar.noise_fraction", config.sonar.noise_fraction)?;

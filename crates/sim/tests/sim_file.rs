@@ -119,6 +119,9 @@ fn unknown_fields_and_bad_values_are_one_line_errors_naming_them() {
         ("[camera]\nheight_m = 0.6\n", "height_m"),
         ("[camera.dispenser]\nscatter_sigma_m = 0.1\n", "dispenser"),
         ("sonar_ring_period_s = \"fast\"\n", "sonar_ring_period_s"),
+        // A tick under a millisecond, or rays by the hundred thousand, would never finish.
+        ("sonar_ring_period_s = 1e-9\n", "sonar_ring_period_s"),
+        ("[sonar]\nrays_per_cone = 100000\n", "sonar.rays_per_cone"),
         ("[sonar\n", "sonar"),
     ];
     for (text, named) in cases {
