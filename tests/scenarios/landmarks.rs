@@ -12,8 +12,8 @@ fn twenty_minutes(seed: u64, localize: &str) -> SimRunResult {
 
 /// With the simulator's error sources on (the camera's read-back, lens height and floor
 /// pitch, the mount ahead of the centre, slip, ring scatter) the paper's gain no longer
-/// halves the error in every seed (measured 2026-12-25: 0.74, 0.46, 0.51 m against
-/// 1.06, 1.04, 1.16 m): it must still beat odometry alone clearly in each, and by
+/// halves the error in every seed (measured 2026-12-25: 0.78, 0.47, 0.47 m against
+/// 1.07, 1.02, 1.14 m): it must still beat odometry alone clearly in each, and by
 /// 40 % on the mean.
 #[test]
 fn the_papers_gain_beats_odometry_alone_and_the_ekf_does_as_well() {
