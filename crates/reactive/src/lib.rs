@@ -11,7 +11,8 @@
 //! - [`MetaSensorLayout`] groups the ring's transducers into the paper's four meta-sensors
 //!   (Figure 7): front, behind, left and right, each the five sonars facing that way, with
 //!   the IR sensors filling the sonar's blind zone and the bumpers as the last resort.
-//! - [`MetaSensors`] are the four clearances (metres from the body's edge) at one moment.
+//! - [`MetaSensors`] are the four forces (the `f` of the two lines) and the four nearest
+//!   clearances (metres from the body's edge) at one moment.
 //! - [`ReactiveLayer`] holds the scale factors and the repulsion; [`ReactiveLayer::decide`]
 //!   is the paper's two lines.
 //! - [`run`] is the small task that calls `decide` at every new sensor reading.
@@ -32,11 +33,19 @@
 //!
 //! ## Two refinements of the paper's lines
 //!
-//! - **Only what is in the way blocks the way.** The front and behind meta-sensors count an
-//!   echo only if it lies in the band the body sweeps driving straight (the body's width
-//!   plus [`PATH_MARGIN_M`] each side); an echo beside the path still pushes the robot
-//!   sideways through the left or right meta-sensor. Without this a door frame seen by the
-//!   diagonal sonars stops the robot in front of every doorway.
+//! - **What is in the way blocks the way, as far as it is in the way.** A sonar reports the
+//!   nearest echo anywhere in its 55° cone, so an echo says only that something lies on
+//!   the arc of that radius across the cone. The front and behind meta-sensors are the
+//!   paper's five sonars a direction, each echo counting by the share of its arc that lies
+//!   ahead (or behind) inside the band the body sweeps driving straight (the body's width
+//!   plus [`PATH_MARGIN_M`] each side): `force = max over the five of share·f(d)`. The share
+//!   is continuous in the range and the bearing, so the force grows smoothly as an obstacle
+//!   moves into the path, with no jump when it crosses the band's edge; a wall met head-on
+//!   fills the straight-ahead sonar's arc (share 1, the paper's minimum of five); the
+//!   frames of a doorway, seen by the diagonal sonars at the far edge of their cones, fill
+//!   a few per cent of it, so the robot drives through. An echo still pushes the robot
+//!   sideways in full through the left or right meta-sensor (the paper's minimum of five:
+//!   there is no swept band for a turn on the spot).
 //! - **No bias, no motion.** When the middle layer asks for nothing (the planner's survey
 //!   mode: "sit still and look for landmarks"), the robot stands still unless something
 //!   comes within `keep_out_m`; sonar noise alone must not make it drift.
@@ -84,38 +93,44 @@ pub const PATH_MARGIN_M: f64 = 0.15;
 /// The four directions of the meta-sensors, as body-frame headings.
 const DIRECTIONS_RAD: [f64; 4] = [0.0, FRAC_PI_2, PI, -FRAC_PI_2];
 
-/// The clearance, in metres from the body's edge, seen by each meta-sensor. `f64::INFINITY`
-/// where nothing was seen.
+/// What each meta-sensor sees at one moment, in the order front, left, behind, right.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct MetaSensors {
-    pub front_m: f64,
-    pub left_m: f64,
-    pub behind_m: f64,
-    pub right_m: f64,
-    /// Which meta-sensors have a pressed bumper: front, left, behind, right.
+    /// The force of each direction, in [0, 1]: the largest `share·f(d)` of its echoes
+    /// (1 at contact or with a pressed bumper, 0 when nothing is in the way).
+    pub force: [f64; 4],
+    /// The nearest clearance, in metres from the body's edge, of the echoes counted for
+    /// each direction (any share above zero); `f64::INFINITY` where nothing was counted.
+    pub clearance_m: [f64; 4],
+    /// Which meta-sensors have a pressed bumper.
     pub bumped: [bool; 4],
 }
+
+/// Indices into [`MetaSensors`]' arrays, and the `direction` of
+/// [`MetaSensorLayout::sonar_group`].
+pub const FRONT: usize = 0;
+pub const LEFT: usize = 1;
+pub const BEHIND: usize = 2;
+pub const RIGHT: usize = 3;
 
 impl MetaSensors {
     /// Nothing seen anywhere.
     #[must_use]
     pub const fn clear() -> Self {
         Self {
-            front_m: f64::INFINITY,
-            left_m: f64::INFINITY,
-            behind_m: f64::INFINITY,
-            right_m: f64::INFINITY,
+            force: [0.0; 4],
+            clearance_m: [f64::INFINITY; 4],
             bumped: [false; 4],
         }
     }
 
-    fn by_direction_mut(&mut self, direction: usize) -> &mut f64 {
-        match direction {
-            0 => &mut self.front_m,
-            1 => &mut self.left_m,
-            2 => &mut self.behind_m,
-            _ => &mut self.right_m,
-        }
+    /// The nearest clearance of any direction.
+    #[must_use]
+    pub fn nearest_m(&self) -> f64 {
+        self.clearance_m
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min)
     }
 }
 
@@ -126,6 +141,9 @@ impl MetaSensors {
 pub struct MetaSensorLayout {
     sonar: Vec<Transducer>,
     ir: Vec<Transducer>,
+    /// Half the opening angle of each kind's beam: the arc an echo may have come from.
+    sonar_half_cone_rad: f64,
+    ir_half_cone_rad: f64,
     bumper_groups: Vec<Vec<usize>>,
     body_radius_m: f64,
 }
@@ -169,6 +187,8 @@ impl MetaSensorLayout {
         Self {
             sonar: transducers(&profile.sonar),
             ir: transducers(&profile.ir),
+            sonar_half_cone_rad: profile.sonar_spec.cone_rad / 2.0,
+            ir_half_cone_rad: profile.ir_spec.cone_rad / 2.0,
             bumper_groups: profile
                 .bumpers
                 .iter()
@@ -189,54 +209,93 @@ impl MetaSensorLayout {
             .collect()
     }
 
-    /// The four clearances of the latest readings at `now`.
+    /// What the four meta-sensors see in the latest readings at `now`, with `repulsion`
+    /// the `f` that turns a clearance into a force.
     #[must_use]
-    pub fn measure(&self, state: &RobotState, now: Stamp) -> MetaSensors {
+    pub fn measure(
+        &self,
+        state: &RobotState,
+        now: Stamp,
+        repulsion: impl Fn(f64) -> f64,
+    ) -> MetaSensors {
         let mut sensors = MetaSensors::clear();
-        let mut enter = |layout: &[Transducer], readings: &[Option<RangeReading>]| {
-            for reading in readings.iter().flatten() {
-                let Some(transducer) = layout.get(reading.index) else {
-                    continue;
-                };
-                let Some(range_m) = reading.range_m else {
-                    continue;
-                };
-                if now.saturating_sub(reading.stamp) > READING_MAX_AGE || !range_m.is_finite() {
-                    continue;
-                }
-                let clearance_m = self.clearance_m(transducer, range_m);
-                let in_path = self.in_swept_path(transducer, range_m);
-                for &direction in &transducer.groups {
-                    // Ahead and behind, only what lies in the robot's path blocks it: a
-                    // door frame beside the path must not stop it in the doorway.
-                    let along_path = direction == 0 || direction == 2;
-                    if along_path && !in_path {
+        let mut enter =
+            |layout: &[Transducer], half_cone_rad: f64, readings: &[Option<RangeReading>]| {
+                for reading in readings.iter().flatten() {
+                    let Some(transducer) = layout.get(reading.index) else {
+                        continue;
+                    };
+                    let Some(range_m) = reading.range_m else {
+                        continue;
+                    };
+                    if now.saturating_sub(reading.stamp) > READING_MAX_AGE || !range_m.is_finite() {
                         continue;
                     }
-                    let slot = sensors.by_direction_mut(direction);
-                    *slot = slot.min(clearance_m);
+                    let clearance_m = self.clearance_m(transducer, range_m);
+                    let force = repulsion(clearance_m);
+                    for &direction in &transducer.groups {
+                        let share = if direction == FRONT || direction == BEHIND {
+                            self.share_in_path(transducer, range_m, half_cone_rad, direction)
+                        } else {
+                            1.0
+                        };
+                        if share <= 0.0 {
+                            continue;
+                        }
+                        sensors.force[direction] = sensors.force[direction].max(share * force);
+                        sensors.clearance_m[direction] =
+                            sensors.clearance_m[direction].min(clearance_m);
+                    }
                 }
-            }
-        };
-        enter(&self.sonar, &state.sonar);
-        enter(&self.ir, &state.ir);
+            };
+        enter(&self.sonar, self.sonar_half_cone_rad, &state.sonar);
+        enter(&self.ir, self.ir_half_cone_rad, &state.ir);
         for bumper in state.bumpers.iter().flatten() {
             if !bumper.pressed {
                 continue;
             }
             for &direction in self.bumper_groups.get(bumper.index).into_iter().flatten() {
                 sensors.bumped[direction] = true;
-                *sensors.by_direction_mut(direction) = 0.0;
+                sensors.force[direction] = 1.0;
+                sensors.clearance_m[direction] = 0.0;
             }
         }
         sensors
     }
 
-    /// True if the echo lies in the band the body sweeps when it drives straight, widened
-    /// by [`PATH_MARGIN_M`] on each side.
-    fn in_swept_path(&self, transducer: &Transducer, range_m: f64) -> bool {
-        let echo_y = transducer.y_m + transducer.heading_rad.sin() * range_m;
-        echo_y.abs() <= self.body_radius_m + PATH_MARGIN_M
+    /// The share of an echo's arc (the points at `range_m` across the beam, each bearing
+    /// taken as equally likely) that lies ahead of the body (`FRONT`) or behind it
+    /// (`BEHIND`) inside the band the body sweeps driving straight, widened by
+    /// [`PATH_MARGIN_M`] on each side.
+    fn share_in_path(
+        &self,
+        transducer: &Transducer,
+        range_m: f64,
+        half_cone_rad: f64,
+        direction: usize,
+    ) -> f64 {
+        // Behind is ahead for the robot turned half round.
+        let (y_m, heading_rad) = if direction == BEHIND {
+            (
+                -transducer.y_m,
+                normalize_angle(transducer.heading_rad + PI),
+            )
+        } else {
+            (transducer.y_m, transducer.heading_rad)
+        };
+        let half_band_m = self.body_radius_m + PATH_MARGIN_M;
+        let range_m = range_m.max(1e-6);
+        // Only the forward half-plane of bearings is ahead; on it the lateral offset
+        // `y + r·sin φ` grows with φ, so the band is one interval of bearings.
+        let bearing_in_band =
+            |lateral_m: f64| ((lateral_m - y_m) / range_m).clamp(-1.0, 1.0).asin();
+        let low = (heading_rad - half_cone_rad)
+            .max(-FRAC_PI_2)
+            .max(bearing_in_band(-half_band_m));
+        let high = (heading_rad + half_cone_rad)
+            .min(FRAC_PI_2)
+            .min(bearing_in_band(half_band_m));
+        ((high - low) / (2.0 * half_cone_rad).max(f64::EPSILON)).clamp(0.0, 1.0)
     }
 
     /// How far the echo lies from the body's edge: the echo point is the transducer's
@@ -330,6 +389,13 @@ impl ReactiveLayer {
         &self.layout
     }
 
+    /// What the meta-sensors see at `now`, with this layer's repulsion.
+    #[must_use]
+    pub fn measure(&self, state: &RobotState, now: Stamp) -> MetaSensors {
+        self.layout
+            .measure(state, now, |clearance_m| self.repulsion(clearance_m))
+    }
+
     #[must_use]
     pub fn parameters(&self) -> &ReactiveParameters {
         &self.parameters
@@ -369,13 +435,10 @@ impl ReactiveLayer {
             }
             _ => (0.0, 0.0),
         };
-        let sensors = self.layout.measure(state, now);
+        let sensors = self.measure(state, now);
         let parameters = &self.parameters;
-        let front = self.repulsion(sensors.front_m);
-        let behind = self.repulsion(sensors.behind_m);
-        let left = self.repulsion(sensors.left_m);
-        let right = self.repulsion(sensors.right_m);
-        let open_side = if sensors.left_m >= sensors.right_m {
+        let [front, left, behind, right] = sensors.force;
+        let open_side = if sensors.clearance_m[LEFT] >= sensors.clearance_m[RIGHT] {
             1.0
         } else {
             -1.0
@@ -400,11 +463,7 @@ impl ReactiveLayer {
             );
         }
 
-        let nearest_m = sensors
-            .front_m
-            .min(sensors.behind_m)
-            .min(sensors.left_m)
-            .min(sensors.right_m);
+        let nearest_m = sensors.nearest_m();
         if translate_in == 0.0 && rotate_in == 0.0 && nearest_m >= parameters.keep_out_m {
             return (MotionCommand::stop(now), Decision::Idle);
         }

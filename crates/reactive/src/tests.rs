@@ -454,12 +454,176 @@ fn a_door_frame_beside_the_path_does_not_block_the_way() {
             stamp: NOW,
         });
     }
-    let sensors = layer().layout().measure(&state, NOW);
-    assert!(sensors.front_m.is_infinite(), "{sensors:?}");
+    let sensors = layer().measure(&state, NOW);
+    assert!(sensors.force[FRONT] < 0.05, "{sensors:?}");
     assert!(
-        sensors.left_m.is_finite() && sensors.right_m.is_finite(),
+        sensors.clearance_m[LEFT].is_finite() && sensors.clearance_m[RIGHT].is_finite(),
         "{sensors:?}"
     );
     let (command, _) = layer().decide(&state, Some(&bias(0.2, 0.0, NOW)), NOW);
     assert!(command.translate_m_per_s > 0.15, "{command:?}");
+}
+
+/// Readings of every sonar of the profile for obstacle points in the robot frame: each
+/// sonar hears the nearest point inside its cone (and past its minimum range), the way
+/// the simulator's beams do without noise.
+fn hear(points: &[(f64, f64)], now: Stamp) -> RobotState {
+    let profile = profile();
+    let mut state = RobotState::for_profile(&profile);
+    let half_cone = profile.sonar_spec.cone_rad / 2.0;
+    for (index, pose) in profile.sonar.iter().enumerate() {
+        let range_m = points
+            .iter()
+            .filter_map(|&(x, y)| {
+                let (dx, dy) = (x - pose.x_m, y - pose.y_m);
+                let bearing = normalize_angle(dy.atan2(dx) - pose.heading_rad);
+                let range = dx.hypot(dy);
+                (bearing.abs() <= half_cone
+                    && range >= profile.sonar_spec.min_range_m
+                    && range <= profile.sonar_spec.max_range_m)
+                    .then_some(range)
+            })
+            .reduce(f64::min);
+        state.set_sonar(RangeReading {
+            index,
+            range_m,
+            stamp: now,
+        });
+    }
+    state
+}
+
+/// Points every centimetre along a wall segment.
+fn wall(from: (f64, f64), to: (f64, f64)) -> Vec<(f64, f64)> {
+    let length = (to.0 - from.0).hypot(to.1 - from.1);
+    let steps = (length / 0.01).ceil().max(1.0) as usize;
+    (0..=steps)
+        .map(|k| {
+            let t = k as f64 / steps as f64;
+            (from.0 + t * (to.0 - from.0), from.1 + t * (to.1 - from.1))
+        })
+        .collect()
+}
+
+/// The sonar facing `heading_deg` on the Magellan Pro ring.
+fn sonar_facing(heading_deg: f64) -> usize {
+    profile()
+        .sonar
+        .iter()
+        .position(|pose| normalize_angle(pose.heading_rad - heading_deg.to_radians()).abs() < 1e-6)
+        .expect("a sonar faces that way")
+}
+
+#[test]
+fn an_echo_moving_into_the_path_raises_the_force_without_a_jump() {
+    // The rule this replaced counted an echo of the 22.5° sonar in full once its point
+    // on the sonar's axis fell inside the swept band (at 0.71 m), and not at all before:
+    // the force jumped from 0 to about 0.26 there.
+    let layer = layer();
+    let sonar = sonar_facing(22.5);
+    let mut previous: Option<f64> = None;
+    let mut largest_step: f64 = 0.0;
+    for step in 0..=2700 {
+        let range_m = 3.0 - f64::from(step) * 0.001;
+        let mut state = open_state(NOW);
+        state.set_sonar(RangeReading {
+            index: sonar,
+            range_m: Some(range_m),
+            stamp: NOW,
+        });
+        let front = layer.measure(&state, NOW).force[FRONT];
+        if let Some(previous) = previous {
+            assert!(
+                front >= previous - 1e-12,
+                "the nearer, the stronger: {range_m}"
+            );
+            largest_step = largest_step.max(front - previous);
+        }
+        previous = Some(front);
+    }
+    assert!(
+        largest_step < 0.005,
+        "largest step over a millimetre {largest_step}"
+    );
+    assert!(previous.unwrap_or(0.0) > 0.5, "at 0.3 m: {previous:?}");
+}
+
+#[test]
+fn each_direction_feels_a_post_in_its_way_the_more_the_nearer() {
+    let layer = layer();
+    let radius_m = profile().body_radius_m;
+    for (direction, heading_rad) in DIRECTIONS_RAD.iter().enumerate() {
+        let opposite = (direction + 2) % 4;
+        let mut previous = f64::INFINITY;
+        for clearance_m in [0.35, 0.5, 0.65, 0.8] {
+            let distance_m = radius_m + clearance_m;
+            let post = (
+                distance_m * heading_rad.cos(),
+                distance_m * heading_rad.sin(),
+            );
+            let sensors = layer.measure(&hear(&[post], NOW), NOW);
+            let force = sensors.force[direction];
+            let expected = layer.repulsion(clearance_m);
+            assert!(
+                force <= expected + 1e-9 && force >= 0.9 * expected,
+                "direction {direction} at {clearance_m} m: {force} vs f = {expected}"
+            );
+            assert!(force < previous, "direction {direction} at {clearance_m} m");
+            assert!(
+                (sensors.clearance_m[direction] - clearance_m).abs() < 1e-9,
+                "{sensors:?}"
+            );
+            assert_eq!(sensors.force[opposite], 0.0, "direction {direction}");
+            previous = force;
+        }
+    }
+}
+
+#[test]
+fn a_post_beside_the_path_turns_the_robot_but_hardly_slows_it() {
+    let layer = layer();
+    let x_m = profile().body_radius_m + 0.3;
+    for (side, along, lateral_m) in [
+        (LEFT, FRONT, 0.7),
+        (RIGHT, FRONT, -0.7),
+        (LEFT, BEHIND, 0.7),
+        (RIGHT, BEHIND, -0.7),
+    ] {
+        let ahead_m = if along == FRONT { x_m } else { -x_m };
+        let beside = layer.measure(&hear(&[(ahead_m, lateral_m)], NOW), NOW);
+        assert!(beside.force[along] < 0.02, "beside the path: {beside:?}");
+        assert!(beside.force[side] > 0.2, "beside the path: {beside:?}");
+        // The same post in the path, half off the axis, blocks it.
+        let in_path = layer.measure(&hear(&[(ahead_m, lateral_m / 3.5)], NOW), NOW);
+        assert!(
+            in_path.force[along] > 0.9 * layer.repulsion(0.3),
+            "in the path: {in_path:?}"
+        );
+    }
+}
+
+#[test]
+fn the_robot_drives_through_a_doorway_of_0_9_m() {
+    // A wall with a door (0.9 m: a common interior door's clear width), met square on
+    // and centred, from 1.5 m away until the body is through: the rule this replaced (an
+    // echo counts in full when the point on its sonar's axis lies in the band) reversed
+    // in front of it. Narrower than that (0.8 m, 20 cm each side) the robot stalls.
+    let layer = layer();
+    for width_m in [0.9, 1.0, 1.2] {
+        let mut slowest = f64::INFINITY;
+        for step in 0..=160 {
+            let x_m = 1.5 - f64::from(step) * 0.01;
+            let mut points = wall((x_m, width_m / 2.0), (x_m, 3.0));
+            points.extend(wall((x_m, -width_m / 2.0), (x_m, -3.0)));
+            let (command, decision) =
+                layer.decide(&hear(&points, NOW), Some(&bias(0.2, 0.0, NOW)), NOW);
+            assert_eq!(decision, Decision::Avoid);
+            slowest = slowest.min(command.translate_m_per_s);
+        }
+        assert!(slowest > 0.0, "{width_m} m door: slowest {slowest}");
+        // A wide door slows the robot by less than half its bias.
+        if width_m >= 1.2 {
+            assert!(slowest > 0.1, "{width_m} m door: slowest {slowest}");
+        }
+    }
 }
