@@ -363,6 +363,30 @@ pub fn parse_pose(text: &str) -> Result<Pose2D, String> {
     ))
 }
 
+/// `--kidnap-at T:X,Y,THETA`: T in simulated seconds since the start (`120` or `120s`),
+/// the pose in the map frame.
+///
+/// # Errors
+/// Names the part that is missing or not a finite number.
+pub fn parse_kidnap(text: &str) -> Result<mage_sim::Kidnap, String> {
+    let Some((at, pose)) = text.split_once(':') else {
+        return Err(format!(
+            "expected T:X,Y,THETA (seconds, then the pose), got `{text}`"
+        ));
+    };
+    let at_s = at
+        .trim()
+        .trim_end_matches('s')
+        .parse::<f64>()
+        .ok()
+        .filter(|seconds| seconds.is_finite() && (0.0..=MAX_MINUTES * 60.0).contains(seconds))
+        .ok_or_else(|| format!("T must be a number of seconds from 0 to a year, got `{at}`"))?;
+    Ok(mage_sim::Kidnap {
+        at: std::time::Duration::from_secs_f64(at_s),
+        pose: parse_pose(pose)?,
+    })
+}
+
 /// The longest run a command takes: a year of run time, far past any robot's battery,
 /// and a bound that keeps every duration's arithmetic finite.
 pub const MAX_MINUTES: f64 = 365.0 * 24.0 * 60.0;

@@ -125,6 +125,10 @@ struct SimArgs {
     /// sidecar, STEM.people.yaml beside STEM.yaml, if there is one).
     #[arg(long, value_name = "FILE.yaml")]
     people: Option<std::path::PathBuf>,
+    /// Pick the robot up at T simulated seconds and set it down at X,Y,THETA (map frame),
+    /// unseen by its odometry; repeatable. With `--robots`, robot 0.
+    #[arg(long = "kidnap-at", value_name = "T:X,Y,THETA", value_parser = args::parse_kidnap, allow_hyphen_values = true)]
+    kidnap_at: Vec<mage_sim::Kidnap>,
     #[command(flatten)]
     run: args::RunArgs,
 }
@@ -264,6 +268,7 @@ fn sim(args: &SimArgs) -> Result<(), Failure> {
     options.start = args.start.first().copied();
     options.more_starts = args.start.iter().skip(1).copied().collect();
     options.robots = usize::try_from(args.robots).unwrap_or(1);
+    options.kidnaps.clone_from(&args.kidnap_at);
     options.duration = Duration::from_secs_f64(args.minutes * 60.0);
     options.seed = args.seed;
     options.realtime = args.realtime;

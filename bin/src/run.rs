@@ -338,6 +338,15 @@ pub enum RunError {
     #[error("--sim-config: for this robot's camera, {0}")]
     SimConfig(String),
     #[error(
+        "--kidnap-at {at_s}:{x_m},{y_m}: the robot does not fit there (a wall is within its body radius of {radius_m} m)"
+    )]
+    KidnapBlocked {
+        at_s: f64,
+        x_m: f64,
+        y_m: f64,
+        radius_m: f64,
+    },
+    #[error(
         "--start {x_m},{y_m},{theta_rad}: the robot does not fit there (a wall is within its body radius of {radius_m} m)"
     )]
     StartBlocked {
@@ -386,6 +395,7 @@ impl RunError {
             | Self::FleetDoesNotFit { .. }
             | Self::StartsOverlap { .. }
             | Self::SimConfig(_)
+            | Self::KidnapBlocked { .. }
             | Self::StartBlocked { .. }
             | Self::Mission(_)
             | Self::Viz(_)
@@ -1170,6 +1180,12 @@ fn summarize(
         mean_correction_rad: stats.mean_correction_rad(),
         head_moving: stats.head_moving,
         drops_cancelled: stats.drops_cancelled,
+        lost_episodes: stats.lost_episodes,
+        lost_seconds: stats.lost_seconds
+            + stats.lost_since.map_or(0.0, |since| {
+                (outcome.sim_seconds - since.as_secs_f64()).max(0.0)
+            }),
+        first_lost_s: stats.lost_log.first().map(|(since, _)| since.as_secs_f64()),
     });
     let has_truth = outcome.truth.is_some();
     // The map is scored against the floor plan only where the truth says where the

@@ -143,6 +143,9 @@ pub struct SimRunOptions {
     pub dispenser: bool,
     /// Maps of an earlier run to start from (`--map-in`).
     pub map_in: Option<std::path::PathBuf>,
+    /// Moments robot 0 is picked up and set down elsewhere (`--kidnap-at`), unseen by its
+    /// odometry.
+    pub kidnaps: Vec<mage_sim::Kidnap>,
     /// The operator's ways in (the control socket, teleop, the console).
     pub operator: crate::control::OperatorOptions,
 }
@@ -161,6 +164,7 @@ impl SimRunOptions {
             mission: "explore".to_owned(),
             periods: None,
             map_in: None,
+            kidnaps: Vec::new(),
             operator: crate::control::OperatorOptions::default(),
             reactive: ReactiveParameters::default(),
             progress: false,
@@ -211,6 +215,17 @@ pub fn run_sim(options: &SimRunOptions) -> Result<SimRunResult, RunError> {
             theta_rad: start.theta_rad,
             radius_m: profile.body_radius_m,
         });
+    }
+    for kidnap in &options.kidnaps {
+        let pose = kidnap.pose;
+        if world.clearance_at(pose.x_m, pose.y_m) < profile.body_radius_m {
+            return Err(RunError::KidnapBlocked {
+                at_s: kidnap.at.as_secs_f64(),
+                x_m: pose.x_m,
+                y_m: pose.y_m,
+                radius_m: profile.body_radius_m,
+            });
+        }
     }
     let starts = fleet_starts(options, &world, start, profile.body_radius_m)?;
     // The simulator file against this robot's camera (its limits depend on the lens
@@ -342,6 +357,7 @@ fn robot_options(options: &SimRunOptions, index: usize) -> SimRunOptions {
         viz: VizTarget::None,
         mcap: None,
         stop_on_signal: false,
+        kidnaps: Vec::new(),
         operator: crate::control::OperatorOptions::default(),
         ..options.clone()
     }
@@ -439,6 +455,7 @@ impl SimRobot {
         let mut config = SimConfig::new(options.seed, start);
         config.profile = profile.clone();
         config.perfect_odometry = options.localize == Localize::Truth;
+        config.kidnaps.clone_from(&options.kidnaps);
         options.model.apply_to_base(&mut config);
         let (base, truth) = SimBase::new(Arc::clone(world), config);
         let base = base.with_actors(Arc::clone(actors));

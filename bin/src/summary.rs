@@ -162,6 +162,15 @@ pub struct LandmarkSummary {
     /// Drop requests the dispenser gave up (an operator who did not confirm in time).
     #[serde(default)]
     pub drops_cancelled: u64,
+    /// Times the consistency monitor found the robot lost (its rings seen no longer
+    /// matching the rings it remembers), the seconds spent lost (an episode still on at
+    /// the end counted to the end), and when the first episode began.
+    #[serde(default)]
+    pub lost_episodes: u64,
+    #[serde(default)]
+    pub lost_seconds: f64,
+    #[serde(default)]
+    pub first_lost_s: Option<f64>,
 }
 
 /// What a run did, for people and for scripts. `wall_seconds`, `real_time_factor` and the

@@ -102,6 +102,20 @@ fn a_start_inside_a_wall_is_bad_input() {
 }
 
 #[test]
+fn a_kidnap_that_cannot_be_done_is_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let malformed = mage(&["--kidnap-at", "30:8,4"], dir.path());
+    assert_bad_input(&malformed, "X,Y,THETA");
+    let never = mage(&["--kidnap-at", "1e30:8,4.45,0"], dir.path());
+    assert_bad_input(&never, "seconds");
+    let into_a_wall = mage(
+        &["--kidnap-at", "30:0.1,7,0", "--minutes", "0.1"],
+        dir.path(),
+    );
+    assert_bad_input(&into_a_wall, "--kidnap-at 30:0.1,7");
+}
+
+#[test]
 fn a_short_run_leaves_its_files() {
     let dir = tempfile::tempdir().unwrap();
     let output = mage(

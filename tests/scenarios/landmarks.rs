@@ -12,9 +12,11 @@ fn twenty_minutes(seed: u64, localize: &str) -> SimRunResult {
 
 /// With the simulator's error sources on (the camera's read-back, lens height and floor
 /// pitch, the mount ahead of the centre, slip, ring scatter) the paper's gain no longer
-/// halves the error in every seed (measured 2026-12-25: 0.78, 0.47, 0.47 m against
-/// 1.07, 1.02, 1.14 m): it must still beat odometry alone clearly in each, and by
-/// 40 % on the mean.
+/// halves the error in every seed (measured 2026-12-25 with `mage sim --world hicks
+/// --minutes 20 --seed 1..3`, after the meta-sensors began to weigh each echo by the
+/// share of its arc in the path: 0.18, 0.68, 0.24 m against 1.23, 2.36, 1.49 m; before
+/// it, 0.78, 0.47, 0.47 m against 1.07, 1.02, 1.14 m): it must still beat odometry alone
+/// clearly in each, and by 40 % on the mean.
 #[test]
 fn the_papers_gain_beats_odometry_alone_and_the_ekf_does_as_well() {
     let seeds = [1_u64, 2, 3];

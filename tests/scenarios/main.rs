@@ -5,6 +5,7 @@
 mod building;
 mod determinism;
 mod fleet;
+mod kidnap;
 mod landmarks;
 mod layers;
 mod maps;

@@ -77,6 +77,7 @@
 //! ```
 
 pub mod bench;
+mod consistency;
 mod correction;
 mod detect;
 mod ekf;
@@ -84,6 +85,7 @@ pub mod geometry;
 mod mode;
 mod schema;
 
+pub use consistency::{ConsistencyConfig, ConsistencyMonitor, Verdict};
 pub use correction::{
     DistanceBand, GrowingGain, GrowingState, PerAxisGains, blend, correction_size,
     minimum_correction,
@@ -127,6 +129,8 @@ pub struct LandmarkConfig {
     pub survey_dwell: Duration,
     /// The most entries each log of [`LandmarkStats`] keeps. Default 100 000.
     pub max_log_entries: usize,
+    /// When the sightings say the robot is lost.
+    pub consistency: ConsistencyConfig,
 }
 
 impl Default for LandmarkConfig {
@@ -148,6 +152,7 @@ impl Default for LandmarkConfig {
                 .collect(),
             survey_dwell: Duration::from_millis(600),
             max_log_entries: 100_000,
+            consistency: ConsistencyConfig::default(),
         }
     }
 }

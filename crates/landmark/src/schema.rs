@@ -162,6 +162,13 @@ pub struct LandmarkStats {
     pub drop_log: Vec<DropRecord>,
     /// Log entries left out once a log reached its cap.
     pub log_entries_dropped: u64,
+    /// Times the consistency monitor found the robot lost, when the latest episode
+    /// began (if it has not ended), the time spent lost in ended episodes, and every
+    /// episode's start and end (the end `None` while it lasts).
+    pub lost_episodes: u64,
+    pub lost_since: Option<Stamp>,
+    pub lost_seconds: f64,
+    pub lost_log: Vec<(Stamp, Option<Stamp>)>,
 }
 
 impl LandmarkStats {
@@ -242,6 +249,7 @@ pub struct LandmarkSchema {
     last_correction_at: Option<Stamp>,
     growing: GrowingState,
     filter: PoseFilter,
+    consistency: crate::ConsistencyMonitor,
 }
 
 impl LandmarkSchema {
@@ -251,6 +259,7 @@ impl LandmarkSchema {
             detector: RingDetector::new(config.threshold, config.min_blob_pixels),
             growing: config.growing.initial(),
             filter: PoseFilter::new(config.ekf),
+            consistency: crate::ConsistencyMonitor::new(config.consistency),
             config,
             mode,
             head: None,
@@ -392,22 +401,106 @@ impl LandmarkSchema {
         }
     }
 
+    /// One frame: its sighting, if it has one, and what the consistency monitor makes of
+    /// it.
     fn process_frame(&mut self, frame: &CameraFrame, blackboard: &mut Blackboard) {
-        let Some(blob) = self.detector.detect(&frame.image) else {
-            return;
+        let expected = if frame.head.moving {
+            Vec::new()
+        } else {
+            self.expected_rings(frame, blackboard)
         };
-        let Some(observation) = self.config.camera.observe(
+        let sighting = self.sight(frame, blackboard);
+        if expected.is_empty() {
+            return;
+        }
+        // Seen where expected: a match to one of the rings in view. A match to another
+        // ring within the 1 m gate is luck, not evidence.
+        let matched = sighting.is_some_and(|(outcome, ring)| {
+            outcome != SightingOutcome::Rejected && ring.is_some_and(|id| expected.contains(&id))
+        });
+        let cap = self.config.max_log_entries;
+        match self.consistency.observe(frame.stamp, matched) {
+            crate::Verdict::Unchanged => {}
+            crate::Verdict::Lost => {
+                blackboard.lost = true;
+                tracing::warn!(
+                    at_s = frame.stamp.as_secs_f64(),
+                    "lost: the rings the robot expects to see are not where it looks"
+                );
+                with_stats(blackboard, |stats| {
+                    stats.lost_episodes += 1;
+                    stats.lost_since = Some(frame.stamp);
+                    push_capped(
+                        &mut stats.lost_log,
+                        (frame.stamp, None),
+                        cap,
+                        &mut stats.log_entries_dropped,
+                    );
+                });
+            }
+            crate::Verdict::Found => {
+                blackboard.lost = false;
+                tracing::info!(
+                    at_s = frame.stamp.as_secs_f64(),
+                    "found again: the rings are seen where they are expected"
+                );
+                with_stats(blackboard, |stats| {
+                    if let Some(since) = stats.lost_since.take() {
+                        stats.lost_seconds += frame.stamp.saturating_sub(since).as_secs_f64();
+                    }
+                    if let Some(last) = stats.lost_log.last_mut() {
+                        last.1 = Some(frame.stamp);
+                    }
+                });
+            }
+        }
+    }
+
+    /// The remembered rings that should be well inside `frame`, seen from the estimate of
+    /// the frame's moment (none if that is not known yet).
+    fn expected_rings(&self, frame: &CameraFrame, blackboard: &Blackboard) -> Vec<usize> {
+        let Some(odometry_then) = self.odometry_at(frame.stamp) else {
+            return Vec::new();
+        };
+        let estimate = blackboard.map_from_odom.compose(&odometry_then);
+        blackboard
+            .products
+            .get::<KnownRings>()
+            .map(|known| {
+                known
+                    .rings
+                    .iter()
+                    .filter(|ring| {
+                        self.config.consistency.in_view(
+                            &self.config.camera,
+                            &estimate,
+                            &frame.head,
+                            (ring.x_m, ring.y_m),
+                        )
+                    })
+                    .map(|ring| ring.id)
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+
+    /// The frame's largest green blob as a sighting, matched and used as the mode says:
+    /// what became of it and the ring it matched. `None` if the frame has none (or its
+    /// odometry is not known yet).
+    fn sight(
+        &mut self,
+        frame: &CameraFrame,
+        blackboard: &mut Blackboard,
+    ) -> Option<(SightingOutcome, Option<usize>)> {
+        let blob = self.detector.detect(&frame.image)?;
+        let observation = self.config.camera.observe(
             blob.centroid_x_px,
             blob.centroid_y_px,
             f64::from(frame.image.width()),
             f64::from(frame.image.height()),
             &frame.head,
-        ) else {
-            return;
-        };
-        let Some(odometry_then) = self.odometry_at(frame.stamp) else {
-            return;
-        };
+        )?;
+        let odometry_then = self.odometry_at(frame.stamp)?;
         let estimate = blackboard.map_from_odom.compose(&odometry_then);
         let (perceived_x_m, perceived_y_m) = observation.position_from(&estimate);
         let cap = self.config.max_log_entries;
@@ -534,6 +627,7 @@ impl LandmarkSchema {
                 &mut stats.log_entries_dropped,
             );
         });
+        Some((outcome, matched.map(|ring| ring.id)))
     }
 
     /// The corrected estimate and the gains used.

@@ -87,7 +87,12 @@ pub const READING_MAX_AGE: Duration = Duration::from_secs(1);
 /// meta-sensors. 15 cm: when the Magellan Pro's body was (wrongly) 5 cm wider than its
 /// sonar ring, 10 cm gave a band 0.35 m each side of the path; with the body on the ring
 /// the same band needs 15 cm. In three 20-minute runs of the `lab` the simulated robot met
-/// the walls 25 times with the wider body, 70 times on the ring with 10 cm, 19 with 15 cm.
+/// the walls 25 times with the wider body, 70 times on the ring with 10 cm, 19 with 15 cm
+/// (all under the earlier rule that counted an echo in full when the point on its sonar's
+/// axis lay in the band). With the arc's share, six 20-minute runs of seeds 1–6: 64 contacts
+/// in the `lab` against 62 under the earlier rule, none in `hicks` with either, and the
+/// mean coverage up from 0.81 to 0.88 (`lab`) and from 0.69 to 0.71 (`hicks`), the robot
+/// now passing doorways it used to turn back from.
 pub const PATH_MARGIN_M: f64 = 0.15;
 
 /// The four directions of the meta-sensors, as body-frame headings.

@@ -181,6 +181,9 @@ pub struct Blackboard {
     pub stuck_escapes: u64,
     /// True while the boredom schema is escaping.
     pub escaping: bool,
+    /// True while the localization says its estimate is inconsistent with what the robot
+    /// sees (the landmark schema's consistency monitor): the robot is lost.
+    pub lost: bool,
     /// Products of schemas from other crates.
     pub products: Products,
 }
@@ -194,6 +197,7 @@ impl Blackboard {
             goal: Goal::default(),
             stuck_escapes: 0,
             escaping: false,
+            lost: false,
             products: Products::default(),
         }
     }
@@ -216,6 +220,7 @@ impl Blackboard {
             waypoints_remaining: self.goal.waypoints.len(),
             stuck_escapes: self.stuck_escapes,
             escaping: self.escaping,
+            lost: self.lost,
             pose_estimate: self.pose_estimate(state),
             map_from_odom: self.map_from_odom,
             battery_v: state.battery.map(|battery| battery.voltage_v),
@@ -233,6 +238,8 @@ pub struct MiddleSymbols {
     pub waypoints_remaining: usize,
     pub stuck_escapes: u64,
     pub escaping: bool,
+    /// The localization says it is lost ([`Blackboard::lost`]).
+    pub lost: bool,
     pub pose_estimate: Option<Pose2D>,
     /// The correction in force: with the latest odometry it gives the estimate at any
     /// moment, fresher than `pose_estimate`, which is as of `updated_at`.

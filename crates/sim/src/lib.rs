@@ -90,8 +90,8 @@ pub use emulator::{ControllerOptions, RflexEmulator, RflexFaults, RflexHandle};
 pub use error::WorldError;
 pub use sim_file::{SimFile, SimFileError};
 pub use simulation::{
-    BatteryModel, ContactModel, GroundTruth, InfraredModel, OdometryBias, OdometryErrorModel,
-    SimConfig, SimError, Simulation, SonarModel,
+    BatteryModel, ContactModel, GroundTruth, InfraredModel, Kidnap, OdometryBias,
+    OdometryErrorModel, SimConfig, SimError, Simulation, SonarModel,
 };
 pub use world::{Cell, Distractor, RayHit, World};
 

@@ -183,6 +183,19 @@ pub struct SimConfig {
     /// The oracle of `--localize truth`: the odometry reports the true pose (relative to
     /// the start), with no error at all, so that the mapping can be measured on its own.
     pub perfect_odometry: bool,
+    /// Moments the robot is picked up and set down elsewhere (`--kidnap-at`).
+    #[serde(default)]
+    pub kidnaps: Vec<Kidnap>,
+}
+
+/// The robot picked up and set down elsewhere, the localization's hardest test: at `at`
+/// (simulated time since the start) the body is moved to `pose` in the map frame and
+/// stands still there. The wheels turn through none of it, so the odometry does not see
+/// it; the sensors and the camera see the new place at once.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Kidnap {
+    pub at: Duration,
+    pub pose: Pose2D,
 }
 
 impl SimConfig {
@@ -200,6 +213,7 @@ impl SimConfig {
             battery: BatteryModel::default(),
             contact: ContactModel::default(),
             perfect_odometry: false,
+            kidnaps: Vec::new(),
         }
     }
 
@@ -258,6 +272,17 @@ pub enum SimError {
         clearance_m: f64,
         needed_m: f64,
     },
+    #[error(
+        "kidnap at {at_s} s to ({x_m}, {y_m}) in world {world}: the place is {clearance_m:.3} m from a wall; the body needs {needed_m} m"
+    )]
+    KidnapInWall {
+        world: String,
+        at_s: f64,
+        x_m: f64,
+        y_m: f64,
+        clearance_m: f64,
+        needed_m: f64,
+    },
 }
 
 /// What the latest tick measured, waiting to be published.
@@ -310,6 +335,8 @@ pub struct Simulation {
     /// Odometry travel and turn over the current tick, for the measured velocity.
     measured_motion: (f64, f64),
     readings: Readings,
+    /// The next of `config.kidnaps` (in time order) still to come.
+    next_kidnap: usize,
 }
 
 impl Simulation {
@@ -317,8 +344,9 @@ impl Simulation {
     ///
     /// # Errors
     /// An invalid profile or model parameter, or a start pose inside a wall.
-    pub fn new(world: Arc<World>, config: SimConfig) -> Result<Self, SimError> {
+    pub fn new(world: Arc<World>, mut config: SimConfig) -> Result<Self, SimError> {
         validate(&world, &config)?;
+        config.kidnaps.sort_by_key(|kidnap| kidnap.at);
         let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
         let model = config.odometry;
         let wheel_error = model.wheel_diameter_error
@@ -380,6 +408,7 @@ impl Simulation {
             peers: Vec::new(),
             measured_motion: (0.0, 0.0),
             readings: Readings::default(),
+            next_kidnap: 0,
             world,
             config,
             rng,
@@ -473,6 +502,19 @@ impl Simulation {
             .last_stamp
             .map_or(Duration::ZERO, |last| now.saturating_sub(last));
         self.last_stamp = Some(now);
+        while let Some(kidnap) = self.config.kidnaps.get(self.next_kidnap).copied()
+            && now >= kidnap.at
+        {
+            self.next_kidnap += 1;
+            tracing::info!(
+                at_s = kidnap.at.as_secs_f64(),
+                from = ?self.pose,
+                to = ?kidnap.pose,
+                "the robot is kidnapped"
+            );
+            self.pose = kidnap.pose;
+            self.velocity = Velocity2D::zero();
+        }
         if let Some(crowd) = &mut self.crowd {
             let robot = (self.pose.x_m, self.pose.y_m);
             let now_s = now.as_secs_f64();
@@ -1024,6 +1066,23 @@ fn validate(world: &World, config: &SimConfig) -> Result<(), SimError> {
             clearance_m,
             needed_m,
         });
+    }
+    for kidnap in &config.kidnaps {
+        let pose = kidnap.pose;
+        let clearance_m = world.clearance_at(pose.x_m, pose.y_m);
+        if !(pose.x_m.is_finite() && pose.y_m.is_finite() && pose.theta_rad.is_finite())
+            || clearance_m.is_nan()
+            || clearance_m < needed_m
+        {
+            return Err(SimError::KidnapInWall {
+                world: world.name().to_owned(),
+                at_s: kidnap.at.as_secs_f64(),
+                x_m: pose.x_m,
+                y_m: pose.y_m,
+                clearance_m,
+                needed_m,
+            });
+        }
     }
     Ok(())
 }

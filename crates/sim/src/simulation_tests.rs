@@ -715,3 +715,49 @@ fn a_closed_door_blocks_the_way_until_it_opens() {
         "through once it opened: {through:?}"
     );
 }
+
+#[test]
+fn a_kidnapped_robot_is_elsewhere_and_its_odometry_does_not_know() {
+    let world = open_room(10.0, 0.05);
+    let mut config = quiet_sonar(SimConfig::new(3, Pose2D::new(2.0, 2.0, 0.0)));
+    let far = Pose2D::new(7.0, 6.0, FRAC_PI_2);
+    config.kidnaps = vec![Kidnap {
+        at: Duration::from_secs(2),
+        pose: far,
+    }];
+    let mut simulation = Simulation::new(world, config).unwrap();
+    let mut state = RobotState::for_profile(&RobotProfile::magellan_pro());
+    let mut tick = 0;
+    drive(&mut simulation, &mut state, &mut tick, 1.4, 0.2, 0.0);
+    drive(&mut simulation, &mut state, &mut tick, 0.5, 0.0, 0.0);
+    let before = simulation.ground_truth().pose;
+    let odometry_before = simulation.odometry().pose_in_odom;
+    assert!(
+        before.distance_to(&Pose2D::new(2.0, 2.0, 0.0)) < 0.5,
+        "{before:?}"
+    );
+    drive(&mut simulation, &mut state, &mut tick, 0.2, 0.0, 0.0);
+    let after = simulation.ground_truth().pose;
+    assert!(after.distance_to(&far) < 1e-9, "{after:?}");
+    assert!((after.theta_rad - far.theta_rad).abs() < 1e-9);
+    // Standing still through the move: the odometry has not moved a centimetre.
+    let odometry_after = simulation.odometry().pose_in_odom;
+    assert!(odometry_after.distance_to(&odometry_before) < 0.01);
+    // The sonar hears the new place: the front transducer, at (7, 6.2) facing north,
+    // is 3.75 m from the north wall's inner face (the noise's σ there is 5 cm).
+    let echo = simulation.fire_sonar(FRONT).expect("an echo");
+    assert!((echo - 3.75).abs() < 0.2, "{echo}");
+}
+
+#[test]
+fn a_kidnap_into_a_wall_is_refused_before_the_run() {
+    let world = open_room(10.0, 0.05);
+    let mut config = SimConfig::new(3, Pose2D::new(2.0, 2.0, 0.0));
+    config.kidnaps = vec![Kidnap {
+        at: Duration::from_secs(60),
+        pose: Pose2D::new(0.05, 5.0, 0.0),
+    }];
+    let error = Simulation::new(world, config).unwrap_err();
+    assert!(matches!(error, SimError::KidnapInWall { .. }), "{error}");
+    assert!(error.to_string().contains("kidnap at 60 s"), "{error}");
+}
