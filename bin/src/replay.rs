@@ -824,6 +824,7 @@ async fn play(
                 truth: has_truth
                     .then(|| original.map_or(truth.borrow().pose, |sample| sample.truth)),
                 estimate,
+                covariance: symbols.borrow().pose_covariance,
             });
         };
         if sampling && sample_first {

@@ -315,6 +315,8 @@ pub struct TrajectorySample {
     pub truth: Option<Pose2D>,
     /// The robot's own estimate: odometry corrected by the middle layer.
     pub estimate: Pose2D,
+    /// The estimate's covariance, from a localization that keeps one.
+    pub covariance: Option<[[f64; 3]; 3]>,
 }
 
 /// Why a run could not start or went wrong.
@@ -1100,6 +1102,7 @@ async fn sample(
             sim_seconds: now.as_secs_f64(),
             truth: truth.as_ref().map(|truth| truth.borrow().pose),
             estimate: estimate_now(&state, &symbols),
+            covariance: symbols.borrow().pose_covariance,
         });
         bar.set_position(now.as_secs());
         if duration.is_some_and(|duration| now >= duration) {
@@ -1186,6 +1189,7 @@ fn summarize(
                 (outcome.sim_seconds - since.as_secs_f64()).max(0.0)
             }),
         first_lost_s: stats.lost_log.first().map(|(since, _)| since.as_secs_f64()),
+        ambiguous: stats.ambiguous,
     });
     let has_truth = outcome.truth.is_some();
     // The map is scored against the floor plan only where the truth says where the
@@ -1206,6 +1210,7 @@ fn summarize(
     } else {
         (None, None)
     };
+    let nees_mean = mean_nees(&outcome.trajectory);
     let wall_seconds = outcome.wall_seconds;
     let sim_seconds = outcome.sim_seconds;
     let odometry_distance_m = outcome
@@ -1231,6 +1236,7 @@ fn summarize(
         closest_actor_m: outcome.truth.and_then(|truth| truth.closest_actor_m),
         pose_error_m,
         heading_error_rad,
+        nees_mean,
         schemas: schema_summaries(&outcome.middle),
         stuck_escapes: outcome.middle.stats.stuck_escapes,
         reactive: Some(outcome.reactive),
@@ -1263,6 +1269,28 @@ fn summarize(
 
 /// The estimate's position and heading errors against the truth over a trajectory
 /// (its samples with a truth).
+/// The mean normalized estimation error squared over the samples with a truth and a
+/// covariance: `eᵀ P⁻¹ e` of the error (x, y, θ). An honest filter averages 3 (the state's
+/// dimension); far above, it is over-confident; far below, too cautious.
+pub(crate) fn mean_nees(trajectory: &[TrajectorySample]) -> Option<f64> {
+    let values: Vec<f64> = trajectory
+        .iter()
+        .filter_map(|sample| {
+            let truth = sample.truth?;
+            let rows = sample.covariance?;
+            let covariance = nalgebra::Matrix3::from_fn(|row, column| rows[row][column]);
+            let error = nalgebra::Vector3::new(
+                truth.x_m - sample.estimate.x_m,
+                truth.y_m - sample.estimate.y_m,
+                sample.estimate.heading_difference(&truth),
+            );
+            let nees = (error.transpose() * covariance.try_inverse()? * error)[(0, 0)];
+            nees.is_finite().then_some(nees)
+        })
+        .collect();
+    (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64)
+}
+
 pub(crate) fn pose_errors(trajectory: &[TrajectorySample]) -> (ErrorStats, ErrorStats) {
     let (position, heading): (Vec<f64>, Vec<f64>) = trajectory
         .iter()

@@ -171,6 +171,9 @@ pub struct LandmarkSummary {
     pub lost_seconds: f64,
     #[serde(default)]
     pub first_lost_s: Option<f64>,
+    /// `slam`: sightings with two or more rings inside the gate, which corrected nothing.
+    #[serde(default)]
+    pub ambiguous: u64,
 }
 
 /// What a run did, for people and for scripts. `wall_seconds`, `real_time_factor` and the
@@ -215,6 +218,10 @@ pub struct Summary {
     pub pose_error_m: Option<ErrorStats>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub heading_error_rad: Option<ErrorStats>,
+    /// With `ekf` or `slam` and the truth: the mean normalized estimation error squared
+    /// of the pose (3 for an honest filter; far above, over-confident).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub nees_mean: Option<f64>,
     /// The middle layer's schemas, by name.
     pub schemas: BTreeMap<String, SchemaSummary>,
     /// How many times the boredom schema began an escape.

@@ -11,5 +11,6 @@ mod layers;
 mod maps;
 mod operator;
 mod people;
+mod slam;
 mod support;
 mod wander;

@@ -84,6 +84,7 @@ mod ekf;
 pub mod geometry;
 mod mode;
 mod schema;
+mod slam;
 
 pub use consistency::{ConsistencyConfig, ConsistencyMonitor, Verdict};
 pub use correction::{
@@ -102,6 +103,7 @@ pub use schema::{
     LandmarkSchema, LandmarkStats, PoseUncertainty, SURVEY, SightingOutcome, SightingRecord,
     SurveySchema,
 };
+pub use slam::{Association, RingSlam, SlamUpdate};
 
 use std::time::Duration;
 
@@ -131,6 +133,9 @@ pub struct LandmarkConfig {
     pub max_log_entries: usize,
     /// When the sightings say the robot is lost.
     pub consistency: ConsistencyConfig,
+    /// How far from the drop point a ring lands (σ), for `slam`'s ring covariance.
+    /// Default 3 cm (the simulator's dispenser scatter).
+    pub drop_scatter_m: f64,
 }
 
 impl Default for LandmarkConfig {
@@ -153,6 +158,7 @@ impl Default for LandmarkConfig {
             survey_dwell: Duration::from_millis(600),
             max_log_entries: 100_000,
             consistency: ConsistencyConfig::default(),
+            drop_scatter_m: 0.03,
         }
     }
 }

@@ -23,13 +23,15 @@ pub enum LocalizeMode {
     Growing,
     /// A full extended Kalman filter over (x, y, θ).
     Ekf,
+    /// EKF-SLAM: the pose and every ring's position in one filter ([`crate::RingSlam`]).
+    Slam,
 }
 
 /// A `--localize` value that cannot be read. Each variant names the part at fault.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum LocalizeModeError {
     #[error(
-        "unknown localization mode `{given}`; known: off, truth, jump, const:KXY,KTHETA, distance:NEAR..FAR, peraxis, growing, ekf"
+        "unknown localization mode `{given}`; known: off, truth, jump, const:KXY,KTHETA, distance:NEAR..FAR, peraxis, growing, ekf, slam"
     )]
     Unknown { given: String },
     #[error("`{given}`: {mode} needs {expected}")]
@@ -52,7 +54,7 @@ impl LocalizeMode {
     };
 
     /// Reads a `--localize` value: `off`, `truth`, `jump`, `const:KXY,KTHETA`,
-    /// `distance:NEAR..FAR`, `peraxis`, `growing` or `ekf` (case-insensitive names).
+    /// `distance:NEAR..FAR`, `peraxis`, `growing`, `ekf` or `slam` (case-insensitive names).
     ///
     /// # Errors
     /// A [`LocalizeModeError`] naming the bad part.
@@ -93,6 +95,7 @@ impl LocalizeMode {
             "peraxis" => bare(LocalizeMode::PerAxis, "peraxis"),
             "growing" => bare(LocalizeMode::Growing, "growing"),
             "ekf" => bare(LocalizeMode::Ekf, "ekf"),
+            "slam" => bare(LocalizeMode::Slam, "slam"),
             "const" => {
                 let expected = "two gains, as in const:0.3,0.1";
                 let arguments = arguments.ok_or_else(|| shape("const", expected))?;
@@ -157,6 +160,7 @@ impl fmt::Display for LocalizeMode {
             LocalizeMode::PerAxis => write!(formatter, "peraxis"),
             LocalizeMode::Growing => write!(formatter, "growing"),
             LocalizeMode::Ekf => write!(formatter, "ekf"),
+            LocalizeMode::Slam => write!(formatter, "slam"),
         }
     }
 }
@@ -177,6 +181,7 @@ mod tests {
             "peraxis",
             "growing",
             "ekf",
+            "slam",
         ] {
             let mode = LocalizeMode::parse(text).unwrap();
             assert_eq!(mode.to_string(), text);

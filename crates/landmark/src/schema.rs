@@ -169,6 +169,8 @@ pub struct LandmarkStats {
     pub lost_since: Option<Stamp>,
     pub lost_seconds: f64,
     pub lost_log: Vec<(Stamp, Option<Stamp>)>,
+    /// `slam`: sightings with two or more rings inside the gate (no update).
+    pub ambiguous: u64,
 }
 
 impl LandmarkStats {
@@ -187,6 +189,24 @@ impl LandmarkStats {
             0.0
         } else {
             self.correction_sum_rad / self.corrections as f64
+        }
+    }
+}
+
+/// A 3 × 3 covariance as rows.
+fn rows_of(covariance: &nalgebra::Matrix3<f64>) -> [[f64; 3]; 3] {
+    std::array::from_fn(|row| std::array::from_fn(|column| covariance[(row, column)]))
+}
+
+/// Adds `slam`'s steps to the rings' means in [`KnownRings`].
+fn move_rings(blackboard: &mut Blackboard, steps: &[(usize, f64, f64)]) {
+    let Some(known) = blackboard.products.get_mut::<KnownRings>() else {
+        return;
+    };
+    for &(id, dx, dy) in steps {
+        if let Some(ring) = known.rings.get_mut(id) {
+            ring.x_m += dx;
+            ring.y_m += dy;
         }
     }
 }
@@ -249,6 +269,7 @@ pub struct LandmarkSchema {
     last_correction_at: Option<Stamp>,
     growing: GrowingState,
     filter: PoseFilter,
+    slam: crate::RingSlam,
     consistency: crate::ConsistencyMonitor,
 }
 
@@ -259,6 +280,7 @@ impl LandmarkSchema {
             detector: RingDetector::new(config.threshold, config.min_blob_pixels),
             growing: config.growing.initial(),
             filter: PoseFilter::new(config.ekf),
+            slam: crate::RingSlam::new(config.ekf, config.drop_scatter_m),
             consistency: crate::ConsistencyMonitor::new(config.consistency),
             config,
             mode,
@@ -305,7 +327,11 @@ impl LandmarkSchema {
         if let Some(previous) = self.previous_odometry {
             let motion = previous.pose_in_odom.relative(&odometry.pose_in_odom);
             let before = blackboard.map_from_odom.compose(&previous.pose_in_odom);
-            self.filter.predict(&before, &motion);
+            match self.mode {
+                LocalizeMode::Ekf => self.filter.predict(&before, &motion),
+                LocalizeMode::Slam => self.slam.predict(&before, &motion),
+                _ => {}
+            }
             self.growing = self.config.growing.grow(
                 self.growing,
                 odometry.distance_travelled_m - previous.distance_travelled_m,
@@ -512,10 +538,35 @@ impl LandmarkSchema {
         let nearest = known
             .nearest(perceived_x_m, perceived_y_m)
             .map(|(ring, distance)| (*ring, distance));
-        // The match: the EKF gates on the innovation over every known ring; the paper's
-        // variants take the nearest ring within the guard.
+        // The match: the EKF gates on the innovation over every known ring, SLAM too and
+        // refuses an ambiguous sighting; the paper's variants take the nearest ring within
+        // the guard.
         let mut ekf_update = None;
-        let matched = if self.mode == LocalizeMode::Ekf {
+        let mut slam_update = None;
+        let matched = if self.mode == LocalizeMode::Slam {
+            let means: Vec<(usize, f64, f64)> = known
+                .rings
+                .iter()
+                .map(|ring| (ring.id, ring.x_m, ring.y_m))
+                .collect();
+            match self.slam.associate(
+                &estimate,
+                &means,
+                observation.range_m,
+                observation.bearing_rad,
+            ) {
+                crate::Association::Unique(update) => {
+                    let ring = known.rings.get(update.ring_id).copied();
+                    slam_update = Some(update);
+                    ring
+                }
+                crate::Association::Ambiguous => {
+                    with_stats(blackboard, |stats| stats.ambiguous += 1);
+                    None
+                }
+                crate::Association::None => None,
+            }
+        } else if self.mode == LocalizeMode::Ekf {
             known
                 .rings
                 .iter()
@@ -558,8 +609,23 @@ impl LandmarkSchema {
                     SightingOutcome::Observed
                 } else {
                     self.ring_last_used[ring.id] = Some(frame.stamp);
-                    let (new_estimate, position_gain, heading_gain) =
-                        self.corrected(&estimate, &ring, &observation, ekf_update.as_ref());
+                    let (new_estimate, position_gain, heading_gain) = match &slam_update {
+                        Some(update) => {
+                            self.slam.accept(update);
+                            move_rings(blackboard, &update.ring_steps);
+                            let (dx, dy, dtheta) = update.pose_step;
+                            (
+                                Pose2D::new(
+                                    estimate.x_m + dx,
+                                    estimate.y_m + dy,
+                                    mage_robot::normalize_angle(estimate.theta_rad + dtheta),
+                                ),
+                                None,
+                                None,
+                            )
+                        }
+                        None => self.corrected(&estimate, &ring, &observation, ekf_update.as_ref()),
+                    };
                     blackboard.map_from_odom = new_estimate.compose(&odometry_then.inverse());
                     let event = CorrectionEvent {
                         stamp: frame.stamp,
@@ -673,6 +739,8 @@ impl LandmarkSchema {
                 }
                 (0.0, 0.0)
             }
+            // `slam` corrects through its own update, before this is reached.
+            LocalizeMode::Slam => (0.0, 0.0),
         };
         (
             blend(estimate, &target, position_gain, heading_gain),
@@ -698,8 +766,27 @@ impl Schema for LandmarkSchema {
             self.last_frame = Some(frame.stamp);
             self.process_frame(frame, context.blackboard);
         }
+        if self.mode == LocalizeMode::Slam {
+            let laid = context
+                .blackboard
+                .products
+                .get::<KnownRings>()
+                .map_or(0, |known| known.rings.len());
+            // Rings enter the state in the order they were laid: their ids.
+            for id in self.slam.ring_count()..laid {
+                self.slam.add_ring(id);
+            }
+            let covariance = self.slam.pose_covariance();
+            context.blackboard.pose_covariance = Some(rows_of(&covariance));
+            context.blackboard.products.insert(PoseUncertainty {
+                std_x_m: covariance[(0, 0)].max(0.0).sqrt(),
+                std_y_m: covariance[(1, 1)].max(0.0).sqrt(),
+                std_theta_rad: covariance[(2, 2)].max(0.0).sqrt(),
+            });
+        }
         if self.mode == LocalizeMode::Ekf {
             let covariance = &self.filter.covariance;
+            context.blackboard.pose_covariance = Some(rows_of(covariance));
             context.blackboard.products.insert(PoseUncertainty {
                 std_x_m: covariance[(0, 0)].max(0.0).sqrt(),
                 std_y_m: covariance[(1, 1)].max(0.0).sqrt(),

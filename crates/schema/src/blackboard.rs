@@ -184,6 +184,9 @@ pub struct Blackboard {
     /// True while the localization says its estimate is inconsistent with what the robot
     /// sees (the landmark schema's consistency monitor): the robot is lost.
     pub lost: bool,
+    /// The covariance of the pose estimate (x, y, θ in the map frame), from a
+    /// localization that keeps one (`ekf`, `slam`).
+    pub pose_covariance: Option<[[f64; 3]; 3]>,
     /// Products of schemas from other crates.
     pub products: Products,
 }
@@ -198,6 +201,7 @@ impl Blackboard {
             stuck_escapes: 0,
             escaping: false,
             lost: false,
+            pose_covariance: None,
             products: Products::default(),
         }
     }
@@ -221,6 +225,7 @@ impl Blackboard {
             stuck_escapes: self.stuck_escapes,
             escaping: self.escaping,
             lost: self.lost,
+            pose_covariance: self.pose_covariance,
             pose_estimate: self.pose_estimate(state),
             map_from_odom: self.map_from_odom,
             battery_v: state.battery.map(|battery| battery.voltage_v),
@@ -240,6 +245,8 @@ pub struct MiddleSymbols {
     pub escaping: bool,
     /// The localization says it is lost ([`Blackboard::lost`]).
     pub lost: bool,
+    /// [`Blackboard::pose_covariance`].
+    pub pose_covariance: Option<[[f64; 3]; 3]>,
     pub pose_estimate: Option<Pose2D>,
     /// The correction in force: with the latest odometry it gives the estimate at any
     /// moment, fresher than `pose_estimate`, which is as of `updated_at`.
