@@ -145,7 +145,8 @@ pub struct ReturnHomeSummary {
 pub struct LandmarkSummary {
     /// Rings dropped by `droplm`.
     pub dropped: u64,
-    /// Ring sightings the camera made (one per frame with a ring in it).
+    /// Ring sightings the camera made (one per frame with a ring in it; with `slam`, one
+    /// per green blob).
     pub sightings: u64,
     /// Sightings within 1 m of a known ring (or through the EKF's gate).
     pub accepted: u64,

@@ -25,7 +25,8 @@ fn loop_world(dir: &std::path::Path) -> std::path::PathBuf {
 /// Measured 2026-12-25 (rms pose error over the run, seeds 3–6): odometry alone 5.42,
 /// 5.08, 2.43, 3.89 m; `const:0.3,0.1` 6.21, 7.01, 2.37, 7.85 m (worse than odometry
 /// alone in three seeds: rings laid while drifting pull the estimate toward their error);
-/// `slam` 1.32, 3.12, 0.51, 0.52 m.
+/// `slam` 1.35, 2.39, 0.50, 0.52 m (1.32, 3.12, 0.51, 0.52 m with only the largest blob
+/// of a frame as its sighting).
 #[test]
 fn round_a_corridor_loop_slam_beats_odometry_alone_and_the_papers_gain() {
     let dir = tempfile::tempdir().unwrap();

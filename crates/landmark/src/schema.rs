@@ -8,7 +8,7 @@
 
 use crate::LandmarkConfig;
 use crate::correction::{GrowingState, blend, correction_size, minimum_correction};
-use crate::detect::RingDetector;
+use crate::detect::{Blob, RingDetector};
 use crate::ekf::PoseFilter;
 use crate::geometry::RingObservation;
 use crate::mode::LocalizeMode;
@@ -435,15 +435,27 @@ impl LandmarkSchema {
         } else {
             self.expected_rings(frame, blackboard)
         };
-        let sighting = self.sight(frame, blackboard);
+        // The paper's modes take the largest blob (the paper assumes one ring in view);
+        // `slam` takes every blob, each associated on its own.
+        let blobs: Vec<Blob> = if self.mode == LocalizeMode::Slam {
+            self.detector.blobs(&frame.image).to_vec()
+        } else {
+            self.detector.detect(&frame.image).into_iter().collect()
+        };
+        let mut matched = false;
+        for blob in &blobs {
+            // Seen where expected: a match to one of the rings in view. A match to another
+            // ring within the 1 m gate is luck, not evidence.
+            matched |= self
+                .sight(frame, blob, blackboard)
+                .is_some_and(|(outcome, ring)| {
+                    outcome != SightingOutcome::Rejected
+                        && ring.is_some_and(|id| expected.contains(&id))
+                });
+        }
         if expected.is_empty() {
             return;
         }
-        // Seen where expected: a match to one of the rings in view. A match to another
-        // ring within the 1 m gate is luck, not evidence.
-        let matched = sighting.is_some_and(|(outcome, ring)| {
-            outcome != SightingOutcome::Rejected && ring.is_some_and(|id| expected.contains(&id))
-        });
         let cap = self.config.max_log_entries;
         match self.consistency.observe(frame.stamp, matched) {
             crate::Verdict::Unchanged => {}
@@ -510,15 +522,15 @@ impl LandmarkSchema {
             .unwrap_or_default()
     }
 
-    /// The frame's largest green blob as a sighting, matched and used as the mode says:
-    /// what became of it and the ring it matched. `None` if the frame has none (or its
-    /// odometry is not known yet).
+    /// One green blob of `frame` as a sighting, matched and used as the mode says: what
+    /// became of it and the ring it matched. `None` if it cannot be ranged (at or above
+    /// the horizon) or the frame's odometry is not known yet.
     fn sight(
         &mut self,
         frame: &CameraFrame,
+        blob: &Blob,
         blackboard: &mut Blackboard,
     ) -> Option<(SightingOutcome, Option<usize>)> {
-        let blob = self.detector.detect(&frame.image)?;
         let observation = self.config.camera.observe(
             blob.centroid_x_px,
             blob.centroid_y_px,

@@ -15,9 +15,10 @@
 //! was, and seeing an early, well-known ring again after a loop moves the pose and, through
 //! their correlations, every ring laid on the way: the loop closes.
 //!
-//! Association, for identical rings: every ring's innovation is gated on its Mahalanobis
-//! distance (χ² with two degrees of freedom, 9.21: 99 %); a sighting with two or more
-//! rings inside the gate is ambiguous and corrects nothing (counted).
+//! Association, for identical rings: every blob of a frame is a sighting (the paper's
+//! modes take the largest); every ring's innovation is gated on its Mahalanobis distance
+//! (χ² with two degrees of freedom, 9.21: 99 %); a sighting with two or more rings inside
+//! the gate is ambiguous and corrects nothing (counted).
 //!
 //! The means live where the other modes keep them: the pose in `map_from_odom ∘
 //! odometry`, the rings in [`crate::KnownRings`]; this filter holds the covariance and
