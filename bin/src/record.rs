@@ -151,6 +151,7 @@ channels! {
     SonarScan SONAR_SCAN = "/robot/sonar_scan", "foxglove.LaserScan", Protobuf;
     OdometryPose ODOMETRY_POSE = "/pose/odometry", "foxglove.PoseInFrame", Protobuf;
     EstimatePose ESTIMATE_POSE = "/pose/estimate", "foxglove.PoseInFrame", Protobuf;
+    PoseCovariance POSE_COVARIANCE = "/pose/covariance", "mage.PoseCovariance", Json;
     Tf TF = "/tf", "foxglove.FrameTransforms", Protobuf;
     Truth TRUTH = "/sim/truth", "mage.GroundTruth", Json;
     TruthPose TRUTH_POSE = "/pose/truth", "foxglove.PoseInFrame", Protobuf;
@@ -845,6 +846,18 @@ impl Recorder {
             let pose = pose_in_frame(self.stamp(now), "map", &estimate);
             self.send(Topic::EstimatePose, now, protobuf_of(pose));
         }
+        if let Some(covariance) = symbols.pose_covariance
+            && self.seen.covariance.replace(covariance) != Some(covariance)
+        {
+            let message = serde_json::json!({
+                "frame_id": "map",
+                "covariance": covariance,
+                "std_x_m": covariance[0][0].max(0.0).sqrt(),
+                "std_y_m": covariance[1][1].max(0.0).sqrt(),
+                "std_theta_rad": covariance[2][2].max(0.0).sqrt(),
+            });
+            self.send(Topic::PoseCovariance, now, json_of(message));
+        }
     }
 
     fn record_mode(&mut self, mode: CurrentMode, now: Stamp) {
@@ -1433,6 +1446,7 @@ struct Seen {
     links: Option<Links>,
     bias: Option<MotorBias>,
     estimate: Option<Pose2D>,
+    covariance: Option<[[f64; 3]; 3]>,
     map_from_odom: Pose2D,
 }
 

@@ -29,7 +29,8 @@
 //!   every [`POSE_LOG_PERIOD`], over everything else; their trails, a point a second, in
 //!   line strips `…/trail/<k>` of [`TRAIL_SEGMENT_POINTS`] points, so that each log
 //!   carries only the newest stretch and an hour's recording grows with the hour, not its
-//!   square;
+//!   square; `world/robot/estimate/covariance`: the 2σ ellipse of the estimate's position,
+//!   with `ekf` and `slam`;
 //! - `world/robot/sonar/<k>`: each sonar cone at its firing time (its edges and its arc at
 //!   the echo range, or dimmed at the maximum range for no echo);
 //! - `world/robot/bumpers`: the pressed bumper panels, when they change;
@@ -135,6 +136,9 @@ type Batch = Vec<(Stamp, Draw)>;
 enum Draw {
     /// Each of [`POSES`], in its order, every [`POSE_LOG_PERIOD`] (no truth on a robot).
     Poses([Option<Pose2D>; 3]),
+    /// The estimate and its covariance (x, y, θ), with the poses, where the localization
+    /// keeps one (`ekf`, `slam`).
+    Covariance(Pose2D, [[f64; 3]; 3]),
     /// A sonar reading that fired since the last look, with the pose to draw its cone at:
     /// the true pose (the sensors sit on the real robot), or else the robot's estimate.
     Sonar(mage_robot::RangeReading, Pose2D),
@@ -154,6 +158,29 @@ enum Draw {
         /// Each schema's name, run count and p99 lateness.
         schemas: Vec<(&'static str, u64, Duration)>,
     },
+}
+
+/// The `sigmas`-σ ellipse of the position block of `covariance` around `estimate`, as a
+/// closed line of 33 points.
+fn covariance_ellipse(estimate: &Pose2D, covariance: &[[f64; 3]; 3], sigmas: f64) -> Vec<[f32; 2]> {
+    let (a, b, c) = (covariance[0][0], covariance[0][1], covariance[1][1]);
+    // The eigenvalues and the major axis's direction of [[a, b], [b, c]].
+    let mean = (a + c) / 2.0;
+    let spread = ((a - c) / 2.0).hypot(b);
+    let major = (mean + spread).max(0.0).sqrt() * sigmas;
+    let minor = (mean - spread).max(0.0).sqrt() * sigmas;
+    let angle = 0.5 * (2.0 * b).atan2(a - c);
+    let (sin, cos) = angle.sin_cos();
+    (0..=32)
+        .map(|k| {
+            let t = std::f64::consts::TAU * f64::from(k) / 32.0;
+            let (u, v) = (major * t.cos(), minor * t.sin());
+            xy((
+                estimate.x_m + cos * u - sin * v,
+                estimate.y_m + sin * u + cos * v,
+            ))
+        })
+        .collect()
 }
 
 fn warn_on_error(result: Result<(), rerun::RecordingStreamError>) {
@@ -540,6 +567,9 @@ impl Gather {
         if now >= self.next_pose {
             self.next_pose = now + POSE_LOG_PERIOD;
             drawn.push(Draw::Poses(poses));
+            if let Some(covariance) = sources.symbols.borrow().pose_covariance {
+                drawn.push(Draw::Covariance(estimate, covariance));
+            }
         }
         if now >= self.next_camera
             && let Some(frame) = &state.camera
@@ -741,6 +771,14 @@ impl Painter {
                     let path = format!("{path}/heading");
                     push(&mut self.columns.arrows, &path, at, heading);
                 }
+            }
+            Draw::Covariance(estimate, covariance) => {
+                let ellipse = covariance_ellipse(&estimate, &covariance, 2.0);
+                self.strips(
+                    "world/robot/estimate/covariance",
+                    vec![ellipse],
+                    [40, 90, 220],
+                );
             }
             Draw::Sonar(reading, pose) => self.gather_cone(&reading, &pose),
             Draw::Bumpers(pressed, pose) => {
@@ -1141,10 +1179,37 @@ impl Trail {
 
 #[cfg(test)]
 mod tests {
-    use super::{Draw, Sources, Viz};
-    use mage_robot::{BumperReading, RangeReading, RobotState};
+    use super::{Draw, Sources, Viz, covariance_ellipse};
+    use mage_robot::{BumperReading, Pose2D, RangeReading, RobotState};
     use std::time::Duration;
     use tokio::sync::watch;
+
+    #[test]
+    fn the_covariance_ellipse_spans_two_sigmas_along_its_axes() {
+        let estimate = Pose2D::new(1.0, 2.0, 0.3);
+        // σx = 2, σy = 1, uncorrelated: 4 m and 2 m half-axes at 2σ.
+        let covariance = [[4.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.01]];
+        let ellipse = covariance_ellipse(&estimate, &covariance, 2.0);
+        assert_eq!(ellipse.len(), 33);
+        assert_eq!(ellipse.first(), ellipse.last(), "closed");
+        let reach = |dx: f32, dy: f32| {
+            ellipse
+                .iter()
+                .map(|[x, y]| (x - 1.0) * dx + (y - 2.0) * dy)
+                .fold(f32::MIN, f32::max)
+        };
+        assert!((reach(1.0, 0.0) - 4.0).abs() < 1e-4);
+        assert!((reach(0.0, 1.0) - 2.0).abs() < 0.05);
+        // Correlated: the major axis turns to the diagonal (eigenvalues 4 and 1).
+        let diagonal = [[2.5, 1.5, 0.0], [1.5, 2.5, 0.0], [0.0, 0.0, 0.01]];
+        let ellipse = covariance_ellipse(&estimate, &diagonal, 1.0);
+        let along = std::f32::consts::FRAC_1_SQRT_2;
+        let reach = ellipse
+            .iter()
+            .map(|[x, y]| (x - 1.0) * along + (y - 2.0) * along)
+            .fold(f32::MIN, f32::max);
+        assert!((reach - 2.0).abs() < 1e-3, "{reach}");
+    }
 
     fn viz(lossless: bool) -> (Viz, std::sync::mpsc::Receiver<super::Batch>) {
         let (inbox, batches) = std::sync::mpsc::sync_channel(1);

@@ -916,3 +916,30 @@ fn robot_recording(port: &Path, minutes: &str, mcap: &Path, out: &Path) -> Comma
         .arg(out);
     robot
 }
+
+#[test]
+fn a_filter_that_keeps_a_covariance_records_it_and_one_that_does_not_records_none() {
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let with_ekf = dir.path().join("ekf.mcap");
+    run_sim(&options(2, 60, Localize::Ekf, &with_ekf)).expect("the run");
+    let covariances: Vec<serde_json::Value> = messages(&with_ekf)
+        .into_iter()
+        .filter(|(topic, _, _)| topic == topics::POSE_COVARIANCE)
+        .map(|(_, _, message)| message)
+        .collect();
+    assert!(covariances.len() > 10, "{} messages", covariances.len());
+    let last = covariances.last().expect("one at least");
+    assert_eq!(last["frame_id"], "map");
+    let std_x_m = last["std_x_m"].as_f64().expect("a number");
+    assert!(std_x_m > 0.0 && std_x_m < 1.0, "{last}");
+    let xx = last["covariance"][0][0].as_f64().expect("a 3 x 3 array");
+    assert!((xx.sqrt() - std_x_m).abs() < 1e-9);
+
+    let without = dir.path().join("off.mcap");
+    run_sim(&options(2, 60, Localize::Off, &without)).expect("the run");
+    assert!(
+        messages(&without)
+            .iter()
+            .all(|(topic, _, _)| topic != topics::POSE_COVARIANCE)
+    );
+}

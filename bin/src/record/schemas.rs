@@ -132,6 +132,18 @@ pub fn schema_definition(name: &str) -> Option<Value> {
                 "confirmed_at": { "type": ["object", "null"], "properties": { "secs": integer, "nanos": integer } },
             }),
         ),
+        "mage.PoseCovariance" => object(
+            name,
+            json!({
+                "frame_id": { "type": "string" },
+                "covariance": {
+                    "type": "array",
+                    "description": "3 x 3, rows of (x, y, theta) in the map frame: m^2, m rad, rad^2",
+                    "items": { "type": "array", "items": number },
+                },
+                "std_x_m": number, "std_y_m": number, "std_theta_rad": number,
+            }),
+        ),
         "mage.PlannerMode" => object(
             name,
             json!({ "phase_number": { "type": ["integer", "null"] }, "mode": string, "since": stamp }),
