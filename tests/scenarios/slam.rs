@@ -1,26 +1,9 @@
-//! `--localize slam` where the paper's method breaks: a corridor loop of about 64 m,
-//! twenty simulated minutes, against odometry alone and the paper's gain in the same
-//! test.
+//! `--localize slam` where the paper's method breaks: the built-in `loop`, a corridor
+//! loop of 64 m, twenty simulated minutes, against odometry alone and the paper's gain in
+//! the same test.
 
-use crate::support::{options, run_with, write_world};
-use mage_app::{Localize, WorldChoice};
-use mage_robot::Pose2D;
-
-/// A 2 m corridor round a 20 × 8 m block: 26 × 14 m overall.
-fn loop_world(dir: &std::path::Path) -> std::path::PathBuf {
-    write_world(
-        dir,
-        "loop",
-        26.0,
-        14.0,
-        &[
-            [1.0, 1.0, 25.0, 3.0],
-            [1.0, 11.0, 25.0, 13.0],
-            [1.0, 3.0, 3.0, 11.0],
-            [23.0, 3.0, 25.0, 11.0],
-        ],
-    )
-}
+use crate::support::{options, run_with};
+use mage_app::Localize;
 
 /// Measured 2026-12-25 (rms pose error over the run, seeds 3–6): odometry alone 5.42,
 /// 5.08, 2.43, 3.89 m; `const:0.3,0.1` 6.21, 7.01, 2.37, 7.85 m (worse than odometry
@@ -29,12 +12,8 @@ fn loop_world(dir: &std::path::Path) -> std::path::PathBuf {
 /// of a frame as its sighting).
 #[test]
 fn round_a_corridor_loop_slam_beats_odometry_alone_and_the_papers_gain() {
-    let dir = tempfile::tempdir().unwrap();
-    let world = loop_world(dir.path());
     let rms = |localize: &str, seed: u64| -> f64 {
         let mut run = options("loop", 20 * 60, seed);
-        run.world = WorldChoice::File(world.clone());
-        run.start = Some(Pose2D::new(2.0, 2.0, 0.0));
         run.localize = Localize::parse(localize).expect("a known mode");
         let summary = run_with(&run).summary;
         if localize == "slam" {

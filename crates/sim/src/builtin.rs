@@ -20,6 +20,10 @@ pub(crate) const NAMES: &[(&str, &str)] = &[
         "offices",
         "an office floor 80 m long: a 2 m corridor west to east with sixteen 4 x 4 m offices off it, eight each side, start at the west end; 5 cm cells",
     ),
+    (
+        "loop",
+        "a 2 m corridor round a 20 x 8 m block, 64 m round (the loop closure test of --localize slam), start in the south-west corner facing east; 5 cm cells",
+    ),
 ];
 
 pub(crate) fn build(name: &str) -> Result<World, WorldError> {
@@ -27,6 +31,7 @@ pub(crate) fn build(name: &str) -> Result<World, WorldError> {
         "hicks" => hicks(),
         "lab" => lab(),
         "offices" => offices(),
+        "loop" => corridor_loop(),
         _ => Err(WorldError::UnknownBuiltin {
             name: name.to_owned(),
             known: NAMES
@@ -179,6 +184,18 @@ fn lab() -> Result<World, WorldError> {
     canvas
         .finish("lab", Pose2D::new(5.0, 1.5, FRAC_PI_2))
         .map(|world| world.with_distractors(cables))
+}
+
+/// A corridor loop, where odometry alone drifts past the 1 m match gate before the robot
+/// is back at its first ring: 26 × 14 m, a 2 m corridor round a solid 20 × 8 m block, 64 m
+/// along its middle.
+fn corridor_loop() -> Result<World, WorldError> {
+    let mut canvas = Canvas::solid(26.0, 14.0, 0.05);
+    canvas.carve(1.0, 1.0, 25.0, 3.0);
+    canvas.carve(1.0, 11.0, 25.0, 13.0);
+    canvas.carve(1.0, 3.0, 3.0, 11.0);
+    canvas.carve(23.0, 3.0, 25.0, 11.0);
+    canvas.finish("loop", Pose2D::new(2.0, 2.0, 0.0))
 }
 
 /// An office floor longer than any grid of fixed extent holds: an 80 m corridor, 2 m
