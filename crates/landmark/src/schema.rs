@@ -772,6 +772,18 @@ impl Schema for LandmarkSchema {
             self.remember_odometry(odometry, context.blackboard);
         }
         self.steer_head(context);
+        if self.mode == LocalizeMode::Slam {
+            let laid = context
+                .blackboard
+                .products
+                .get::<KnownRings>()
+                .map_or(0, |known| known.rings.len());
+            // Rings enter the state in the order they were laid (their ids), before this
+            // run's frame, which may see the newest.
+            for id in self.slam.ring_count()..laid {
+                self.slam.add_ring(id);
+            }
+        }
         if let Some(frame) = context.state.camera.as_ref()
             && self.last_frame != Some(frame.stamp)
         {
@@ -779,15 +791,6 @@ impl Schema for LandmarkSchema {
             self.process_frame(frame, context.blackboard);
         }
         if self.mode == LocalizeMode::Slam {
-            let laid = context
-                .blackboard
-                .products
-                .get::<KnownRings>()
-                .map_or(0, |known| known.rings.len());
-            // Rings enter the state in the order they were laid: their ids.
-            for id in self.slam.ring_count()..laid {
-                self.slam.add_ring(id);
-            }
             let covariance = self.slam.pose_covariance();
             context.blackboard.pose_covariance = Some(rows_of(&covariance));
             context.blackboard.products.insert(PoseUncertainty {

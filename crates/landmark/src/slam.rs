@@ -348,6 +348,101 @@ mod tests {
         );
     }
 
+    /// One robot driving a 4 m square twice with odometry noise drawn from the filter's
+    /// own motion model, seeing the ring nearest ahead every 0.5 m with the filter's own
+    /// measurement noise: the state's error against its covariance at the end.
+    fn final_nees(seed: u64) -> f64 {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let config = EkfConfig::default();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let unit = Normal::new(0.0, 1.0).expect("a unit normal");
+        let mut gauss = |sigma: f64| sigma * unit.sample(&mut rng);
+        let mut slam = RingSlam::new(config, 0.0);
+        let start_sigma = config.initial_position_sigma_m;
+        let mut truth = Pose2D::identity();
+        let mut estimate = Pose2D::new(
+            gauss(start_sigma),
+            gauss(start_sigma),
+            gauss(config.initial_heading_sigma_rad),
+        );
+        let mut rings_true: Vec<(f64, f64)> = Vec::new();
+        let mut rings_believed: Vec<(usize, f64, f64)> = Vec::new();
+        let step_m = 0.1;
+        for lap_step in 0..320 {
+            let corner = lap_step % 40 == 39;
+            let turn = if corner {
+                std::f64::consts::FRAC_PI_2
+            } else {
+                0.0
+            };
+            let truly = Pose2D::new(step_m, 0.0, turn);
+            let measured = Pose2D::new(
+                step_m + gauss((config.along_m2_per_m * step_m).sqrt()),
+                gauss((config.across_m2_per_m * step_m).sqrt()),
+                turn + gauss(
+                    (config.heading_rad2_per_m * step_m + config.heading_rad2_per_rad * turn)
+                        .sqrt(),
+                ),
+            );
+            slam.predict(&estimate, &measured);
+            truth = truth.compose(&truly);
+            estimate = estimate.compose(&measured);
+            // A ring laid at every corner of the first lap, under the robot.
+            if corner && lap_step < 160 {
+                let id = rings_true.len();
+                rings_true.push((truth.x_m, truth.y_m));
+                rings_believed.push((id, estimate.x_m, estimate.y_m));
+                slam.add_ring(id);
+            }
+            if lap_step % 5 != 0 {
+                continue;
+            }
+            for (id, x_m, y_m) in rings_true.iter().enumerate().map(|(id, r)| (id, r.0, r.1)) {
+                let (range, bearing) = range_bearing(&truth, x_m, y_m);
+                if !(0.5..=3.0).contains(&range) || bearing.abs() > 0.4 {
+                    continue;
+                }
+                let sigma_range = config.range_base_m + config.range_per_m2 * range * range;
+                let seen_range = range + gauss(sigma_range);
+                let seen_bearing = bearing + gauss(config.bearing_rad);
+                let only = [rings_believed[id]];
+                if let Association::Unique(update) =
+                    slam.associate(&estimate, &only, seen_range, seen_bearing)
+                {
+                    slam.accept(&update);
+                    let (dx, dy, dtheta) = update.pose_step;
+                    estimate = Pose2D::new(
+                        estimate.x_m + dx,
+                        estimate.y_m + dy,
+                        normalize_angle(estimate.theta_rad + dtheta),
+                    );
+                    for (ring, dx, dy) in &update.ring_steps {
+                        rings_believed[*ring].1 += dx;
+                        rings_believed[*ring].2 += dy;
+                    }
+                }
+            }
+        }
+        let error = nalgebra::Vector3::new(
+            truth.x_m - estimate.x_m,
+            truth.y_m - estimate.y_m,
+            normalize_angle(truth.theta_rad - estimate.theta_rad),
+        );
+        let inverse = slam.pose_covariance().try_inverse().expect("a covariance");
+        (error.transpose() * inverse * error)[(0, 0)]
+    }
+
+    #[test]
+    fn fed_its_own_noise_the_filter_is_honest() {
+        // 50 independent runs: the mean of their final NEES (3 degrees of freedom each)
+        // lies in the two-sided 95 % band of χ²(150) / 50 = [2.34, 3.72] (measured 2.88;
+        // with the bearing noise three times what the filter assumes, 6.2).
+        let runs = 50;
+        let mean = (0..runs).map(final_nees).sum::<f64>() / f64::from(runs as u32);
+        assert!((2.34..=3.72).contains(&mean), "mean NEES {mean}");
+    }
+
     #[test]
     fn two_rings_inside_the_gate_are_ambiguous() {
         let config = EkfConfig {

@@ -375,3 +375,27 @@ fn survey_mode_sweeps_the_head_and_ahead_mode_points_it_forward() {
         Some(0.0)
     );
 }
+
+#[test]
+fn slam_takes_every_blob_of_a_frame_and_the_papers_modes_the_largest() {
+    // Two rings in view at once, 2 m and 2.6 m ahead, both known where they are.
+    let rings = [(6.5, 4.45), (7.1, 4.1)];
+    let mut paper = Bench::new(hicks(), TRUTH, &rings);
+    let mut schema = LandmarkSchema::new(LandmarkConfig::default(), LocalizeMode::default());
+    paper.see(&mut schema, &rings, Duration::ZERO);
+    assert_eq!(paper.stats().sightings, 1);
+
+    let mut slam = Bench::new(hicks(), TRUTH, &rings);
+    let mut schema = LandmarkSchema::new(LandmarkConfig::default(), LocalizeMode::Slam);
+    slam.see(&mut schema, &rings, Duration::ZERO);
+    let stats = slam.stats();
+    assert_eq!(stats.sightings, 2, "{stats:?}");
+    // Each matched its own ring: neither was taken for the other.
+    let matched: Vec<_> = stats
+        .sighting_log
+        .iter()
+        .map(|sighting| (sighting.outcome, sighting.matched_ring))
+        .collect();
+    assert_eq!(stats.accepted, 2, "{matched:?}");
+    assert_eq!(stats.ambiguous, 0);
+}
