@@ -49,7 +49,11 @@ pub fn rays_per_second(rays: usize) -> Result<f64, mage_sim::WorldError> {
 /// # Errors
 /// The run failed.
 pub fn sim_real_time_factor(repeats: usize) -> Result<f64, crate::RunError> {
-    real_time_factor(repeats, Some("map=0,path=0,lm=0,droplm=0"))
+    real_time_factor(
+        repeats,
+        Some("map=0,path=0,lm=0,droplm=0"),
+        crate::Localize::default(),
+    )
 }
 
 /// The full stack's real-time factor: the simulated base and camera, the mapping,
@@ -59,7 +63,15 @@ pub fn sim_real_time_factor(repeats: usize) -> Result<f64, crate::RunError> {
 /// # Errors
 /// The run failed.
 pub fn stack_real_time_factor(repeats: usize) -> Result<f64, crate::RunError> {
-    real_time_factor(repeats, None)
+    real_time_factor(repeats, None, crate::Localize::default())
+}
+
+/// As [`stack_real_time_factor`], localizing with `slam` (the rings in the filter).
+///
+/// # Errors
+/// The run failed.
+pub fn stack_slam_real_time_factor(repeats: usize) -> Result<f64, crate::RunError> {
+    real_time_factor(repeats, None, crate::Localize::Slam)
 }
 
 /// `robots` robots in one world (`--robots`), `minutes` simulated minutes, best of
@@ -112,13 +124,18 @@ pub fn stack_long_run() -> Result<(f64, f64, f64), crate::RunError> {
     ))
 }
 
-fn real_time_factor(repeats: usize, periods: Option<&str>) -> Result<f64, crate::RunError> {
+fn real_time_factor(
+    repeats: usize,
+    periods: Option<&str>,
+    localize: crate::Localize,
+) -> Result<f64, crate::RunError> {
     let mut best: f64 = 0.0;
     for repeat in 0..repeats.max(1) {
         let mut options = SimRunOptions::new(WorldChoice::Builtin("hicks".into()));
         options.duration = Duration::from_secs(600);
         options.seed = 1 + repeat as u64;
         options.periods = periods.map(str::to_owned);
+        options.localize = localize;
         best = best.max(run_sim(&options)?.summary.real_time_factor);
     }
     Ok(best)
@@ -422,6 +439,10 @@ pub fn all_figures(only: Option<&str>) -> anyhow::Result<Figures> {
     }
     if wanted("stack") {
         figures.insert("stack.real_time_factor".into(), stack_real_time_factor(3)?);
+        figures.insert(
+            "stack.slam_real_time_factor".into(),
+            stack_slam_real_time_factor(3)?,
+        );
         figures.insert(
             "stack.robots10_real_time_factor".into(),
             fleet_real_time_factor("hicks", 10, 10, false, 2)?,
