@@ -380,10 +380,10 @@ pub fn landmark_view() -> (mage_schema::Observer, watch::Receiver<Option<Landmar
             .products
             .get::<mage_landmark::KnownRings>()
             .map_or(0, |known| known.rings.len());
-        let uncertainty = blackboard
-            .products
-            .get::<mage_landmark::PoseUncertainty>()
-            .map(|sigma| (sigma.std_x_m, sigma.std_y_m, sigma.std_theta_rad));
+        let uncertainty = blackboard.pose_covariance.map(|covariance| {
+            let sigma = |axis: usize| covariance[axis][axis].max(0.0).sqrt();
+            (sigma(0), sigma(1), sigma(2))
+        });
         sender.send_replace(Some(LandmarkView {
             known,
             dropped: stats.dropped,

@@ -125,6 +125,28 @@ fn clearly_below(a: Spread, b: Spread) -> bool {
     a_high < b_low
 }
 
+/// The finding of a claim that `below` beats `above`: reproduced when it lies below
+/// beyond both intervals, not measured when either setting did not run.
+fn comparison(
+    claim: &'static str,
+    below: Spread,
+    above: Spread,
+    evidence: impl FnOnce() -> String,
+) -> Finding {
+    if below.mean.is_nan() || above.mean.is_nan() {
+        return unmeasured(claim);
+    }
+    Finding {
+        claim,
+        verdict: if clearly_below(below, above) {
+            Verdict::Reproduced
+        } else {
+            Verdict::NotReproduced
+        },
+        evidence: evidence(),
+    }
+}
+
 fn constant(position: f64, heading: f64) -> Localize {
     Localize::Constant { position, heading }
 }
@@ -138,19 +160,9 @@ pub fn judge(results: &KalmanResults, condition: usize, world: &str) -> Vec<Find
     let mut findings = Vec::new();
 
     let paper = spread_of(Localize::PAPER_DEFAULT);
-    findings.push(if paper.mean.is_nan() || off.mean.is_nan() {
-        unmeasured(CLAIMS[0])
-    } else {
-        Finding {
-            claim: CLAIMS[0],
-            verdict: if clearly_below(paper, off) {
-                Verdict::Reproduced
-            } else {
-                Verdict::NotReproduced
-            },
-            evidence: format!("{} m against {} m", paper.markdown(2), off.markdown(2)),
-        }
-    });
+    findings.push(comparison(CLAIMS[0], paper, off, || {
+        format!("{} m against {} m", paper.markdown(2), off.markdown(2))
+    }));
 
     let constants: Vec<(f64, f64, Spread)> = results
         .plan
@@ -228,28 +240,22 @@ pub fn judge(results: &KalmanResults, condition: usize, world: &str) -> Vec<Find
         .min_by(|a, b| a.1.mean.total_cmp(&b.1.mean));
     let high = column.iter().rfind(|(heading, _)| *heading > 0.2);
     findings.push(match (low, high) {
-        (Some(&(low_gain, low)), Some(&(high_gain, high))) => Finding {
-            claim: CLAIMS[2],
-            verdict: if clearly_below(low, high) {
-                Verdict::Reproduced
-            } else {
-                Verdict::NotReproduced
-            },
-            evidence: format!(
-                "heading rms at Kxy 0.3: Kθ {high_gain} {} rad against Kθ {low_gain} {} rad",
-                high.markdown(3),
-                low.markdown(3)
-            ),
-        },
+        (Some(&(low_gain, low)), Some(&(high_gain, high))) => {
+            comparison(CLAIMS[2], low, high, || {
+                format!(
+                    "heading rms at Kxy 0.3: Kθ {high_gain} {} rad against Kθ {low_gain} {} rad",
+                    high.markdown(3),
+                    low.markdown(3)
+                )
+            })
+        }
         _ => unmeasured(CLAIMS[2]),
     });
 
     let strong_runs = runs_of(results, condition, world, constant(0.5, 0.5));
     let off_runs = runs_of(results, condition, world, Localize::Off);
     let strong = Spread::of(&pose_rms(&strong_runs));
-    findings.push(if strong.mean.is_nan() || off.mean.is_nan() {
-        unmeasured(CLAIMS[3])
-    } else {
+    findings.push(comparison(CLAIMS[3], off, strong, || {
         let worse = strong_runs
             .iter()
             .filter(|run| {
@@ -262,21 +268,13 @@ pub fn judge(results: &KalmanResults, condition: usize, world: &str) -> Vec<Find
                 })
             })
             .count();
-        Finding {
-            claim: CLAIMS[3],
-            verdict: if clearly_below(off, strong) {
-                Verdict::Reproduced
-            } else {
-                Verdict::NotReproduced
-            },
-            evidence: format!(
-                "{} m against {} m; worse than odometry alone in {worse} of {} seeds",
-                strong.markdown(2),
-                off.markdown(2),
-                strong_runs.len()
-            ),
-        }
-    });
+        format!(
+            "{} m against {} m; worse than odometry alone in {worse} of {} seeds",
+            strong.markdown(2),
+            off.markdown(2),
+            strong_runs.len()
+        )
+    }));
 
     let rising = spread_of(Localize::Distance {
         near: 0.3,
@@ -286,23 +284,13 @@ pub fn judge(results: &KalmanResults, condition: usize, world: &str) -> Vec<Find
         near: 0.4,
         far: 0.1,
     });
-    findings.push(if rising.mean.is_nan() || falling.mean.is_nan() {
-        unmeasured(CLAIMS[4])
-    } else {
-        Finding {
-            claim: CLAIMS[4],
-            verdict: if clearly_below(falling, rising) {
-                Verdict::Reproduced
-            } else {
-                Verdict::NotReproduced
-            },
-            evidence: format!(
-                "falling {} m against rising {} m",
-                falling.markdown(2),
-                rising.markdown(2)
-            ),
-        }
-    });
+    findings.push(comparison(CLAIMS[4], falling, rising, || {
+        format!(
+            "falling {} m against rising {} m",
+            falling.markdown(2),
+            rising.markdown(2)
+        )
+    }));
 
     let sizes = |low: u32, high: u32| -> Vec<f64> {
         runs_of(results, condition, world, Localize::PAPER_DEFAULT)
@@ -313,23 +301,13 @@ pub fn judge(results: &KalmanResults, condition: usize, world: &str) -> Vec<Find
             .collect()
     };
     let (first, later) = (Spread::of(&sizes(0, 0)), Spread::of(&sizes(5, u32::MAX)));
-    findings.push(if first.mean.is_nan() || later.mean.is_nan() {
-        unmeasured(CLAIMS[5])
-    } else {
-        Finding {
-            claim: CLAIMS[5],
-            verdict: if clearly_below(later, first) {
-                Verdict::Reproduced
-            } else {
-                Verdict::NotReproduced
-            },
-            evidence: format!(
-                "0.3/0.1: first correction {} mm, from the sixth on {} mm",
-                first.markdown(0),
-                later.markdown(0)
-            ),
-        }
-    });
+    findings.push(comparison(CLAIMS[5], later, first, || {
+        format!(
+            "0.3/0.1: first correction {} mm, from the sixth on {} mm",
+            first.markdown(0),
+            later.markdown(0)
+        )
+    }));
     // One seed gives no interval: the comparisons are no verdict (the best gain still is).
     if results.plan.seeds < 2 {
         for (index, finding) in findings.iter_mut().enumerate() {

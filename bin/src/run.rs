@@ -1184,10 +1184,14 @@ fn summarize(
         head_moving: stats.head_moving,
         drops_cancelled: stats.drops_cancelled,
         lost_episodes: stats.lost_episodes,
-        lost_seconds: stats.lost_seconds
-            + stats.lost_since.map_or(0.0, |since| {
-                (outcome.sim_seconds - since.as_secs_f64()).max(0.0)
-            }),
+        lost_seconds: stats
+            .lost_log
+            .iter()
+            .map(|(since, until)| {
+                let until_s = until.map_or(outcome.sim_seconds, |until| until.as_secs_f64());
+                (until_s - since.as_secs_f64()).max(0.0)
+            })
+            .sum(),
         first_lost_s: stats.lost_log.first().map(|(since, _)| since.as_secs_f64()),
         ambiguous: stats.ambiguous,
     });

@@ -50,6 +50,42 @@ impl Default for EkfConfig {
     }
 }
 
+impl EkfConfig {
+    /// The range noise σ for a ring seen at `range_m`.
+    #[must_use]
+    pub fn range_sigma_m(&self, range_m: f64) -> f64 {
+        self.range_base_m + self.range_per_m2 * range_m * range_m
+    }
+
+    /// The odometry motion model linearized at `before` for the increment `motion` (in
+    /// the robot's frame): the Jacobian `F` of the new pose on the old, and the motion's
+    /// noise `V Q Vᵀ` in the map frame. A prediction is `P ← F P Fᵀ + V Q Vᵀ`.
+    #[must_use]
+    pub fn motion_model(&self, before: &Pose2D, motion: &Pose2D) -> (Matrix3<f64>, Matrix3<f64>) {
+        let (sin, cos) = before.theta_rad.sin_cos();
+        let jacobian = Matrix3::new(
+            1.0,
+            0.0,
+            -sin * motion.x_m - cos * motion.y_m,
+            0.0,
+            1.0,
+            cos * motion.x_m - sin * motion.y_m,
+            0.0,
+            0.0,
+            1.0,
+        );
+        let travelled = motion.x_m.hypot(motion.y_m);
+        let turned = motion.theta_rad.abs();
+        let noise_in_robot = Matrix3::from_diagonal(&Vector3::new(
+            self.along_m2_per_m * travelled,
+            self.across_m2_per_m * travelled,
+            self.heading_rad2_per_m * travelled + self.heading_rad2_per_rad * turned,
+        ));
+        let rotation = Matrix3::new(cos, -sin, 0.0, sin, cos, 0.0, 0.0, 0.0, 1.0);
+        (jacobian, rotation * noise_in_robot * rotation.transpose())
+    }
+}
+
 /// What an update would do, or why it was refused.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EkfUpdate {
@@ -81,35 +117,14 @@ impl PoseFilter {
     /// Prediction: the robot, at `before` in the map, moved by `motion` in its own frame
     /// (the odometry's increment). `P ← F P Fᵀ + V Q Vᵀ`.
     pub fn predict(&mut self, before: &Pose2D, motion: &Pose2D) {
-        let (sin, cos) = before.theta_rad.sin_cos();
-        let jacobian = Matrix3::new(
-            1.0,
-            0.0,
-            -sin * motion.x_m - cos * motion.y_m,
-            0.0,
-            1.0,
-            cos * motion.x_m - sin * motion.y_m,
-            0.0,
-            0.0,
-            1.0,
-        );
-        let travelled = motion.x_m.hypot(motion.y_m);
-        let turned = motion.theta_rad.abs();
-        let config = &self.config;
-        let noise_in_robot = Matrix3::from_diagonal(&Vector3::new(
-            config.along_m2_per_m * travelled,
-            config.across_m2_per_m * travelled,
-            config.heading_rad2_per_m * travelled + config.heading_rad2_per_rad * turned,
-        ));
-        let rotation = Matrix3::new(cos, -sin, 0.0, sin, cos, 0.0, 0.0, 0.0, 1.0);
-        self.covariance = jacobian * self.covariance * jacobian.transpose()
-            + rotation * noise_in_robot * rotation.transpose();
+        let (jacobian, noise) = self.config.motion_model(before, motion);
+        self.covariance = jacobian * self.covariance * jacobian.transpose() + noise;
     }
 
     /// The measurement noise for a ring seen at `range_m`.
     fn measurement_noise(&self, range_m: f64) -> Matrix2<f64> {
         let config = &self.config;
-        let range_sigma = config.range_base_m + config.range_per_m2 * range_m * range_m;
+        let range_sigma = config.range_sigma_m(range_m);
         // The known ring's error shows as range and bearing error.
         let ring_bearing = config.ring_position_m / range_m.max(0.3);
         Matrix2::new(

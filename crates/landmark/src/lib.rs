@@ -100,8 +100,7 @@ pub use geometry::{
 pub use mode::{LocalizeMode, LocalizeModeError};
 pub use schema::{
     CorrectionEvent, DropLandmarkSchema, DropRecord, HeadMode, KnownRing, KnownRings,
-    LandmarkSchema, LandmarkStats, PoseUncertainty, SURVEY, SightingOutcome, SightingRecord,
-    SurveySchema,
+    LandmarkSchema, LandmarkStats, SURVEY, SightingOutcome, SightingRecord, SurveySchema,
 };
 pub use slam::{Association, RingSlam, SlamUpdate};
 

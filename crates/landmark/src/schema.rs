@@ -31,16 +31,6 @@ pub struct KnownRing {
     pub dropped_at: Stamp,
 }
 
-/// How uncertain the pose estimate is: the standard deviations of the EKF's covariance
-/// (in the blackboard's products with `--localize ekf`; the fixed gains of the other modes
-/// carry no uncertainty).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PoseUncertainty {
-    pub std_x_m: f64,
-    pub std_y_m: f64,
-    pub std_theta_rad: f64,
-}
-
 /// The landmark list (paper 3.6.2: "every time a landmark was dropped, the robot stored
 /// the location in a landmark list"), in the blackboard's products.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -162,12 +152,9 @@ pub struct LandmarkStats {
     pub drop_log: Vec<DropRecord>,
     /// Log entries left out once a log reached its cap.
     pub log_entries_dropped: u64,
-    /// Times the consistency monitor found the robot lost, when the latest episode
-    /// began (if it has not ended), the time spent lost in ended episodes, and every
-    /// episode's start and end (the end `None` while it lasts).
+    /// Times the consistency monitor found the robot lost, and every episode's start and
+    /// end (the end `None` while it lasts).
     pub lost_episodes: u64,
-    pub lost_since: Option<Stamp>,
-    pub lost_seconds: f64,
     pub lost_log: Vec<(Stamp, Option<Stamp>)>,
     /// `slam`: sightings with two or more rings inside the gate (no update).
     pub ambiguous: u64,
@@ -467,7 +454,6 @@ impl LandmarkSchema {
                 );
                 with_stats(blackboard, |stats| {
                     stats.lost_episodes += 1;
-                    stats.lost_since = Some(frame.stamp);
                     push_capped(
                         &mut stats.lost_log,
                         (frame.stamp, None),
@@ -483,9 +469,6 @@ impl LandmarkSchema {
                     "found again: the rings are seen where they are expected"
                 );
                 with_stats(blackboard, |stats| {
-                    if let Some(since) = stats.lost_since.take() {
-                        stats.lost_seconds += frame.stamp.saturating_sub(since).as_secs_f64();
-                    }
                     if let Some(last) = stats.lost_log.last_mut() {
                         last.1 = Some(frame.stamp);
                     }
@@ -790,23 +773,13 @@ impl Schema for LandmarkSchema {
             self.last_frame = Some(frame.stamp);
             self.process_frame(frame, context.blackboard);
         }
-        if self.mode == LocalizeMode::Slam {
-            let covariance = self.slam.pose_covariance();
+        let covariance = match self.mode {
+            LocalizeMode::Ekf => Some(self.filter.covariance),
+            LocalizeMode::Slam => Some(self.slam.pose_covariance()),
+            _ => None,
+        };
+        if let Some(covariance) = covariance {
             context.blackboard.pose_covariance = Some(rows_of(&covariance));
-            context.blackboard.products.insert(PoseUncertainty {
-                std_x_m: covariance[(0, 0)].max(0.0).sqrt(),
-                std_y_m: covariance[(1, 1)].max(0.0).sqrt(),
-                std_theta_rad: covariance[(2, 2)].max(0.0).sqrt(),
-            });
-        }
-        if self.mode == LocalizeMode::Ekf {
-            let covariance = &self.filter.covariance;
-            context.blackboard.pose_covariance = Some(rows_of(covariance));
-            context.blackboard.products.insert(PoseUncertainty {
-                std_x_m: covariance[(0, 0)].max(0.0).sqrt(),
-                std_y_m: covariance[(1, 1)].max(0.0).sqrt(),
-                std_theta_rad: covariance[(2, 2)].max(0.0).sqrt(),
-            });
         }
     }
 

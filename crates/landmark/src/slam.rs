@@ -106,31 +106,10 @@ impl RingSlam {
     /// block as in [`crate::PoseFilter::predict`]; the rings stay, their correlations with
     /// the pose carried through the motion's Jacobian.
     pub fn predict(&mut self, before: &Pose2D, motion: &Pose2D) {
-        let (sin, cos) = before.theta_rad.sin_cos();
-        let jacobian = Matrix3::new(
-            1.0,
-            0.0,
-            -sin * motion.x_m - cos * motion.y_m,
-            0.0,
-            1.0,
-            cos * motion.x_m - sin * motion.y_m,
-            0.0,
-            0.0,
-            1.0,
-        );
-        let travelled = motion.x_m.hypot(motion.y_m);
-        let turned = motion.theta_rad.abs();
-        let config = &self.config;
-        let noise_in_robot = Matrix3::from_diagonal(&nalgebra::Vector3::new(
-            config.along_m2_per_m * travelled,
-            config.across_m2_per_m * travelled,
-            config.heading_rad2_per_m * travelled + config.heading_rad2_per_rad * turned,
-        ));
-        let rotation = Matrix3::new(cos, -sin, 0.0, sin, cos, 0.0, 0.0, 0.0, 1.0);
+        let (jacobian, noise) = self.config.motion_model(before, motion);
         let size = self.covariance.nrows();
         let pose = self.covariance.fixed_view::<3, 3>(0, 0).into_owned();
-        let pose_after = jacobian * pose * jacobian.transpose()
-            + rotation * noise_in_robot * rotation.transpose();
+        let pose_after = jacobian * pose * jacobian.transpose() + noise;
         self.covariance
             .fixed_view_mut::<3, 3>(0, 0)
             .copy_from(&pose_after);
@@ -232,7 +211,7 @@ impl RingSlam {
         jacobian[(0, column + 1)] = dy / expected_range;
         jacobian[(1, column)] = -dy / q;
         jacobian[(1, column + 1)] = dx / q;
-        let range_sigma = self.config.range_base_m + self.config.range_per_m2 * range_m * range_m;
+        let range_sigma = self.config.range_sigma_m(range_m);
         let noise = Matrix2::new(
             range_sigma.powi(2),
             0.0,
@@ -403,8 +382,7 @@ mod tests {
                 if !(0.5..=3.0).contains(&range) || bearing.abs() > 0.4 {
                     continue;
                 }
-                let sigma_range = config.range_base_m + config.range_per_m2 * range * range;
-                let seen_range = range + gauss(sigma_range);
+                let seen_range = range + gauss(config.range_sigma_m(range));
                 let seen_bearing = bearing + gauss(config.bearing_rad);
                 let only = [rings_believed[id]];
                 if let Association::Unique(update) =

@@ -936,9 +936,7 @@ fn nearest_echo(
     min_cosine: f64,
 ) -> Option<f64> {
     let (sin, cos) = robot.theta_rad.sin_cos();
-    let (along_m, left_m) = transducer_in_robot;
-    let sensor_x = robot.x_m + cos * along_m - sin * left_m;
-    let sensor_y = robot.y_m + sin * along_m + cos * left_m;
+    let (sensor_x, sensor_y) = robot.transform_point(transducer_in_robot.0, transducer_in_robot.1);
     let mut nearest: Option<f64> = None;
     for &(ray_x, ray_y) in rays_in_robot {
         let reach_m = nearest.unwrap_or(max_range_m);
@@ -977,9 +975,7 @@ fn long_return(
     min_cosine: f64,
 ) -> Option<f64> {
     let (sin, cos) = robot.theta_rad.sin_cos();
-    let (along_m, left_m) = transducer_in_robot;
-    let sensor_x = robot.x_m + cos * along_m - sin * left_m;
-    let sensor_y = robot.y_m + sin * along_m + cos * left_m;
+    let (sensor_x, sensor_y) = robot.transform_point(transducer_in_robot.0, transducer_in_robot.1);
     let back_off_m = world.resolution_m();
     let mut shortest: Option<f64> = None;
     for &(ray_x, ray_y) in rays_in_robot {
