@@ -1191,7 +1191,7 @@ fn summarize(
                 let until_s = until.map_or(outcome.sim_seconds, |until| until.as_secs_f64());
                 (until_s - since.as_secs_f64()).max(0.0)
             })
-            .sum(),
+            .fold(0.0, |total, seconds| total + seconds),
         first_lost_s: stats.lost_log.first().map(|(since, _)| since.as_secs_f64()),
         ambiguous: stats.ambiguous,
     });
